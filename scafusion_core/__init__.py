@@ -1,0 +1,1 @@
+"""SCAFusion core: the camera + LiDAR 3D detector (pure PyTorch, CPU or CUDA)."""

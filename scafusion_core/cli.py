@@ -1,0 +1,42 @@
+"""The ``scafusion`` command: one entry point, one verb per job.
+
+Each verb lives in its own module exposing ``main(argv) -> int``; the module is imported only
+when its verb runs, so ``scafusion --help`` stays fast and ROS-free verbs never import rclpy.
+"""
+import importlib
+import sys
+
+# verb -> (module, one-line help). Modules are imported lazily by ``main``.
+VERBS = {
+    # verb -> (module, help); each verb is added here when its module lands.
+}
+
+
+def usage() -> str:
+    """Return the top-level help text listing every verb."""
+    lines = ['usage: scafusion VERB [options]', '', 'verbs:']
+    width = max((len(v) for v in VERBS), default=4)
+    for verb, (_, text) in VERBS.items():
+        lines.append(f'  {verb:<{width}}  {text}')
+    lines.append('')
+    lines.append("run 'scafusion VERB --help' for the options of a verb")
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    """Dispatch ``scafusion VERB ...`` to the verb's module."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ('-h', '--help', 'help'):
+        print(usage())
+        return 0
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(f"scafusion: unknown verb '{verb}'\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(VERBS[verb][0])
+    rc = module.main(rest)
+    return int(rc or 0)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Modules used only while training (CAM, CATB). The deployed model never builds them."""

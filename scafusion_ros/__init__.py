@@ -1,0 +1,1 @@
+"""ROS 2 layer of SCAFusion: thin rclpy node, bag player and offline replay."""
