@@ -2,7 +2,30 @@
 
 Every function accepts rclpy message objects and ``rosbags``-deserialised messages alike (they
 share field names), never mutates its input, and raises ``ValueError`` on malformed input.
+Builders take ``backend=None`` (rclpy message classes) or a rosbags typestore.
 """
+from msg_adapters.backend import get_backend, RclpyBackend, RosbagsBackend, stamp_to_ns
+from msg_adapters.camera_info import (camera_info_to_intrinsics, CameraIntrinsics,
+                                      intrinsics_to_camera_info, undistort_maps,
+                                      UndistortCache)
 from msg_adapters.detections import Detections
+from msg_adapters.hazards import (detection_table, detection_table_msg, hazard_grid_msg,
+                                  HazardGridConfig, rasterize_hazards, read_detection_table)
+from msg_adapters.image import (compressed_to_numpy, image_to_numpy, numpy_to_compressed,
+                                numpy_to_image)
+from msg_adapters.markers import MarkerConfig, MarkerPublisherState
+from msg_adapters.odometry import (odometry_to_pose, OdomSample, PoseBuffer,
+                                   PoseLookupError)
+from msg_adapters.pointcloud2 import (cloud_dtype, CloudLayout, encode_cloud, read_points,
+                                      read_structured, read_xyz, to_pointcloud2)
 
-__all__ = ['Detections']
+__all__ = [
+    'Detections', 'get_backend', 'RclpyBackend', 'RosbagsBackend', 'stamp_to_ns',
+    'cloud_dtype', 'CloudLayout', 'encode_cloud', 'read_points', 'read_structured', 'read_xyz',
+    'to_pointcloud2', 'image_to_numpy', 'compressed_to_numpy', 'numpy_to_image',
+    'numpy_to_compressed', 'camera_info_to_intrinsics', 'CameraIntrinsics',
+    'intrinsics_to_camera_info', 'undistort_maps', 'UndistortCache', 'odometry_to_pose',
+    'OdomSample', 'PoseBuffer', 'PoseLookupError', 'MarkerConfig', 'MarkerPublisherState',
+    'HazardGridConfig', 'rasterize_hazards', 'hazard_grid_msg', 'detection_table',
+    'detection_table_msg', 'read_detection_table',
+]

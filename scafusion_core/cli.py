@@ -9,6 +9,11 @@ import sys
 # verb -> (module, one-line help). Modules are imported lazily by ``main``.
 VERBS = {
     # verb -> (module, help); each verb is added here when its module lands.
+    'sim': ('scafusion_core.sim.cli', 'record a procedural lunar scene as a rosbag2'),
+    'params': ('scafusion_core.tools.params', 'per-module parameter table of a preset'),
+    'export': ('scafusion_core.tools.export', 'write a deploy checkpoint (safetensors)'),
+    'bag2nus': ('scafusion_core.data.bag2nus', 'convert bags to a nuScenes-format dataset'),
+    'eval': ('scafusion_core.eval.cli', 'nuScenes-style evaluation of detections'),
 }
 
 

@@ -1,0 +1,64 @@
+"""Benchmark of the msg_adapters codecs; prints one JSON line at the end."""
+import json
+import time
+
+import numpy as np
+
+from msg_adapters.detections import Detections
+from msg_adapters.hazards import hazard_grid_msg
+from msg_adapters.image import image_to_numpy, numpy_to_image
+from msg_adapters.markers import MarkerPublisherState
+from msg_adapters.pointcloud2 import read_points, to_pointcloud2
+
+
+def best(fn, reps):
+    """Median of ``reps`` timings of ``fn`` (seconds), after one warm-up call."""
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def main():
+    rng = np.random.default_rng(0)
+    n = 57600  # 32 beams x 1800 azimuths
+    arrays = {k: rng.normal(size=n).astype(np.float32) for k in ('x', 'y', 'z', 'intensity')}
+    arrays['ring'] = (np.arange(n) % 32).astype(np.uint16)
+    arrays['time'] = rng.random(n).astype(np.float32)
+    cloud = to_pointcloud2(arrays, 'lidar', 1)
+    assert cloud.point_step == 24
+    buf = np.frombuffer(cloud.data, np.uint8)
+    fields = ('x', 'y', 'z', 'intensity', 'ring', 'time')
+    t_pc = best(lambda: read_points(cloud, fields), 300)
+    t_pc_copy = best(lambda: np.copy(buf), 300)
+    t_pc_raw = best(lambda: read_points(cloud, fields, remove_nans=False), 300)
+
+    bgr = rng.integers(0, 256, (1200, 1900, 3), dtype=np.uint8)
+    img = numpy_to_image(bgr, encoding='bgr8')
+    ibuf = np.frombuffer(img.data, np.uint8)
+    t_im = best(lambda: image_to_numpy(img), 50)
+    t_im_copy = best(lambda: np.copy(ibuf), 50)
+
+    m = 200
+    boxes = np.c_[rng.uniform(-45, 45, (m, 2)), rng.uniform(-1, 1, m),
+                  rng.uniform(0.5, 5, (m, 3)), rng.uniform(-3, 3, m), np.zeros((m, 2))]
+    dets = Detections(boxes, rng.random(m), rng.integers(0, 10, m),
+                      tuple(f'c{i}' for i in range(10)), 'lidar', 1)
+    state = MarkerPublisherState()
+    t_out = best(lambda: (state.build(dets), hazard_grid_msg(dets)), 10)
+    result = {
+        'pointcloud_decode_over_memcpy': round(t_pc / t_pc_copy, 2),
+        'pointcloud_decode_ms': round(t_pc * 1e3, 3),
+        'pointcloud_decode_no_nan_filter_over_memcpy': round(t_pc_raw / t_pc_copy, 2),
+        'image_decode_over_memcpy': round(t_im / t_im_copy, 2),
+        'image_decode_ms': round(t_im * 1e3, 3),
+        'outputs_200_boxes_ms': round(t_out * 1e3, 1),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == '__main__':
+    main()

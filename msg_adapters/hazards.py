@@ -1,0 +1,152 @@
+"""Planner outputs: an ``OccupancyGrid`` hazard map and a ``PointCloud2`` detection table.
+
+See ``docs/planner_interface.md`` for the contract.
+"""
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+from msg_adapters.backend import get_backend
+from msg_adapters.detections import Detections
+from msg_adapters.pointcloud2 import encode_cloud, read_points
+
+LETHAL, FREE, UNKNOWN = 100, 0, -1
+TABLE_FIELDS = ('x', 'y', 'z', 'length', 'width', 'height', 'yaw', 'vx', 'vy', 'score')
+
+
+@dataclass
+class HazardGridConfig:
+    """Hazard grid geometry (metres, in the detections' frame unless ``frame_id`` is set).
+
+    The grid covers ``[x_min, x_min + size_x) x [y_min, y_min + size_y)``; cells whose centre is
+    farther than ``sensor_range`` from the origin are -1 (unknown). Each box footprint,
+    grown by ``inflation_radius`` (Minkowski sum with a disc), is 100; the rest is 0.
+    """
+
+    resolution: float = 0.2
+    size_x: float = 102.4
+    size_y: float = 102.4
+    x_min: float = -51.2
+    y_min: float = -51.2
+    inflation_radius: float = 0.5
+    sensor_range: float = 54.0
+    min_score: float = 0.0
+    classes: Optional[Sequence[str]] = None  # None: every class is a hazard
+    frame_id: Optional[str] = None
+
+    def shape(self) -> Tuple[int, int]:
+        """``(rows = y cells, cols = x cells)``."""
+        if not (self.resolution > 0 and self.size_x > 0 and self.size_y > 0):
+            raise ValueError('HazardGridConfig: resolution and size must be > 0')
+        return (int(round(self.size_y / self.resolution)),
+                int(round(self.size_x / self.resolution)))
+
+
+def rasterize_hazards(dets: Detections, cfg: Optional[HazardGridConfig] = None) -> np.ndarray:
+    """(rows, cols) int8 grid, row-major with row = y index, as ``OccupancyGrid.data``."""
+    cfg = cfg or HazardGridConfig()
+    if cfg.inflation_radius < 0:
+        raise ValueError('HazardGridConfig: inflation_radius must be >= 0')
+    rows, cols = cfg.shape()
+    res = cfg.resolution
+    xs = cfg.x_min + (np.arange(cols) + 0.5) * res
+    ys = cfg.y_min + (np.arange(rows) + 0.5) * res
+    grid = np.zeros((rows, cols), np.int8)
+    if cfg.sensor_range is not None and np.isfinite(cfg.sensor_range):
+        far = (xs[None, :] ** 2 + ys[:, None] ** 2) > cfg.sensor_range ** 2
+        grid[far] = UNKNOWN
+    dets = dets.finite()
+    keep = dets.scores >= cfg.min_score
+    if cfg.classes is not None:
+        allowed = set(cfg.classes)
+        keep &= np.array([n in allowed for n in dets.names], bool)
+    r = float(cfg.inflation_radius)
+    for b in dets.boxes[keep]:
+        x, y, hl, hw, yaw = float(b[0]), float(b[1]), b[3] / 2, b[4] / 2, float(b[6])
+        c, s = np.cos(yaw), np.sin(yaw)
+        ex = abs(c) * hl + abs(s) * hw + r
+        ey = abs(s) * hl + abs(c) * hw + r
+        i0 = max(int(np.floor((x - ex - cfg.x_min) / res)), 0)
+        i1 = min(int(np.ceil((x + ex - cfg.x_min) / res)), cols)
+        j0 = max(int(np.floor((y - ey - cfg.y_min) / res)), 0)
+        j1 = min(int(np.ceil((y + ey - cfg.y_min) / res)), rows)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        dx = xs[None, i0:i1] - x
+        dy = ys[j0:j1, None] - y
+        u = np.maximum(np.abs(c * dx + s * dy) - hl, 0.0)
+        v = np.maximum(np.abs(-s * dx + c * dy) - hw, 0.0)
+        inside = u * u + v * v <= r * r + 1e-12
+        grid[j0:j1, i0:i1][inside] = LETHAL
+    return grid
+
+
+def hazard_grid_msg(dets: Detections, cfg: Optional[HazardGridConfig] = None, backend=None,
+                    frame_id: Optional[str] = None, stamp_ns: Optional[int] = None):
+    """``nav_msgs/OccupancyGrid`` of :func:`rasterize_hazards` (rclpy or rosbags backend)."""
+    cfg = cfg or HazardGridConfig()
+    grid = rasterize_hazards(dets, cfg)
+    be = get_backend(backend)
+    frame = frame_id or cfg.frame_id or dets.frame_id
+    stamp = dets.stamp_ns if stamp_ns is None else stamp_ns
+    header = be.header(frame, stamp)
+    info = be.new(
+        'nav_msgs/msg/MapMetaData', map_load_time=header.stamp, resolution=float(cfg.resolution),
+        width=grid.shape[1], height=grid.shape[0],
+        origin=be.new('geometry_msgs/msg/Pose',
+                      position=be.new('geometry_msgs/msg/Point', x=float(cfg.x_min),
+                                      y=float(cfg.y_min), z=0.0),
+                      orientation=be.new('geometry_msgs/msg/Quaternion', x=0.0, y=0.0, z=0.0,
+                                         w=1.0)))
+    return be.new('nav_msgs/msg/OccupancyGrid', header=header, info=info,
+                  data=np.ascontiguousarray(grid).reshape(-1))
+
+
+def occupancy_grid_to_numpy(msg) -> np.ndarray:
+    """(height, width) int8 view of an OccupancyGrid's data (a copy)."""
+    w, h = int(msg.info.width), int(msg.info.height)
+    data = np.asarray(msg.data, dtype=np.int8) if not isinstance(msg.data, (bytes, bytearray)) \
+        else np.frombuffer(msg.data, np.int8)
+    if data.size != w * h:
+        raise ValueError(f'OccupancyGrid: data has {data.size} cells, expected {w}x{h}')
+    return data.reshape(h, w).copy()
+
+
+def detection_table(dets: Detections, label_map: Optional[Dict[str, int]] = None):
+    """Backend-free :class:`~msg_adapters.pointcloud2.CloudLayout`: one point per detection.
+
+    Fields: x, y, z, length, width, height, yaw, vx, vy, score (float32), label (uint16: the
+    class index, or ``label_map[class_name]`` when given).
+    """
+    dets = dets.finite()
+    b = dets.boxes
+    cols = {n: b[:, i] for i, n in enumerate(TABLE_FIELDS[:9])}
+    cols['score'] = dets.scores
+    if label_map is None:
+        labels = dets.labels
+    else:
+        try:
+            labels = np.array([label_map[n] for n in dets.names], np.int64)
+        except KeyError as e:
+            raise ValueError(f'detection_table: class {e.args[0]!r} missing from label_map') \
+                from None
+    cols['label'] = labels.astype(np.uint16)
+    return encode_cloud(cols, is_dense=True)
+
+
+def detection_table_msg(dets: Detections, backend=None, frame_id: Optional[str] = None,
+                        stamp_ns: Optional[int] = None,
+                        label_map: Optional[Dict[str, int]] = None):
+    """PointCloud2 detection table (see :func:`detection_table`)."""
+    layout = detection_table(dets, label_map)
+    return layout.to_msg(dets.frame_id if frame_id is None else frame_id,
+                         dets.stamp_ns if stamp_ns is None else stamp_ns, backend)
+
+
+def read_detection_table(msg, class_names: Sequence[str]) -> Detections:
+    """Inverse of :func:`detection_table_msg` (labels as class indices)."""
+    from msg_adapters.backend import stamp_to_ns
+    arr = read_points(msg, TABLE_FIELDS + ('label',), remove_nans=False)
+    return Detections(arr[:, :9], arr[:, 9], arr[:, 10].astype(np.int64), tuple(class_names),
+                      str(msg.header.frame_id), stamp_to_ns(msg.header.stamp))

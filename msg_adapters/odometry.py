@@ -1,0 +1,208 @@
+"""``nav_msgs/Odometry`` -> poses, and a bounded, interpolating pose buffer."""
+import bisect
+from collections import deque
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from msg_adapters.backend import stamp_to_ns
+
+
+class PoseLookupError(LookupError, ValueError):
+    """A stamp lies outside the PoseBuffer window (or the buffer is empty)."""
+
+
+@dataclass
+class OdomSample:
+    """One odometry message as numpy.
+
+    Attributes:
+        stamp_ns: header stamp (ns). frame_id / child_frame_id: pose and twist frames.
+        pose: (4, 4) float64 pose of ``child_frame_id`` in ``frame_id`` (unit quaternion).
+        twist: (6,) ``[vx, vy, vz, wx, wy, wz]`` in ``child_frame_id``.
+        pose_covariance, twist_covariance: (6, 6).
+    """
+
+    stamp_ns: int
+    frame_id: str
+    child_frame_id: str
+    pose: np.ndarray
+    twist: np.ndarray
+    pose_covariance: np.ndarray
+    twist_covariance: np.ndarray
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """(3, 3) rotation of a quaternion ``(x, y, z, w)`` (normalised first)."""
+    q = np.asarray(q, np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f'quaternion {q.tolist()} is zero or non-finite')
+    x, y, z, w = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def matrix_to_quat(R) -> np.ndarray:
+    """Return the unit quaternion ``(x, y, z, w)`` (w >= 0) of a (3, 3) rotation."""
+    R = np.asarray(R, np.float64)
+    t = np.trace(R)
+    if t > 0:
+        s = 2.0 * np.sqrt(t + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def slerp(q0, q1, t: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions ``(x, y, z, w)`` (shortest path)."""
+    q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = np.arccos(min(d, 1.0))
+    s = np.sin(th)
+    return (np.sin((1 - t) * th) * q0 + np.sin(t * th) * q1) / s
+
+
+def odometry_to_pose(msg) -> OdomSample:
+    """Parse an Odometry; ValueError on non-finite values or a zero quaternion."""
+    try:
+        p = msg.pose.pose.position
+        o = msg.pose.pose.orientation
+        tl, ta = msg.twist.twist.linear, msg.twist.twist.angular
+        pos = np.array([p.x, p.y, p.z], np.float64)
+        q = np.array([o.x, o.y, o.z, o.w], np.float64)
+        twist = np.array([tl.x, tl.y, tl.z, ta.x, ta.y, ta.z], np.float64)
+        pc = np.asarray(msg.pose.covariance, np.float64).reshape(-1)
+        tc = np.asarray(msg.twist.covariance, np.float64).reshape(-1)
+        stamp = stamp_to_ns(msg.header.stamp)
+        frame, child = str(msg.header.frame_id), str(msg.child_frame_id)
+    except AttributeError as e:
+        raise ValueError(f'Odometry: not an Odometry message ({e})') from None
+    for name, a in (('position', pos), ('orientation', q), ('twist', twist),
+                    ('pose covariance', pc), ('twist covariance', tc)):
+        if not np.isfinite(a).all():
+            raise ValueError(f'Odometry: non-finite {name}')
+    if pc.size != 36 or tc.size != 36:
+        raise ValueError('Odometry: covariances must have 36 values')
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(q)
+    T[:3, 3] = pos
+    return OdomSample(stamp, frame, child, T, twist, pc.reshape(6, 6).copy(),
+                      tc.reshape(6, 6).copy())
+
+
+class PoseBuffer:
+    """Time-sorted, bounded buffer of poses with SE(3) interpolation.
+
+    ``lookup(t)`` interpolates (translation lerp, quaternion slerp) for stamps inside
+    ``[oldest - max_extrapolation_ns, newest + max_extrapolation_ns]`` (outside the samples the
+    end pose is held) and raises :class:`PoseLookupError` otherwise. Out-of-order samples are
+    inserted in order; a sample older than the newest by more than ``reset_on_jump_ns`` (e.g.
+    a bag loop) resets the buffer. Call :meth:`reset` on detected time jumps.
+    """
+
+    def __init__(self, max_size: int = 2000, max_extrapolation_ns: int = 0,
+                 reset_on_jump_ns: Optional[int] = None):
+        if max_size < 2:
+            raise ValueError('PoseBuffer: max_size must be >= 2')
+        self.max_size = int(max_size)
+        self.max_extrapolation_ns = int(max_extrapolation_ns)
+        self.reset_on_jump_ns = reset_on_jump_ns
+        self.reset()
+
+    def reset(self):
+        """Forget every sample."""
+        self._t = deque()
+        self._pos = deque()
+        self._q = deque()
+
+    def __len__(self):
+        return len(self._t)
+
+    @property
+    def window(self):
+        """``(oldest_ns, newest_ns)``; PoseLookupError when empty."""
+        if not self._t:
+            raise PoseLookupError('PoseBuffer is empty')
+        return self._t[0], self._t[-1]
+
+    def add(self, sample_or_msg, pose: Optional[np.ndarray] = None):
+        """Add an Odometry message, an OdomSample, or ``(stamp_ns, pose (4, 4))``."""
+        if pose is not None:
+            stamp, T = int(sample_or_msg), np.asarray(pose, np.float64)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise ValueError('PoseBuffer.add: pose must be a finite (4, 4) matrix')
+        else:
+            s = sample_or_msg if isinstance(sample_or_msg, OdomSample) else \
+                odometry_to_pose(sample_or_msg)
+            stamp, T = s.stamp_ns, s.pose
+        if self._t and self.reset_on_jump_ns is not None and \
+                stamp < self._t[-1] - self.reset_on_jump_ns:
+            self.reset()
+        q = matrix_to_quat(T[:3, :3])
+        pos = T[:3, 3].copy()
+        if not self._t or stamp > self._t[-1]:
+            self._t.append(stamp)
+            self._pos.append(pos)
+            self._q.append(q)
+        else:
+            i = bisect.bisect_left(self._t, stamp)
+            if i < len(self._t) and self._t[i] == stamp:
+                self._pos[i], self._q[i] = pos, q
+            else:
+                self._t.insert(i, stamp)
+                self._pos.insert(i, pos)
+                self._q.insert(i, q)
+        while len(self._t) > self.max_size:
+            self._t.popleft()
+            self._pos.popleft()
+            self._q.popleft()
+
+    def lookup(self, stamp_ns: int) -> np.ndarray:
+        """(4, 4) pose at ``stamp_ns``; PoseLookupError outside the window."""
+        t0, t1 = self.window
+        stamp = int(stamp_ns)
+        tol = self.max_extrapolation_ns
+        if stamp < t0 - tol or stamp > t1 + tol:
+            raise PoseLookupError(f'PoseBuffer: stamp {stamp} ns outside the window '
+                                  f'[{t0}, {t1}] ns (tolerance {tol} ns)')
+        T = np.eye(4)
+        if stamp <= t0:
+            pos, q = self._pos[0], self._q[0]
+        elif stamp >= t1:
+            pos, q = self._pos[-1], self._q[-1]
+        else:
+            i = bisect.bisect_right(self._t, stamp)
+            ta, tb = self._t[i - 1], self._t[i]
+            a = (stamp - ta) / (tb - ta)
+            pos = (1 - a) * self._pos[i - 1] + a * self._pos[i]
+            q = slerp(self._q[i - 1], self._q[i], a)
+        T[:3, :3] = quat_to_matrix(q)
+        T[:3, 3] = pos
+        return T
+
+    def relative(self, from_ns: int, to_ns: int) -> np.ndarray:
+        """Return the (4, 4) motion between two stamps.
+
+        It maps points of the body frame at ``from_ns`` into the body frame at ``to_ns``
+        (``inv(T(to)) @ T(from)``).
+        """
+        return np.linalg.inv(self.lookup(to_ns)) @ self.lookup(from_ns)

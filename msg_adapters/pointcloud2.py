@@ -1,0 +1,335 @@
+"""``sensor_msgs/PointCloud2`` <-> numpy (zero-copy where the layout allows, never mutating).
+
+Decoding: :func:`cloud_dtype` builds the structured dtype of a cloud (explicit byte order,
+``itemsize = point_step``, sensor_msgs_py naming: ``unnamed_field_i`` and ``name_k`` for
+``count > 1``). :func:`read_structured` returns a read-only structured view of ``msg.data`` when
+rows are unpadded and the cloud is little-endian, otherwise a copy. :func:`read_points` returns
+selected fields as an ``(N, k)`` float32 array.
+
+Unlike sensor_msgs_py: organised clouds reshape to ``(height, width)`` (row-major), big-endian
+clouds are byte-swapped into a copy (``msg.data`` untouched), ``row_step`` padding is honoured and
+non-finite xyz rows are dropped even when ``is_dense`` claims none exist.
+
+Encoding: :func:`encode_cloud` packs a dict of arrays into a :class:`CloudLayout` (fields,
+``point_step`` and ``bytes``), :func:`to_pointcloud2` builds a message with a backend (rclpy
+classes by default, or a rosbags typestore).
+"""
+from dataclasses import dataclass
+import functools
+import sys
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from msg_adapters.backend import get_backend
+
+INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+DATATYPES = {INT8: 'i1', UINT8: 'u1', INT16: 'i2', UINT16: 'u2', INT32: 'i4', UINT32: 'u4',
+             FLOAT32: 'f4', FLOAT64: 'f8'}
+_CODES = {np.dtype(v).str[1:]: k for k, v in DATATYPES.items()}
+_HOST_BIG = sys.byteorder == 'big'
+
+
+def _data_buffer(msg):
+    data = msg.data
+    if isinstance(data, np.ndarray):
+        return data.reshape(-1).view(np.uint8) if data.dtype.itemsize == 1 else data
+    return data
+
+
+def _field_tuple(f, i):
+    try:
+        return str(f.name), int(f.offset), int(f.datatype), int(f.count)
+    except AttributeError as e:
+        raise ValueError(f'PointCloud2: field {i} is not a PointField ({e})') from None
+
+
+def cloud_dtype(fields, point_step, is_bigendian=False) -> np.dtype:
+    """Structured dtype of PointFields (validated; ``count > 1`` expands to ``name_k``)."""
+    key = tuple(_field_tuple(f, i) for i, f in enumerate(fields))
+    return _cloud_dtype(key, int(point_step), bool(is_bigendian))
+
+
+@functools.lru_cache(maxsize=256)
+def _cloud_dtype(key, point_step, is_bigendian):
+    order = '>' if is_bigendian else '<'
+    names, formats, offsets = [], [], []
+    for i, (name, off, dt, count) in enumerate(key):
+        if dt not in DATATYPES:
+            raise ValueError(f'PointCloud2: field {name!r} has unknown datatype {dt} '
+                             f'(expected 1..8)')
+        if count < 1:
+            raise ValueError(f'PointCloud2: field {name!r} has count {count} (< 1)')
+        size = np.dtype(DATATYPES[dt]).itemsize
+        if off < 0 or off + size * count > point_step:
+            raise ValueError(f'PointCloud2: field {name!r} (offset {off}, {count} x {size} B) '
+                             f'exceeds point_step {point_step}')
+        base = name if name else f'unnamed_field_{i}'
+        subs = [base] if count == 1 else [f'{base}_{k}' for k in range(count)]
+        for k, n in enumerate(subs):
+            if n in names:
+                raise ValueError(f'PointCloud2: duplicate field name {n!r}')
+            names.append(n)
+            formats.append(order + DATATYPES[dt])
+            offsets.append(off + k * size)
+    if point_step <= 0 and names:
+        raise ValueError(f'PointCloud2: point_step must be > 0, got {point_step}')
+    return np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                     'itemsize': max(point_step, 0)})
+
+
+def _validated(msg):
+    try:
+        height, width = int(msg.height), int(msg.width)
+        point_step, row_step = int(msg.point_step), int(msg.row_step)
+        big = bool(msg.is_bigendian)
+        fields = list(msg.fields)
+    except AttributeError as e:
+        raise ValueError(f'PointCloud2: not a PointCloud2 message ({e})') from None
+    if height < 0 or width < 0:
+        raise ValueError(f'PointCloud2: negative size {height}x{width}')
+    dtype = cloud_dtype(fields, point_step, big)
+    n = height * width
+    if n and row_step < width * point_step:
+        raise ValueError(f'PointCloud2: row_step {row_step} < width {width} * point_step '
+                         f'{point_step}')
+    buf = np.frombuffer(_data_buffer(msg), np.uint8)
+    need = row_step * height
+    if n and buf.size < need:
+        raise ValueError(f'PointCloud2: data has {buf.size} B, expected row_step*height = '
+                         f'{need} B')
+    return height, width, point_step, row_step, big, dtype, buf
+
+
+def read_structured(msg, organized: bool = False) -> np.ndarray:
+    """Structured array of all points: ``(N,)``, or ``(height, width)`` with ``organized``.
+
+    A read-only view of ``msg.data`` when ``row_step == width*point_step`` and the cloud is
+    little-endian, else a copy in little-endian order.
+    """
+    height, width, point_step, row_step, big, dtype, buf = _validated(msg)
+    n = height * width
+    if n == 0:
+        arr = np.zeros(0, dtype.newbyteorder('<'))
+    else:
+        if row_step == width * point_step:
+            raw = buf[:n * point_step]
+        else:
+            raw = np.ascontiguousarray(
+                buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
+            raw = raw.reshape(-1)
+        arr = raw.view(dtype)
+        if big:
+            arr = arr.astype(dtype.newbyteorder('<'))
+    if arr.base is not None and np.shares_memory(arr, buf):
+        arr = arr.view()
+        arr.flags.writeable = False
+    if organized:
+        arr = arr.reshape(height, width)
+    return arr
+
+
+def field_names(msg) -> List[str]:
+    """Names of the (expanded) fields of a cloud."""
+    return list(cloud_dtype(msg.fields, msg.point_step, msg.is_bigendian).names)
+
+
+def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool = True,
+                organized: bool = False, return_num_dropped: bool = False):
+    """Read selected fields as an ``(N, k)`` float32 array (a new array).
+
+    Args:
+        msg: PointCloud2 (rclpy or rosbags).
+        fields: names; a field with ``count > 1`` may be named by its base (all components).
+        remove_nans: drop points whose selected x/y/z (or, without them, any selected float
+            field) is non-finite, regardless of ``is_dense``. Not allowed with ``organized``.
+        organized: return ``(height, width, k)`` instead.
+        return_num_dropped: also return the number of dropped points.
+    """
+    height, width, point_step, row_step, big, dtype, buf = _validated(msg)
+    names = dtype.names or ()
+    cols = []
+    for f in fields:
+        if f in names:
+            cols.append(f)
+        elif f'{f}_0' in names:
+            k = 0
+            while f'{f}_{k}' in names:
+                cols.append(f'{f}_{k}')
+                k += 1
+        else:
+            raise ValueError(f'PointCloud2: missing field {f!r} (available: {list(names)})')
+    if organized and remove_nans:
+        raise ValueError('read_points: organized=True requires remove_nans=False')
+    n = height * width
+    k = len(cols)
+    if n == 0:
+        out = np.empty((0, k), np.float32)
+    else:
+        if row_step == width * point_step:
+            flat = buf[:n * point_step]
+        else:
+            flat = np.ascontiguousarray(
+                buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
+            flat = flat.reshape(-1)
+        raw = flat.reshape(n, point_step)
+        out = _word_copy(flat, raw, dtype, cols, point_step, big)
+        if out is None:
+            out = _column_copy(raw, dtype, cols)
+    dropped = 0
+    if remove_nans and n and not np.isfinite(out).all():
+        check = [i for i, c in enumerate(cols) if c in ('x', 'y', 'z')]
+        if not check:
+            check = [i for i, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']
+        if check:
+            ok = np.isfinite(out[:, check]).all(axis=1)
+            if not ok.all():
+                out = out[ok]
+                dropped = n - len(out)
+    if organized:
+        out = out.reshape(height, width, len(cols))
+    return (out, dropped) if return_num_dropped else out
+
+
+def _word_copy(flat, raw, dtype, cols, point_step, big):
+    """Fast path: fields sit in consecutive 4-byte words; copy the words, fix non-f4 ones."""
+    if big or point_step % 4 or flat.ctypes.data % 4:
+        return None
+    lo = dtype.fields[cols[0]][1] // 4
+    fix = []
+    for j, c in enumerate(cols):
+        fmt, off = dtype.fields[c][:2]
+        if off // 4 != lo + j or off % 4 + fmt.itemsize > 4:
+            return None
+        if fmt != np.dtype('<f4'):
+            fix.append((j, fmt, off))
+    words = flat.view('<f4').reshape(-1, point_step // 4)
+    out = words[:, lo:lo + len(cols)].copy()
+    for j, fmt, off in fix:
+        out[:, j] = raw[:, off:off + fmt.itemsize].view(fmt)[:, 0]
+    return out
+
+
+def _column_copy(raw, dtype, cols):
+    """General path: one strided, casting copy per field (handles any offset / byte order)."""
+    out = np.empty((raw.shape[0], len(cols)), np.float32)
+    for j, c in enumerate(cols):
+        fmt, off = dtype.fields[c][:2]
+        out[:, j] = raw[:, off:off + fmt.itemsize].view(fmt)[:, 0]
+    return out
+
+
+def read_xyz(msg, remove_nans: bool = True) -> np.ndarray:
+    """``(N, 3)`` float32 x, y, z."""
+    return read_points(msg, ('x', 'y', 'z'), remove_nans=remove_nans)
+
+
+@dataclass
+class CloudLayout:
+    """Backend-free PointCloud2 content: build a message with :meth:`to_msg`."""
+
+    fields: List[Tuple[str, int, int, int]]  # (name, offset, datatype, count)
+    height: int
+    width: int
+    point_step: int
+    row_step: int
+    data: bytes
+    is_dense: bool
+    is_bigendian: bool = False
+
+    def to_msg(self, frame_id: str = '', stamp_ns: int = 0, backend=None):
+        """Build a PointCloud2 with the given backend (rclpy default, or a rosbags typestore)."""
+        be = get_backend(backend)
+        pf = [be.new('sensor_msgs/msg/PointField', name=n, offset=o, datatype=d, count=c)
+              for n, o, d, c in self.fields]
+        return be.new('sensor_msgs/msg/PointCloud2', header=be.header(frame_id, stamp_ns),
+                      height=self.height, width=self.width, fields=pf,
+                      is_bigendian=self.is_bigendian, point_step=self.point_step,
+                      row_step=self.row_step, data=self.data, is_dense=self.is_dense)
+
+
+def encode_cloud(arrays, point_step: Optional[int] = None, is_dense: Optional[bool] = None,
+                 organized: bool = False, align: bool = True) -> CloudLayout:
+    """Pack arrays into a little-endian PointCloud2 layout.
+
+    Args:
+        arrays: dict name -> array of shape ``(N,)``, ``(N, c)`` (a field with count c), or with
+            ``organized`` ``(H, W)`` / ``(H, W, c)``; or a structured numpy array. Dtypes must be
+            one of the eight PointField types (bool is stored as uint8).
+        point_step: bytes per point (>= packed size, the rest is padding).
+        is_dense: default: True iff every float value is finite.
+        organized: treat the first two axes as ``(height, width)``.
+        align: place each field at a multiple of its element size (C struct layout, e.g.
+            x, y, z, intensity f4, ring u2 at 16, time f4 at 20: 24 B); False packs tightly.
+    """
+    if isinstance(arrays, np.ndarray) and arrays.dtype.names:
+        arrays = {n: arrays[n] for n in arrays.dtype.names}
+    if not isinstance(arrays, dict) or not arrays:
+        raise ValueError('encode_cloud: expected a non-empty dict of arrays or a structured '
+                         'array')
+    shape = None
+    fields, formats, offsets, cols = [], [], [], []
+    off = 0
+    nd = 2 if organized else 1
+    for name, a in arrays.items():
+        a = np.asarray(a)
+        if a.dtype == np.bool_:
+            a = a.astype(np.uint8)
+        code = _CODES.get(a.dtype.str[1:])
+        if code is None:
+            raise ValueError(f'encode_cloud: field {name!r} has unsupported dtype {a.dtype}')
+        if a.ndim not in (nd, nd + 1):
+            raise ValueError(f'encode_cloud: field {name!r} has shape {a.shape}; expected '
+                             f'{nd} or {nd + 1} dims')
+        if shape is None:
+            shape = a.shape[:nd]
+        elif a.shape[:nd] != shape:
+            raise ValueError(f'encode_cloud: field {name!r} has {a.shape[:nd]} points, others '
+                             f'{shape} (inconsistent sizes)')
+        count = 1 if a.ndim == nd else a.shape[-1]
+        if align and off % a.dtype.itemsize:
+            off += a.dtype.itemsize - off % a.dtype.itemsize
+        if count < 1:
+            raise ValueError(f'encode_cloud: field {name!r} has count 0')
+        fields.append((str(name), off, code, count))
+        formats.append((a.dtype.newbyteorder('<'), (count,)) if count > 1
+                       else a.dtype.newbyteorder('<'))
+        offsets.append(off)
+        cols.append(a)
+        off += a.dtype.itemsize * count
+    if point_step is None:
+        point_step = off
+        if align and off % 4 and off > 4:
+            point_step = off + 4 - off % 4
+    if point_step < off:
+        raise ValueError(f'encode_cloud: point_step {point_step} < packed size {off}')
+    dt = np.dtype({'names': [f[0] for f in fields], 'formats': formats, 'offsets': offsets,
+                   'itemsize': point_step})
+    rec = np.zeros(shape, dt)
+    dense = True
+    for (name, *_), a in zip(fields, cols):
+        rec[name] = a
+        if is_dense is None and a.dtype.kind == 'f' and a.size and not np.isfinite(a).all():
+            dense = False
+    height, width = (shape if organized else (1, shape[0]))
+    return CloudLayout(fields=fields, height=int(height), width=int(width),
+                       point_step=int(point_step), row_step=int(point_step * width),
+                       data=rec.tobytes(), is_dense=dense if is_dense is None else bool(is_dense))
+
+
+def to_pointcloud2(arrays: Dict[str, np.ndarray], frame_id: str = '', stamp_ns: int = 0,
+                   backend=None, point_step: Optional[int] = None,
+                   is_dense: Optional[bool] = None, organized: bool = False,
+                   align: bool = True):
+    """Build a PointCloud2 from arrays (see :func:`encode_cloud`) with ``backend``."""
+    layout = encode_cloud(arrays, point_step, is_dense, organized, align)
+    return layout.to_msg(frame_id, stamp_ns, backend)
+
+
+def xyz_to_pointcloud2(xyz, frame_id: str = '', stamp_ns: int = 0, backend=None, **extra):
+    """PointCloud2 with float32 x, y, z from an ``(N, 3)`` array plus optional extra fields."""
+    xyz = np.asarray(xyz, np.float32)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f'xyz_to_pointcloud2: expected (N, 3), got {xyz.shape}')
+    arrays = {'x': xyz[:, 0], 'y': xyz[:, 1], 'z': xyz[:, 2], **extra}
+    return to_pointcloud2(arrays, frame_id, stamp_ns, backend)

@@ -1,0 +1,98 @@
+"""Safe checkpoint I/O: safetensors for deploy weights, ``weights_only=True`` for training state.
+
+A mismatch between a checkpoint and a model is reported by name (missing and unexpected keys,
+and shape mismatches), never silently ignored.
+"""
+import json
+import os
+from typing import Dict, Iterable, Optional, Tuple
+
+import torch
+from torch import nn
+
+# Prefixes of the training-only modules; a deploy checkpoint carries none of them.
+TRAINING_ONLY_PREFIXES = ('training_branches.',)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is unreadable or does not match the model."""
+
+
+def _short(keys: Iterable[str], limit: int = 20) -> str:
+    keys = sorted(keys)
+    text = ', '.join(keys[:limit])
+    return text + (f', ... ({len(keys) - limit} more)' if len(keys) > limit else '')
+
+
+def check_state_dict(model: nn.Module, state: Dict[str, torch.Tensor],
+                     ignore_prefixes: Tuple[str, ...] = ()) -> Dict[str, list]:
+    """Compare ``state`` against ``model``; return missing / unexpected / shape-mismatch keys."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state and not k.startswith(ignore_prefixes)]
+    unexpected = [k for k in state if k not in own]
+    mismatched = [f'{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}'
+                  for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
+    return {'missing': missing, 'unexpected': unexpected, 'shape_mismatch': mismatched}
+
+
+def load_into(model: nn.Module, state: Dict[str, torch.Tensor], strict: bool = True,
+              ignore_prefixes: Tuple[str, ...] = (), source: str = 'checkpoint'
+              ) -> Dict[str, list]:
+    """Load ``state`` into ``model``; with ``strict`` any mismatch raises naming the keys."""
+    report = check_state_dict(model, state, ignore_prefixes)
+    if strict and any(report.values()):
+        parts = []
+        for kind in ('missing', 'unexpected', 'shape_mismatch'):
+            if report[kind]:
+                parts.append(f'{kind} keys ({len(report[kind])}): {_short(report[kind])}')
+        raise CheckpointError(f'{source} does not match the model: ' + '; '.join(parts))
+    usable = {k: v for k, v in state.items()
+              if k in model.state_dict() and k not in
+              {m.split(':')[0] for m in report['shape_mismatch']}}
+    model.load_state_dict(usable, strict=False)
+    return report
+
+
+def save_safetensors(path: str, state: Dict[str, torch.Tensor],
+                     metadata: Optional[Dict[str, str]] = None) -> None:
+    """Write tensors (contiguous, CPU) and string metadata atomically to ``path``."""
+    from safetensors.torch import save_file
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+    tmp = path + '.tmp'
+    save_file(tensors, tmp, metadata={k: str(v) for k, v in (metadata or {}).items()})
+    os.replace(tmp, path)
+
+
+def read_safetensors(path: str) -> Tuple[Dict[str, torch.Tensor], Dict[str, str]]:
+    """Read tensors and metadata from a safetensors file, with a clear error if unreadable."""
+    from safetensors import safe_open
+    if not os.path.isfile(path):
+        raise CheckpointError(f'checkpoint not found: {path}')
+    try:
+        with safe_open(path, framework='pt') as f:
+            meta = f.metadata() or {}
+            state = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as exc:  # safetensors raises several error types
+        raise CheckpointError(f'{path} is not a readable safetensors file: {exc}') from exc
+    return state, meta
+
+
+def read_torch(path: str) -> dict:
+    """``torch.load`` with ``weights_only=True`` (no pickled code is ever executed)."""
+    if not os.path.isfile(path):
+        raise CheckpointError(f'checkpoint not found: {path}')
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f'{path} could not be loaded safely: {exc}') from exc
+
+
+def deploy_state_dict(model: nn.Module) -> Dict[str, torch.Tensor]:
+    """Return the model's state dict without any training-only module."""
+    return {k: v for k, v in model.state_dict().items()
+            if not k.startswith(TRAINING_ONLY_PREFIXES)}
+
+
+def config_to_json(cfg) -> str:
+    """Serialise a :class:`SCAFusionConfig` (a dataclass) for checkpoint metadata."""
+    return json.dumps(cfg.to_dict(), sort_keys=True)

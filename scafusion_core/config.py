@@ -1,0 +1,216 @@
+"""Typed presets of SCAFusion: ``nuscenes``, ``lunar`` and ``lunar-lite``.
+
+Each preset is a plain function returning a :class:`SCAFusionConfig`. The four parts of the
+paper (Mona, CAM, CATB, SCA) are independent switches, so the paper's Table II rows 01-07 are
+configs (:func:`table2_row`) and all-off is the BEVFusion baseline.
+
+Deviations from the paper, with reasons:
+
+- ``nuscenes``: none from the spec (``../shared/research/architecture.md``): full 4-stage Swin-T
+  with Mona in all 12 blocks (the paper's "3 stages x 2 blocks" contradicts its own 1.41 M count),
+  Mona with GELU (code) not Sigmoid (paper eq. 1), SCA in the paper's parallel form.
+- ``lunar``: the authors' lunar setting ([SCA] configs): 1 camera, classes meteor and platform,
+  4 sweeps, 32-beam LiDAR, +-54 m at 0.075 m; BEVFusion widths. The CATB uses the two lunar tasks.
+- ``lunar-lite``: shrunk so it trains on 2 CPU cores in about an hour: one 160x256 camera,
+  +-32 m at 0.1 m voxels (640^2 x 40 sparse grid, 80x80 BEV at 0.8 m), half / quarter widths
+  everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 2 sweeps, 64 proposals. All four parts
+  are kept (and switchable).
+"""
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Tuple
+
+from scafusion_core.models.attention import SCAConfig
+from scafusion_core.models.backbone import SwinConfig
+from scafusion_core.models.bev_backbone import SECONDConfig, SECONDFPNConfig
+from scafusion_core.models.fuser import ConvFuserConfig
+from scafusion_core.models.heads.transfusion import TransFusionHeadConfig
+from scafusion_core.models.lidar_encoder import SparseEncoderConfig
+from scafusion_core.models.neck import GeneralizedLSSFPNConfig
+from scafusion_core.models.voxelize import VoxelizationConfig
+from scafusion_core.models.vtransform import DepthLSSConfig
+from scafusion_core.training_only.cam import CAMConfig
+from scafusion_core.training_only.catb import CATBConfig
+
+NUSCENES_CLASSES = ('car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
+                    'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone')
+NUSCENES_CAMERAS = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK',
+                    'CAM_BACK_LEFT', 'CAM_BACK_RIGHT')
+LUNAR_CLASSES = ('meteor', 'platform')
+LUNAR_TASKS = (('meteor',), ('platform',))
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation recipe (spec 3.11)."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 35.0
+    warmup_iters: int = 500
+    warmup_ratio: float = 1.0 / 3.0
+    min_lr_ratio: float = 1e-3
+    epochs: int = 6
+    batch_size: int = 1
+
+
+@dataclass
+class DataConfig:
+    """What the dataset reader gives the model."""
+
+    cameras: Tuple[str, ...] = NUSCENES_CAMERAS
+    image_size: Tuple[int, int] = (256, 704)     # (H, W) after resize + crop
+    resize_lim_train: Tuple[float, float] = (0.38, 0.55)
+    resize_test: float = 0.48
+    sweeps: int = 9
+    point_cloud_range: Tuple[float, ...] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    rot_lim: Tuple[float, float] = (-0.785398, 0.785398)
+    scale_lim: Tuple[float, float] = (0.9, 1.1)
+    trans_std: float = 0.5
+
+
+@dataclass
+class SCAFusionConfig:
+    """Everything that defines one SCAFusion model."""
+
+    name: str
+    class_names: Tuple[str, ...]
+    use_mona: bool = True
+    use_cam: bool = True
+    use_catb: bool = True
+    use_sca: bool = True
+    data: DataConfig = field(default_factory=DataConfig)
+    backbone: SwinConfig = field(default_factory=SwinConfig)
+    neck: GeneralizedLSSFPNConfig = field(default_factory=GeneralizedLSSFPNConfig)
+    vtransform: DepthLSSConfig = field(default_factory=DepthLSSConfig)
+    voxelize: VoxelizationConfig = field(default_factory=VoxelizationConfig)
+    lidar_encoder: SparseEncoderConfig = field(default_factory=SparseEncoderConfig)
+    fuser: ConvFuserConfig = field(default_factory=ConvFuserConfig)
+    sca: SCAConfig = field(default_factory=SCAConfig)
+    second: SECONDConfig = field(default_factory=SECONDConfig)
+    second_fpn: SECONDFPNConfig = field(default_factory=SECONDFPNConfig)
+    head: TransFusionHeadConfig = field(default_factory=TransFusionHeadConfig)
+    cam: CAMConfig = field(default_factory=CAMConfig)
+    catb: CATBConfig = field(default_factory=CATBConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        self.backbone = dataclasses.replace(self.backbone, mona=self.use_mona)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (stored in checkpoints)."""
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------------- presets
+def nuscenes(**switches) -> SCAFusionConfig:
+    """Return the spec's nuScenes config exactly (6 cameras 256x704, 10 classes)."""
+    return SCAFusionConfig(
+        name='nuscenes', class_names=NUSCENES_CLASSES,
+        head=TransFusionHeadConfig(num_classes=10, class_names=NUSCENES_CLASSES),
+        catb=CATBConfig(class_names=NUSCENES_CLASSES),
+        train=TrainConfig(lr=1e-4, epochs=6, batch_size=1),
+        **switches)
+
+
+def lunar(**switches) -> SCAFusionConfig:
+    """Return the authors' lunar setting (1 camera, meteor / platform, 4 sweeps, +-54 m)."""
+    return SCAFusionConfig(
+        name='lunar', class_names=LUNAR_CLASSES,
+        data=DataConfig(cameras=('CAM_FRONT',), image_size=(256, 704), resize_test=0.48,
+                        resize_lim_train=(0.38, 0.55), sweeps=4),
+        head=TransFusionHeadConfig(num_classes=2, class_names=LUNAR_CLASSES,
+                                   small_kernel_classes=()),
+        catb=CATBConfig(tasks=LUNAR_TASKS, class_names=LUNAR_CLASSES),
+        train=TrainConfig(lr=1e-4, epochs=20, batch_size=6),
+        **switches)
+
+
+def lunar_lite(**switches) -> SCAFusionConfig:
+    """Small lunar model for 2 CPU cores (see the module docstring for every deviation)."""
+    pcr = (-32.0, -32.0, -5.0, 32.0, 32.0, 3.0)
+    voxel = (0.1, 0.1, 0.2)
+    image_size = (160, 256)
+    cam_c, depth_c, neck_c = 32, 32, 64
+    lidar_out = 64            # encoder output channels; x 2 z-slices -> 128 BEV channels
+    fused_c = 128
+    return SCAFusionConfig(
+        name='lunar-lite', class_names=LUNAR_CLASSES,
+        data=DataConfig(cameras=('CAM_FRONT',), image_size=image_size, resize_test=0.4,
+                        resize_lim_train=(0.36, 0.44), sweeps=2, point_cloud_range=pcr,
+                        rot_lim=(-0.3927, 0.3927), scale_lim=(0.95, 1.05), trans_std=0.2),
+        backbone=SwinConfig(embed_dim=48, depths=(2, 2, 2, 2), num_heads=(3, 6, 12, 24),
+                            drop_path_rate=0.1),
+        neck=GeneralizedLSSFPNConfig(in_channels=(96, 192, 384), out_channels=neck_c),
+        vtransform=DepthLSSConfig(in_channels=neck_c, out_channels=cam_c,
+                                  image_size=image_size,
+                                  feature_size=(image_size[0] // 8, image_size[1] // 8),
+                                  xbound=(-32.0, 32.0, 0.4), ybound=(-32.0, 32.0, 0.4),
+                                  zbound=(-10.0, 10.0, 20.0), dbound=(1.0, 33.0, 1.0),
+                                  downsample=2, depth_channels=depth_c),
+        voxelize=VoxelizationConfig(voxel_size=voxel, point_cloud_range=pcr, max_num_points=10,
+                                    max_voxels=(60000, 80000)),
+        lidar_encoder=SparseEncoderConfig(
+            in_channels=5, voxel_size=voxel, point_cloud_range=pcr, base_channels=8,
+            output_channels=lidar_out,
+            encoder_channels=((8, 8, 16), (16, 16, 32), (32, 32, 64), (64, 64))),
+        fuser=ConvFuserConfig(in_channels=(cam_c, 2 * lidar_out), out_channels=fused_c),
+        sca=SCAConfig(channels=fused_c),
+        second=SECONDConfig(in_channels=fused_c, out_channels=(64, 128), layer_nums=(3, 3),
+                            layer_strides=(1, 2)),
+        second_fpn=SECONDFPNConfig(in_channels=(64, 128), out_channels=(64, 64),
+                                   upsample_strides=(1, 2)),
+        head=TransFusionHeadConfig(in_channels=128, hidden_channel=64, num_classes=2,
+                                   class_names=LUNAR_CLASSES, num_proposals=64, num_heads=4,
+                                   ffn_channel=128, head_conv=32, small_kernel_classes=(),
+                                   point_cloud_range=pcr, voxel_size=voxel[:2],
+                                   out_size_factor=8,
+                                   post_center_range=(-36.0, -36.0, -10.0, 36.0, 36.0, 10.0),
+                                   min_radius=1),
+        cam=CAMConfig(depth_channels=depth_c, mid_channels=64, img_channels=neck_c),
+        catb=CATBConfig(in_channels=cam_c, resnet_blocks=((1, 32, 2), (1, 64, 2), (1, 128, 1)),
+                        fpn_in_channels=(128, 32), fpn_out_channels=64,
+                        share_conv_channel=32, head_conv=32, tasks=LUNAR_TASKS,
+                        class_names=LUNAR_CLASSES, point_cloud_range=pcr,
+                        voxel_size=voxel[:2], out_size_factor=8, max_objs=200, min_radius=1),
+        train=TrainConfig(lr=1e-3, weight_decay=0.01, warmup_iters=50, epochs=8, batch_size=2),
+        **switches)
+
+
+PRESETS: Dict[str, Callable[..., SCAFusionConfig]] = {
+    'nuscenes': nuscenes,
+    'lunar': lunar,
+    'lunar-lite': lunar_lite,
+}
+
+# The paper's Table II rows (its column order: CAM, CamAux = CATB, SCA, Mona) as
+# (use_mona, use_cam, use_catb, use_sca).
+TABLE2_ROWS = {
+    '01': (False, False, False, False),   # BEVFusion baseline
+    '02': (False, True, False, False),    # + CAM
+    '03': (False, False, True, False),    # + CATB
+    '04': (False, False, False, True),    # + SCA
+    '05': (False, True, True, False),     # CAM + CATB
+    '06': (False, True, True, True),      # CAM + CATB + SCA
+    '07': (True, True, True, True),       # SCAFusion (all four)
+}
+
+
+def get_preset(name: str, **switches) -> SCAFusionConfig:
+    """Return preset ``name`` with optional ``use_mona/use_cam/use_catb/use_sca`` overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset '{name}'; choose one of {sorted(PRESETS)}")
+    return PRESETS[name](**switches)
+
+
+def table2_row(preset: str, row: str) -> SCAFusionConfig:
+    """Config of Table II row ``'01'`` .. ``'07'`` on ``preset``."""
+    if row not in TABLE2_ROWS:
+        raise ValueError(f"unknown Table II row '{row}'; choose one of {sorted(TABLE2_ROWS)}")
+    mona, cam, catb, sca = TABLE2_ROWS[row]
+    return get_preset(preset, use_mona=mona, use_cam=cam, use_catb=catb, use_sca=sca)
+
+
+def baseline(preset: str) -> SCAFusionConfig:
+    """BEVFusion: all four parts off."""
+    return table2_row(preset, '01')

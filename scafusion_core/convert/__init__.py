@@ -1,0 +1,1 @@
+"""Checkpoint converters from public layouts to this package's parameter names."""

@@ -1,0 +1,448 @@
+"""Bag2nuS: convert rosbag2 recordings into a nuScenes-format dataset.
+
+``scafusion bag2nus BAG [BAG ...] --out DATAROOT [--version v1.0-lunar] [--split NAME]``
+
+Input per bag (see docs/INTERFACES.md): ``/odom`` (nav_msgs/Odometry), ``/pc_scan``
+(PointCloud2 x, y, z, intensity, ring, time), ``/rgb_data`` (Image rgb8/bgr8/mono8 or
+CompressedImage jpeg) + ``/rgb_data/camera_info``, ``/tf_static`` and the sidecar
+``BAG/ground_truth.json`` whose keyframes (2 Hz LiDAR scan stamps) become the samples.
+
+Output (``DATAROOT``):
+
+- ``<version>/*.json``: the 13 nuScenes tables. One bag = one log = one scene. Every
+  LiDAR scan and image becomes a ``sample_data`` (keyframes under ``samples/``, the rest under
+  ``sweeps/``), each with its own ``ego_pose`` interpolated from odometry (lerp + slerp) at
+  the message's header stamp. Timestamps are integer microseconds, quaternions ``[w,x,y,z]``,
+  sizes ``[w, l, h]``; annotations are in the global (odometry) frame.
+- ``<version>/splits.json``: ``{split name: [scene names]}``. A scene goes to
+  ``--split`` if given; otherwise to ``lunar_benchmark`` if its seed (``ground_truth.json``
+  key ``seed`` or ``seed<N>`` in the bag name) is a benchmark seed (see ``benchmark.py``),
+  else to ``lunar_val`` for 1 in 5 scenes (by a hash of the scene name) and ``lunar_train``
+  for the rest. The lists ``train``/``val`` alias ``lunar_train``/``lunar_val``.
+- ``maps/lunar_blank.png``: the blank map mask the devkit requires.
+
+Tokens are uuid5 hashes of the bag name and the record's key, so converting the same bags
+twice gives byte-identical files. The conversion writes into a hidden temporary folder next
+to ``DATAROOT`` and renames it at the end: an interrupted run leaves no dataset behind.
+"""
+import argparse
+import hashlib
+import json
+import os
+from pathlib import Path
+import re
+import shutil
+import sys
+import uuid
+
+import cv2
+import numpy as np
+
+from scafusion_core.data import benchmark
+from scafusion_core.data import geometry as geo
+
+LIDAR_CHANNEL = 'LIDAR_TOP'
+CAMERA_CHANNEL = 'CAM_FRONT'
+_NS = uuid.UUID('6f1c3b52-5d0e-4c1e-9a57-2f7f1e0a5c11')
+_POINT_DTYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
+MOVING_SPEED = 0.2  # m/s: attribute '<class>.moving' above, '<class>.static' below
+
+
+def token(*parts) -> str:
+    """Deterministic 32-hex token of ``parts``."""
+    return uuid.uuid5(_NS, '/'.join(str(p) for p in parts)).hex
+
+
+def stamp_ns(header) -> int:
+    """Integer nanoseconds of a ROS header stamp."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def decode_pointcloud2(msg):
+    """Decode a PointCloud2 into ``(N, 5)`` float32 ``x, y, z, intensity, ring``.
+
+    Missing ``intensity`` / ``ring`` fields are zero; non-finite points are dropped.
+    """
+    endian = '>' if msg.is_bigendian else '<'
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        if f.datatype not in _POINT_DTYPES or f.count != 1:
+            continue
+        names.append(f.name)
+        formats.append(endian + _POINT_DTYPES[f.datatype])
+        offsets.append(f.offset)
+    dt = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                   'itemsize': msg.point_step})
+    n = msg.width * msg.height
+    raw = np.asarray(msg.data, dtype=np.uint8)
+    if msg.height > 1 and msg.row_step != msg.width * msg.point_step:
+        raw = raw.reshape(msg.height, msg.row_step)[:, :msg.width * msg.point_step]
+    arr = np.frombuffer(np.ascontiguousarray(raw).tobytes(), dtype=dt, count=n)
+    out = np.zeros((n, 5), np.float32)
+    for i, name in enumerate(('x', 'y', 'z', 'intensity', 'ring')):
+        if name in arr.dtype.names:
+            out[:, i] = arr[name]
+    return out[np.isfinite(out[:, :3]).all(1)]
+
+
+def encode_image(msg, msgtype):
+    """Return ``(jpeg bytes, width, height)`` of an Image or CompressedImage message."""
+    if msgtype.endswith('CompressedImage'):
+        data = np.asarray(msg.data, dtype=np.uint8)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError('undecodable CompressedImage')
+        if data[:2].tobytes() == b'\xff\xd8':
+            return data.tobytes(), img.shape[1], img.shape[0]
+        ok, buf = cv2.imencode('.jpg', img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        return buf.tobytes(), img.shape[1], img.shape[0]
+    enc = msg.encoding.lower()
+    ch = {'rgb8': 3, 'bgr8': 3, 'mono8': 1, 'rgba8': 4, 'bgra8': 4}.get(enc)
+    if ch is None:
+        raise ValueError(f'unsupported image encoding {msg.encoding!r}')
+    raw = np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.step)
+    img = raw[:, :msg.width * ch].reshape(msg.height, msg.width, ch)
+    conv = {'rgb8': cv2.COLOR_RGB2BGR, 'rgba8': cv2.COLOR_RGBA2BGR, 'bgra8': cv2.COLOR_BGRA2BGR,
+            'mono8': cv2.COLOR_GRAY2BGR}
+    img = cv2.cvtColor(img, conv[enc]) if enc in conv else np.ascontiguousarray(img)
+    ok, buf = cv2.imencode('.jpg', img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return buf.tobytes(), msg.width, msg.height
+
+
+class _TfTree:
+    """Static transforms parent->child; ``lookup(a, b)`` gives ``T_a_b``."""
+
+    def __init__(self):
+        self.edges = {}
+
+    def add(self, parent, child, t):
+        self.edges[(parent.lstrip('/'), child.lstrip('/'))] = t
+
+    def lookup(self, target, source):
+        target, source = target.lstrip('/'), source.lstrip('/')
+        graph = {}
+        for (p, c), t in self.edges.items():
+            graph.setdefault(p, []).append((c, t))
+            graph.setdefault(c, []).append((p, geo.inv_transform(t)))
+        stack, seen = [(target, np.eye(4))], {target}
+        while stack:
+            frame, t_tf = stack.pop()
+            if frame == source:
+                return t_tf
+            for nxt, t in graph.get(frame, []):
+                if nxt not in seen:
+                    seen.add(nxt)
+                    stack.append((nxt, t_tf @ t))
+        raise KeyError(f'no static transform {target} -> {source}')
+
+
+def read_bag(path, lidar_topic='/pc_scan', image_topic='/rgb_data', odom_topic='/odom'):
+    """Read one bag into plain numpy data (points kept in memory: bags are small)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import get_typestore, Stores
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    out = {'odom': [], 'scans': [], 'images': [], 'tf': _TfTree(), 'camera_info': None,
+           'base_frame': 'base_link', 'lidar_frame': None, 'camera_frame': None}
+    with AnyReader([Path(path)], default_typestore=ts) as reader:
+        for conn, _, raw in reader.messages(connections=reader.connections):
+            topic = conn.topic
+            if topic not in (odom_topic, lidar_topic, image_topic, image_topic + '/camera_info',
+                             '/tf_static', image_topic + '/compressed'):
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            if topic == odom_topic:
+                p = msg.pose.pose
+                out['base_frame'] = msg.child_frame_id.lstrip('/') or 'base_link'
+                out['odom'].append((stamp_ns(msg.header), [p.position.x, p.position.y,
+                                    p.position.z], geo.xyzw_to_wxyz(
+                    [p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w])))
+            elif topic == lidar_topic:
+                out['lidar_frame'] = msg.header.frame_id
+                out['scans'].append((stamp_ns(msg.header), decode_pointcloud2(msg)))
+            elif topic in (image_topic, image_topic + '/compressed'):
+                out['camera_frame'] = out['camera_frame'] or msg.header.frame_id
+                jpg, w, h = encode_image(msg, conn.msgtype)
+                out['images'].append((stamp_ns(msg.header), jpg, w, h))
+            elif topic == image_topic + '/camera_info':
+                out['camera_info'] = msg
+                out['camera_frame'] = out['camera_frame'] or msg.header.frame_id
+            elif topic == '/tf_static':
+                for tr in msg.transforms:
+                    q = tr.transform.rotation
+                    v = tr.transform.translation
+                    out['tf'].add(tr.header.frame_id, tr.child_frame_id, geo.transform_matrix(
+                        [v.x, v.y, v.z], geo.xyzw_to_wxyz([q.x, q.y, q.z, q.w])))
+    for key in ('odom', 'scans', 'images'):
+        out[key].sort(key=lambda r: r[0])
+    if not out['odom']:
+        raise ValueError(f'{path}: no odometry on {odom_topic}')
+    if not out['scans']:
+        raise ValueError(f'{path}: no point clouds on {lidar_topic}')
+    return out
+
+
+def _scene_seed(bag_name, gt):
+    if 'seed' in gt:
+        return int(gt['seed'])
+    m = re.search(r'seed[_-]?(\d+)', bag_name)
+    return int(m.group(1)) if m else None
+
+
+def _default_split(scene_name, seed):
+    if seed is not None and benchmark.is_benchmark_seed(seed):
+        return benchmark.BENCHMARK_SPLIT
+    h = int(hashlib.sha1(scene_name.encode()).hexdigest(), 16)
+    return 'lunar_val' if h % 5 == 0 else 'lunar_train'
+
+
+class _Tables:
+    NAMES = ('attribute', 'calibrated_sensor', 'category', 'ego_pose', 'instance', 'log', 'map',
+             'sample', 'sample_annotation', 'sample_data', 'scene', 'sensor', 'visibility')
+
+    def __init__(self):
+        self.t = {n: [] for n in self.NAMES}
+
+
+def _link(records):
+    for i, r in enumerate(records):
+        r['prev'] = records[i - 1]['token'] if i > 0 else ''
+        r['next'] = records[i + 1]['token'] if i + 1 < len(records) else ''
+
+
+def convert_bag(path, scene_name, tables, root, classes_acc):
+    """Append one bag's records to ``tables`` and write its blobs under ``root``."""
+    path = Path(path)
+    gt = json.loads((path / 'ground_truth.json').read_text())
+    bag = read_bag(path)
+    t = tables.t
+    log_tok = token(scene_name, 'log')
+    odom_st = np.array([r[0] for r in bag['odom']], np.int64)
+    odom_tr = np.array([r[1] for r in bag['odom']], float)
+    odom_q = np.array([r[2] for r in bag['odom']], float)
+
+    def ego_at(ns):
+        tr, q = geo.interpolate_pose(odom_st, odom_tr, odom_q, ns)
+        return tr, q
+
+    base = bag['base_frame']
+    t_base_lidar = bag['tf'].lookup(base, bag['lidar_frame'])
+    for cls in gt.get('classes', []):
+        if cls not in classes_acc:
+            classes_acc.append(cls)
+
+    first_us = bag['scans'][0][0] // 1000
+    t['log'].append({'token': log_tok, 'logfile': path.name, 'vehicle': 'lunar-rover',
+                     'date_captured': str(np.datetime64(first_us, 'us').astype('datetime64[D]')),
+                     'location': 'lunar-south-pole'})
+    lidar_tr, lidar_q = geo.matrix_to_tq(t_base_lidar)
+    cs_lidar = {'token': token(scene_name, 'cs', LIDAR_CHANNEL),
+                'sensor_token': token('sensor', LIDAR_CHANNEL),
+                'translation': lidar_tr, 'rotation': lidar_q, 'camera_intrinsic': []}
+    t['calibrated_sensor'].append(cs_lidar)
+    cs_cam = None
+    if bag['images']:
+        if bag['camera_info'] is None:
+            raise ValueError(f'{path}: images but no camera_info')
+        cam_tr, cam_q = geo.matrix_to_tq(bag['tf'].lookup(base, bag['camera_frame']))
+        k = np.asarray(bag['camera_info'].k, float).reshape(3, 3)
+        cs_cam = {'token': token(scene_name, 'cs', CAMERA_CHANNEL),
+                  'sensor_token': token('sensor', CAMERA_CHANNEL),
+                  'translation': cam_tr, 'rotation': cam_q,
+                  'camera_intrinsic': [[float(v) for v in row] for row in k]}
+        t['calibrated_sensor'].append(cs_cam)
+
+    # keyframes: each GT keyframe -> the LiDAR scan with that stamp (nearest within 50 ms)
+    scan_st = np.array([s[0] for s in bag['scans']], np.int64)
+    key_scans = {}
+    for kf in sorted(gt.get('keyframes', []), key=lambda k: k['stamp_ns']):
+        i = int(np.argmin(np.abs(scan_st - int(kf['stamp_ns']))))
+        if abs(int(scan_st[i]) - int(kf['stamp_ns'])) > 50_000_000 or i in key_scans:
+            print(f'bag2nus: {path.name}: keyframe {kf["stamp_ns"]} has no LiDAR scan; skipped',
+                  file=sys.stderr)
+            continue
+        key_scans[i] = kf
+    if not key_scans:
+        raise ValueError(f'{path}: no keyframe matches a LiDAR scan')
+    key_idx = sorted(key_scans)
+    samples = []
+    for i in key_idx:
+        us = int(scan_st[i]) // 1000
+        samples.append({'token': token(scene_name, 'sample', us), 'timestamp': us,
+                        'scene_token': token(scene_name, 'scene')})
+    _link(samples)
+    sample_us = np.array([s['timestamp'] for s in samples], np.int64)
+
+    def owner_sample(us):
+        j = int(np.searchsorted(sample_us, us, side='left'))
+        return samples[min(j, len(samples) - 1)]['token']
+
+    def add_sd(channel, cs, recs):
+        """recs: list of (us, is_key, sample_token, rel filename, bytes, w, h, fmt)."""
+        sds = []
+        for us, is_key, s_tok, rel, blob, w, h, fmt in recs:
+            tok = token(scene_name, channel, us)
+            tr, q = ego_at(us * 1000)
+            t['ego_pose'].append({'token': tok, 'timestamp': us,
+                                  'translation': [float(v) for v in tr],
+                                  'rotation': [float(v) for v in q]})
+            dst = root / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_bytes(blob)
+            sds.append({'token': tok, 'sample_token': s_tok, 'ego_pose_token': tok,
+                        'calibrated_sensor_token': cs['token'], 'timestamp': us,
+                        'fileformat': fmt, 'is_key_frame': is_key, 'height': h, 'width': w,
+                        'filename': rel})
+        _link(sds)
+        t['sample_data'].extend(sds)
+
+    recs = []
+    for i, (ns, pts) in enumerate(bag['scans']):
+        us = ns // 1000
+        is_key = i in key_scans
+        folder = 'samples' if is_key else 'sweeps'
+        rel = f'{folder}/{LIDAR_CHANNEL}/{scene_name}__{LIDAR_CHANNEL}__{us}.pcd.bin'
+        s_tok = samples[key_idx.index(i)]['token'] if is_key else owner_sample(us)
+        recs.append((us, is_key, s_tok, rel, pts.astype('<f4').tobytes(), 0, 0, 'pcd'))
+    add_sd(LIDAR_CHANNEL, cs_lidar, recs)
+
+    if cs_cam is not None:
+        img_us = np.array([im[0] // 1000 for im in bag['images']], np.int64)
+        key_img = {}
+        for s in samples:
+            key_img[int(np.argmin(np.abs(img_us - s['timestamp'])))] = s['token']
+        recs = []
+        for i, (ns, jpg, w, h) in enumerate(bag['images']):
+            us = ns // 1000
+            is_key = i in key_img
+            folder = 'samples' if is_key else 'sweeps'
+            rel = f'{folder}/{CAMERA_CHANNEL}/{scene_name}__{CAMERA_CHANNEL}__{us}.jpg'
+            s_tok = key_img[i] if is_key else owner_sample(us)
+            recs.append((us, is_key, s_tok, rel, jpg, w, h, 'jpg'))
+        add_sd(CAMERA_CHANNEL, cs_cam, recs)
+
+    # annotations: global = ego(t) * T_base_lidar * box_lidar
+    by_inst = {}
+    for s, i in zip(samples, key_idx):
+        kf = key_scans[i]
+        tr, q = ego_at(int(scan_st[i]))
+        t_glob_lidar = geo.transform_matrix(tr, q) @ t_base_lidar
+        pts = bag['scans'][i][1]
+        for b in kf.get('boxes', []):
+            cls = b['class']
+            if cls not in classes_acc:
+                classes_acc.append(cls)
+            box = geo.transform_matrix(b['center'], geo.yaw_to_quat(float(b['yaw'])))
+            g_tr, g_q = geo.matrix_to_tq(t_glob_lidar @ box)
+            size_l, size_w, size_h = (float(v) for v in b['size'])
+            n_pts = b.get('num_lidar_pts')
+            if n_pts is None:
+                n_pts = int(geo.points_in_box(pts, b['center'], b['size'], b['yaw']).sum())
+            vel = np.asarray(b.get('velocity', [0.0, 0.0]), float)
+            state = 'moving' if np.hypot(*vel[:2]) > MOVING_SPEED else 'static'
+            inst_tok = token(scene_name, 'instance', b['instance_id'])
+            ann = {'token': token(scene_name, 'ann', b['instance_id'], s['timestamp']),
+                   'sample_token': s['token'], 'instance_token': inst_tok,
+                   'visibility_token': '', 'attribute_tokens': [token('attribute', cls, state)],
+                   'translation': g_tr, 'size': [size_w, size_l, size_h], 'rotation': g_q,
+                   'num_lidar_pts': int(n_pts), 'num_radar_pts': 0}
+            by_inst.setdefault(inst_tok, (cls, []))[1].append(ann)
+    for inst_tok in sorted(by_inst, key=lambda k: by_inst[k][1][0]['token']):
+        cls, anns = by_inst[inst_tok]
+        _link(anns)
+        t['sample_annotation'].extend(anns)
+        t['instance'].append({'token': inst_tok, 'category_token': token('category', cls),
+                              'nbr_annotations': len(anns),
+                              'first_annotation_token': anns[0]['token'],
+                              'last_annotation_token': anns[-1]['token']})
+    t['sample'].extend(samples)
+    t['scene'].append({'token': token(scene_name, 'scene'), 'log_token': log_tok,
+                       'nbr_samples': len(samples), 'first_sample_token': samples[0]['token'],
+                       'last_sample_token': samples[-1]['token'], 'name': scene_name,
+                       'description': f'lunar scene from bag {path.name}'})
+    return _scene_seed(path.name, gt)
+
+
+def _write_json(path, obj):
+    with open(path, 'w') as f:
+        json.dump(obj, f, indent=1)
+        f.write('\n')
+
+
+def convert(bags, out, version='v1.0-lunar', split=None):
+    """Convert ``bags`` into the nuScenes dataroot ``out`` (must not exist). Returns ``out``."""
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f'{out} exists; remove it or pick another --out')
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f'.{out.name}.bag2nus-tmp-{os.getpid()}'
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        tmp.mkdir()
+        tables = _Tables()
+        classes = []
+        names, splits = set(), {}
+        for bag in bags:
+            base = re.sub(r'[^A-Za-z0-9_.-]', '_', Path(bag).name.removesuffix('.mcap'))
+            name, k = base, 1
+            while name in names:
+                k += 1
+                name = f'{base}-{k}'
+            names.add(name)
+            seed = convert_bag(bag, name, tables, tmp, classes)
+            splits.setdefault(split or _default_split(name, seed), []).append(name)
+        t = tables.t
+        t['sensor'] = [{'token': token('sensor', LIDAR_CHANNEL), 'channel': LIDAR_CHANNEL,
+                        'modality': 'lidar'},
+                       {'token': token('sensor', CAMERA_CHANNEL), 'channel': CAMERA_CHANNEL,
+                        'modality': 'camera'}]
+        for cls in classes:
+            t['category'].append({'token': token('category', cls), 'name': cls,
+                                  'description': f'lunar {cls}'})
+            for state in ('moving', 'static'):
+                t['attribute'].append({'token': token('attribute', cls, state),
+                                       'name': f'{cls}.{state}',
+                                       'description': f'{cls} {state} (speed threshold '
+                                                      f'{MOVING_SPEED} m/s)'})
+        levels = ['v0-40', 'v40-60', 'v60-80', 'v80-100']
+        t['visibility'] = [{'token': str(i + 1), 'level': lv,
+                            'description': f'visibility of whole object is {lv[1:]}%'}
+                           for i, lv in enumerate(levels)]
+        (tmp / 'maps').mkdir()
+        cv2.imwrite(str(tmp / 'maps' / 'lunar_blank.png'), np.zeros((100, 100), np.uint8))
+        t['map'] = [{'token': token('map', 'lunar_blank'), 'category': 'semantic_prior',
+                     'filename': 'maps/lunar_blank.png',
+                     'log_tokens': [lg['token'] for lg in t['log']]}]
+        vdir = tmp / version
+        vdir.mkdir()
+        for name in _Tables.NAMES:
+            _write_json(vdir / f'{name}.json', t[name])
+        splits = {k: sorted(v) for k, v in sorted(splits.items())}
+        for alias, src in (('train', 'lunar_train'), ('val', 'lunar_val')):
+            if src in splits and alias not in splits:
+                splits[alias] = splits[src]
+        _write_json(vdir / 'splits.json', splits)
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def main(argv=None) -> int:
+    """Entry point of ``scafusion bag2nus``."""
+    ap = argparse.ArgumentParser(prog='scafusion bag2nus', description=__doc__.split('\n')[0])
+    ap.add_argument('bags', nargs='+', help='rosbag2 folders (each with ground_truth.json)')
+    ap.add_argument('--out', required=True, help='output dataroot (must not exist)')
+    ap.add_argument('--version', default='v1.0-lunar', help='table folder name')
+    ap.add_argument('--split', default=None,
+                    help='put every scene into this split (default: by seed / hash)')
+    args = ap.parse_args(argv)
+    try:
+        out = convert(args.bags, args.out, args.version, args.split)
+    except (FileExistsError, FileNotFoundError, ValueError, KeyError) as e:
+        print(f'bag2nus: error: {e}', file=sys.stderr)
+        return 1
+    print(f'bag2nus: wrote {out}')
+    return 0

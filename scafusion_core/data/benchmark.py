@@ -1,0 +1,35 @@
+"""Scene seeds of the held-out lunar benchmark and of training.
+
+The simulator builds one scene per integer seed. Seeds in :data:`BENCHMARK_SEEDS` are the fixed,
+held-out lunar benchmark: training, validation and tuning never use them, and the benchmark
+is always generated from exactly these seeds so results stay comparable across runs.
+Training and validation scenes come from :data:`TRAIN_SEED_RANGE` (``range`` semantics:
+start inclusive, stop exclusive), which does not overlap the benchmark seeds.
+"""
+
+#: The held-out lunar benchmark scenes (8 seeds). Never train or tune on these.
+BENCHMARK_SEEDS = (9001, 9002, 9003, 9004, 9005, 9006, 9007, 9008)
+
+#: Seeds for training / validation scenes: ``range(*TRAIN_SEED_RANGE)`` = 1 .. 8999.
+TRAIN_SEED_RANGE = (1, 9000)
+
+#: Name of the benchmark split written by ``scafusion bag2nus`` into ``splits.json``.
+BENCHMARK_SPLIT = 'lunar_benchmark'
+
+
+def is_benchmark_seed(seed) -> bool:
+    """Return True if ``seed`` belongs to the held-out benchmark."""
+    return int(seed) in BENCHMARK_SEEDS
+
+
+def training_seeds(count, start=None):
+    """Return ``count`` consecutive training seeds (never benchmark seeds).
+
+    Starts at ``start`` (default: the start of :data:`TRAIN_SEED_RANGE`); raises ``ValueError``
+    if the request leaves the training range.
+    """
+    lo, hi = TRAIN_SEED_RANGE
+    start = lo if start is None else int(start)
+    if start < lo or start + count > hi:
+        raise ValueError(f'training seeds must lie in range{TRAIN_SEED_RANGE}')
+    return list(range(start, start + count))

@@ -1,0 +1,61 @@
+"""Build, export and load the frozen deploy model (no training-only modules)."""
+import json
+from typing import Optional
+
+import torch
+
+from scafusion_core.checkpoint import (CheckpointError, deploy_state_dict, load_into,
+                                       read_safetensors, read_torch, save_safetensors)
+from scafusion_core.config import get_preset, SCAFusionConfig
+from scafusion_core.model import SCAFusion
+
+SWITCHES = ('use_mona', 'use_cam', 'use_catb', 'use_sca')
+
+
+def config_metadata(cfg: SCAFusionConfig) -> dict:
+    """Metadata that rebuilds ``cfg``: the preset name and the four switches."""
+    return {'preset': cfg.name,
+            'switches': json.dumps({k: bool(getattr(cfg, k)) for k in SWITCHES}),
+            'class_names': json.dumps(list(cfg.class_names)),
+            'format': 'scafusion-deploy-1'}
+
+
+def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionConfig:
+    """Inverse of :func:`config_metadata`."""
+    if 'preset' not in meta:
+        raise CheckpointError(f'{source} has no "preset" metadata; not a SCAFusion checkpoint')
+    switches = json.loads(meta.get('switches', '{}'))
+    return get_preset(meta['preset'], **{k: bool(v) for k, v in switches.items()
+                                         if k in SWITCHES})
+
+
+def export_deploy(model: SCAFusion, path: str, extra_metadata: Optional[dict] = None) -> int:
+    """Write the deploy weights of ``model`` (safetensors); return the tensor count."""
+    state = deploy_state_dict(model)
+    meta = config_metadata(model.cfg)
+    meta.update(extra_metadata or {})
+    save_safetensors(path, state, meta)
+    return len(state)
+
+
+def load_deploy(path: str, device: str = 'cpu') -> SCAFusion:
+    """Load a deploy checkpoint (safetensors) or a training checkpoint (``.pt``) for inference.
+
+    The returned model is in eval mode, has ``requires_grad=False`` everywhere and builds no
+    training-only module.
+    """
+    if path.endswith('.safetensors'):
+        state, meta = read_safetensors(path)
+    else:
+        ckpt = read_torch(path)
+        if not isinstance(ckpt, dict) or 'model' not in ckpt or 'meta' not in ckpt:
+            raise CheckpointError(f'{path}: expected a SCAFusion training checkpoint with '
+                                  '"model" and "meta" entries')
+        meta = ckpt['meta']
+        state = {k: v for k, v in ckpt['model'].items()
+                 if not k.startswith('training_branches.')}
+    cfg = config_from_metadata(meta, path)
+    model = SCAFusion(cfg, build_training_branches=False)
+    load_into(model, state, strict=True, source=path)
+    model.eval().requires_grad_(False)
+    return model.to(device)

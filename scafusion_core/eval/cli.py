@@ -1,0 +1,150 @@
+r"""``scafusion eval``: nuScenes-style detection evaluation on nuScenes or custom classes.
+
+Example::
+
+    scafusion eval --results pred.json --gt-json gt.json --classes meteor:50,platform:40 \\
+        --yaw-period-pi platform --ignore-tp meteor=attr_err --out eval_out --plots
+
+The model path (``--checkpoint``) is a hook for later: it must produce a results-format dict
+and then call :func:`run` (or :func:`scafusion_core.eval.metrics.evaluate`) like the JSON path.
+"""
+import argparse
+import json
+import sys
+from typing import Dict, List, Optional, Sequence
+
+from . import loaders
+from .metrics import DetectionMetrics, EvalConfig, evaluate, NUSCENES_CLASS_RANGE, TP_METRICS
+from .report import markdown_table, print_summary, write_report
+
+__all__ = ['evaluate', 'build_config', 'run', 'main']
+
+
+def _metric(name: str) -> str:
+    name = name.strip()
+    if name in TP_METRICS:
+        return name
+    if f'{name}_err' in TP_METRICS:
+        return f'{name}_err'
+    raise argparse.ArgumentTypeError(f'unknown TP metric {name!r} (one of {TP_METRICS})')
+
+
+def parse_classes(text: str) -> Dict[str, float]:
+    """Parse ``name:range,name:range`` (a name alone gets the nuScenes range or 50 m)."""
+    out = {}
+    for item in filter(None, (s.strip() for s in text.split(','))):
+        name, _, rng = item.partition(':')
+        out[name.strip()] = float(rng) if rng else NUSCENES_CLASS_RANGE.get(name.strip(), 50.0)
+    if not out:
+        raise argparse.ArgumentTypeError('empty class list')
+    return out
+
+
+def build_config(args: argparse.Namespace) -> EvalConfig:
+    """Build the :class:`EvalConfig` from parsed CLI arguments."""
+    ignore: Dict[str, List[str]] = {}
+    for item in args.ignore_tp:
+        cls, sep, metric = item.partition('=')
+        if not sep:
+            raise ValueError(f'--ignore-tp expects CLASS=METRIC, got {item!r}')
+        ignore.setdefault(cls.strip(), []).append(_metric(metric))
+    kw = {}
+    if args.nds_tp_metrics:
+        kw['nds_tp_metrics'] = tuple(_metric(m) for m in args.nds_tp_metrics.split(','))
+    class_range = parse_classes(args.classes) if args.classes else dict(NUSCENES_CLASS_RANGE)
+    for name in list(ignore) + list(args.yaw_period_pi):
+        if name not in class_range:
+            raise ValueError(f'class {name!r} is not evaluated (classes: {list(class_range)})')
+    return EvalConfig(class_range=class_range,
+                      dist_ths=tuple(float(d) for d in args.dist_ths.split(',')),
+                      dist_th_tp=args.dist_th_tp, yaw_period_pi=tuple(args.yaw_period_pi),
+                      ignore_tp={k: tuple(v) for k, v in ignore.items()},
+                      devkit_exceptions=not args.no_devkit_exceptions, **kw)
+
+
+def run(pred_results: dict, gt: dict, cfg: EvalConfig, out_dir: str, meta: Optional[dict] = None,
+        method_name: str = 'SCAFusion', plots: bool = False, ego_xyz=None,
+        verbose: bool = True) -> DetectionMetrics:
+    """Evaluate, write the report (and figures) to ``out_dir``; return the metrics."""
+    metrics = evaluate(pred_results, gt, cfg)
+    write_report(metrics, out_dir, meta, method_name)
+    if plots:
+        import os
+        from . import figures
+        figures.write_all(metrics, os.path.join(out_dir, 'plots'), ego_xyz=ego_xyz)
+    if verbose:
+        print(print_summary(metrics))
+        print(markdown_table(metrics, method_name))
+    return metrics
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of ``scafusion eval``."""
+    p = argparse.ArgumentParser(prog='scafusion eval', description=__doc__.split('\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument('--results', help='predictions in the nuScenes results JSON format')
+    src.add_argument('--checkpoint', help='run the model first (not implemented yet)')
+    gt = p.add_mutually_exclusive_group(required=True)
+    gt.add_argument('--gt-json', help='GT in the results format (scores ignored)')
+    gt.add_argument('--dataroot', help='nuScenes-format dataroot (needs --version)')
+    p.add_argument('--version', help='table folder under the dataroot, e.g. v1.0-mini')
+    p.add_argument('--split', help='split name from <dataroot>/<version>/splits.json '
+                   '(default: every sample)')
+    p.add_argument('--classes', help='name:range_m,... (default: the 10 nuScenes classes)')
+    p.add_argument('--yaw-period-pi', action='append', default=[], metavar='CLASS',
+                   help='orientation error modulo pi for CLASS (like barrier); repeatable')
+    p.add_argument('--ignore-tp', action='append', default=[], metavar='CLASS=METRIC',
+                   help='report METRIC (trans/scale/orient/vel/attr[_err]) of CLASS as NaN; '
+                   'repeatable')
+    p.add_argument('--nds-tp-metrics', help='comma list of TP metrics in NDS (default all 5)')
+    p.add_argument('--dist-ths', default='0.5,1,2,4', help='matching thresholds in metres')
+    p.add_argument('--dist-th-tp', type=float, default=2.0, help='threshold of the TP errors')
+    p.add_argument('--no-devkit-exceptions', action='store_true',
+                   help="do not apply the devkit's hard-coded barrier/traffic_cone rules")
+    p.add_argument('--out', required=True, help='output folder')
+    p.add_argument('--plots', action='store_true', help='write PNG figures to OUT/plots')
+    p.add_argument('--method-name', default='SCAFusion', help='row name in the table')
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``scafusion eval``; return the exit code."""
+    p = make_parser()
+    args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.dataroot and not args.version:
+        p.error('--dataroot needs --version')
+    try:
+        cfg = build_config(args)
+    except (ValueError, argparse.ArgumentTypeError) as e:
+        p.error(str(e))
+    if args.checkpoint:
+        print('scafusion eval: --checkpoint is not implemented yet; produce a results JSON and '
+              'use --results', file=sys.stderr)
+        return 2
+    pred, meta = loaders.load_results(args.results)
+    ego_xyz = None
+    if args.dataroot:
+        nus = loaders.NuScenesGT(args.dataroot, args.version, args.split, cfg.class_names)
+        gt, ego_xyz = nus.boxes, nus.ego_xyz
+        unknown = [t for t in pred if t not in ego_xyz]
+        if unknown:
+            print(f'scafusion eval: {len(unknown)} prediction samples are not in the GT split, '
+                  f'e.g. {unknown[0]!r}', file=sys.stderr)
+            return 1
+        pred = loaders.attach_ego_translation(pred, ego_xyz)
+        gt = loaders.filter_bike_racks(gt, nus.bike_racks)
+        pred = loaders.filter_bike_racks(pred, nus.bike_racks)
+    else:
+        gt = loaders.load_gt_json(args.gt_json)
+    try:
+        run(pred, gt, cfg, args.out, meta, args.method_name, args.plots, ego_xyz)
+    except ValueError as e:
+        print(f'scafusion eval: {e}', file=sys.stderr)
+        return 1
+    print(json.dumps({'out': args.out}))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

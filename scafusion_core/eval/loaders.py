@@ -1,0 +1,236 @@
+"""Load predictions and ground truth for :mod:`scafusion_core.eval.metrics`.
+
+Predictions: the nuScenes results JSON ``{"meta": ..., "results": {sample_token: [box]}}``.
+Ground truth: either a JSON in the same format (scores ignored) or a nuScenes-format dataroot
+(``<dataroot>/<version>/<table>.json``), read directly without the devkit: one box per
+``sample_annotation`` in the global frame, ``num_pts = num_lidar_pts + num_radar_pts``,
+velocity from the annotation's prev/next (the devkit's ``box_velocity``), ego translation from
+the ego pose of the sample's ``LIDAR_TOP`` keyframe (as ``add_center_dist``).
+"""
+import json
+import math
+import os
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+# The devkit's ``category_to_detection_name`` table.
+NUSCENES_CATEGORY_MAP = {
+    'movable_object.barrier': 'barrier', 'vehicle.bicycle': 'bicycle',
+    'vehicle.bus.bendy': 'bus', 'vehicle.bus.rigid': 'bus', 'vehicle.car': 'car',
+    'vehicle.construction': 'construction_vehicle', 'vehicle.motorcycle': 'motorcycle',
+    'human.pedestrian.adult': 'pedestrian', 'human.pedestrian.child': 'pedestrian',
+    'human.pedestrian.construction_worker': 'pedestrian',
+    'human.pedestrian.police_officer': 'pedestrian',
+    'movable_object.trafficcone': 'traffic_cone', 'vehicle.trailer': 'trailer',
+    'vehicle.truck': 'truck',
+}
+BIKE_RACK = 'static_object.bicycle_rack'
+LIDAR_CHANNEL = 'LIDAR_TOP'
+BOX_FIELDS = ('translation', 'size', 'rotation', 'velocity', 'detection_name')
+
+
+def _box(raw: dict, is_gt: bool) -> dict:
+    """Normalise one results-format box (tuples of floats, defaults for optional fields)."""
+    missing = [k for k in BOX_FIELDS if k not in raw]
+    if not is_gt and 'detection_score' not in raw:
+        missing.append('detection_score')
+    if missing:
+        raise ValueError(f'box is missing field(s) {missing}: {raw}')
+    box = {
+        'translation': tuple(float(v) for v in raw['translation']),
+        'size': tuple(float(v) for v in raw['size']),
+        'rotation': tuple(float(v) for v in raw['rotation']),
+        'velocity': tuple(float(v) for v in list(raw['velocity'])[:2]),
+        'detection_name': str(raw['detection_name']),
+        'detection_score': -1.0 if is_gt else float(raw['detection_score']),
+        'attribute_name': str(raw.get('attribute_name', '') or ''),
+    }
+    if raw.get('ego_translation') is not None:
+        box['ego_translation'] = tuple(float(v) for v in raw['ego_translation'])
+    if raw.get('num_pts') is not None:
+        box['num_pts'] = int(raw['num_pts'])
+    if 'sample_token' in raw:
+        box['sample_token'] = raw['sample_token']
+    return box
+
+
+def parse_results(data: dict, is_gt: bool = False) -> Tuple[Dict[str, List[dict]], dict]:
+    """Parse a results-format dict into ``({sample_token: [box]}, meta)``."""
+    if 'results' not in data or not isinstance(data['results'], dict):
+        raise ValueError('results file needs a "results" object {sample_token: [boxes]}')
+    out = {}
+    for token, lst in data['results'].items():
+        out[token] = [_box(b, is_gt) for b in lst]
+    return out, dict(data.get('meta') or {})
+
+
+def load_results(path: str) -> Tuple[Dict[str, List[dict]], dict]:
+    """Load a prediction results JSON: ``({sample_token: [box]}, meta)``."""
+    with open(path) as f:
+        return parse_results(json.load(f), is_gt=False)
+
+
+def load_gt_json(path: str) -> Dict[str, List[dict]]:
+    """Load GT stored in the results format (scores ignored, every sample key evaluated)."""
+    with open(path) as f:
+        return parse_results(json.load(f), is_gt=True)[0]
+
+
+def attach_ego_translation(boxes: Dict[str, List[dict]], ego_xyz: Dict[str, Sequence[float]]
+                           ) -> Dict[str, List[dict]]:
+    """Return copies of global-frame boxes with ``ego_translation = translation - ego``."""
+    out = {}
+    for token, lst in boxes.items():
+        if token not in ego_xyz:
+            raise KeyError(f'no ego pose for sample {token!r}')
+        e = ego_xyz[token]
+        out[token] = [dict(b, ego_translation=tuple(b['translation'][i] - e[i]
+                                                    for i in range(3))) for b in lst]
+    return out
+
+
+def _load_table(dataroot: str, version: str, name: str) -> list:
+    path = os.path.join(dataroot, version, f'{name}.json')
+    if not os.path.exists(path):
+        raise FileNotFoundError(f'nuScenes table missing: {path}')
+    with open(path) as f:
+        return json.load(f)
+
+
+def default_category_map(category_name: str, class_names: Sequence[str]) -> Optional[str]:
+    """Map a nuScenes category to a detection class (devkit table, else the name itself)."""
+    name = NUSCENES_CATEGORY_MAP.get(category_name)
+    if name is not None and name in class_names:
+        return name
+    if category_name in class_names:
+        return category_name
+    return None
+
+
+class NuScenesGT:
+    """Ground truth read from a nuScenes-format dataroot.
+
+    Attributes:
+        boxes: ``{sample_token: [box]}`` in the global frame with ``ego_translation``,
+            ``num_pts`` and velocity, in the devkit's sample / annotation order.
+        ego_xyz: ``{sample_token: (3,)}`` ego position of the sample's LIDAR_TOP keyframe.
+        bike_racks: ``{sample_token: [(translation, size, rotation)]}``.
+    """
+
+    def __init__(self, dataroot: str, version: str, split: Optional[str] = None,
+                 class_names: Sequence[str] = (), category_map=None):
+        """Read the tables; ``split`` selects scenes via ``<version>/splits.json``."""
+        tables = {n: _load_table(dataroot, version, n) for n in (
+            'sample', 'sample_data', 'sample_annotation', 'instance', 'category', 'attribute',
+            'ego_pose', 'calibrated_sensor', 'sensor', 'scene')}
+        class_names = list(class_names)
+        cmap = category_map or (lambda n: default_category_map(n, class_names))
+        by_token = {n: {r['token']: r for r in t} for n, t in tables.items()}
+        scene_ok = None
+        if split:
+            path = os.path.join(dataroot, version, 'splits.json')
+            splits = {}
+            if os.path.exists(path):
+                with open(path) as f:
+                    splits = json.load(f)
+            if split not in splits:
+                raise ValueError(f'split {split!r} not found in {path}; the predefined nuScenes '
+                                 'split lists are not embedded, put them in splits.json')
+            names = set(splits[split])
+            scene_ok = {s['token'] for s in tables['scene'] if s['name'] in names}
+        samples = [s for s in tables['sample']
+                   if scene_ok is None or s['scene_token'] in scene_ok]
+        if not samples:
+            raise ValueError('no samples selected from the dataroot')
+        channel = {cs['token']: by_token['sensor'][cs['sensor_token']]['channel']
+                   for cs in tables['calibrated_sensor']}
+        lidar_sd = {}
+        for sd in tables['sample_data']:
+            if sd['is_key_frame'] and channel[sd['calibrated_sensor_token']] == LIDAR_CHANNEL:
+                lidar_sd[sd['sample_token']] = sd
+        anns = {}
+        for ann in tables['sample_annotation']:
+            anns.setdefault(ann['sample_token'], []).append(ann)
+        attr_name = {a['token']: a['name'] for a in tables['attribute']}
+        cat_name = {i['token']: by_token['category'][i['category_token']]['name']
+                    for i in tables['instance']}
+        self._ann = by_token['sample_annotation']
+        self._ts = {s['token']: s['timestamp'] for s in tables['sample']}
+        self.boxes, self.ego_xyz, self.bike_racks = {}, {}, {}
+        for s in samples:
+            tok = s['token']
+            if tok not in lidar_sd:
+                raise KeyError(f'sample {tok!r} has no {LIDAR_CHANNEL} keyframe')
+            pose = by_token['ego_pose'][lidar_sd[tok]['ego_pose_token']]
+            e = [float(v) for v in pose['translation']]
+            self.ego_xyz[tok] = tuple(e)
+            boxes, racks = [], []
+            for ann in anns.get(tok, []):
+                cname = cat_name[ann['instance_token']]
+                if cname == BIKE_RACK:
+                    racks.append((ann['translation'], ann['size'], ann['rotation']))
+                name = cmap(cname)
+                if name is None:
+                    continue
+                at = ann.get('attribute_tokens', [])
+                if len(at) > 1:
+                    raise ValueError('GT annotations must not have more than one attribute')
+                t = tuple(float(v) for v in ann['translation'])
+                box = {
+                    'translation': t, 'size': tuple(float(v) for v in ann['size']),
+                    'rotation': tuple(float(v) for v in ann['rotation']),
+                    'velocity': tuple(self.box_velocity(ann['token'])[:2]),
+                    'detection_name': name, 'detection_score': -1.0,
+                    'attribute_name': attr_name[at[0]] if at else '',
+                    'ego_translation': tuple(t[i] - e[i] for i in range(3)),
+                }
+                if 'num_lidar_pts' in ann or 'num_radar_pts' in ann:
+                    box['num_pts'] = int(ann.get('num_lidar_pts', 0)) + \
+                        int(ann.get('num_radar_pts', 0))
+                boxes.append(box)
+            self.boxes[tok] = boxes
+            self.bike_racks[tok] = racks
+
+    def box_velocity(self, ann_token: str, max_time_diff: float = 1.5) -> np.ndarray:
+        """Velocity (3,) from the prev/next annotations; NaN if not estimable."""
+        cur = self._ann[ann_token]
+        has_prev, has_next = cur.get('prev', '') != '', cur.get('next', '') != ''
+        if not has_prev and not has_next:
+            return np.array([np.nan, np.nan, np.nan])
+        first = self._ann[cur['prev']] if has_prev else cur
+        last = self._ann[cur['next']] if has_next else cur
+        pos_diff = np.array(last['translation'], float) - np.array(first['translation'], float)
+        dt = 1e-6 * self._ts[last['sample_token']] - 1e-6 * self._ts[first['sample_token']]
+        if has_prev and has_next:
+            max_time_diff *= 2
+        if dt > max_time_diff:
+            return np.array([np.nan, np.nan, np.nan])
+        return pos_diff / dt
+
+
+def _points_in_box(point, translation, size, rotation) -> bool:
+    """Whether a point lies in a box (size ``[w, l, h]``, ``[w, x, y, z]`` rotation)."""
+    w, x, y, z = (float(v) for v in rotation)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    rot = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    local = rot.T @ (np.asarray(point, float) - np.asarray(translation, float))
+    wid, length, height = (float(v) for v in size)
+    return bool(abs(local[0]) <= length / 2 and abs(local[1]) <= wid / 2
+                and abs(local[2]) <= height / 2)
+
+
+def filter_bike_racks(boxes: Dict[str, List[dict]], racks: Dict[str, list],
+                      classes: Sequence[str] = ('bicycle', 'motorcycle')
+                      ) -> Dict[str, List[dict]]:
+    """Drop bicycle / motorcycle boxes whose centre lies inside a bicycle-rack annotation."""
+    out = {}
+    for token, lst in boxes.items():
+        rk = racks.get(token, [])
+        out[token] = [b for b in lst if b['detection_name'] not in classes
+                      or not any(_points_in_box(b['translation'], *r) for r in rk)]
+    return out

@@ -1,0 +1,127 @@
+"""SCAFusion: the whole detector, assembled from one module per stage.
+
+``SCAFusion.forward`` reads like the paper's Fig. 1::
+
+    images --Swin-T(+Mona)--> GeneralizedLSSFPN --DepthLSS (+LiDAR depth)--> camera BEV --+
+    points --voxelize--> SparseEncoder -----------------------------------> LiDAR BEV ---+
+        ConvFuser --> SCA --> SECOND --> SECONDFPN --> TransFusionHead --> 3D boxes
+
+Training-only parts (the Contrastive Alignment Module on the LSS input and the Camera Auxiliary
+Training Branch on the camera BEV) live in :mod:`scafusion_core.training_only` and are held in
+``self.training_branches``; a deploy model (``build_training_branches=False``) never builds them.
+"""
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from msg_adapters.detections import Detections
+from scafusion_core.config import SCAFusionConfig
+from scafusion_core.models.attention import SectionAwareCoordAttention
+from scafusion_core.models.backbone import SwinTransformer
+from scafusion_core.models.bev_backbone import SECOND, SECONDFPN
+from scafusion_core.models.fuser import ConvFuser
+from scafusion_core.models.heads.transfusion import TransFusionHead
+from scafusion_core.models.lidar_encoder import SparseEncoder
+from scafusion_core.models.neck import GeneralizedLSSFPN
+from scafusion_core.models.voxelize import Voxelization
+from scafusion_core.models.vtransform import DepthLSSTransform
+from scafusion_core.training_only.branches import TrainingBranches
+
+
+class SCAFusion(nn.Module):
+    """Camera + LiDAR BEV fusion detector with Mona, CAM, SCA and CATB switches.
+
+    Args:
+        cfg: the preset (see :mod:`scafusion_core.config`).
+        build_training_branches: build CAM / CATB (if switched on). ``False`` for deployment.
+    """
+
+    def __init__(self, cfg: SCAFusionConfig, build_training_branches: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        # camera stream
+        self.backbone = SwinTransformer(cfg.backbone)
+        self.neck = GeneralizedLSSFPN(cfg.neck)
+        self.vtransform = DepthLSSTransform(cfg.vtransform)
+        # LiDAR stream
+        self.voxelize = Voxelization(cfg.voxelize)
+        self.lidar_encoder = SparseEncoder(cfg.lidar_encoder)
+        # fusion and BEV trunk
+        self.fuser = ConvFuser(cfg.fuser)
+        self.attention = SectionAwareCoordAttention(cfg.sca) if cfg.use_sca else None
+        self.bev_backbone = SECOND(cfg.second)
+        self.bev_neck = SECONDFPN(cfg.second_fpn)
+        self.head = TransFusionHead(cfg.head)
+        # training only (never part of a deploy checkpoint)
+        self.training_branches: Optional[TrainingBranches] = None
+        if build_training_branches and (cfg.use_cam or cfg.use_catb):
+            self.training_branches = TrainingBranches(cfg)
+        if cfg.use_mona:
+            self.backbone.freeze_non_mona()
+
+    # ------------------------------------------------------------------ stages
+    def extract_camera_features(self, img: torch.Tensor) -> torch.Tensor:
+        """Images ``(B, N, 3, H, W)`` -> neck feature ``(B, N, C, fH, fW)``."""
+        b, n = img.shape[:2]
+        x = self.backbone(img.flatten(0, 1))
+        x = self.neck(x)[0]
+        return x.view(b, n, *x.shape[1:])
+
+    def extract_lidar_features(self, points: List[torch.Tensor]) -> torch.Tensor:
+        """Points (list of ``(P_b, 5)``) -> LiDAR BEV ``(B, C_l, X, Y)``."""
+        feats, coords, _ = self.voxelize(points)
+        return self.lidar_encoder(feats, coords, len(points))
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, batch: Dict):
+        """Run the pipeline.
+
+        Args:
+            batch: the collated batch (``docs/INTERFACES.md``): ``img (B, N, 3, H, W)``,
+                ``points`` list of ``(P_b, 5)``, the per-camera 4x4 matrices, optional
+                ``camera_mask (B, N)``; in training also ``gt_boxes`` / ``gt_labels``.
+
+        Returns:
+            training: dict of named, weighted losses (plus ``stat_*`` entries, not losses);
+            eval: list of B :class:`Detections` in the LiDAR frame (gravity-centre z).
+        """
+        need_intermediates = self.training and self.training_branches is not None
+        img_feat = self.extract_camera_features(batch['img'])
+        cam_out = self.vtransform(
+            img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
+            batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'],
+            camera_mask=batch.get('camera_mask'), return_intermediates=need_intermediates)
+        cam_bev, intermediates = cam_out if need_intermediates else (cam_out, None)
+        lidar_bev = self.extract_lidar_features(batch['points'])
+        x = self.fuser([cam_bev, lidar_bev])
+        if self.attention is not None:
+            x = self.attention(x)
+        x = self.bev_neck(self.bev_backbone(x))
+        preds = self.head(x)
+
+        if self.training:
+            losses = self.head.loss(preds, batch['gt_boxes'], batch['gt_labels'])
+            if self.training_branches is not None:
+                losses.update(self.training_branches(
+                    intermediates, cam_bev, batch['gt_boxes'], batch['gt_labels']))
+            return losses
+        return self.to_detections(self.head.get_bboxes(preds), batch)
+
+    def to_detections(self, decoded, batch: Dict) -> List[Detections]:
+        """Head output (bottom-centre boxes) -> :class:`Detections` (gravity centre)."""
+        out = []
+        metas = batch.get('metas') or [{} for _ in decoded]
+        masks = batch.get('camera_mask')
+        for i, (boxes, scores, labels) in enumerate(decoded):
+            boxes = boxes.detach().float().cpu().numpy().astype(np.float32).copy()
+            if len(boxes):
+                boxes[:, 2] += boxes[:, 5] * 0.5   # bottom centre -> gravity centre
+            degraded = bool(masks is not None and float(masks[i].min()) < 0.5)
+            meta = metas[i] if i < len(metas) else {}
+            out.append(Detections(
+                boxes, scores.detach().float().cpu().numpy(), labels.detach().cpu().numpy(),
+                self.cfg.class_names, frame_id=meta.get('frame_id', 'lidar'),
+                stamp_ns=int(meta.get('stamp_ns', 0)), degraded=degraded))
+        return out

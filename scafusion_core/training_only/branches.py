@@ -1,0 +1,50 @@
+"""The training-only parts of SCAFusion, held together so the deploy model can omit them."""
+from typing import Dict, List, Optional
+
+import torch
+from torch import nn
+
+from scafusion_core.training_only.cam import ContrastiveAlignment
+from scafusion_core.training_only.catb import CameraAuxBranch
+
+
+class TrainingBranches(nn.Module):
+    """Contrastive Alignment Module and Camera Auxiliary Training Branch.
+
+    Built only when training (never part of a deploy checkpoint). ``forward`` returns the
+    weighted losses: ``loss/align_loss`` (CAM x ``cfg.cam.weight`` = 0.2) and
+    ``aux/heatmap/task{i}``, ``aux/bbox/task{i}`` (CATB x ``cfg.catb.weight`` = 0.05).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.class_names = tuple(cfg.class_names)
+        self.cam: Optional[ContrastiveAlignment] = (
+            ContrastiveAlignment(cfg.cam) if cfg.use_cam else None)
+        self.catb: Optional[CameraAuxBranch] = (
+            CameraAuxBranch(cfg.catb) if cfg.use_catb else None)
+        self.cam_weight = float(cfg.cam.weight)
+        self.catb_weight = float(cfg.catb.weight)
+
+    def forward(self, intermediates: Dict[str, torch.Tensor], cam_bev: torch.Tensor,
+                gt_boxes: List[torch.Tensor], gt_labels: List[torch.Tensor]
+                ) -> Dict[str, torch.Tensor]:
+        """Losses of the training-only branches.
+
+        Args:
+            intermediates: ``img_feat (BN, C, fH, fW)`` and ``depth_feat (BN, Cd, fH, fW)``
+                from the view transform (the LSS input).
+            cam_bev: camera BEV ``(B, C_cam, X, Y)``, not detached (gradients reach the camera).
+            gt_boxes: list of ``(M_b, 9)`` gravity-centre boxes.
+            gt_labels: list of ``(M_b,)`` int64 labels.
+        """
+        losses = {}
+        if self.cam is not None:
+            raw = self.cam(intermediates['img_feat'], intermediates['depth_feat'])
+            losses['loss/align_loss'] = raw * self.cam_weight
+        if self.catb is not None:
+            preds = self.catb(cam_bev)
+            for name, value in self.catb.loss(preds, gt_boxes, gt_labels,
+                                              self.class_names).items():
+                losses['aux/' + name] = value * self.catb_weight
+        return losses

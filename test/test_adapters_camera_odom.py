@@ -1,0 +1,123 @@
+"""CameraInfo intrinsics / undistortion cache and Odometry / PoseBuffer."""
+import numpy as np
+import pytest
+from nav_msgs.msg import Odometry
+from rosbags.typesys import get_typestore, Stores
+from sensor_msgs.msg import CameraInfo
+
+from msg_adapters.camera_info import (camera_info_to_intrinsics, intrinsics_to_camera_info,
+                                      UndistortCache)
+from msg_adapters.odometry import (matrix_to_quat, odometry_to_pose, PoseBuffer,
+                                   PoseLookupError, quat_to_matrix)
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+K = [500.0, 0, 320, 0, 510, 240, 0, 0, 1]
+
+
+def cinfo(model, d, backend=None):
+    m = CameraInfo(width=640, height=480, distortion_model=model, d=list(d), k=K,
+                   r=[1.0, 0, 0, 0, 1, 0, 0, 0, 1], p=[500.0, 0, 320, 0, 0, 510, 240, 0, 0, 0,
+                                                      1, 0])
+    m.header.frame_id = 'cam'
+    return m
+
+
+@pytest.mark.parametrize('model,d', [('plumb_bob', [0.1, -0.05, 0.001, 0.001, 0.0]),
+                                     ('rational_polynomial', [0.1, -0.05, 0, 0, 0, 0.01, 0, 0]),
+                                     ('equidistant', [0.05, 0.01, 0.0, 0.0])])
+def test_intrinsics_and_maps(model, d):
+    intr = camera_info_to_intrinsics(cinfo(model, d))
+    assert intr.K.shape == (3, 3) and intr.P.shape == (3, 4) and intr.size == (640, 480)
+    cache = UndistortCache()
+    _, changed = cache.update(cinfo(model, d))
+    assert changed
+    _, changed = cache.update(cinfo(model, d))
+    assert not changed
+    out = cache.undistort(np.full((480, 640, 3), 128, np.uint8), 'cam')
+    assert out.shape == (480, 640, 3) and out[240, 320, 0] == 128
+    cache.maps('cam')
+    assert cache.recomputed == 1
+    d2 = list(d)
+    d2[0] += 0.01
+    _, changed = cache.update(cinfo(model, d2))
+    assert changed
+    rb = intrinsics_to_camera_info(intr, backend=TS)
+    TS.serialize_cdr(rb, 'sensor_msgs/msg/CameraInfo')
+    np.testing.assert_array_equal(camera_info_to_intrinsics(rb).K, intr.K)
+
+
+def test_camera_info_malformed():
+    bad = cinfo('plumb_bob', [0.0] * 5)
+    bad.k = [0.0] * 9
+    with pytest.raises(ValueError, match='invalid K'):
+        camera_info_to_intrinsics(bad)
+    with pytest.raises(ValueError, match='unsupported distortion_model'):
+        camera_info_to_intrinsics(cinfo('fov', [0.1]))
+    with pytest.raises(ValueError, match='needs'):
+        camera_info_to_intrinsics(cinfo('equidistant', [0.1] * 5))
+    nan = cinfo('plumb_bob', [float('nan')] + [0.0] * 4)
+    with pytest.raises(ValueError, match='non-finite'):
+        camera_info_to_intrinsics(nan)
+
+
+def odom(t_ns, x, yaw, cov=0.0):
+    m = Odometry()
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(t_ns, 10 ** 9)
+    m.header.frame_id, m.child_frame_id = 'odom', 'base_link'
+    m.pose.pose.position.x = x
+    m.pose.pose.orientation.z = 2 * np.sin(yaw / 2)  # not normalised on purpose
+    m.pose.pose.orientation.w = 2 * np.cos(yaw / 2)
+    m.twist.twist.linear.x = 1.5
+    m.pose.covariance = [cov] * 36
+    return m
+
+
+def test_odometry_parse_and_reject():
+    s = odometry_to_pose(odom(1_500_000_000, 2.0, 0.3))
+    assert s.stamp_ns == 1_500_000_000 and s.frame_id == 'odom'
+    np.testing.assert_allclose(s.pose[:3, :3] @ s.pose[:3, :3].T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(s.pose[0, 3], 2.0)
+    assert s.twist[0] == 1.5
+    with pytest.raises(ValueError, match='non-finite'):
+        odometry_to_pose(odom(0, float('nan'), 0.0))
+    with pytest.raises(ValueError, match='non-finite pose covariance'):
+        odometry_to_pose(odom(0, 0.0, 0.0, cov=float('inf')))
+    z = odom(0, 0.0, 0.0)
+    z.pose.pose.orientation.w = 0.0
+    with pytest.raises(ValueError, match='zero'):
+        odometry_to_pose(z)
+
+
+def test_pose_buffer_interpolation_and_window():
+    buf = PoseBuffer(max_size=5)
+    with pytest.raises(PoseLookupError):
+        buf.lookup(0)
+    for i in range(7):
+        buf.add(odom(i * 100_000_000, float(i), 0.2 * i))
+    assert len(buf) == 5 and buf.window == (200_000_000, 600_000_000)
+    T = buf.lookup(250_000_000)
+    np.testing.assert_allclose(T[0, 3], 2.5)
+    np.testing.assert_allclose(np.arctan2(T[1, 0], T[0, 0]), 0.5, atol=1e-9)
+    with pytest.raises(PoseLookupError, match='outside'):
+        buf.lookup(100_000_000)
+    with pytest.raises(LookupError):
+        buf.lookup(700_000_000)
+    with pytest.raises(ValueError):
+        buf.lookup(700_000_000)
+    rel = buf.relative(200_000_000, 300_000_000)
+    np.testing.assert_allclose(np.linalg.inv(buf.lookup(300_000_000)) @
+                               buf.lookup(200_000_000), rel)
+    buf.reset()
+    assert len(buf) == 0
+    jb = PoseBuffer(reset_on_jump_ns=10 ** 9)
+    jb.add(odom(5 * 10 ** 9, 0.0, 0.0))
+    jb.add(odom(10 ** 9, 1.0, 0.0))
+    assert jb.window == (10 ** 9, 10 ** 9)
+
+
+def test_quaternion_helpers():
+    rng = np.random.default_rng(1)
+    for q in rng.normal(size=(20, 4)):
+        q /= np.linalg.norm(q)
+        q2 = matrix_to_quat(quat_to_matrix(q))
+        assert np.allclose(q2, q) or np.allclose(q2, -q)

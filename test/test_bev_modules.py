@@ -1,0 +1,83 @@
+"""ConvFuser, SCA, SECOND and SECONDFPN: parameter counts, shapes, gates, gradients."""
+import pytest
+import torch
+
+from scafusion_core.models.attention import SCAConfig, SectionAwareCoordAttention
+from scafusion_core.models.bev_backbone import (SECOND, SECONDConfig, SECONDFPN,
+                                                SECONDFPNConfig)
+from scafusion_core.models.fuser import ConvFuser, ConvFuserConfig
+
+
+def _n(m):
+    return sum(p.numel() for p in m.parameters())
+
+
+def test_param_counts_nuscenes():
+    assert _n(ConvFuser()) == 774656
+    assert _n(SECOND()) == 4280832
+    assert _n(SECONDFPN()) == 295936
+    sca = SectionAwareCoordAttention()
+    assert _n(sca) == 6683 and _n(sca.ca) == 6680
+    assert _n(SectionAwareCoordAttention(SCAConfig(mode='sequential'))) == 6683
+
+
+def test_fuser_camera_first():
+    f = ConvFuser(ConvFuserConfig(in_channels=(3, 5), out_channels=4)).eval()
+    cam, lidar = torch.randn(2, 3, 6, 7), torch.randn(2, 5, 6, 7)
+    out = f([cam, lidar])
+    assert out.shape == (2, 4, 6, 7)
+    w = f[0].weight.clone()
+    with torch.no_grad():
+        f[0].weight[:, 3:] = 0  # kill the LiDAR input channels
+    torch.testing.assert_close(f([cam, torch.randn_like(lidar)]), f([cam, lidar]))
+    with torch.no_grad():
+        f[0].weight.copy_(w)
+    assert set(f.state_dict()) >= {'0.weight', '1.weight', '1.running_mean'}
+
+
+@pytest.mark.parametrize('mode', ['parallel', 'sequential'])
+def test_sca_shapes_gates_grad(mode):
+    torch.manual_seed(0)
+    sca = SectionAwareCoordAttention(SCAConfig(channels=64, mode=mode))
+    x = torch.randn(2, 64, 12, 9, requires_grad=True)  # X != Y catches axis mix-ups
+    y, g = sca(x, return_gates=True)
+    assert y.shape == x.shape
+    assert g['a_x'].shape == (2, 64, 12, 1) and g['a_y'].shape == (2, 64, 1, 9)
+    assert g['a_s'].shape == (2, 1, 12, 9)
+    for k in ('a_x', 'a_y') + (('a_s',) if mode == 'parallel' else ()):
+        assert (g[k] > 0).all() and (g[k] < 1).all(), k
+    y.sum().backward()
+    assert x.grad.abs().sum() > 0
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sca.parameters())
+
+
+def test_sca_parallel_vs_sequential_and_axes():
+    torch.manual_seed(0)
+    par = SectionAwareCoordAttention(SCAConfig(channels=32))
+    seq = SectionAwareCoordAttention(SCAConfig(channels=32, mode='sequential'))
+    seq.load_state_dict(par.state_dict())
+    x = torch.randn(1, 32, 10, 6)
+    assert not torch.allclose(par(x), seq(x))
+    # a_x depends only on per-x means (pooled over y): permuting y leaves it unchanged.
+    _, g = par.eval()(x, return_gates=True)
+    _, g2 = par(x[:, :, :, torch.randperm(6)], return_gates=True)
+    torch.testing.assert_close(g['a_x'], g2['a_x'])
+    with pytest.raises(ValueError):
+        SectionAwareCoordAttention(SCAConfig(mode='other'))
+
+
+def test_second_fpn_shapes_small():
+    second = SECOND(SECONDConfig(in_channels=16, out_channels=(8, 16), layer_nums=(1, 1)))
+    fpn = SECONDFPN(SECONDFPNConfig(in_channels=(8, 16), out_channels=(12, 12)))
+    outs = second(torch.randn(2, 16, 20, 18))
+    assert [o.shape for o in outs] == [(2, 8, 20, 18), (2, 16, 10, 9)]
+    y = fpn(outs)
+    assert y.shape == (2, 24, 20, 18)
+    y.mean().backward()
+    # Keys match mmdet3d naming.
+    assert 'blocks.0.0.weight' in second.state_dict()
+    assert 'deblocks.1.0.weight' in fpn.state_dict()
+    assert isinstance(fpn.deblocks[1][0], torch.nn.ConvTranspose2d)
+    down = SECONDFPN(SECONDFPNConfig(in_channels=(8,), out_channels=(4,),
+                                     upsample_strides=(0.5,)))
+    assert down([torch.randn(1, 8, 8, 8)]).shape == (1, 4, 4, 4)
