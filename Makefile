@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint bench clean-venv
+.PHONY: demo test lint bench setup clean-venv
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -16,9 +16,19 @@ $(STAMP): setup.py setup.cfg package.xml | $(VENV)/bin/python
 	$(PY) -m pip install -q -e '.[ros,dev]'
 	touch $(STAMP)
 
-setup: $(STAMP)
+# The official nuscenes-devkit needs numpy < 2: it lives in its own environment, used only by
+# the tests that compare our evaluator and converter against it.
+DEVKIT := .venv-devkit
+DEVKIT_STAMP := $(DEVKIT)/.installed
 
-test: $(STAMP)
+$(DEVKIT_STAMP):
+	$(PYTHON) -m venv $(DEVKIT)
+	$(DEVKIT)/bin/python -m pip install -q 'numpy<2' nuscenes-devkit
+	touch $(DEVKIT_STAMP)
+
+setup: $(STAMP) $(DEVKIT_STAMP)
+
+test: $(STAMP) $(DEVKIT_STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP)
