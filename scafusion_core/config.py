@@ -12,9 +12,10 @@ Deviations from the paper, with reasons:
 - ``lunar``: the authors' lunar setting ([SCA] configs): 1 camera, classes meteor and platform,
   4 sweeps, 32-beam LiDAR, +-54 m at 0.075 m; BEVFusion widths. The CATB uses the two lunar tasks.
 - ``lunar-lite``: shrunk so it trains on 2 CPU cores in about an hour: one 160x256 camera,
-  +-32 m at 0.1 m voxels (640^2 x 40 sparse grid, 80x80 BEV at 0.8 m), half / quarter widths
-  everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 2 sweeps, 64 proposals. All four parts
-  are kept (and switchable).
+  +-25.6 m at 0.1 m voxels (512^2 x 41 sparse grid, 64x64 BEV at 0.8 m), half / quarter widths
+  everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 1 past sweep, 64 proposals. The
+  sparse encoder dominates CPU time and scales with the voxel count, hence the range and sweeps.
+  All four parts are kept (and switchable).
 """
 import dataclasses
 from dataclasses import dataclass, field
@@ -128,7 +129,7 @@ def lunar(**switches) -> SCAFusionConfig:
 
 def lunar_lite(**switches) -> SCAFusionConfig:
     """Small lunar model for 2 CPU cores (see the module docstring for every deviation)."""
-    pcr = (-32.0, -32.0, -5.0, 32.0, 32.0, 3.0)
+    pcr = (-25.6, -25.6, -5.0, 25.6, 25.6, 3.0)
     voxel = (0.1, 0.1, 0.2)
     image_size = (160, 256)
     cam_c, depth_c, neck_c = 32, 32, 64
@@ -137,7 +138,7 @@ def lunar_lite(**switches) -> SCAFusionConfig:
     return SCAFusionConfig(
         name='lunar-lite', class_names=LUNAR_CLASSES,
         data=DataConfig(cameras=('CAM_FRONT',), image_size=image_size, resize_test=0.4,
-                        resize_lim_train=(0.36, 0.44), sweeps=2, point_cloud_range=pcr,
+                        resize_lim_train=(0.36, 0.44), sweeps=1, point_cloud_range=pcr,
                         rot_lim=(-0.3927, 0.3927), scale_lim=(0.95, 1.05), trans_std=0.2),
         backbone=SwinConfig(embed_dim=48, depths=(2, 2, 2, 2), num_heads=(3, 6, 12, 24),
                             drop_path_rate=0.1),
@@ -145,8 +146,8 @@ def lunar_lite(**switches) -> SCAFusionConfig:
         vtransform=DepthLSSConfig(in_channels=neck_c, out_channels=cam_c,
                                   image_size=image_size,
                                   feature_size=(image_size[0] // 8, image_size[1] // 8),
-                                  xbound=(-32.0, 32.0, 0.4), ybound=(-32.0, 32.0, 0.4),
-                                  zbound=(-10.0, 10.0, 20.0), dbound=(1.0, 33.0, 1.0),
+                                  xbound=(-25.6, 25.6, 0.4), ybound=(-25.6, 25.6, 0.4),
+                                  zbound=(-10.0, 10.0, 20.0), dbound=(1.0, 37.0, 1.0),
                                   downsample=2, depth_channels=depth_c),
         voxelize=VoxelizationConfig(voxel_size=voxel, point_cloud_range=pcr, max_num_points=10,
                                     max_voxels=(60000, 80000)),
@@ -165,7 +166,7 @@ def lunar_lite(**switches) -> SCAFusionConfig:
                                    ffn_channel=128, head_conv=32, small_kernel_classes=(),
                                    point_cloud_range=pcr, voxel_size=voxel[:2],
                                    out_size_factor=8,
-                                   post_center_range=(-36.0, -36.0, -10.0, 36.0, 36.0, 10.0),
+                                   post_center_range=(-28.0, -28.0, -10.0, 28.0, 28.0, 10.0),
                                    min_radius=1),
         cam=CAMConfig(depth_channels=depth_c, mid_channels=64, img_channels=neck_c),
         catb=CATBConfig(in_channels=cam_c, resnet_blocks=((1, 32, 2), (1, 64, 2), (1, 128, 1)),

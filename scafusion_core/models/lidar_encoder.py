@@ -16,7 +16,7 @@ import spconv.pytorch as spconv
 import torch
 from torch import nn
 
-from .sparse_reference import apply_sparse_conv, sparse_conv_pairs
+from .sparse_conv_cpu import apply_table, build_table
 
 Pad = Union[int, Tuple[int, int, int]]
 
@@ -50,7 +50,7 @@ class _TorchOnCPU:
     """Mixin for spconv conv modules: compute on CPU with the pure-torch path.
 
     spconv 2.3.8's CPU kernels race with more than one torch thread (see
-    :mod:`.sparse_reference`), so CPU inputs go through :func:`apply_sparse_conv` (weights and
+    :mod:`.sparse_reference`), so CPU inputs go through :func:`.sparse_conv_cpu.apply_table` (weights and
     state-dict layout unchanged); CUDA inputs, or ``torch_cpu=False``, use spconv itself.
     Rulebooks are cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``.
     """
@@ -63,11 +63,11 @@ class _TorchOnCPU:
         key = f'torch:{self.indice_key}:{tuple(x.spatial_shape)}' if self.indice_key else None
         rules = x.indice_dict.get(key) if key else None
         if rules is None:
-            rules = sparse_conv_pairs(x.indices, x.spatial_shape, self.kernel_size,
-                                      self.stride, self.padding, subm=self.subm)
+            rules = build_table(x.indices, x.spatial_shape, self.kernel_size,
+                                self.stride, self.padding, subm=self.subm)
             if key:
                 x.indice_dict[key] = rules
-        out = apply_sparse_conv(x.features, self.weight, rules)
+        out = apply_table(x.features, self.weight, rules)
         if self.bias is not None:
             out = out + self.bias
         if self.subm:
