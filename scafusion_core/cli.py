@@ -14,6 +14,12 @@ VERBS = {
     'export': ('scafusion_core.tools.export', 'write a deploy checkpoint (safetensors)'),
     'bag2nus': ('scafusion_core.data.bag2nus', 'convert bags to a nuScenes-format dataset'),
     'eval': ('scafusion_core.eval.cli', 'nuScenes-style evaluation of detections'),
+    'node': ('scafusion_ros.node', 'run the ROS 2 detector node'),
+    'play': ('scafusion_ros.player', 'publish a bag into the live ROS graph with /clock'),
+    'replay': ('scafusion_ros.replay', 'offline deterministic replay of a bag through the node'),
+    'demo': ('scafusion_ros.demo', 'the lunar demo: simulate, replay, evaluate'),
+    'train': ('scafusion_core.training.train', 'train a preset on a nuScenes-format dataroot'),
+    'ablate': ('scafusion_core.training.ablate', "train and evaluate the paper's Table II rows"),
 }
 
 

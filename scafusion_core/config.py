@@ -14,7 +14,8 @@ Deviations from the paper, with reasons:
 - ``lunar-lite``: shrunk so it trains on 2 CPU cores in about an hour: one 160x256 camera,
   +-25.6 m at 0.1 m voxels (512^2 x 41 sparse grid, 64x64 BEV at 0.8 m), half / quarter widths
   everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 1 past sweep, 64 proposals. The
-  sparse encoder dominates CPU time and scales with the voxel count, hence the range and sweeps.
+  sparse encoder dominates CPU time and scales with the voxel count, hence the range, the single
+  past sweep and one SparseBasicBlock per encoder stage instead of two.
   All four parts are kept (and switchable).
 """
 import dataclasses
@@ -154,7 +155,8 @@ def lunar_lite(**switches) -> SCAFusionConfig:
         lidar_encoder=SparseEncoderConfig(
             in_channels=5, voxel_size=voxel, point_cloud_range=pcr, base_channels=8,
             output_channels=lidar_out,
-            encoder_channels=((8, 8, 16), (16, 16, 32), (32, 32, 64), (64, 64))),
+            encoder_channels=((8, 16), (16, 32), (32, 64), (64,)),
+            encoder_paddings=((0, 1), (0, 1), (0, (1, 1, 0)), (0,))),
         fuser=ConvFuserConfig(in_channels=(cam_c, 2 * lidar_out), out_channels=fused_c),
         sca=SCAConfig(channels=fused_c),
         second=SECONDConfig(in_channels=fused_c, out_channels=(64, 128), layer_nums=(3, 3),

@@ -5,8 +5,14 @@ Example::
     scafusion eval --results pred.json --gt-json gt.json --classes meteor:50,platform:40 \\
         --yaw-period-pi platform --ignore-tp meteor=attr_err --out eval_out --plots
 
-The model path (``--checkpoint``) is a hook for later: it must produce a results-format dict
-and then call :func:`run` (or :func:`scafusion_core.eval.metrics.evaluate`) like the JSON path.
+Or run a model first (a training checkpoint ``.pt`` or a deploy ``.safetensors``)::
+
+    scafusion eval --checkpoint work/latest.pt --dataroot data/lunar --version v1.0-lunar \\
+        --split lunar_val --out eval_out
+
+The checkpoint path runs :func:`scafusion_core.training.inference.run_inference` over the split
+(GT from the same dataroot), writes ``OUT/results_nusc.json`` and evaluates it like the JSON
+path; ``--classes`` defaults to the model's classes.
 """
 import argparse
 import json
@@ -84,7 +90,8 @@ def make_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument('--results', help='predictions in the nuScenes results JSON format')
-    src.add_argument('--checkpoint', help='run the model first (not implemented yet)')
+    src.add_argument('--checkpoint', help='run this model on --dataroot first (.pt training '
+                     'checkpoint or .safetensors deploy file)')
     gt = p.add_mutually_exclusive_group(required=True)
     gt.add_argument('--gt-json', help='GT in the results format (scores ignored)')
     gt.add_argument('--dataroot', help='nuScenes-format dataroot (needs --version)')
@@ -105,6 +112,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--out', required=True, help='output folder')
     p.add_argument('--plots', action='store_true', help='write PNG figures to OUT/plots')
     p.add_argument('--method-name', default='SCAFusion', help='row name in the table')
+    p.add_argument('--device', default='cpu', help='device of --checkpoint inference')
+    p.add_argument('--batch-size', type=int, default=1, help='batch of --checkpoint inference')
     return p
 
 
@@ -114,15 +123,36 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.dataroot and not args.version:
         p.error('--dataroot needs --version')
+    model = None
+    if args.checkpoint:
+        if not args.dataroot:
+            p.error('--checkpoint needs --dataroot and --version (the images and point clouds)')
+        from scafusion_core.checkpoint import CheckpointError
+        from scafusion_core.deploy import load_deploy
+        try:
+            model = load_deploy(args.checkpoint, device=args.device)
+        except CheckpointError as e:
+            print(f'scafusion eval: {e}', file=sys.stderr)
+            return 1
+        if not args.classes:
+            args.classes = ','.join(model.cfg.class_names)
     try:
         cfg = build_config(args)
     except (ValueError, argparse.ArgumentTypeError) as e:
         p.error(str(e))
-    if args.checkpoint:
-        print('scafusion eval: --checkpoint is not implemented yet; produce a results JSON and '
-              'use --results', file=sys.stderr)
-        return 2
-    pred, meta = loaders.load_results(args.results)
+    if model is not None:
+        import os
+        from scafusion_core.training import inference
+        dataset = inference.build_dataset(model.cfg, args.dataroot, args.version, args.split)
+        results = inference.run_inference(model, dataset, batch_size=args.batch_size,
+                                          device=args.device,
+                                          meta={'checkpoint': os.path.abspath(args.checkpoint)})
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, 'results_nusc.json'), 'w') as f:
+            json.dump(results, f)
+        pred, meta = loaders.parse_results(results)
+    else:
+        pred, meta = loaders.load_results(args.results)
     ego_xyz = None
     if args.dataroot:
         nus = loaders.NuScenesGT(args.dataroot, args.version, args.split, cfg.class_names)

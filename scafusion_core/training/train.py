@@ -1,0 +1,473 @@
+r"""``scafusion train``: train a preset on a nuScenes-format dataroot.
+
+Example (lunar-lite on a ``scafusion bag2nus`` dataroot)::
+
+    scafusion train --preset lunar-lite --dataroot data/lunar --version v1.0-lunar \
+        --split lunar_train --work-dir work/lite --epochs 8 --batch-size 2 --threads 2
+
+Outputs in ``--work-dir``: ``latest.pt`` (after every epoch, every ``--ckpt-interval``
+iterations and at the end) and ``epoch_N.pt``, each ``{'model', 'optimizer', 'scheduler',
+'scaler', 'epoch', 'iter', 'rng', 'meta', 'train_cfg'}`` (``meta`` =
+:func:`scafusion_core.deploy.config_metadata`, so ``scafusion export`` / ``scafusion eval
+--checkpoint`` rebuild the model); ``log.jsonl`` (one line per iteration: every loss by name,
+``loss`` = their sum, ``stat_*`` statistics, ``lr``, ``grad_norm``, ``time`` and ``data_time``
+in seconds); ``config.json``. A progress bar with loss and speed goes to stderr.
+
+Recipe (spec 3.11): AdamW (``--lr``, weight decay from the preset) over the parameters with
+``requires_grad`` only, gradient clipping at 35, linear warm-up (ratio 1/3) then cosine to
+``min_lr_ratio`` 1e-3 as a plain ``LambdaLR`` stepped every iteration over ``--max-iters`` or
+``--epochs`` x iterations per epoch. ``--amp`` (CUDA only): ``torch.autocast`` fp16 with a
+``GradScaler`` (growth interval 2000). ``--resume CKPT`` continues exactly (weights, optimiser,
+schedule, scaler, RNG states and the data order inside the epoch); ``--stop-after N`` ends
+this run after N iterations without changing the schedule (time-sliced jobs).
+
+Multi-process: ``torchrun --nproc_per_node K $(which scafusion) train ...`` (see
+:mod:`scafusion_core.training.distributed`); ``--batch-size`` is per process.
+
+Mona in two stages (the lunar presets cannot download ImageNet / nuImages Swin weights here):
+
+1. ``--stage camera``: Mona off, the whole Swin trains with the rest::
+
+       scafusion train --preset lunar-lite ... --stage camera --work-dir work/stage1
+
+2. ``--stage full --pretrained-swin work/stage1/latest.pt``: Mona on, the backbone weights come
+   from the stage-1 training checkpoint (or any Microsoft / mmdet Swin checkpoint), every
+   non-Mona Swin weight is frozen, and the adapters plus all other modules train. Add
+   ``--load-from work/stage1/latest.pt`` to also start the other modules from stage 1::
+
+       scafusion train --preset lunar-lite ... --stage full \
+           --pretrained-swin work/stage1/latest.pt --work-dir work/stage2
+
+Without ``--stage`` the switches decide: with Mona the non-Mona Swin is frozen (the model does
+it); ``--freeze-backbone`` freezes the non-Mona Swin in any case.
+"""
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+import torch
+
+from scafusion_core import checkpoint as ckpt_io
+from scafusion_core import config as config_mod
+from scafusion_core.data.benchmark import BENCHMARK_SPLIT
+from scafusion_core.data.collate import collate
+from scafusion_core.deploy import config_metadata, SWITCHES
+from scafusion_core.model import SCAFusion
+from scafusion_core.training import distributed as dist_mod
+from scafusion_core.training.inference import build_dataset, to_device
+from scafusion_core.training.schedule import build_scheduler
+
+CKPT_FORMAT = 'scafusion-train-1'
+
+
+# ---------------------------------------------------------------------------- config
+def make_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of ``scafusion train``."""
+    p = argparse.ArgumentParser(prog='scafusion train', description=__doc__.split('\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--preset', required=True, help=f'one of {sorted(config_mod.PRESETS)}')
+    p.add_argument('--dataroot', required=True, help='nuScenes-format dataroot')
+    p.add_argument('--version', required=True, help='table folder, e.g. v1.0-lunar')
+    p.add_argument('--split', default=None, help='split of <version>/splits.json '
+                   '(default: every sample)')
+    p.add_argument('--work-dir', required=True, help='checkpoints and log go here')
+    p.add_argument('--epochs', type=int, default=None, help='default: the preset')
+    p.add_argument('--batch-size', type=int, default=None, help='per process; default: preset')
+    p.add_argument('--lr', type=float, default=None, help='default: the preset')
+    p.add_argument('--max-iters', type=int, default=None,
+                   help='schedule length in iterations (overrides --epochs)')
+    p.add_argument('--stop-after', type=int, default=None,
+                   help='stop this run after N iterations (schedule unchanged)')
+    p.add_argument('--resume', default=None, metavar='CKPT', help='continue a training run')
+    p.add_argument('--load-from', default=None, metavar='CKPT',
+                   help='initialise matching weights from a checkpoint (not the optimiser)')
+    p.add_argument('--row', default=None, choices=sorted(config_mod.TABLE2_ROWS),
+                   help="the paper's Table II row (switch set)")
+    for name in ('mona', 'cam', 'catb', 'sca'):
+        p.add_argument(f'--no-{name}', action='store_true', help=f'switch {name.upper()} off')
+    p.add_argument('--pretrained-swin', default=None, metavar='CKPT',
+                   help='backbone weights: a training checkpoint of this project or a Swin file')
+    p.add_argument('--freeze-backbone', action='store_true',
+                   help='freeze every non-Mona Swin weight')
+    p.add_argument('--stage', choices=('camera', 'full'), default=None,
+                   help='Mona recipe stage (see the module docstring)')
+    p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
+    p.add_argument('--amp', action='store_true', help='mixed precision (CUDA only)')
+    p.add_argument('--sync-bn', action='store_true', help='SyncBatchNorm under DDP (CUDA)')
+    p.add_argument('--find-unused-parameters', action='store_true',
+                   help='DDP find_unused_parameters (only for configs that need it)')
+    p.add_argument('--num-workers', type=int, default=0)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--threads', type=int, default=None, help='torch CPU threads')
+    p.add_argument('--ckpt-interval', type=int, default=0,
+                   help='also write latest.pt every N iterations (0: epochs only)')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    return p
+
+
+def config_from_args(args) -> config_mod.SCAFusionConfig:
+    """Preset + Table II row / switches + stage + train overrides -> config."""
+    off = {f'use_{n}': False for n in ('mona', 'cam', 'catb', 'sca') if getattr(args, f'no_{n}')}
+    if args.row and off:
+        raise ValueError('--row and --no-* switches are exclusive')
+    if args.row:
+        mona, cam, catb, sca = config_mod.TABLE2_ROWS[args.row]
+        switches = dict(use_mona=mona, use_cam=cam, use_catb=catb, use_sca=sca)
+    else:
+        switches = off
+    if args.stage == 'camera':
+        switches['use_mona'] = False
+    elif args.stage == 'full':
+        if switches.get('use_mona', True) is False:
+            raise ValueError('--stage full trains Mona; it cannot be switched off')
+        if not args.pretrained_swin and not args.resume:
+            raise ValueError('--stage full needs --pretrained-swin (the stage-1 checkpoint)')
+        switches['use_mona'] = True
+    cfg = config_mod.get_preset(args.preset, **switches)
+    over = {k: v for k, v in (('lr', args.lr), ('epochs', args.epochs),
+                              ('batch_size', args.batch_size)) if v is not None}
+    cfg.train = dataclasses.replace(cfg.train, **over)
+    return cfg
+
+
+# ---------------------------------------------------------------------------- weights
+def load_backbone(backbone: torch.nn.Module, path: str) -> Dict[str, list]:
+    """Load Swin weights from a training / deploy checkpoint of this project or a Swin file.
+
+    Missing Mona weights are expected (a Mona-free source); any other missing or unexpected
+    key raises :class:`~scafusion_core.checkpoint.CheckpointError`.
+    """
+    if path.endswith('.safetensors'):
+        state, _ = ckpt_io.read_safetensors(path)
+        src = state
+    else:
+        src = ckpt_io.read_torch(path)
+        if isinstance(src, dict) and 'model' in src and 'meta' in src:
+            state = src['model']
+        else:
+            state = None
+    if state is not None:
+        sd = {k[len('backbone.'):]: v for k, v in state.items() if k.startswith('backbone.')}
+        if not sd:
+            raise ckpt_io.CheckpointError(f'{path} holds no backbone.* weights')
+        try:
+            res = backbone.load_state_dict(sd, strict=False)
+        except RuntimeError as exc:
+            raise ckpt_io.CheckpointError(f'{path}: {exc}') from exc
+        report = {'missing': sorted(res.missing_keys), 'unexpected': sorted(res.unexpected_keys)}
+    else:
+        from scafusion_core.convert.swin import load_swin_checkpoint
+        report = load_swin_checkpoint(backbone, src)
+    bad = [k for k in report['missing'] if 'mona' not in k and not k.startswith('norm')]
+    if bad or report['unexpected']:
+        raise ckpt_io.CheckpointError(
+            f'{path} does not match the backbone: missing {bad[:10]}, '
+            f'unexpected {report["unexpected"][:10]}')
+    return report
+
+
+def load_model_weights(model: torch.nn.Module, path: str) -> Dict[str, list]:
+    """Initialise every matching weight from a checkpoint (``--load-from``); named report."""
+    if path.endswith('.safetensors'):
+        state, _ = ckpt_io.read_safetensors(path)
+    else:
+        src = ckpt_io.read_torch(path)
+        state = src['model'] if isinstance(src, dict) and 'model' in src else src
+    report = ckpt_io.load_into(model, state, strict=False, source=path)
+    if report['shape_mismatch']:
+        raise ckpt_io.CheckpointError(f'{path}: shape mismatch {report["shape_mismatch"][:5]}')
+    return report
+
+
+def build_optimizer(model: torch.nn.Module, tcfg) -> torch.optim.AdamW:
+    """Build AdamW over the parameters with ``requires_grad`` (frozen ones are left out)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError('no trainable parameters')
+    return torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+
+
+# ---------------------------------------------------------------------------- RNG
+def get_rng_state() -> dict:
+    """Torch, CUDA, numpy and Python RNG states (``weights_only``-loadable types only)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {'torch': torch.get_rng_state(),
+             'numpy': {'kind': kind, 'keys': torch.from_numpy(keys.astype(np.int64)),
+                       'pos': int(pos), 'has_gauss': int(has_gauss), 'cached': float(cached)},
+             'python': random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state['cuda'] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    """Inverse of :func:`get_rng_state`."""
+    torch.set_rng_state(state['torch'])
+    n = state['numpy']
+    np.random.set_state((n['kind'], n['keys'].numpy().astype(np.uint32), n['pos'],
+                         n['has_gauss'], n['cached']))
+    py = state['python']
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if 'cuda' in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state['cuda'])
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and Python."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    random.seed(seed)
+
+
+# ---------------------------------------------------------------------------- I/O
+def save_checkpoint(path: str, state: dict) -> None:
+    """Write ``state`` atomically (temporary file + rename)."""
+    tmp = path + '.tmp'
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+class Progress:
+    """A one-line progress bar on stderr: iteration, loss, speed and ETA."""
+
+    def __init__(self, total: int, start: int = 0, enabled: bool = True, width: int = 24):
+        self.total, self.enabled, self.width = max(int(total), 1), enabled, width
+        self.tty = sys.stderr.isatty()
+        self.start = start
+        self.t0 = time.time()
+
+    def update(self, it: int, loss: float, sec_per_iter: float) -> None:
+        """Redraw for ``it`` completed iterations."""
+        if not self.enabled:
+            return
+        frac = min(it / self.total, 1.0)
+        fill = int(round(frac * self.width))
+        done = it - self.start
+        avg = (time.time() - self.t0) / max(done, 1)
+        eta = avg * (self.total - it)
+        line = (f'[{"#" * fill}{"." * (self.width - fill)}] {it}/{self.total} '
+                f'loss {loss:.4f} {sec_per_iter:.2f} s/it eta {eta / 60:.1f} min')
+        if self.tty:
+            sys.stderr.write('\r' + line)
+        elif done == 1 or it == self.total or done % 10 == 0:
+            sys.stderr.write(line + '\n')
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        """End the bar's line."""
+        if self.enabled and self.tty:
+            sys.stderr.write('\n')
+            sys.stderr.flush()
+
+
+# ---------------------------------------------------------------------------- step
+def loss_terms(losses: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """Sum of the named losses (``stat_*`` entries are statistics, not losses)."""
+    terms = [v for k, v in losses.items() if not k.startswith('stat_')]
+    return torch.stack([t.float() for t in terms]).sum()
+
+
+def forward_backward(model, batch, scaler, amp: bool, device_type: str):
+    """One forward + backward; return ``(total loss tensor, dict of floats)``."""
+    with torch.autocast(device_type, dtype=torch.float16, enabled=amp):
+        losses = model(batch)
+    total = loss_terms(losses)
+    if torch.isfinite(total):
+        scaler.scale(total).backward()
+    values = {k: float(v.detach()) for k, v in losses.items()}
+    values['loss'] = float(total.detach())
+    return total, values
+
+
+# ---------------------------------------------------------------------------- train
+def train(args, info: Optional[dist_mod.DistInfo] = None) -> dict:
+    """Run training from parsed ``args``; return a summary dict (rank 0 writes the files)."""
+    own_group = info is None
+    if info is None:
+        info = dist_mod.init_from_env(args.device)
+    try:
+        return _train(args, info)
+    finally:
+        if own_group:
+            dist_mod.cleanup(info)
+
+
+def _train(args, info: dist_mod.DistInfo) -> dict:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.split == BENCHMARK_SPLIT:
+        raise ValueError(f'{BENCHMARK_SPLIT!r} is the held-out benchmark; do not train on it')
+    if args.amp and args.device != 'cuda':
+        raise ValueError('--amp needs --device cuda')
+    cfg = config_from_args(args)
+    tcfg = cfg.train
+    device = info.device
+    device_type = 'cuda' if device.startswith('cuda') else 'cpu'
+    seed_everything(args.seed + info.rank)
+    resume = ckpt_io.read_torch(args.resume) if args.resume else None
+    if resume is not None and resume.get('meta', {}).get('preset') != cfg.name:
+        raise ckpt_io.CheckpointError(f'{args.resume} was trained with preset '
+                                      f'{resume.get("meta", {}).get("preset")!r}')
+    if resume is not None:
+        switches = json.loads(resume['meta']['switches'])
+        cfg = config_mod.get_preset(cfg.name, **{k: switches[k] for k in SWITCHES})
+        cfg.train = tcfg
+
+    dataset = build_dataset(cfg, args.dataroot, args.version, args.split, train=True,
+                            seed=args.seed)
+    if len(dataset) == 0:
+        raise ValueError(f'no samples in split {args.split!r} of {args.dataroot}')
+    bs = int(tcfg.batch_size)
+    drop_last = len(dataset) >= bs * info.world_size
+    sampler = dist_mod.ResumableSampler(len(dataset), info, shuffle=True, seed=args.seed)
+    ipe = sampler.epoch_len // bs if drop_last else math.ceil(sampler.epoch_len / bs)
+    ipe = max(ipe, 1)
+    total = int(args.max_iters) if args.max_iters else int(tcfg.epochs) * ipe
+
+    model = SCAFusion(cfg, build_training_branches=True)
+    if resume is None:
+        if args.load_from:
+            load_model_weights(model, args.load_from)
+        if args.pretrained_swin:
+            load_backbone(model.backbone, args.pretrained_swin)
+    if args.freeze_backbone or args.stage == 'full':
+        model.backbone.freeze_non_mona()
+    model.to(device).train()
+    optimizer = build_optimizer(model, tcfg)
+    scheduler = build_scheduler(optimizer, total, tcfg.warmup_iters, tcfg.warmup_ratio,
+                                tcfg.min_lr_ratio)
+    scaler = torch.amp.GradScaler(device_type, enabled=bool(args.amp), growth_interval=2000)
+    it = 0
+    if resume is not None:
+        ckpt_io.load_into(model, resume['model'], strict=True, source=args.resume)
+        optimizer.load_state_dict(resume['optimizer'])
+        scheduler.load_state_dict(resume['scheduler'])
+        if resume.get('scaler'):
+            scaler.load_state_dict(resume['scaler'])
+        it = int(resume['iter'])
+        rng = resume['rng']
+        if info.distributed:
+            rng = rng.get('per_rank', {}).get(info.rank, rng)
+        set_rng_state(rng)
+    ddp = dist_mod.wrap_model(model, info, args.find_unused_parameters, args.sync_bn)
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    train_cfg = dict(dataclasses.asdict(tcfg), max_iters=total, iters_per_epoch=ipe,
+                     world_size=info.world_size, seed=args.seed, split=args.split,
+                     dataroot=str(args.dataroot), version=args.version, stage=args.stage,
+                     amp=bool(args.amp), format=CKPT_FORMAT)
+    work = args.work_dir
+    log = None
+    if info.is_main:
+        os.makedirs(work, exist_ok=True)
+        with open(os.path.join(work, 'config.json'), 'w') as f:
+            json.dump({'model': cfg.to_dict(), 'train': train_cfg, 'argv': vars(args)}, f,
+                      indent=1, default=str)
+        log = open(os.path.join(work, 'log.jsonl'), 'a')
+        n_train = sum(p.numel() for p in params)
+        n_all = sum(p.numel() for p in model.parameters())
+        print(f'scafusion train: {cfg.name} {dict((k, getattr(cfg, k)) for k in SWITCHES)}, '
+              f'{len(dataset)} samples, {ipe} it/epoch, {total} iterations, '
+              f'{n_train:,} / {n_all:,} parameters trainable, start at {it}', file=sys.stderr)
+
+    def state(epoch_done):
+        rng = get_rng_state()
+        if info.distributed:
+            per = [None] * info.world_size
+            torch.distributed.all_gather_object(per, rng)
+            rng = dict(per[0], per_rank=dict(enumerate(per)))
+        return {'model': model.state_dict(), 'optimizer': optimizer.state_dict(),
+                'scheduler': scheduler.state_dict(), 'scaler': scaler.state_dict(),
+                'epoch': epoch_done, 'iter': it, 'rng': rng, 'meta': config_metadata(cfg),
+                'train_cfg': train_cfg}
+
+    def checkpoint(names):
+        s = state(it // ipe)
+        if info.is_main:
+            for name in names:
+                save_checkpoint(os.path.join(work, name), s)
+        dist_mod.barrier(info)
+
+    bar = Progress(total, it, enabled=info.is_main and not args.no_progress)
+    start_it = it
+    stop_at = total if args.stop_after is None else min(total, it + int(args.stop_after))
+    last = {}
+    skipped = 0
+    while it < stop_at:
+        epoch, in_epoch = divmod(it, ipe)
+        dataset.set_epoch(epoch)
+        sampler.set_epoch(epoch, in_epoch * bs)
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=bs, sampler=sampler, collate_fn=collate, drop_last=drop_last,
+            num_workers=args.num_workers, pin_memory=device_type == 'cuda',
+            generator=torch.Generator().manual_seed(args.seed * 100003 + epoch))
+        t_data = time.time()
+        for batch in loader:
+            batch = to_device(batch, device)
+            t_step = time.time()
+            optimizer.zero_grad(set_to_none=True)
+            total_loss, values = forward_backward(ddp, batch, scaler, bool(args.amp),
+                                                  device_type)
+            if torch.isfinite(total_loss):
+                scaler.unscale_(optimizer)
+                gnorm = float(torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip))
+                scaler.step(optimizer)
+                scaler.update()
+            else:
+                gnorm = float('nan')
+                skipped += 1
+                if info.is_main:
+                    print(f'\nscafusion train: non-finite loss at iteration {it}; step '
+                          'skipped', file=sys.stderr)
+            lr = optimizer.param_groups[0]['lr']
+            scheduler.step()
+            it += 1
+            now = time.time()
+            values = dist_mod.reduce_mean(values, info)
+            rec = {'iter': it, 'epoch': epoch, 'lr': lr, 'grad_norm': gnorm,
+                   'time': now - t_data, 'data_time': t_step - t_data}
+            rec.update(values)
+            last = rec
+            if log is not None:
+                log.write(json.dumps(rec) + '\n')
+                log.flush()
+            bar.update(it, values['loss'], now - t_data)
+            if it % ipe == 0:
+                checkpoint([f'epoch_{it // ipe}.pt', 'latest.pt'])
+            elif args.ckpt_interval and it % args.ckpt_interval == 0:
+                checkpoint(['latest.pt'])
+            t_data = time.time()
+            if it >= stop_at:
+                break
+    if it % ipe != 0 or it == start_it:
+        checkpoint(['latest.pt'])
+    bar.close()
+    if log is not None:
+        log.close()
+    return {'iter': it, 'total': total, 'iters_per_epoch': ipe, 'last': last,
+            'skipped': skipped, 'latest': os.path.join(work, 'latest.pt')}
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``scafusion train``; return the exit code."""
+    p = make_parser()
+    args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        summary = train(args)
+    except (ValueError, FileNotFoundError, ckpt_io.CheckpointError) as e:
+        print(f'scafusion train: error: {e}', file=sys.stderr)
+        return 1
+    if int(os.environ.get('RANK', '0')) == 0:
+        print(json.dumps({k: summary[k] for k in ('iter', 'total', 'latest')}))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

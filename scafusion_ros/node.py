@@ -1,0 +1,306 @@
+"""``scafusion_node``: the ROS 2 detector node (``scafusion node`` / ``scafusion_node``).
+
+Thin rclpy shell around :class:`scafusion_ros.pipeline.DetectionPipeline`: callbacks hand the
+messages to the pipeline (decode + sync, never blocking), frames go to an
+:class:`~scafusion_ros.worker.InferenceWorker` (queue of one, newest wins, drops counted) and
+results are published from the worker thread.
+
+Inputs (parameters, see ``config/scafusion_node.yaml``): the cloud, per camera an image (or
+``<topic>/compressed``) and camera_info, odometry; all best-effort (cloud and images depth 1,
+odometry ``odom_qos_depth``). Outputs (reliable, volatile): ``~/output/markers``
+(MarkerArray, depth 5), ``~/output/hazard_map`` (OccupancyGrid), ``~/output/objects``
+(PointCloud2 detection table, docs/planner_interface.md), ``~/debug/<stage>_ms``
+(std_msgs/Float64 for preprocess, inference, postprocess, total, pipeline_latency) and
+``/diagnostics``. Output headers carry the cloud's stamp (and the cloud or output frame).
+Inference is skipped while nobody subscribes to markers, hazard map or objects, unless
+``evaluation_mode``. Incompatible-QoS events are logged, malformed messages counted and logged
+(throttled). SIGINT shuts down cleanly.
+"""
+import argparse
+import sys
+import threading
+from typing import List, Optional
+
+from scafusion_ros import params as P
+from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
+                                    PipelineConfig)
+from scafusion_ros.worker import InferenceWorker
+
+NODE_NAME = 'scafusion_node'
+DEBUG_STAGES = ('preprocess', 'inference', 'postprocess', 'total', 'pipeline_latency')
+
+
+def _qos():
+    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+
+    def sensor(depth):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                          reliability=ReliabilityPolicy.BEST_EFFORT,
+                          durability=DurabilityPolicy.VOLATILE)
+
+    def output(depth):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    return sensor, output
+
+
+def make_node_class():
+    """Build the Node subclass lazily so that importing this module needs no rclpy."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import OccupancyGrid, Odometry
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+    from rclpy.node import Node
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+    from std_msgs.msg import Float64
+    from visualization_msgs.msg import MarkerArray
+
+    class ScafusionNode(Node):
+        """The detector node; ``model`` may be injected (tests), else loaded from params."""
+
+        def __init__(self, model=None, **kwargs):
+            super().__init__(NODE_NAME, **kwargs)
+            self.p = self._declare_all()
+            P.validate(self.p)
+            self.model = model if model is not None else load_model(
+                self.p['checkpoint'], self.p['device'], self.p['preset'])
+            names = tuple(self.model.cfg.class_names) if hasattr(self.model, 'cfg') else \
+                tuple(getattr(self.model, 'class_names', ()))
+            for c in names:
+                self._declare(P.ParamDef(f'score_threshold.{c}',
+                                         self.p['score_threshold.default'],
+                                         f'score threshold of {c}'))
+            self.cfg = PipelineConfig.from_params(self.p, self.model.cfg)
+            self.pipeline = DetectionPipeline(
+                self.model, self.cfg, self.p['device'],
+                clock=lambda: self.get_clock().now().nanoseconds)
+            self.outputs = OutputBuilder(self.cfg)
+            self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
+            self.skipped_no_subscriber = 0
+            self.published = 0
+            self.last_timings = {}
+            self._pub_lock = threading.Lock()
+            self._last_malformed = 0
+            self._setup_io()
+            self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
+            self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics)
+            self.create_timer(0.1, self._check_timeout)
+            self.get_logger().info(
+                f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
+                f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
+                f'{self.cfg.sync_mode}')
+
+        # ----------------------------------------------------------- parameters
+        def _declare(self, d: P.ParamDef):
+            if not self.has_parameter(d.name):
+                self.declare_parameter(d.name, d.default, ParameterDescriptor(
+                    description=d.description, read_only=d.read_only, dynamic_typing=True))
+            return self.get_parameter(d.name).value
+
+        def _declare_all(self) -> dict:
+            vals = {d.name: self._declare(d) for d in P.PARAMS}
+            for cam in vals['cameras.names']:
+                for d in P.camera_param_defs(cam):
+                    vals[d.name] = self._declare(d)
+            return P.resolve(vals)
+
+        # ----------------------------------------------------------- I/O
+        def _setup_io(self):
+            sensor, output = _qos()
+            p = self.p
+            sub_ev = SubscriptionEventCallbacks(incompatible_qos=self._sub_incompatible)
+            pub_ev = PublisherEventCallbacks(incompatible_qos=self._pub_incompatible)
+            self.subs = [
+                self.create_subscription(PointCloud2, p['input.pointcloud'], self._on_cloud,
+                                         sensor(1), event_callbacks=sub_ev),
+                self.create_subscription(Odometry, p['input.odometry'], self._on_odom,
+                                         sensor(int(p['odom_qos_depth'])),
+                                         event_callbacks=sub_ev)]
+            compressed = bool(p['use_compressed_images'])
+            for i, cam in enumerate(self.cfg.cameras):
+                topic = p[f'cameras.{cam.name}.image_topic']
+                if compressed:
+                    self.subs.append(self.create_subscription(
+                        CompressedImage, topic + '/compressed',
+                        lambda m, i=i: self._on_image(i, m), sensor(1), event_callbacks=sub_ev))
+                else:
+                    self.subs.append(self.create_subscription(
+                        Image, topic, lambda m, i=i: self._on_image(i, m), sensor(1),
+                        event_callbacks=sub_ev))
+                self.subs.append(self.create_subscription(
+                    CameraInfo, p[f'cameras.{cam.name}.camera_info_topic'],
+                    lambda m, i=i: self._on_info(i, m), sensor(1), event_callbacks=sub_ev))
+            self.pub_markers = self.create_publisher(MarkerArray, '~/output/markers', output(5),
+                                                     event_callbacks=pub_ev)
+            self.pub_hazard = self.create_publisher(OccupancyGrid, '~/output/hazard_map',
+                                                    output(1), event_callbacks=pub_ev)
+            self.pub_objects = self.create_publisher(PointCloud2, '~/output/objects', output(1),
+                                                     event_callbacks=pub_ev)
+            self.pub_debug = {s: self.create_publisher(Float64, f'~/debug/{s}_ms', output(1))
+                              for s in DEBUG_STAGES}
+            self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', output(10))
+
+        def _sub_incompatible(self, event):
+            self.get_logger().error(
+                f'incompatible QoS on a subscription (policy {event.last_policy_kind}); '
+                'sensors must be published best-effort or reliable, volatile')
+
+        def _pub_incompatible(self, event):
+            self.get_logger().error(
+                f'incompatible QoS requested by a subscriber of an output (policy '
+                f'{event.last_policy_kind})')
+
+        def _has_subscribers(self) -> bool:
+            return any(pub.get_subscription_count() > 0 for pub in (
+                self.pub_markers, self.pub_hazard, self.pub_objects))
+
+        def _after_input(self):
+            n = sum(self.pipeline.stats['malformed'].values())
+            if n != self._last_malformed:
+                self._last_malformed = n
+                self.get_logger().warning(
+                    f'malformed input skipped ({n} so far): {self.pipeline.last_error}',
+                    throttle_duration_sec=5.0)
+
+        def _submit(self, frame):
+            if frame is None:
+                return
+            if not (self.p['evaluation_mode'] or self._has_subscribers()):
+                self.skipped_no_subscriber += 1
+                return
+            self.worker.submit(frame)
+
+        # ----------------------------------------------------------- callbacks
+        def _on_cloud(self, msg):
+            self._submit(self.pipeline.on_cloud(msg))
+            self._after_input()
+
+        def _on_image(self, i, msg):
+            self._submit(self.pipeline.on_image(i, msg))
+            self._after_input()
+
+        def _on_info(self, i, msg):
+            self.pipeline.on_camera_info(i, msg)
+            self._after_input()
+
+        def _on_odom(self, msg):
+            self.pipeline.on_odom(msg)
+            self._after_input()
+
+        # ----------------------------------------------------------- outputs
+        def _publish_result(self, res):
+            if res is None:
+                self.get_logger().error(f'frame failed: {self.pipeline.last_error}',
+                                        throttle_duration_sec=1.0)
+                return
+            msgs = self.outputs.build(res)
+            now = self.get_clock().now().nanoseconds
+            timings = dict(res.timings_ms)
+            if now > 0 and now >= res.frame.stamp_ns:
+                timings['pipeline_latency'] = (now - res.frame.stamp_ns) / 1e6
+            self.last_timings = timings
+            with self._pub_lock:
+                self.pub_markers.publish(msgs['markers'])
+                self.pub_hazard.publish(msgs['hazard_map'])
+                self.pub_objects.publish(msgs['objects'])
+                for s in DEBUG_STAGES:
+                    self.pub_debug[s].publish(Float64(data=float(timings.get(s, 0.0))))
+                self.published += 1
+            if res.degraded:
+                self.get_logger().warning(f'degraded frame: {",".join(res.reasons)}',
+                                          throttle_duration_sec=5.0)
+
+        def diagnostics_extra(self) -> dict:
+            """Node-level values added to /diagnostics."""
+            return {'model': self.model_name, 'dropped': self.worker.dropped,
+                    'skipped_no_subscriber': self.skipped_no_subscriber,
+                    'published': self.published, 'sync_mode': self.cfg.sync_mode,
+                    'worker_errors': self.worker.errors}
+
+        def _publish_diagnostics(self):
+            msg = self.outputs.diagnostics(
+                self.pipeline, max(self.get_clock().now().nanoseconds, 0),
+                self.diagnostics_extra(), self.last_timings,
+                float(self.p['diagnostics.max_processing_time_ms']))
+            with self._pub_lock:
+                self.pub_diag.publish(msg)
+
+        def _check_timeout(self):
+            if self.pipeline.check_timeout():
+                frame = self.cfg.output_frame or 'lidar'
+                msgs = self.outputs.clear(frame, max(self.get_clock().now().nanoseconds, 0))
+                with self._pub_lock:
+                    self.pub_markers.publish(msgs['markers'])
+                    self.pub_hazard.publish(msgs['hazard_map'])
+                self.get_logger().warning('no point cloud for '
+                                          f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
+
+        def shutdown(self):
+            """Stop the worker (the running frame finishes first)."""
+            self.worker.stop()
+
+    return ScafusionNode
+
+
+def build_argparser() -> argparse.ArgumentParser:
+    """Options of ``scafusion node`` (everything after ``--ros-args`` goes to ROS)."""
+    ap = argparse.ArgumentParser(prog='scafusion node', description=__doc__.split('\n')[0])
+    ap.add_argument('--params-file', default=None,
+                    help='parameter YAML (default: the shipped lunar rig file)')
+    ap.add_argument('--checkpoint', default=None, help='override the checkpoint parameter')
+    ap.add_argument('--device', default=None, help='override the device parameter (cpu/cuda)')
+    ap.add_argument('--evaluation-mode', action='store_true',
+                    help='always infer, even without subscribers')
+    ap.add_argument('--use-sim-time', action='store_true', help='follow /clock')
+    return ap
+
+
+def ros_args(opts, extra: List[str]) -> List[str]:
+    """Build the argument list handed to ``rclpy.init``."""
+    args = ['scafusion_node', '--ros-args', '--params-file',
+            opts.params_file or P.default_config_path()]
+    for name, val in (('checkpoint', opts.checkpoint), ('device', opts.device)):
+        if val is not None:
+            args += ['-p', f'{name}:={val}']
+    if opts.evaluation_mode:
+        args += ['-p', 'evaluation_mode:=true']
+    if opts.use_sim_time:
+        args += ['-p', 'use_sim_time:=true']
+    return args + list(extra)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the node until SIGINT; return the exit code."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if '--ros-args' in argv:
+        k = argv.index('--ros-args')
+        own, extra = argv[:k], argv[k:]
+    else:
+        own, extra = argv, []
+    opts = build_argparser().parse_args(own)
+    rclpy.init(args=ros_args(opts, extra))
+    node = None
+    rc = 0
+    try:
+        node = make_node_class()()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (FileNotFoundError, ValueError) as e:
+        print(f'scafusion node: error: {e}', file=sys.stderr)
+        rc = 1
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == '__main__':
+    sys.exit(main())

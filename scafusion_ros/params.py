@@ -1,0 +1,177 @@
+"""Parameters of ``scafusion_node`` and the loader of ``config/scafusion_node.yaml``.
+
+Definitions (default, description, read-only) are used by the node and by offline replay.
+
+Names are dotted (``hazard.resolution``), as ROS 2 flattens nested YAML keys. Cameras are
+listed by name in ``cameras.names``; camera ``c`` reads ``cameras.c.image_topic``,
+``cameras.c.camera_info_topic`` and ``cameras.c.T_base_camera`` (16 floats, row-major 4x4).
+Per-class score thresholds are ``score_threshold.<class>`` with ``score_threshold.default``
+for the other classes. ``use_sim_time`` is rclpy's own parameter (set it in the YAML or on the
+command line); it is not declared here.
+"""
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+IDENTITY16 = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+SYNC_MODES = ('lidar_triggered', 'approximate')
+DEVICES = ('cpu', 'cuda')
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    """One parameter: dotted name, default, description, read-only (geometry / model)."""
+
+    name: str
+    default: Any
+    description: str
+    read_only: bool = False
+
+
+PARAMS: List[ParamDef] = [
+    ParamDef('input.pointcloud', '/pc_scan', 'PointCloud2 topic (x, y, z, intensity)'),
+    ParamDef('input.odometry', '/odom', 'nav_msgs/Odometry topic (odom <- base_link)'),
+    ParamDef('cameras.names', ['front'], 'camera names, in model order', True),
+    ParamDef('use_compressed_images', False,
+             'subscribe to <image_topic>/compressed (sensor_msgs/CompressedImage)', True),
+    ParamDef('checkpoint', '',
+             'deploy checkpoint (.safetensors); empty = the shipped lunar-lite model', True),
+    ParamDef('preset', '', 'expected preset of the checkpoint (empty = take the checkpoint\'s)',
+             True),
+    ParamDef('device', 'cpu', 'torch device: cpu or cuda', True),
+    ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
+    ParamDef('max_camera_lidar_delay', 0.12,
+             'seconds; a camera whose newest frame is older than the cloud by this much is '
+             'masked (camera_mask 0, output flagged degraded)'),
+    ParamDef('sweeps', -1, 'past LiDAR sweeps merged into each frame (-1 = the preset\'s)',
+             True),
+    ParamDef('max_sweep_age', 1.0, 'seconds; older past sweeps are not merged'),
+    ParamDef('remove_close', 1.0, 'metres; past-sweep points this close to the sensor (|x|, '
+             '|y|) are dropped, as LoadPointsFromMultiSweeps'),
+    ParamDef('T_base_lidar', list(IDENTITY16), 'base_link <- lidar, 16 floats row-major', True),
+    ParamDef('base_frame', 'base_link', 'odometry child frame (the rig frame)', True),
+    ParamDef('output_frame', '', 'frame of the outputs: empty = the cloud frame, or the base '
+             'frame (boxes moved with T_base_lidar)'),
+    ParamDef('marker.lifetime', 0.3, 'seconds; markers vanish if the node stops (2-3 periods)'),
+    ParamDef('marker.mode', 'replace', 'replace (re-use ids, delete leftovers) or deleteall'),
+    ParamDef('hazard.resolution', 0.2, 'metres per hazard-map cell'),
+    ParamDef('hazard.size', 64.0, 'metres; the square hazard map is centred on the output '
+             'frame origin'),
+    ParamDef('hazard.inflation_radius', 0.5, 'metres added around each hazard footprint'),
+    ParamDef('hazard.sensor_range', 32.0, 'metres; cells farther away are unknown (-1)'),
+    ParamDef('hazard.min_score', 0.0, 'detections below this score are not hazards'),
+    ParamDef('hazard.classes', [''], 'classes that are hazards ([""] = every class)'),
+    ParamDef('sync.mode', 'lidar_triggered',
+             'lidar_triggered (newest camera within max_camera_lidar_delay, never waits) or '
+             'approximate (message_filters ApproximateTimeSynchronizer replica)', True),
+    ParamDef('sync.slop', 0.06, 'approximate mode: max stamp spread (s)', True),
+    ParamDef('sync.queue_size', 5, 'approximate mode: per-input queue', True),
+    ParamDef('sync.safe', True, 'approximate mode: safe (True) or bug-compatible mode', True),
+    ParamDef('evaluation_mode', False,
+             'always run inference, even with no subscriber (otherwise skipped)'),
+    ParamDef('lidar_timeout', 0.5, 'seconds without a cloud before the outputs are cleared'),
+    ParamDef('time_jump_tolerance', 0.5,
+             'seconds; a stamp this far behind the newest resets every buffer (bag loop)'),
+    ParamDef('odom_buffer_size', 400, 'odometry samples kept for interpolation', True),
+    ParamDef('odom_qos_depth', 50, 'odometry subscription depth', True),
+    ParamDef('diagnostics.period', 1.0, 'seconds between /diagnostics messages'),
+    ParamDef('diagnostics.max_processing_time_ms', 5000.0,
+             'total processing time above which diagnostics report WARN'),
+]
+PARAM_BY_NAME = {p.name: p for p in PARAMS}
+
+
+def camera_param_defs(name: str) -> List[ParamDef]:
+    """Per-camera parameters of camera ``name``."""
+    return [
+        ParamDef(f'cameras.{name}.image_topic', '/rgb_data', f'Image topic of {name}', True),
+        ParamDef(f'cameras.{name}.camera_info_topic', '/rgb_data/camera_info',
+                 f'CameraInfo topic of {name}', True),
+        ParamDef(f'cameras.{name}.T_base_camera', list(IDENTITY16),
+                 f'base_link <- {name} optical frame, 16 floats row-major', True),
+    ]
+
+
+def flatten(tree: dict, prefix: str = '') -> Dict[str, Any]:
+    """Flatten nested dicts into dotted names."""
+    out = {}
+    for k, v in tree.items():
+        key = f'{prefix}{k}'
+        if isinstance(v, dict):
+            out.update(flatten(v, key + '.'))
+        else:
+            out[key] = v
+    return out
+
+
+def default_config_path(name: str = 'scafusion_node.yaml') -> str:
+    """Path of a shipped parameter file (package data, found with importlib.resources)."""
+    return str(resources.files('scafusion_ros').joinpath('config', name))
+
+
+def read_yaml(path: str, node_name: str = 'scafusion_node') -> Dict[str, Any]:
+    """Read the ``ros__parameters`` of ``node_name`` (or ``/**``) from a ROS 2 params file."""
+    import yaml
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    out = {}
+    for key in ('/**', node_name, '/' + node_name):
+        section = doc.get(key)
+        if isinstance(section, dict):
+            out.update(flatten(section.get('ros__parameters', {}) or {}))
+    if not out and doc:
+        raise ValueError(f'{path}: no "{node_name}:" or "/**:" section with ros__parameters')
+    return out
+
+
+def resolve(values: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """Defaults + ``values`` (dotted names) with the per-camera defaults filled in."""
+    values = dict(values or {})
+    out = {p.name: p.default for p in PARAMS}
+    out.update(values)
+    for cam in out['cameras.names']:
+        for p in camera_param_defs(cam):
+            out.setdefault(p.name, p.default)
+    return out
+
+
+def load(path: Optional[str] = None, overrides: Optional[Dict[str, Any]] = None
+         ) -> Dict[str, Any]:
+    """Resolve the parameters of ``path`` (default: the shipped lunar file) + overrides."""
+    vals = read_yaml(path or default_config_path())
+    vals.update(overrides or {})
+    return resolve(vals)
+
+
+def validate(p: Dict[str, Any]) -> None:
+    """Raise ValueError on inconsistent parameter values."""
+    if p['sync.mode'] not in SYNC_MODES:
+        raise ValueError(f'sync.mode must be one of {SYNC_MODES}, got {p["sync.mode"]!r}')
+    if str(p['device']).split(':')[0] not in DEVICES:
+        raise ValueError(f'device must be cpu or cuda, got {p["device"]!r}')
+    if p['marker.mode'] not in ('replace', 'deleteall'):
+        raise ValueError('marker.mode must be replace or deleteall')
+    for key in ['T_base_lidar'] + [f'cameras.{c}.T_base_camera' for c in p['cameras.names']]:
+        matrix(p[key], key)
+    if float(p['max_camera_lidar_delay']) <= 0:
+        raise ValueError('max_camera_lidar_delay must be > 0')
+
+
+def matrix(values, name: str = 'matrix') -> np.ndarray:
+    """16 floats (row-major) -> (4, 4); ValueError unless a finite rigid transform."""
+    m = np.asarray(values, np.float64).reshape(-1)
+    if m.size != 16 or not np.isfinite(m).all():
+        raise ValueError(f'{name}: expected 16 finite floats, got {m.size}')
+    m = m.reshape(4, 4)
+    r = m[:3, :3]
+    if not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or not np.allclose(m[3], [0, 0, 0, 1]):
+        raise ValueError(f'{name}: not a rigid transform')
+    return m
+
+
+def score_thresholds(p: Dict[str, Any], class_names) -> Dict[str, float]:
+    """Per-class thresholds ``{class: score}`` from ``score_threshold.*``."""
+    default = float(p.get('score_threshold.default', 0.3))
+    return {c: float(p.get(f'score_threshold.{c}', default)) for c in class_names}

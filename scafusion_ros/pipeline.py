@@ -1,0 +1,611 @@
+"""The ROS-free core of ``scafusion_node``: decoded sensor data in, detections out.
+
+:class:`DetectionPipeline` is fed by the node's callbacks (or by offline replay) through
+``on_cloud``, ``on_image``, ``on_camera_info`` and ``on_odom``; each accepts rclpy or rosbags
+messages, never raises (malformed input is counted in ``stats['malformed']`` and skipped) and
+returns a :class:`FrameInput` when a frame is ready for inference, else None. ``process`` turns
+a frame into a :class:`Result` (preprocess -> model forward -> postprocess, each timed).
+
+Sync (``sync_mode='lidar_triggered'``, as autoware_bevfusion): every cloud triggers a frame;
+each camera contributes its newest frame if ``cloud_stamp - image_stamp <
+max_camera_lidar_delay`` (signed: newer images always pass), otherwise it is masked
+(``camera_mask`` 0) and the frame is flagged degraded; the node never waits for a camera.
+``sync_mode='approximate'`` uses the message_filters replica of :mod:`scafusion_ros.sync`
+over ``[cloud, camera 0..N-1]`` instead (frames only for complete sets).
+
+Geometry: odometry (``odom <- base``) is interpolated at every sensor stamp with a
+:class:`~msg_adapters.PoseBuffer`. Past sweeps (``sweeps`` of them, at most ``max_sweep_age``
+old) are moved into the current LiDAR frame (``inv(T_bl) inv(P(t)) P(t_k) T_bl``) and get the
+time-lag channel ``t - t_k`` in seconds, the current sweep lag 0 (the 5-channel layout of
+the dataset reader). ``camera2lidar`` includes the ego motion between the image and cloud
+stamps, as BEVFusion's ``sensor2lidar``. Without odometry at the cloud stamp the frame still
+runs, with the current sweep only and static extrinsics, flagged degraded (``no_odometry``).
+
+A stamp more than ``time_jump_tolerance`` behind the newest one seen (a looping bag, a
+restarted driver) resets every buffer (``stats['resets']``).
+"""
+from collections import deque
+from dataclasses import dataclass, field
+import threading
+import time
+from typing import Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from msg_adapters.camera_info import camera_info_to_intrinsics, CameraIntrinsics
+from msg_adapters.detections import Detections
+from msg_adapters.hazards import HazardGridConfig
+from msg_adapters.image import compressed_to_numpy, image_to_numpy
+from msg_adapters.markers import MarkerConfig
+from msg_adapters.odometry import odometry_to_pose, PoseBuffer, PoseLookupError
+from msg_adapters.pointcloud2 import field_names, read_points
+from scafusion_ros.sync import ApproxTimeSync
+
+NS = 1_000_000_000
+TOPICS = ('cloud', 'image', 'camera_info', 'odom')
+
+
+def stamp_ns_of(msg) -> int:
+    """Header stamp in nanoseconds; ValueError when missing or negative."""
+    try:
+        s = msg.header.stamp
+        t = int(s.sec) * NS + int(s.nanosec)
+    except (AttributeError, TypeError, ValueError) as e:
+        raise ValueError(f'message without a valid header stamp ({e})') from None
+    if t < 0:
+        raise ValueError(f'negative stamp {t}')
+    return t
+
+
+@dataclass
+class CameraSpec:
+    """One camera of the rig: name and ``T_base_camera`` (4, 4) (optical frame)."""
+
+    name: str
+    T_base_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass
+class PipelineConfig:
+    """Everything the pipeline needs besides the model (see :mod:`scafusion_ros.params`)."""
+
+    class_names: Sequence[str]
+    cameras: List[CameraSpec] = field(default_factory=lambda: [CameraSpec('front')])
+    image_size: Sequence[int] = (160, 256)
+    resize_test: float = 0.4
+    point_cloud_range: Sequence[float] = (-32.0, -32.0, -5.0, 32.0, 32.0, 3.0)
+    sweeps: int = 0
+    max_sweep_age_s: float = 1.0
+    remove_close: float = 1.0
+    max_camera_lidar_delay_s: float = 0.12
+    score_thresholds: Dict[str, float] = field(default_factory=dict)
+    default_score_threshold: float = 0.3
+    T_base_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
+    base_frame: str = 'base_link'
+    output_frame: str = ''
+    time_jump_tolerance_s: float = 0.5
+    odom_buffer_size: int = 400
+    pose_extrapolation_s: float = 0.15
+    lidar_timeout_s: float = 0.5
+    sync_mode: str = 'lidar_triggered'
+    sync_slop_s: float = 0.06
+    sync_queue_size: int = 5
+    sync_safe: bool = True
+    marker: MarkerConfig = field(default_factory=MarkerConfig)
+    hazard: HazardGridConfig = field(default_factory=HazardGridConfig)
+
+    @classmethod
+    def from_params(cls, p: dict, model_cfg) -> 'PipelineConfig':
+        """Build from resolved node parameters (:func:`scafusion_ros.params.load`)."""
+        from scafusion_ros import params as P
+        names = tuple(model_cfg.class_names)
+        sweeps = int(p['sweeps'])
+        cams = [CameraSpec(c, P.matrix(p[f'cameras.{c}.T_base_camera'], c))
+                for c in p['cameras.names']]
+        size = float(p['hazard.size'])
+        classes = [c for c in p['hazard.classes'] if c] or None
+        return cls(
+            class_names=names, cameras=cams, image_size=tuple(model_cfg.data.image_size),
+            resize_test=float(model_cfg.data.resize_test),
+            point_cloud_range=tuple(model_cfg.data.point_cloud_range),
+            sweeps=int(model_cfg.data.sweeps) if sweeps < 0 else sweeps,
+            max_sweep_age_s=float(p['max_sweep_age']), remove_close=float(p['remove_close']),
+            max_camera_lidar_delay_s=float(p['max_camera_lidar_delay']),
+            score_thresholds=P.score_thresholds(p, names),
+            default_score_threshold=float(p['score_threshold.default']),
+            T_base_lidar=P.matrix(p['T_base_lidar'], 'T_base_lidar'),
+            base_frame=str(p['base_frame']), output_frame=str(p['output_frame']),
+            time_jump_tolerance_s=float(p['time_jump_tolerance']),
+            odom_buffer_size=int(p['odom_buffer_size']),
+            lidar_timeout_s=float(p['lidar_timeout']), sync_mode=str(p['sync.mode']),
+            sync_slop_s=float(p['sync.slop']), sync_queue_size=int(p['sync.queue_size']),
+            sync_safe=bool(p['sync.safe']),
+            marker=MarkerConfig(lifetime_s=float(p['marker.lifetime']),
+                                mode=str(p['marker.mode'])),
+            hazard=HazardGridConfig(resolution=float(p['hazard.resolution']), size_x=size,
+                                    size_y=size, x_min=-size / 2, y_min=-size / 2,
+                                    inflation_radius=float(p['hazard.inflation_radius']),
+                                    sensor_range=float(p['hazard.sensor_range']),
+                                    min_score=float(p['hazard.min_score']), classes=classes))
+
+
+@dataclass
+class CameraFrame:
+    """A decoded camera image (RGB uint8 (H, W, 3)) and its stamp."""
+
+    stamp_ns: int
+    image: np.ndarray
+
+
+@dataclass
+class FrameInput:
+    """Everything one inference needs (immutable snapshot taken when the frame triggered)."""
+
+    seq: int
+    stamp_ns: int
+    frame_id: str
+    points: np.ndarray                       # (P, 4) current sweep, lidar frame
+    past: List[tuple]                        # [(lag_s, points (P, 4), T_cur_past (4, 4))]
+    images: List[Optional[np.ndarray]]       # per camera RGB or None (masked)
+    image_stamps: List[Optional[int]]
+    intrinsics: List[Optional[CameraIntrinsics]]
+    camera2lidar: List[np.ndarray]           # (4, 4) per camera
+    camera_mask: np.ndarray                  # (N,)
+    reasons: List[str]                       # why degraded (empty: healthy)
+    arrival_ns: int = 0                      # pipeline clock at trigger
+    arrival_wall: float = 0.0                # time.perf_counter() at trigger
+
+    @property
+    def degraded(self) -> bool:
+        """Tell whether a camera was masked or odometry was missing."""
+        return bool(self.reasons)
+
+
+@dataclass
+class Result:
+    """Output of :meth:`DetectionPipeline.process`."""
+
+    frame: FrameInput
+    detections: Detections           # in the output frame
+    detections_lidar: Detections     # in the cloud frame
+    timings_ms: Dict[str, float]
+    degraded: bool
+    reasons: List[str]
+
+
+class DetectionPipeline:
+    """Sensor handlers + batch building + model call (see the module docstring).
+
+    Args:
+        model: callable ``model(batch) -> [Detections]`` (a frozen SCAFusion or a fake).
+        cfg: :class:`PipelineConfig`.
+        device: torch device of the model.
+        clock: ``() -> int`` nanoseconds (node clock / bag clock); default: wall time.
+    """
+
+    def __init__(self, model, cfg: PipelineConfig, device: str = 'cpu',
+                 clock: Optional[Callable[[], int]] = None):
+        from scafusion_core.data import augment
+        self.model = model
+        self.cfg = cfg
+        self.device = device
+        self.clock = clock or time.time_ns
+        self.n_cams = len(cfg.cameras)
+        self.image_aug = augment.ImageAugConfig(final_dim=tuple(cfg.image_size),
+                                                test_resize=float(cfg.resize_test))
+        self._lock = threading.Lock()
+        self.stats = {'received': {t: 0 for t in TOPICS}, 'malformed': {t: 0 for t in TOPICS},
+                      'frames': 0, 'processed': 0, 'degraded': 0, 'masked_cameras': 0,
+                      'pose_failures': 0, 'resets': 0, 'process_errors': 0, 'timeouts': 0}
+        self.last_error = ''
+        self.last_reasons: List[str] = []
+        self._stamps = {t: deque(maxlen=20) for t in TOPICS}
+        self.reset(count=False)
+
+    # ----------------------------------------------------------------- state
+    def reset(self, count: bool = True):
+        """Forget every buffered sensor message (time jump / loop)."""
+        cfg = self.cfg
+        with self._lock:
+            self.poses = PoseBuffer(max_size=max(2, cfg.odom_buffer_size),
+                                    max_extrapolation_ns=int(cfg.pose_extrapolation_s * NS))
+            self.sweeps = deque(maxlen=max(cfg.sweeps, 0) + 1)   # (stamp, points)
+            self.latest_images: List[Optional[CameraFrame]] = [None] * self.n_cams
+            self.intrinsics: List[Optional[CameraIntrinsics]] = [None] * self.n_cams
+            self.newest_ns: Optional[int] = None
+            self.last_cloud_arrival: Optional[int] = None
+            self.timed_out = False
+            self.seq = 0 if not hasattr(self, 'seq') else self.seq
+            self.sync = None
+            if cfg.sync_mode == 'approximate':
+                self.sync = ApproxTimeSync(1 + self.n_cams, cfg.sync_queue_size,
+                                           cfg.sync_slop_s, strict_compat=not cfg.sync_safe,
+                                           stamp_getter=lambda item: item[0])
+            for q in self._stamps.values():
+                q.clear()
+        if count:
+            self.stats['resets'] += 1
+
+    def _bad(self, topic: str, err: Exception):
+        self.stats['malformed'][topic] += 1
+        self.last_error = f'{topic}: {type(err).__name__}: {err}'
+
+    def _arrive(self, topic: str, stamp: int):
+        """Count an arrival and detect backwards time jumps (resets the buffers)."""
+        self.stats['received'][topic] += 1
+        tol = int(self.cfg.time_jump_tolerance_s * NS)
+        if self.newest_ns is not None and stamp < self.newest_ns - tol:
+            self.reset()
+        self.newest_ns = stamp if self.newest_ns is None else max(self.newest_ns, stamp)
+        self._stamps[topic].append(stamp)
+
+    def input_rates(self) -> Dict[str, float]:
+        """Recent input rates in Hz from header stamps (0 when unknown)."""
+        out = {}
+        for t, q in self._stamps.items():
+            s = sorted(q)
+            out[t] = (len(s) - 1) * NS / (s[-1] - s[0]) if len(s) > 1 and s[-1] > s[0] else 0.0
+        return out
+
+    # ----------------------------------------------------------------- handlers
+    def on_odom(self, msg) -> None:
+        """Odometry (``odom <- base``) into the pose buffer."""
+        try:
+            sample = odometry_to_pose(msg)
+            if sample.stamp_ns < 0:
+                raise ValueError('negative stamp')
+        except Exception as e:  # noqa: B902 (anything malformed is counted, never raised)
+            self._bad('odom', e)
+            return None
+        self._arrive('odom', sample.stamp_ns)
+        self.poses.add(sample)
+        return None
+
+    def on_camera_info(self, index: int, msg) -> None:
+        """Take the CameraInfo of camera ``index`` (intrinsics cached; the newest wins)."""
+        try:
+            if not 0 <= index < self.n_cams:
+                raise IndexError(f'camera index {index} out of range')
+            intr = camera_info_to_intrinsics(msg)
+            stamp = stamp_ns_of(msg)
+        except Exception as e:  # noqa: B902
+            self._bad('camera_info', e)
+            return None
+        self._arrive('camera_info', stamp)
+        self.intrinsics[index] = intr
+        return None
+
+    def on_image(self, index: int, msg) -> Optional[FrameInput]:
+        """Image or CompressedImage of camera ``index`` (decoded now, newest kept)."""
+        try:
+            if not 0 <= index < self.n_cams:
+                raise IndexError(f'camera index {index} out of range')
+            stamp = stamp_ns_of(msg)
+            img = compressed_to_numpy(msg) if hasattr(msg, 'format') else image_to_numpy(msg)
+            img = _as_rgb8(img)
+        except Exception as e:  # noqa: B902
+            self._bad('image', e)
+            return None
+        self._arrive('image', stamp)
+        frame = CameraFrame(stamp, img)
+        if self.sync is not None:
+            out = self.sync.add(1 + index, (stamp, frame))
+            return self._frame_from_set(out) if out else None
+        self.latest_images[index] = frame
+        return None
+
+    def on_cloud(self, msg) -> Optional[FrameInput]:
+        """PointCloud2: updates the sweep history and (lidar-triggered) makes a frame."""
+        try:
+            stamp = stamp_ns_of(msg)
+            names = field_names(msg)
+            cols = ('x', 'y', 'z', 'intensity') if 'intensity' in names else ('x', 'y', 'z')
+            pts = read_points(msg, cols, remove_nans=True)
+            if pts.shape[1] == 3:
+                pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
+            if not np.isfinite(pts).all():
+                pts = pts[np.isfinite(pts).all(axis=1)]
+            frame_id = str(msg.header.frame_id) or 'lidar'
+        except Exception as e:  # noqa: B902
+            self._bad('cloud', e)
+            return None
+        self._arrive('cloud', stamp)
+        self.last_cloud_arrival = int(self.clock())
+        self.timed_out = False
+        if self.sync is not None:
+            out = self.sync.add(0, (stamp, (frame_id, pts)))
+            return self._frame_from_set(out) if out else None
+        return self._make_frame(stamp, frame_id, pts, self.latest_images)
+
+    def _frame_from_set(self, items) -> FrameInput:
+        stamp, (frame_id, pts) = items[0]
+        return self._make_frame(stamp, frame_id, pts, [it[1] for it in items[1:]])
+
+    def _pose(self, stamp: int) -> Optional[np.ndarray]:
+        try:
+            return self.poses.lookup(stamp)
+        except PoseLookupError:
+            return None
+
+    def _make_frame(self, stamp, frame_id, pts, images) -> FrameInput:
+        cfg = self.cfg
+        reasons = []
+        pose = self._pose(stamp)
+        if pose is None:
+            self.stats['pose_failures'] += 1
+            reasons.append('no_odometry')
+        t_bl = cfg.T_base_lidar
+        t_lb = np.linalg.inv(t_bl)
+        past = []
+        max_age = int(cfg.max_sweep_age_s * NS)
+        if pose is not None and cfg.sweeps > 0:
+            inv_cur = t_lb @ np.linalg.inv(pose)
+            for s_stamp, s_pts in reversed(self.sweeps):
+                if len(past) >= cfg.sweeps:
+                    break
+                if not (stamp - max_age <= s_stamp < stamp):
+                    continue
+                p_past = self._pose(s_stamp)
+                if p_past is None:
+                    continue
+                past.append(((stamp - s_stamp) / NS, s_pts, inv_cur @ p_past @ t_bl))
+        self.sweeps.append((stamp, pts))
+        imgs, img_stamps, intrs, c2l = [], [], [], []
+        mask = np.zeros(self.n_cams, np.float32)
+        delay = int(cfg.max_camera_lidar_delay_s * NS)
+        for i, cam in enumerate(cfg.cameras):
+            fr = images[i] if i < len(images) else None
+            intr = self.intrinsics[i]
+            ok = fr is not None and intr is not None and (stamp - fr.stamp_ns) < delay
+            static = t_lb @ cam.T_base_camera
+            if not ok:
+                why = 'no_camera_info' if intr is None else (
+                    'no_image' if fr is None else 'stale_image')
+                reasons.append(f'{why}:{cam.name}')
+                imgs.append(None)
+                img_stamps.append(None if fr is None else fr.stamp_ns)
+                intrs.append(intr)
+                c2l.append(static)
+                continue
+            mask[i] = 1.0
+            p_cam = self._pose(fr.stamp_ns) if pose is not None else None
+            if p_cam is not None:
+                c2l.append(t_lb @ np.linalg.inv(pose) @ p_cam @ cam.T_base_camera)
+            else:
+                c2l.append(static)
+            imgs.append(fr.image)
+            img_stamps.append(fr.stamp_ns)
+            intrs.append(intr)
+        self.stats['masked_cameras'] += int((mask == 0).sum())
+        self.seq += 1
+        self.stats['frames'] += 1
+        self.last_reasons = reasons
+        return FrameInput(self.seq, stamp, frame_id, pts, past, imgs, img_stamps, intrs, c2l,
+                          mask, reasons, int(self.clock()), time.perf_counter())
+
+    # ----------------------------------------------------------------- timeout
+    def check_timeout(self, now_ns: Optional[int] = None) -> bool:
+        """Return True once when no cloud arrived for ``lidar_timeout`` (outputs must clear)."""
+        if self.last_cloud_arrival is None or self.timed_out:
+            return False
+        now = int(self.clock()) if now_ns is None else int(now_ns)
+        if now - self.last_cloud_arrival > self.cfg.lidar_timeout_s * NS:
+            self.timed_out = True
+            self.stats['timeouts'] += 1
+            return True
+        return False
+
+    # ----------------------------------------------------------------- batch
+    def build_batch(self, fr: FrameInput) -> dict:
+        """Build the model batch of docs/INTERFACES.md (B = 1) for a frame."""
+        import torch
+
+        from scafusion_core.data import augment
+        cfg = self.cfg
+        chunks = [np.concatenate([fr.points, np.zeros((len(fr.points), 1), np.float32)], 1)]
+        rc = cfg.remove_close
+        for lag, pts, t in fr.past:
+            p = pts
+            if rc:
+                p = p[~((np.abs(p[:, 0]) < rc) & (np.abs(p[:, 1]) < rc))]
+            xyz = p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
+            chunks.append(np.concatenate([xyz.astype(np.float32), p[:, 3:4],
+                                          np.full((len(p), 1), lag, np.float32)], 1))
+        points = np.concatenate(chunks).astype(np.float32)
+        points = points[augment.range_mask_points(points, cfg.point_cloud_range)]
+        fh, fw = cfg.image_size
+        n = self.n_cams
+        img = torch.zeros(1, n, 3, fh, fw)
+        mats = {k: np.tile(np.eye(4), (1, n, 1, 1)) for k in (
+            'camera_intrinsics', 'camera2lidar', 'lidar2camera', 'lidar2image',
+            'img_aug_matrix')}
+        for i in range(n):
+            intr = fr.intrinsics[i]
+            k4 = np.eye(4)
+            if intr is not None:
+                k4[:3, :3] = intr.K
+            c2l = fr.camera2lidar[i]
+            l2c = np.linalg.inv(c2l)
+            mats['camera_intrinsics'][0, i] = k4
+            mats['camera2lidar'][0, i] = c2l
+            mats['lidar2camera'][0, i] = l2c
+            mats['lidar2image'][0, i] = k4 @ l2c
+            if fr.images[i] is not None:
+                out, m = augment.augment_image(fr.images[i], self.image_aug, train=False)
+                img[0, i] = augment.normalize_image(out)
+                mats['img_aug_matrix'][0, i] = m
+            elif intr is not None:
+                r, _, crop, flip, rot = augment.image_aug_params(
+                    intr.width, intr.height, self.image_aug, False)
+                mats['img_aug_matrix'][0, i] = augment.image_aug_matrix(r, crop, flip, rot)
+        dev = self.device
+        batch = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in mats.items()}
+        batch['img'] = img.to(dev)
+        batch['points'] = [torch.from_numpy(points).to(dev)]
+        batch['lidar_aug_matrix'] = torch.eye(4, device=dev).unsqueeze(0)
+        batch['camera_mask'] = torch.as_tensor(fr.camera_mask, device=dev).view(1, n)
+        batch['metas'] = [{'frame_id': fr.frame_id, 'stamp_ns': fr.stamp_ns,
+                           'timestamp': fr.stamp_ns // 1000}]
+        return batch
+
+    # ----------------------------------------------------------------- run
+    def process(self, fr: FrameInput) -> Optional[Result]:
+        """Preprocess, run the model and postprocess one frame (None on a model error)."""
+        import torch
+        t0 = time.perf_counter()
+        try:
+            batch = self.build_batch(fr)
+            t1 = time.perf_counter()
+            with torch.inference_mode():
+                dets = self.model(batch)[0]
+            if str(self.device).startswith('cuda'):
+                torch.cuda.synchronize()
+            t2 = time.perf_counter()
+            dets = Detections(dets.boxes, dets.scores, dets.labels, dets.class_names,
+                              fr.frame_id, fr.stamp_ns, fr.degraded).finite()
+            thr = {c: self.cfg.score_thresholds.get(c, self.cfg.default_score_threshold)
+                   for c in dets.class_names}
+            dets = dets.above(thr)
+            out = self.to_output_frame(dets)
+            t3 = time.perf_counter()
+        except Exception as e:  # noqa: B902 (a failing frame is logged and skipped)
+            self.stats['process_errors'] += 1
+            self.last_error = f'process: {type(e).__name__}: {e}'
+            return None
+        self.stats['processed'] += 1
+        self.stats['degraded'] += int(fr.degraded)
+        timings = {'preprocess': (t1 - t0) * 1e3, 'inference': (t2 - t1) * 1e3,
+                   'postprocess': (t3 - t2) * 1e3, 'total': (t3 - t0) * 1e3,
+                   'pipeline_latency': (t3 - fr.arrival_wall) * 1e3}
+        return Result(fr, out, dets, timings, fr.degraded, list(fr.reasons))
+
+    def to_output_frame(self, dets: Detections) -> Detections:
+        """Move lidar-frame detections into ``output_frame`` (the cloud frame or the base)."""
+        of = self.cfg.output_frame
+        if not of or of == dets.frame_id:
+            return dets
+        if of != self.cfg.base_frame:
+            raise ValueError(f'output_frame {of!r} is neither the cloud frame nor '
+                             f'{self.cfg.base_frame!r}')
+        from scafusion_core.data.augment import transform_boxes
+        boxes = transform_boxes(dets.boxes, self.cfg.T_base_lidar) if len(dets) else dets.boxes
+        return Detections(boxes, dets.scores, dets.labels, dets.class_names, of, dets.stamp_ns,
+                          dets.degraded, dict(dets.extras))
+
+
+def _as_rgb8(img: np.ndarray) -> np.ndarray:
+    """Convert a decoded image to RGB uint8 (H, W, 3) (mono replicated, 16-bit scaled)."""
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f'image of shape {img.shape} is not RGB or mono')
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise ValueError('empty image')
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        f = np.nan_to_num(img.astype(np.float32))
+        img = np.clip(f * (255.0 if f.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+class OutputBuilder:
+    """Messages of one :class:`Result` for a backend (rclpy classes or a rosbags typestore).
+
+    ``build`` returns ``{'markers', 'hazard_map', 'objects'}``; ``clear`` the messages that
+    remove every box (LiDAR timeout); ``diagnostics`` a ``DiagnosticArray``.
+    """
+
+    def __init__(self, cfg: PipelineConfig, backend=None, label_map=None):
+        from msg_adapters.backend import get_backend
+        from msg_adapters.markers import MarkerPublisherState
+        self.cfg = cfg
+        self.backend = get_backend(backend)
+        self.markers = MarkerPublisherState(cfg.marker, self.backend)
+        self.label_map = label_map
+
+    def build(self, res: Result) -> dict:
+        """Markers, hazard map and detection table, stamped with the cloud stamp."""
+        from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
+        d = res.detections
+        return {'markers': self.markers.build(d),
+                'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend),
+                'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
+
+    def clear(self, frame_id: str, stamp_ns: int) -> dict:
+        """Messages that delete every published box and empty the hazard map."""
+        from msg_adapters.hazards import hazard_grid_msg
+        empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
+        return {'markers': self.markers.clear(frame_id, stamp_ns),
+                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend)}
+
+    def diagnostics(self, pipe: DetectionPipeline, stamp_ns: int, extra: Optional[dict] = None,
+                    timings: Optional[dict] = None, max_ms: float = 5000.0, name: str =
+                    'scafusion_node: detector'):
+        """``diagnostic_msgs/DiagnosticArray`` of the pipeline state."""
+        be = self.backend
+        st = pipe.stats
+        values = {'model': str(extra.get('model', '')) if extra else '',
+                  'device': str(pipe.device)}
+        for t, hz in pipe.input_rates().items():
+            values[f'rate_{t}_hz'] = f'{hz:.2f}'
+        for t in TOPICS:
+            values[f'malformed_{t}'] = str(st['malformed'][t])
+            values[f'received_{t}'] = str(st['received'][t])
+        for k in ('frames', 'processed', 'degraded', 'masked_cameras', 'pose_failures',
+                  'resets', 'process_errors', 'timeouts'):
+            values[k] = str(st[k])
+        for k, v in (extra or {}).items():
+            if k != 'model':
+                values[k] = str(v)
+        for k, v in (timings or {}).items():
+            values[f'{k}_ms'] = f'{v:.1f}'
+        degraded = bool(pipe.last_reasons)
+        values['degraded'] = str(degraded).lower()
+        values['degraded_reasons'] = ','.join(pipe.last_reasons)
+        level, msg = 0, 'ok'
+        if degraded:
+            level, msg = 1, 'degraded: ' + ','.join(pipe.last_reasons)
+        if timings and timings.get('total', 0.0) > max_ms:
+            level, msg = 1, f'slow: total {timings["total"]:.0f} ms > {max_ms:.0f} ms'
+        if pipe.timed_out:
+            level, msg = 2, 'no point cloud (lidar timeout)'
+        kvs = [be.new('diagnostic_msgs/msg/KeyValue', key=k, value=v) for k, v in values.items()]
+        status = be.new('diagnostic_msgs/msg/DiagnosticStatus', level=bytes([level]) if
+                        be.name == 'rclpy' else level, name=name, message=msg,
+                        hardware_id='scafusion', values=kvs)
+        return be.new('diagnostic_msgs/msg/DiagnosticArray', header=be.header('', stamp_ns),
+                      status=[status])
+
+
+DEFAULT_WEIGHTS = 'lunar_lite.safetensors'
+
+
+class CheckpointMissing(FileNotFoundError):
+    """The shipped default checkpoint is absent (and none was given)."""
+
+
+def default_checkpoint() -> str:
+    """Path of the shipped lunar-lite model (``scafusion_core/weights``); error if absent."""
+    from importlib import resources
+    try:
+        path = resources.files('scafusion_core').joinpath('weights', DEFAULT_WEIGHTS)
+    except ModuleNotFoundError:  # pragma: no cover
+        path = None
+    if path is None or not path.is_file():
+        raise CheckpointMissing(
+            f'the default checkpoint scafusion_core/weights/{DEFAULT_WEIGHTS} is not installed; '
+            'pass a deploy checkpoint (--checkpoint / the "checkpoint" parameter), e.g. one '
+            'written by "scafusion export"')
+    return str(path)
+
+
+def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = ''):
+    """Load a deploy checkpoint (default: the shipped one); check its preset if given."""
+    from scafusion_core.deploy import load_deploy
+    path = checkpoint or default_checkpoint()
+    model = load_deploy(path, device)
+    if preset and model.cfg.name != preset:
+        raise ValueError(f'{path} holds preset {model.cfg.name!r}, parameter preset is '
+                         f'{preset!r}')
+    return model

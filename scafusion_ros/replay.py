@@ -1,0 +1,358 @@
+"""``scafusion replay BAG [--checkpoint C] [--out DIR]``: offline, deterministic replay.
+
+The node's :class:`~scafusion_ros.pipeline.DetectionPipeline` is driven in-process in bag
+order with the bag's clock (no DDS, nothing dropped: every frame is processed, or only the
+ground-truth keyframes with ``--keyframes-only``). Extrinsics come from the bag's
+``/tf_static`` when present (else from the parameter file). Writes under ``DIR``:
+
+- ``bag/``: a rosbag2 (mcap) with ``/scafusion_node/output/{markers,hazard_map,objects}`` and
+  ``/diagnostics``, stamped with the bag time of the triggering cloud;
+- ``results_nusc.json``: nuScenes results (global = odometry frame), one sample per keyframe
+  of ``ground_truth.json`` (or per frame without it), with the sample tokens that
+  ``scafusion bag2nus`` gives the same bag (:func:`scafusion_core.data.bag2nus.token`);
+- ``eval/`` (when ``ground_truth.json`` exists): the report and PNG figures of
+  :func:`scafusion_core.eval.cli.run`;
+- ``summary.json``: counts, timings and the headline metrics.
+"""
+import argparse
+import json
+import os
+from pathlib import Path
+import re
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+
+from scafusion_ros import params as P
+from scafusion_ros.pipeline import (CheckpointMissing, DetectionPipeline, load_model,
+                                    OutputBuilder, PipelineConfig)
+
+OUT_TOPICS = {'markers': ('/scafusion_node/output/markers',
+                          'visualization_msgs/msg/MarkerArray'),
+              'hazard_map': ('/scafusion_node/output/hazard_map', 'nav_msgs/msg/OccupancyGrid'),
+              'objects': ('/scafusion_node/output/objects', 'sensor_msgs/msg/PointCloud2'),
+              'diagnostics': ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')}
+MOVING_SPEED = 0.2
+
+
+def scene_name_of(bag) -> str:
+    """Return the scene name bag2nus gives a (single) bag."""
+    return re.sub(r'[^A-Za-z0-9_.-]', '_', Path(bag).name.removesuffix('.mcap'))
+
+
+class _Progress:
+    def __init__(self, total, enabled=True):
+        self.total, self.n, self.enabled = max(int(total), 1), 0, enabled
+        self.t0 = time.monotonic()
+        self._last = 0.0
+
+    def update(self, n=1, extra=''):
+        self.n += n
+        now = time.monotonic()
+        if self.enabled and (now - self._last > 0.5 or self.n >= self.total):
+            self._last = now
+            frac = min(self.n / self.total, 1.0)
+            bar = '#' * int(30 * frac)
+            sys.stderr.write(f'\rreplay [{bar:<30}] {100 * frac:5.1f}% {extra} '
+                             f'{now - self.t0:6.1f}s')
+            sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write('\n')
+
+
+def _tf_tree(reader, ts):
+    from scafusion_core.data import bag2nus
+    from scafusion_core.data import geometry as geo
+    tree = bag2nus._TfTree()
+    conns = [c for c in reader.connections if c.topic == '/tf_static']
+    for conn, _, raw in reader.messages(connections=conns):
+        msg = reader.deserialize(raw, conn.msgtype)
+        for tr in msg.transforms:
+            q, v = tr.transform.rotation, tr.transform.translation
+            tree.add(tr.header.frame_id, tr.child_frame_id, geo.transform_matrix(
+                [v.x, v.y, v.z], geo.xyzw_to_wxyz([q.x, q.y, q.z, q.w])))
+    return tree if tree.edges else None
+
+
+def _first(reader, topic):
+    conns = [c for c in reader.connections if c.topic == topic]
+    for conn, _, raw in reader.messages(connections=conns):
+        return reader.deserialize(raw, conn.msgtype)
+    return None
+
+
+def _box_global(b, t_glob_lidar):
+    """Lidar box (9,) -> results-format translation / rotation / velocity."""
+    from scafusion_core.data import geometry as geo
+    m = geo.transform_matrix(b[:3], geo.yaw_to_quat(float(b[6])))
+    tr, q = geo.matrix_to_tq(t_glob_lidar @ m)
+    v = t_glob_lidar[:3, :3] @ np.array([b[7], b[8], 0.0])
+    return tr, q, v
+
+
+def _result_box(token, tr, q, v, lwh, name, score, ego, attr=True):
+    speed = float(np.hypot(v[0], v[1]))
+    return {'sample_token': token, 'translation': [round(float(x), 6) for x in tr],
+            'size': [round(float(lwh[1]), 6), round(float(lwh[0]), 6), round(float(lwh[2]), 6)],
+            'rotation': [round(float(x), 8) for x in q],
+            'velocity': [round(float(v[0]), 6), round(float(v[1]), 6)],
+            'ego_translation': [round(float(tr[i] - ego[i]), 6) for i in range(3)],
+            'detection_name': name, 'detection_score': round(float(score), 6),
+            'attribute_name': (f'{name}.moving' if speed > MOVING_SPEED else f'{name}.static')
+            if attr else ''}
+
+
+def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Optional[str] =
+           None, overrides: Optional[dict] = None, model=None, keyframes_only: bool = False,
+           max_frames: int = 0, progress: bool = True, evaluate: bool = True, plots: bool = True,
+           write_bag: bool = True, verbose: bool = True) -> dict:
+    """Replay ``bag`` through the pipeline; return the summary (see the module docstring)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_typestore, Stores
+
+    from scafusion_core.data import bag2nus
+    from scafusion_core.data import geometry as geo
+    bag = Path(bag)
+    out = Path(out or f'outputs/replay/{scene_name_of(bag)}')
+    out.mkdir(parents=True, exist_ok=True)
+    p = P.load(params_file, overrides)
+    P.validate(p)
+    if model is None:
+        model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'])
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    gt_path = bag / 'ground_truth.json' if bag.is_dir() else None
+    gt = json.loads(gt_path.read_text()) if gt_path is not None and gt_path.exists() else None
+    scene = scene_name_of(bag)
+    clock = {'now': 0}
+    with AnyReader([bag], default_typestore=ts) as reader:
+        lidar_topic = p['input.pointcloud']
+        tree = _tf_tree(reader, ts)
+        cloud0 = _first(reader, lidar_topic)
+        if cloud0 is None:
+            raise ValueError(f'{bag}: no messages on {lidar_topic}')
+        lidar_frame = str(cloud0.header.frame_id)
+        compressed = bool(p['use_compressed_images'])
+        cam_topics = {}
+        for i, cam in enumerate(p['cameras.names']):
+            it = p[f'cameras.{cam}.image_topic']
+            info_t = p[f'cameras.{cam}.camera_info_topic']
+            cam_topics[it + '/compressed' if compressed else it] = ('image', i)
+            cam_topics[info_t] = ('info', i)
+            if tree is not None:
+                info = _first(reader, info_t)
+                if info is not None:
+                    try:
+                        m = tree.lookup(p['base_frame'], str(info.header.frame_id))
+                        p[f'cameras.{cam}.T_base_camera'] = m.reshape(-1).tolist()
+                    except KeyError:
+                        pass
+        if tree is not None:
+            try:
+                p['T_base_lidar'] = tree.lookup(p['base_frame'], lidar_frame).reshape(-1).tolist()
+            except KeyError:
+                pass
+        cfg = PipelineConfig.from_params(p, model.cfg)
+        pipe = DetectionPipeline(model, cfg, p['device'], clock=lambda: clock['now'])
+        builder = OutputBuilder(cfg, ts)
+        key_stamps = None
+        if gt is not None:
+            key_stamps = np.array(sorted(int(k['stamp_ns']) for k in gt.get('keyframes', [])),
+                                  np.int64)
+        writer = None
+        conns = {}
+        if write_bag:
+            bag_out = out / 'bag'
+            if bag_out.exists():
+                import shutil
+                shutil.rmtree(bag_out)
+            writer = Writer(bag_out, version=9, storage_plugin=StoragePlugin.MCAP)
+            writer.open()
+            for key, (topic, mtype) in OUT_TOPICS.items():
+                conns[key] = writer.add_connection(topic, mtype, typestore=ts)
+
+        def write(key, msg, t):
+            if writer is not None:
+                writer.write(conns[key], t, bytes(ts.serialize_cdr(msg, OUT_TOPICS[key][1])))
+
+        odom = []
+        frames = []   # (stamp_ns, Detections lidar frame, degraded)
+        forward_ms = []
+        wall0 = time.perf_counter()
+        bar = _Progress(reader.message_count, progress)
+        for conn, t_ns, raw in reader.messages():
+            bar.update(1, f'{len(frames)} frames')
+            clock['now'] = int(t_ns)
+            topic = conn.topic
+            frame = None
+            if topic == p['input.odometry']:
+                msg = reader.deserialize(raw, conn.msgtype)
+                pipe.on_odom(msg)
+                try:
+                    pp, o = msg.pose.pose.position, msg.pose.pose.orientation
+                    odom.append((bag2nus.stamp_ns(msg.header), [float(pp.x), float(pp.y), float(pp.z)],
+                                 geo.xyzw_to_wxyz([o.x, o.y, o.z, o.w])))
+                except (AttributeError, TypeError, ValueError):
+                    pass
+            elif topic == lidar_topic:
+                frame = pipe.on_cloud(reader.deserialize(raw, conn.msgtype))
+            elif topic in cam_topics:
+                kind, i = cam_topics[topic]
+                msg = reader.deserialize(raw, conn.msgtype)
+                if kind == 'image':
+                    frame = pipe.on_image(i, msg)
+                else:
+                    pipe.on_camera_info(i, msg)
+            if frame is not None and key_stamps is not None and keyframes_only and len(
+                    key_stamps):
+                if np.min(np.abs(key_stamps - frame.stamp_ns)) > 50_000_000:
+                    frame = None
+            if frame is not None and not (max_frames and len(frames) >= max_frames):
+                res = pipe.process(frame)
+                if res is not None:
+                    forward_ms.append(res.timings_ms['inference'])
+                    msgs = builder.build(res)
+                    for key in ('markers', 'hazard_map', 'objects'):
+                        write(key, msgs[key], t_ns)
+                    write('diagnostics', builder.diagnostics(pipe, res.frame.stamp_ns, {
+                        'model': model.cfg.name}), t_ns)
+                    frames.append((res.frame.stamp_ns, res.detections_lidar, res.degraded))
+            if pipe.check_timeout(t_ns):
+                msgs = builder.clear(cfg.output_frame or lidar_frame, t_ns)
+                write('markers', msgs['markers'], t_ns)
+                write('hazard_map', msgs['hazard_map'], t_ns)
+        bar.close()
+        wall = time.perf_counter() - wall0
+        if writer is not None:
+            writer.close()
+    t_bl = P.matrix(p['T_base_lidar'])
+    results, gt_res = _nusc(frames, odom, gt, scene, t_bl, key_stamps)
+    meta = {'use_camera': True, 'use_lidar': True, 'use_radar': False, 'use_map': False,
+            'use_external': False}
+    with open(out / 'results_nusc.json', 'w') as f:
+        json.dump({'meta': meta, 'results': results}, f, sort_keys=True)
+    summary = {'bag': str(bag), 'out': str(out), 'frames': len(frames),
+               'degraded_frames': sum(1 for f in frames if f[2]),
+               'detections': sum(len(f[1]) for f in frames), 'wall_s': wall,
+               'forward_s': sum(forward_ms) / 1e3, 'stats': pipe.stats,
+               'results': str(out / 'results_nusc.json'),
+               'bag_out': str(out / 'bag') if write_bag else None}
+    if gt_res is not None and evaluate:
+        from scafusion_core.eval.cli import run
+        from scafusion_core.eval.metrics import EvalConfig
+        pcr = cfg.point_cloud_range
+        rng = float(min(abs(v) for v in (pcr[0], pcr[1], pcr[3], pcr[4])))
+        ecfg = EvalConfig(class_range={c: rng for c in cfg.class_names})
+        metrics = run(results, gt_res, ecfg, str(out / 'eval'), meta, plots=plots,
+                      verbose=verbose)
+        summary['mAP'] = float(metrics.mean_ap)
+        summary['NDS'] = float(metrics.nd_score)
+        summary['eval_dir'] = str(out / 'eval')
+        plots_dir = out / 'eval' / 'plots'
+        summary['figures'] = sorted(str(x) for x in plots_dir.glob('*.png')) if plots else []
+    with open(out / 'summary.json', 'w') as f:
+        json.dump(summary, f, indent=1, default=str)
+    return summary
+
+
+def _nusc(frames, odom, gt, scene, t_bl, key_stamps):
+    """Results-format predictions (and GT) in the odometry frame, bag2nus tokens."""
+    from scafusion_core.data import bag2nus
+    from scafusion_core.data import geometry as geo
+    if not odom:
+        return {}, None
+    odom.sort(key=lambda r: r[0])
+    st = np.array([r[0] for r in odom], np.int64)
+    tr = np.array([r[1] for r in odom], float)
+    qs = np.array([r[2] for r in odom], float)
+
+    def glob_lidar(ns):
+        t, q = geo.interpolate_pose(st, tr, qs, ns)
+        return geo.transform_matrix(t, q) @ t_bl
+
+    def tok(ns):
+        return bag2nus.token(scene, 'sample', int(ns) // 1000)
+    results = {}
+    kf_by_stamp = {}
+    if gt is not None:
+        for kf in gt.get('keyframes', []):
+            kf_by_stamp[int(kf['stamp_ns'])] = kf
+    frame_stamps = np.array([f[0] for f in frames], np.int64)
+    for stamp, dets, _ in frames:
+        if key_stamps is not None and len(key_stamps):
+            j = int(np.argmin(np.abs(key_stamps - stamp)))
+            if abs(int(key_stamps[j]) - stamp) > 50_000_000:
+                continue
+        m = glob_lidar(stamp)
+        ego = (m @ np.linalg.inv(t_bl))[:3, 3]
+        boxes = []
+        order = np.argsort(-dets.scores, kind='stable')[:500]
+        for k in order:
+            b = dets.boxes[k]
+            t, q, v = _box_global(b, m)
+            boxes.append(_result_box(tok(stamp), t, q, v, b[3:6], dets.class_names[
+                dets.labels[k]], dets.scores[k], ego))
+        results[tok(stamp)] = boxes
+    if gt is None:
+        return results, None
+    gt_res = {}
+    for s_ns, kf in sorted(kf_by_stamp.items()):
+        if len(frame_stamps) == 0 or np.min(np.abs(frame_stamps - s_ns)) > 50_000_000:
+            continue
+        j = int(np.argmin(np.abs(frame_stamps - s_ns)))
+        scan_ns = int(frame_stamps[j])
+        m = glob_lidar(scan_ns)
+        ego = (m @ np.linalg.inv(t_bl))[:3, 3]
+        lst = []
+        for b in kf.get('boxes', []):
+            arr = np.array([*b['center'], *b['size'], b['yaw'], *list(b.get(
+                'velocity', [0.0, 0.0]))[:2]], float)
+            t, q, v = _box_global(arr, m)
+            box = _result_box(tok(scan_ns), t, q, v, arr[3:6], b['class'], -1.0, ego)
+            if b.get('num_lidar_pts') is not None:
+                box['num_pts'] = int(b['num_lidar_pts'])
+            lst.append(box)
+        gt_res[tok(scan_ns)] = lst
+    results = {k: v for k, v in results.items() if k in gt_res}
+    return results, gt_res
+
+
+def build_parser():
+    """Argument parser of ``scafusion replay``."""
+    ap = argparse.ArgumentParser(prog='scafusion replay', description=__doc__.split('\n')[0])
+    ap.add_argument('bag', help='rosbag2 folder (with ground_truth.json for evaluation)')
+    ap.add_argument('--checkpoint', default='', help='deploy checkpoint (default: shipped)')
+    ap.add_argument('--out', default=None, help='output folder (default outputs/replay/NAME)')
+    ap.add_argument('--params-file', default=None, help='node parameter YAML')
+    ap.add_argument('--device', default=None, help='cpu or cuda')
+    ap.add_argument('--keyframes-only', action='store_true',
+                    help='run the model on ground-truth keyframes only (2 Hz)')
+    ap.add_argument('--max-frames', type=int, default=0, help='stop inferring after N frames')
+    ap.add_argument('--no-plots', action='store_true', help='no PNG figures')
+    ap.add_argument('--quiet', action='store_true', help='no progress bar')
+    return ap
+
+
+def main(argv=None) -> int:
+    """Entry point of ``scafusion replay``."""
+    args = build_parser().parse_args(argv)
+    ov = {'device': args.device} if args.device else {}
+    try:
+        s = replay(args.bag, args.checkpoint, args.out, args.params_file, ov,
+                   keyframes_only=args.keyframes_only, max_frames=args.max_frames,
+                   progress=not args.quiet, plots=not args.no_plots)
+    except (CheckpointMissing, FileNotFoundError, ValueError) as e:
+        print(f'scafusion replay: error: {e}', file=sys.stderr)
+        return 1
+    print(json.dumps({k: s[k] for k in ('frames', 'detections', 'wall_s', 'forward_s', 'out')
+                      if k in s} | {k: s[k] for k in ('mAP', 'NDS') if k in s}))
+    return 0
+
+
+if __name__ == '__main__':
+    os.environ.setdefault('PYTHONHASHSEED', '0')
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""A faithful, rclpy-free replica of Jazzy's ``message_filters.ApproximateTimeSynchronizer``.
+
+``ApproxTimeSync(n_inputs, queue_size, slop_s)`` reproduces ros2/message_filters 4.11.2
+(``src/message_filters/__init__.py``) step for step (``docs``: research ros.md §2.3):
+
+1. the stamp is ``header.stamp`` in integer nanoseconds (``slop`` too, as ``Duration`` does);
+   headerless messages are dropped unless ``allow_headerless`` (then the clock gives the stamp);
+2. under a plain lock, ``Q[i][t] = msg`` (a duplicate stamp overwrites), then ``Q[i]`` is
+   trimmed to ``queue_size`` by deleting its minimum key (the new message can be evicted);
+3. for every other input j the candidates are the keys with ``|s - t| <= slop`` sorted by
+   ``|s - t|`` (stable); an input without candidates ends the call (the message stays queued);
+4. ``itertools.product`` over the candidate lists (last input fastest), ``t`` inserted at i;
+   the first combination with ``max - min < slop`` (strict) whose stamps are all still queued
+   wins;
+5. its messages are emitted in input order, their keys deleted, and the search stops.
+
+``strict_compat=True`` (the default) is bug-compatible: the callback runs while the lock is
+held and an exception in it leaves the lock held forever; older unmatched messages linger and
+can be emitted after newer sets; ``slop = 0`` never matches. ``strict_compat=False`` (the
+*safe* mode) adds try/finally around the lock, calls the callbacks after releasing it, drops
+queued messages not newer than the last emitted set, uses the supplied node clock for
+headerless messages and counts ``matched``, ``evicted`` and ``no_candidate``.
+"""
+import itertools
+import threading
+from typing import Callable, Dict, List, Optional
+
+
+def header_stamp_ns(msg) -> Optional[int]:
+    """Return ``msg.header.stamp`` in nanoseconds, or None for a headerless message."""
+    header = getattr(msg, 'header', None)
+    if header is None:
+        return None
+    stamp = header.stamp
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class ApproxTimeSync:
+    """Approximate-time synchroniser over ``n_inputs`` inputs (see the module docstring).
+
+    Args:
+        n_inputs: number of inputs (>= 1).
+        queue_size: per-input queue length.
+        slop_s: maximum stamp spread in seconds (strictly less than, as Jazzy).
+        allow_headerless: accept messages without a header (stamped by ``clock``).
+        clock: ``() -> int`` nanoseconds for headerless messages (default: wall time; Jazzy
+            uses a fresh ``ROSClock``, i.e. system time even with ``use_sim_time``).
+        strict_compat: bug-compatible mode (True) or safe mode (False).
+        stamp_getter: ``msg -> int ns or None`` (default: ``header.stamp``).
+    """
+
+    def __init__(self, n_inputs: int, queue_size: int, slop_s: float,
+                 allow_headerless: bool = False, clock: Optional[Callable[[], int]] = None,
+                 strict_compat: bool = True,
+                 stamp_getter: Callable[[object], Optional[int]] = header_stamp_ns):
+        if n_inputs < 1:
+            raise ValueError('ApproxTimeSync: n_inputs must be >= 1')
+        if queue_size < 1:
+            raise ValueError('ApproxTimeSync: queue_size must be >= 1')
+        self.n = int(n_inputs)
+        self.queue_size = int(queue_size)
+        # rclpy Duration(seconds=slop) keeps integer nanoseconds (truncation)
+        self.slop = int(float(slop_s) * 1e9)
+        self.allow_headerless = bool(allow_headerless)
+        self.clock = clock
+        self.strict_compat = bool(strict_compat)
+        self.stamp_getter = stamp_getter
+        self.queues: List[Dict[int, object]] = [{} for _ in range(self.n)]
+        self.lock = threading.Lock()
+        self.callbacks: Dict[int, tuple] = {}
+        self._next_id = 0
+        self.last_emitted_ns: Optional[int] = None
+        self.stats = {'matched': 0, 'evicted': 0, 'no_candidate': 0, 'headerless_dropped': 0,
+                      'stale_dropped': 0}
+
+    # ----------------------------------------------------------------- SimpleFilter API
+    def registerCallback(self, cb, *args) -> int:  # noqa: N802 (message_filters name)
+        """Register ``cb(*msgs, *args)``; return its connection id."""
+        conn = self._next_id
+        self._next_id += 1
+        self.callbacks[conn] = (cb, args)
+        return conn
+
+    register_callback = registerCallback
+
+    def _signal(self, msgs):
+        for cb, args in list(self.callbacks.values()):
+            cb(*(msgs + list(args)))
+
+    def _now_ns(self) -> int:
+        if self.clock is not None:
+            return int(self.clock())
+        import time
+        return time.time_ns()
+
+    # ----------------------------------------------------------------- the algorithm
+    def add(self, index: int, msg) -> Optional[list]:
+        """Feed ``msg`` on input ``index``; return the emitted set (or None)."""
+        if not 0 <= index < self.n:
+            raise IndexError(f'ApproxTimeSync: input {index} out of range [0, {self.n})')
+        t = self.stamp_getter(msg)
+        if t is None:
+            if not self.allow_headerless:
+                self.stats['headerless_dropped'] += 1
+                return None
+            t = self._now_ns()
+        if self.strict_compat:
+            return self._add_compat(index, t, msg)
+        return self._add_safe(index, t, msg)
+
+    def _insert(self, index, t, msg):
+        q = self.queues[index]
+        q[t] = msg
+        while len(q) > self.queue_size:
+            del q[min(q)]
+            self.stats['evicted'] += 1
+
+    def _search(self, index, t):
+        """Return the matched stamps per input (input order) or None."""
+        if t not in self.queues[index]:
+            # evicted by its own trim: Jazzy still searches, and the presence check fails
+            pass
+        cands = []
+        for j in range(self.n):
+            if j == index:
+                continue
+            c = [s for s in self.queues[j] if abs(s - t) <= self.slop]
+            if not c:
+                self.stats['no_candidate'] += 1
+                return None
+            c.sort(key=lambda s: abs(s - t))
+            cands.append(c)
+        for combo in itertools.product(*cands):
+            stamps = list(combo)
+            stamps.insert(index, t)
+            if max(stamps) - min(stamps) < self.slop and all(
+                    s in self.queues[k] for k, s in enumerate(stamps)):
+                return stamps
+        return None
+
+    def _pop(self, stamps):
+        msgs = [self.queues[k][s] for k, s in enumerate(stamps)]
+        for k, s in enumerate(stamps):
+            del self.queues[k][s]
+        self.stats['matched'] += 1
+        return msgs
+
+    def _add_compat(self, index, t, msg):
+        self.lock.acquire()  # no try/finally: faithful to Jazzy (ros.md §2.4)
+        self._insert(index, t, msg)
+        stamps = self._search(index, t)
+        if stamps is None:
+            self.lock.release()
+            return None
+        msgs = self._pop(stamps)
+        self._signal(msgs)  # raising here leaves the lock held, as in Jazzy
+        self.lock.release()
+        return msgs
+
+    def _add_safe(self, index, t, msg):
+        msgs = None
+        with self.lock:
+            if self.last_emitted_ns is not None and t <= self.last_emitted_ns:
+                self.stats['stale_dropped'] += 1
+                return None
+            self._insert(index, t, msg)
+            stamps = self._search(index, t)
+            if stamps is not None:
+                msgs = self._pop(stamps)
+                newest = max(stamps)
+                self.last_emitted_ns = newest
+                for q in self.queues:
+                    for s in [s for s in q if s <= newest]:
+                        del q[s]
+                        self.stats['stale_dropped'] += 1
+        if msgs is not None:
+            self._signal(msgs)
+        return msgs
+
+    def reset(self):
+        """Forget every queued message (e.g. after a time jump)."""
+        with self.lock:
+            self.queues = [{} for _ in range(self.n)]
+            self.last_emitted_ns = None

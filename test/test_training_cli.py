@@ -1,0 +1,94 @@
+"""``scafusion train`` end to end on a converted fixture bag, exact resume, eval --checkpoint."""
+import json
+
+import pytest
+import torch
+
+from scafusion_core import cli
+from scafusion_core.checkpoint import read_torch
+from scafusion_core.eval import cli as eval_cli
+from test_training_utils import make_dataroot, tiny_preset  # noqa: F401  (fixture)
+
+
+@pytest.fixture(scope='module')
+def root(tmp_path_factory):
+    return make_dataroot(tmp_path_factory.mktemp('train'), n_scans=11)   # 3 samples
+
+
+def _argv(root, work, *extra):
+    return ['train', '--preset', 'tiny-test', '--dataroot', str(root), '--version',
+            'v1.0-lunar', '--split', 'train', '--work-dir', str(work), '--threads', '1',
+            '--no-progress', *extra]
+
+
+def test_train_cli_and_eval_checkpoint(root, tmp_path, tiny_preset):  # noqa: F811
+    work = tmp_path / 'w'
+    assert cli.main(_argv(root, work, '--max-iters', '2', '--batch-size', '2')) == 0
+    ck = read_torch(str(work / 'latest.pt'))
+    assert set(ck) >= {'model', 'optimizer', 'scheduler', 'scaler', 'epoch', 'iter', 'rng',
+                       'meta', 'train_cfg'}
+    assert ck['iter'] == 2 and ck['epoch'] == 2 and ck['meta']['preset'] == 'tiny-test'
+    assert (work / 'epoch_1.pt').exists() and (work / 'epoch_2.pt').exists()
+    lines = [json.loads(s) for s in (work / 'log.jsonl').read_text().splitlines()]
+    assert [r['iter'] for r in lines] == [1, 2]
+    for key in ('loss', 'loss_heatmap', 'layer_-1_loss_cls', 'layer_-1_loss_bbox',
+                'loss/align_loss', 'aux/heatmap/task0', 'lr', 'time', 'grad_norm'):
+        assert key in lines[0], key
+    assert lines[0]['lr'] == pytest.approx(1e-3 / 3)      # warm-up starts at lr / 3
+    out = tmp_path / 'eval'
+    rc = eval_cli.main(['--checkpoint', str(work / 'latest.pt'), '--dataroot', str(root),
+                        '--version', 'v1.0-lunar', '--split', 'train', '--out', str(out)])
+    assert rc == 0
+    summary = json.loads((out / 'metrics_summary.json').read_text())
+    assert set(summary['label_aps']) == {'meteor', 'platform'}
+    res = json.loads((out / 'results_nusc.json').read_text())
+    assert len(res['results']) == 3
+
+
+def test_train_refuses_bad_input(root, tmp_path, tiny_preset):  # noqa: F811
+    assert cli.main(_argv(root, tmp_path / 'a', '--split', 'lunar_benchmark')) == 1
+    assert cli.main(_argv(root, tmp_path / 'b', '--row', '01', '--no-sca')) == 1
+    assert cli.main(_argv(root, tmp_path / 'c', '--stage', 'full')) == 1
+
+
+def test_resume_is_exact(root, tmp_path, tiny_preset):  # noqa: F811
+    common = ('--max-iters', '4', '--batch-size', '1', '--no-catb', '--seed', '3')
+    a, b = tmp_path / 'a', tmp_path / 'b'
+    assert cli.main(_argv(root, a, *common)) == 0
+    assert cli.main(_argv(root, b, *common, '--stop-after', '2')) == 0
+    mid = read_torch(str(b / 'latest.pt'))
+    assert mid['iter'] == 2 and mid['epoch'] == 0       # 3 samples per epoch: mid-epoch stop
+    assert cli.main(_argv(root, b, *common, '--resume', str(b / 'latest.pt'))) == 0
+    ca, cb = read_torch(str(a / 'latest.pt')), read_torch(str(b / 'latest.pt'))
+    assert ca['iter'] == cb['iter'] == 4
+    for k, v in ca['model'].items():
+        assert torch.equal(v, cb['model'][k]), k
+    for (ka, sa), (kb, sb) in zip(ca['optimizer']['state'].items(),
+                                  cb['optimizer']['state'].items()):
+        assert ka == kb
+        for name in sa:
+            assert torch.equal(torch.as_tensor(sa[name]), torch.as_tensor(sb[name]))
+    assert ca['optimizer']['param_groups'][0]['lr'] == cb['optimizer']['param_groups'][0]['lr']
+    assert ca['scheduler'] == cb['scheduler']
+    assert torch.equal(ca['rng']['torch'], cb['rng']['torch'])
+    assert torch.equal(ca['rng']['numpy']['keys'], cb['rng']['numpy']['keys'])
+    assert ca['rng']['python'] == cb['rng']['python']
+    la = [json.loads(s) for s in (a / 'log.jsonl').read_text().splitlines()]
+    lb = [json.loads(s) for s in (b / 'log.jsonl').read_text().splitlines()]
+    assert [r['loss'] for r in la] == [r['loss'] for r in lb]
+    assert [r['lr'] for r in la] == [r['lr'] for r in lb]
+
+
+def test_ablate_writes_table(root, tmp_path, tiny_preset):  # noqa: F811
+    work = tmp_path / 'abl'
+    rc = cli.main(['ablate', '--preset', 'tiny-test', '--dataroot', str(root), '--version',
+                   'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
+                   '--work-dir', str(work), '--rows', '01', '--max-iters', '1',
+                   '--batch-size', '2', '--threads', '1', '--no-progress'])
+    assert rc == 0
+    table = (work / 'ablation.md').read_text()
+    assert '| Row | Name | Mona | CAM | CATB | SCA | mAP | NDS | AP meteor | AP platform |' in table
+    assert '| 01 | BEVFusion |' in table
+    data = json.loads((work / 'ablation.json').read_text())
+    assert [r['row'] for r in data['rows']] == ['01']
+    assert set(data['rows'][0]['class_ap']) == {'meteor', 'platform'}
