@@ -15,7 +15,8 @@ def main(argv=None) -> int:
     """Entry point of ``scafusion demo``."""
     ap = argparse.ArgumentParser(prog='scafusion demo', description=__doc__.split('\n')[0])
     ap.add_argument('--cache', default='outputs/demo', help='cache / output folder')
-    ap.add_argument('--seed', type=int, default=7)
+    ap.add_argument('--seed', type=int, default=9005,
+                    help='scene seed (default: a held-out benchmark seed, never trained on)')
     ap.add_argument('--duration', type=float, default=6.0, help='seconds of driving')
     ap.add_argument('--width', type=int, default=640)
     ap.add_argument('--height', type=int, default=400)
@@ -60,6 +61,10 @@ def main(argv=None) -> int:
     print(f'demo: output bag  {s["bag_out"]}')
     print(f'demo: results     {s["results"]}')
     if 'eval_dir' in s:
+        table = os.path.join(s['eval_dir'], 'metrics_table.md')
+        if os.path.exists(table):
+            with open(table) as f:
+                print('\n' + f.read())
         print(f'demo: report      {s["eval_dir"]}')
         for f in s.get('figures', []):
             print(f'demo: figure      {f}')

@@ -30,23 +30,13 @@ import torch
 
 from scafusion_core.data import augment
 from scafusion_core.data import geometry as geo
+from scafusion_core.data.categories import CATEGORY_TO_DETECTION
 
 NUSCENES_CLASSES = ('car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
                     'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone')
 LUNAR_CLASSES = ('meteor', 'platform')
 CAMERA_ORDER = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK', 'CAM_BACK_LEFT',
                 'CAM_BACK_RIGHT')
-# nuscenes-devkit eval/detection/utils.py category_to_detection_name
-CATEGORY_TO_DETECTION = {
-    'movable_object.barrier': 'barrier', 'vehicle.bicycle': 'bicycle',
-    'vehicle.bus.bendy': 'bus', 'vehicle.bus.rigid': 'bus', 'vehicle.car': 'car',
-    'vehicle.construction': 'construction_vehicle', 'vehicle.motorcycle': 'motorcycle',
-    'human.pedestrian.adult': 'pedestrian', 'human.pedestrian.child': 'pedestrian',
-    'human.pedestrian.construction_worker': 'pedestrian',
-    'human.pedestrian.police_officer': 'pedestrian',
-    'movable_object.trafficcone': 'traffic_cone', 'vehicle.trailer': 'trailer',
-    'vehicle.truck': 'truck',
-}
 
 
 def detection_name(category):

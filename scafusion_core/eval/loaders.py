@@ -14,17 +14,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-# The devkit's ``category_to_detection_name`` table.
-NUSCENES_CATEGORY_MAP = {
-    'movable_object.barrier': 'barrier', 'vehicle.bicycle': 'bicycle',
-    'vehicle.bus.bendy': 'bus', 'vehicle.bus.rigid': 'bus', 'vehicle.car': 'car',
-    'vehicle.construction': 'construction_vehicle', 'vehicle.motorcycle': 'motorcycle',
-    'human.pedestrian.adult': 'pedestrian', 'human.pedestrian.child': 'pedestrian',
-    'human.pedestrian.construction_worker': 'pedestrian',
-    'human.pedestrian.police_officer': 'pedestrian',
-    'movable_object.trafficcone': 'traffic_cone', 'vehicle.trailer': 'trailer',
-    'vehicle.truck': 'truck',
-}
+from scafusion_core.data.categories import CATEGORY_TO_DETECTION
+
+NUSCENES_CATEGORY_MAP = CATEGORY_TO_DETECTION
 BIKE_RACK = 'static_object.bicycle_rack'
 LIDAR_CHANNEL = 'LIDAR_TOP'
 BOX_FIELDS = ('translation', 'size', 'rotation', 'velocity', 'detection_name')
