@@ -22,7 +22,8 @@ ARROW, LINE_LIST, TEXT_VIEW_FACING = 0, 5, 9
 ADD, DELETE, DELETEALL = 0, 2, 3
 
 DEFAULT_COLOURS = {
-    'car': (1.0, 0.62, 0.0), 'truck': (1.0, 0.39, 0.28), 'construction_vehicle': (0.91, 0.59, 0.48),
+    'car': (1.0, 0.62, 0.0), 'truck': (1.0, 0.39, 0.28),
+    'construction_vehicle': (0.91, 0.59, 0.48),
     'bus': (1.0, 0.27, 0.0), 'trailer': (1.0, 0.55, 0.0), 'barrier': (0.44, 0.5, 0.56),
     'motorcycle': (1.0, 0.24, 0.39), 'bicycle': (0.86, 0.08, 0.24),
     'pedestrian': (0.0, 0.0, 0.9), 'traffic_cone': (0.18, 0.31, 0.31),

@@ -2,7 +2,6 @@
 import json
 from typing import Optional
 
-import torch
 
 from scafusion_core.checkpoint import (CheckpointError, deploy_state_dict, load_into,
                                        read_safetensors, read_torch, save_safetensors)

@@ -61,10 +61,6 @@ def main(argv=None) -> int:
     print(f'demo: output bag  {s["bag_out"]}')
     print(f'demo: results     {s["results"]}')
     if 'eval_dir' in s:
-        table = os.path.join(s['eval_dir'], 'metrics_table.md')
-        if os.path.exists(table):
-            with open(table) as f:
-                print('\n' + f.read())
         print(f'demo: report      {s["eval_dir"]}')
         for f in s.get('figures', []):
             print(f'demo: figure      {f}')

@@ -25,6 +25,7 @@ from typing import Optional
 
 import numpy as np
 
+from scafusion_core.data.categories import default_attribute, YAW_PERIOD_PI_CLASSES
 from scafusion_ros import params as P
 from scafusion_ros.pipeline import (CheckpointMissing, DetectionPipeline, load_model,
                                     OutputBuilder, PipelineConfig)
@@ -34,7 +35,6 @@ OUT_TOPICS = {'markers': ('/scafusion_node/output/markers',
               'hazard_map': ('/scafusion_node/output/hazard_map', 'nav_msgs/msg/OccupancyGrid'),
               'objects': ('/scafusion_node/output/objects', 'sensor_msgs/msg/PointCloud2'),
               'diagnostics': ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')}
-MOVING_SPEED = 0.2
 
 
 def scene_name_of(bag) -> str:
@@ -102,8 +102,7 @@ def _result_box(token, tr, q, v, lwh, name, score, ego, attr=True):
             'velocity': [round(float(v[0]), 6), round(float(v[1]), 6)],
             'ego_translation': [round(float(tr[i] - ego[i]), 6) for i in range(3)],
             'detection_name': name, 'detection_score': round(float(score), 6),
-            'attribute_name': (f'{name}.moving' if speed > MOVING_SPEED else f'{name}.static')
-            if attr else ''}
+            'attribute_name': default_attribute(name, speed) if attr else ''}
 
 
 def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Optional[str] =
@@ -194,7 +193,8 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                 pipe.on_odom(msg)
                 try:
                     pp, o = msg.pose.pose.position, msg.pose.pose.orientation
-                    odom.append((bag2nus.stamp_ns(msg.header), [float(pp.x), float(pp.y), float(pp.z)],
+                    odom.append((bag2nus.stamp_ns(msg.header),
+                                 [float(pp.x), float(pp.y), float(pp.z)],
                                  geo.xyzw_to_wxyz([o.x, o.y, o.z, o.w])))
                 except (AttributeError, TypeError, ValueError):
                     pass
@@ -246,7 +246,9 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         from scafusion_core.eval.metrics import EvalConfig
         pcr = cfg.point_cloud_range
         rng = float(min(abs(v) for v in (pcr[0], pcr[1], pcr[3], pcr[4])))
-        ecfg = EvalConfig(class_range={c: rng for c in cfg.class_names})
+        ecfg = EvalConfig(class_range={c: rng for c in cfg.class_names},
+                          yaw_period_pi=tuple(c for c in cfg.class_names
+                                              if c in YAW_PERIOD_PI_CLASSES))
         metrics = run(results, gt_res, ecfg, str(out / 'eval'), meta, plots=plots,
                       verbose=verbose)
         summary['mAP'] = float(metrics.mean_ap)

@@ -16,8 +16,8 @@ K = [500.0, 0, 320, 0, 510, 240, 0, 0, 1]
 
 def cinfo(model, d, backend=None):
     m = CameraInfo(width=640, height=480, distortion_model=model, d=list(d), k=K,
-                   r=[1.0, 0, 0, 0, 1, 0, 0, 0, 1], p=[500.0, 0, 320, 0, 0, 510, 240, 0, 0, 0,
-                                                      1, 0])
+                   r=[1.0, 0, 0, 0, 1, 0, 0, 0, 1],
+                   p=[500.0, 0, 320, 0, 0, 510, 240, 0, 0, 0, 1, 0])
     m.header.frame_id = 'cam'
     return m
 

@@ -107,7 +107,8 @@ def _forward_inputs(seed=0):
     img_feat = torch.randn(1, 2, 32, 8, 22, generator=g)
     pts = torch.cat([torch.rand(400, 3, generator=g) * torch.tensor([30.0, 30.0, 3.0])
                      - torch.tensor([15.0, 15.0, 1.0]), torch.rand(400, 2, generator=g)], 1)
-    return img_feat, [pts], c2l, k, _img_aug(0.9, (-4.0, -2.0)), _rt(0.3, (0.5, 0.2, 0.0))[None], l2i
+    lidar_aug = _rt(0.3, (0.5, 0.2, 0.0))[None]
+    return img_feat, [pts], c2l, k, _img_aug(0.9, (-4.0, -2.0)), lidar_aug, l2i
 
 
 def test_forward_shapes_lean_equals_reference():

@@ -19,8 +19,8 @@ def test_unknown_verb_fails(capsys):
 
 def test_every_verb_module_is_importable_and_has_main():
     for verb, (module, _) in cli.VERBS.items():
-        proc = subprocess.run([sys.executable, '-c', f'import {module} as m; assert callable(m.main)'],
-                              capture_output=True, text=True)
+        code = f'import {module} as m; assert callable(m.main)'
+        proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True)
         assert proc.returncode == 0, f'verb {verb}: {proc.stderr[-2000:]}'
 
 

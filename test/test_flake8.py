@@ -14,7 +14,8 @@ def test_flake8():
     paths = [os.path.join(ROOT, p) for p in
              ('scafusion_core', 'scafusion_ros', 'msg_adapters', 'test', 'bench', 'setup.py')]
     paths = [p for p in paths if os.path.exists(p)]
+    # paths before --exclude: its nargs='*' would swallow them
     rc, errors = ament_flake8.main_with_errors(
-        argv=['--config', os.path.join(ROOT, 'test', 'flake8.ini'), '--exclude', *EXCLUDE,
-              *paths])
+        argv=[*paths, '--config', os.path.join(ROOT, 'test', 'flake8.ini'),
+              '--exclude', *EXCLUDE])
     assert rc == 0, f'Found {len(errors)} code style errors / warnings:\n' + '\n'.join(errors)

@@ -77,8 +77,8 @@ def test_rocks_differ_in_shape(scene):
     d[np.arange(len(rocks)), np.arange(len(rocks))] = np.inf
     assert d.min() > 0.02
     # partly buried: the visible box is lower than the full rock
-    buried = [r.center[2] - r.axes[2] * r.gmax < scene.terrain.height(r.center[:1],
-                                                                        r.center[1:2])[0]
+    buried = [r.center[2] - r.axes[2] * r.gmax
+              < scene.terrain.height(r.center[:1], r.center[1:2])[0]
               for r in rocks]
     assert np.mean(buried) > 0.8
 

@@ -87,7 +87,8 @@ def test_ablate_writes_table(root, tmp_path, tiny_preset):  # noqa: F811
                    '--batch-size', '2', '--threads', '1', '--no-progress'])
     assert rc == 0
     table = (work / 'ablation.md').read_text()
-    assert '| Row | Name | Mona | CAM | CATB | SCA | mAP | NDS | AP meteor | AP platform |' in table
+    header = '| Row | Name | Mona | CAM | CATB | SCA | mAP | NDS | AP meteor | AP platform |'
+    assert header in table
     assert '| 01 | BEVFusion |' in table
     data = json.loads((work / 'ablation.json').read_text())
     assert [r['row'] for r in data['rows']] == ['01']

@@ -4,6 +4,7 @@ import pytest
 
 from msg_adapters.detections import Detections
 from scafusion_core.data import geometry as geo
+from scafusion_core.data.categories import default_attribute
 from scafusion_core.eval import loaders
 from scafusion_core.training import inference
 from test_training_utils import make_dataroot, tiny_config
@@ -37,7 +38,9 @@ def test_gt_box_roundtrip_to_global(root):
             # same rotation (quaternions up to sign)
             np.testing.assert_allclose(geo.quat_to_rot(p['rotation']),
                                        geo.quat_to_rot(r['rotation']), atol=1e-4)
-            assert p['attribute_name'] == '' and 0 < p['detection_score'] <= 1
+            assert p['attribute_name'] == default_attribute(
+                p['detection_name'], float(np.hypot(*p['velocity'][:2])))
+            assert 0 < p['detection_score'] <= 1
             checked += 1
     assert checked == 6
     # and the evaluator scores this perfect prediction as mAP 1

@@ -40,12 +40,12 @@ import numpy as np
 
 from scafusion_core.data import benchmark
 from scafusion_core.data import geometry as geo
+from scafusion_core.data.categories import MOVING_SPEED  # GT attribute threshold (m/s)
 
 LIDAR_CHANNEL = 'LIDAR_TOP'
 CAMERA_CHANNEL = 'CAM_FRONT'
 _NS = uuid.UUID('6f1c3b52-5d0e-4c1e-9a57-2f7f1e0a5c11')
 _POINT_DTYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
-MOVING_SPEED = 0.2  # m/s: attribute '<class>.moving' above, '<class>.static' below
 
 
 def token(*parts) -> str:

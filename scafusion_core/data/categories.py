@@ -10,3 +10,43 @@ CATEGORY_TO_DETECTION = {
     'movable_object.trafficcone': 'traffic_cone', 'vehicle.trailer': 'trailer',
     'vehicle.truck': 'truck',
 }
+
+#: Speed (m/s) above which a predicted box counts as moving when its attribute is chosen.
+MOVING_SPEED = 0.2
+
+# mmdetection3d's ``NuScenesDataset.DefaultAttribute`` (used when the speed rule is silent).
+_NUSCENES_DEFAULT_ATTRIBUTE = {
+    'car': 'vehicle.parked', 'pedestrian': 'pedestrian.moving', 'trailer': 'vehicle.parked',
+    'truck': 'vehicle.parked', 'bus': 'vehicle.moving', 'motorcycle': 'cycle.without_rider',
+    'construction_vehicle': 'vehicle.parked', 'bicycle': 'cycle.without_rider',
+    'barrier': '', 'traffic_cone': '',
+}
+_VEHICLES = ('car', 'construction_vehicle', 'bus', 'truck', 'trailer')
+
+
+def default_attribute(name: str, speed: float) -> str:
+    """Attribute of a predicted box from its class and BEV speed (mmdet3d's rule).
+
+    nuScenes classes follow mmdetection3d's ``output_to_nusc_box`` convention; any other class
+    gets the Bag2nuS attributes ``<class>.moving`` / ``<class>.static``.
+    """
+    moving = float(speed) > MOVING_SPEED
+    if name not in _NUSCENES_DEFAULT_ATTRIBUTE:
+        return f'{name}.moving' if moving else f'{name}.static'
+    if moving:
+        if name in _VEHICLES:
+            return 'vehicle.moving'
+        if name in ('bicycle', 'motorcycle'):
+            return 'cycle.with_rider'
+    else:
+        if name == 'pedestrian':
+            return 'pedestrian.standing'
+        if name == 'bus':
+            return 'vehicle.stopped'
+    return _NUSCENES_DEFAULT_ATTRIBUTE[name]
+
+
+#: Lunar classes whose box heading is only defined up to pi: a rock has no front and a platform
+#: is a rectangle, so the simulator's yaw (length along the long axis) is ambiguous by 180 deg.
+#: Evaluate them like the devkit's barrier (``--yaw-period-pi``).
+YAW_PERIOD_PI_CLASSES = ('meteor', 'platform')

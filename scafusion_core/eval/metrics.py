@@ -64,7 +64,8 @@ class EvalConfig:
         """Validate the configuration."""
         self.dist_ths = tuple(float(d) for d in self.dist_ths)
         if self.dist_th_tp not in self.dist_ths:
-            raise ValueError(f'dist_th_tp {self.dist_th_tp} must be one of dist_ths {self.dist_ths}')
+            raise ValueError(f'dist_th_tp {self.dist_th_tp} must be one of dist_ths '
+                             f'{self.dist_ths}')
         if not 0 <= self.min_precision < 1 or not 0 <= self.min_recall <= 1:
             raise ValueError('min_precision must be in [0, 1) and min_recall in [0, 1]')
         for name, metrics in self.ignore_tp.items():
@@ -181,7 +182,7 @@ def cummean(x: np.ndarray) -> np.ndarray:
 
 
 def scale_iou(size_gt: np.ndarray, size_pred: np.ndarray) -> np.ndarray:
-    """Compute the IoU of centre- and orientation-aligned boxes, sizes ``(..., 3)`` (all must be > 0)."""
+    """Compute the IoU of centre- and orientation-aligned boxes, sizes ``(..., 3)`` (all > 0)."""
     size_gt = np.asarray(size_gt, float)
     size_pred = np.asarray(size_pred, float)
     if not (np.all(size_gt > 0) and np.all(size_pred > 0)):

@@ -50,9 +50,9 @@ class _TorchOnCPU:
     """Mixin for spconv conv modules: compute on CPU with the pure-torch path.
 
     spconv 2.3.8's CPU kernels race with more than one torch thread (see
-    :mod:`.sparse_reference`), so CPU inputs go through :func:`.sparse_conv_cpu.apply_table` (weights and
-    state-dict layout unchanged); CUDA inputs, or ``torch_cpu=False``, use spconv itself.
-    Rulebooks are cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``.
+    :mod:`.sparse_reference`), so CPU inputs go through :func:`.sparse_conv_cpu.apply_table`
+    (weights and state-dict layout unchanged); CUDA inputs, or ``torch_cpu=False``, use spconv
+    itself. Rulebooks are cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``.
     """
 
     torch_cpu: bool = True
@@ -159,10 +159,10 @@ class SparseBasicBlock(spconv.SparseModule):
     def __init__(self, channels: int, cfg: SparseEncoderConfig, indice_key: str):
         super().__init__()
         self.conv1 = SubMConv3d(channels, channels, 3, padding=1, bias=False,
-                                       indice_key=indice_key)
+                                indice_key=indice_key)
         self.bn1 = _bn(cfg, channels)
         self.conv2 = SubMConv3d(channels, channels, 3, padding=1, bias=False,
-                                       indice_key=indice_key)
+                                indice_key=indice_key)
         self.bn2 = _bn(cfg, channels)
         self.relu = nn.ReLU(inplace=True)
 
@@ -199,7 +199,7 @@ class SparseEncoder(nn.Module):
                              f'{cfg.output_grid()}')
         self.conv_input = _conv_module(
             SubMConv3d(cfg.in_channels, cfg.base_channels, 3, padding=1, bias=False,
-                              indice_key='subm1'), cfg, cfg.base_channels)
+                       indice_key='subm1'), cfg, cfg.base_channels)
         self.encoder_layers = spconv.SparseSequential()
         c_in = cfg.base_channels
         last = len(cfg.encoder_channels) - 1
@@ -210,7 +210,7 @@ class SparseEncoder(nn.Module):
                     pad = _triple(cfg.encoder_paddings[i][j])
                     layers.append(_conv_module(
                         SparseConv3d(c_in, c_out, 3, stride=2, padding=pad, bias=False,
-                                            indice_key=f'spconv{i + 1}'), cfg, c_out))
+                                     indice_key=f'spconv{i + 1}'), cfg, c_out))
                 else:
                     if c_in != c_out:
                         raise ValueError(f'SparseBasicBlock needs equal channels, stage {i} '
@@ -221,8 +221,8 @@ class SparseEncoder(nn.Module):
                                            spconv.SparseSequential(*layers))
         self.conv_out = _conv_module(
             SparseConv3d(c_in, cfg.output_channels, tuple(cfg.conv_out_kernel),
-                                stride=tuple(cfg.conv_out_stride), padding=0, bias=False,
-                                indice_key='spconv_down2'), cfg, cfg.output_channels)
+                         stride=tuple(cfg.conv_out_stride), padding=0, bias=False,
+                         indice_key='spconv_down2'), cfg, cfg.output_channels)
 
         if cfg.cpu_backend not in ('torch', 'spconv'):
             raise ValueError(f'cpu_backend must be torch or spconv, got {cfg.cpu_backend!r}')
@@ -306,5 +306,6 @@ def to_spconv1_weights(state_dict: Mapping[str, torch.Tensor]
     return out
 
 
-__all__ = ['SparseEncoder', 'SparseEncoderConfig', 'SparseBasicBlock', 'SubMConv3d', 'SparseConv3d',
+__all__ = ['SparseEncoder', 'SparseEncoderConfig', 'SparseBasicBlock', 'SubMConv3d',
+           'SparseConv3d',
            'convert_spconv1_weights', 'to_spconv1_weights', 'enable_spconv_cpu_backward']

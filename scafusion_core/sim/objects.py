@@ -172,11 +172,11 @@ class Platform:
 
     def __init__(self, rng, center_xy, terrain, size_range):
         self.yaw = float(rng.uniform(-np.pi, np.pi))
-        l = rng.uniform(*size_range)
-        w = rng.uniform(size_range[0], l)
+        length = rng.uniform(*size_range)
+        w = rng.uniform(size_range[0], length)
         self.kind = 'pad' if rng.random() < 0.5 else 'crate'
         cx, cy = center_xy
-        hx, hy = l / 2, w / 2
+        hx, hy = length / 2, w / 2
         corners = np.array([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy], [0, 0]]) @ \
             rot_z(self.yaw)[:2, :2].T + [cx, cy]
         gz = terrain.height(corners[:, 0], corners[:, 1])
@@ -206,7 +206,7 @@ class Platform:
         self._rot = rot_z(self.yaw)
         self.center = self.origin + np.array([0, 0, top / 2])
         self.radius = float(np.sqrt(hx * hx + hy * hy + (top / 2 + 0.3) ** 2))
-        self._box = (self.origin + [0, 0, top / 2], np.array([l, w, top]),
+        self._box = (self.origin + [0, 0, top / 2], np.array([length, w, top]),
                      float(wrap_angle(self.yaw)))
 
     def _slab(self, ol, dl):

@@ -86,7 +86,7 @@ class Rover:
         return np.stack([np.interp(tq, self.t, arr[:, k]) for k in range(arr.shape[1])], -1)
 
     def pose(self, tq):
-        """Return true ``(R (..., 3, 3), p (..., 3))`` of base_link in the world at times ``tq``."""
+        """Return the true ``(R (..., 3, 3), p (..., 3))`` of base_link in the world at ``tq``."""
         ypr = self._interp(self.ypr, tq)
         return rot_zyx(ypr[..., 0], ypr[..., 1], ypr[..., 2]), self._interp(self.pos, tq)
 

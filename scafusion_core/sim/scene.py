@@ -69,7 +69,7 @@ class Scene:
         return r, o
 
     def near_objects(self, o, rng_max):
-        """Return indices of objects whose bounding sphere lies within ``rng_max`` of point ``o``."""
+        """Return indices of objects whose bounding sphere lies within ``rng_max`` of ``o``."""
         if len(self.objects) == 0:
             return np.zeros(0, int)
         d = np.linalg.norm(self.obj_center - o, axis=1)

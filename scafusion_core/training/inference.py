@@ -8,8 +8,9 @@ The results dict is the nuScenes detection-results format read by
 with each box in the GLOBAL frame, like the GT that ``loaders.NuScenesGT`` reads from the
 ``sample_annotation`` table: ``translation`` (3,) gravity centre, ``size`` ``[w, l, h]``,
 ``rotation`` quaternion ``[w, x, y, z]``, ``velocity`` ``[vx, vy]`` (global), ``detection_name``,
-``detection_score``, ``attribute_name`` ``''`` and ``ego_translation`` (box centre minus the ego
-position of the sample's LiDAR key frame).
+``detection_score``, ``attribute_name`` (from
+:func:`~scafusion_core.data.categories.default_attribute`) and ``ego_translation`` (box
+centre minus the ego position of the sample's LiDAR key frame).
 
 The model returns LiDAR-frame boxes ``[x, y, z, l, w, h, yaw, vx, vy]``; they go to the global
 frame with ``lidar2global = ego2global @ lidar2ego`` of the LiDAR key frame, in float64 from the
@@ -25,6 +26,7 @@ import torch
 
 from scafusion_core.data import augment
 from scafusion_core.data import geometry as geo
+from scafusion_core.data.categories import default_attribute
 from scafusion_core.data.collate import collate
 from scafusion_core.data.nuscenes import NuScenesDataset
 
@@ -96,7 +98,9 @@ def detections_to_results(det, lidar2global: np.ndarray, ego_xyz, score_threshol
             'velocity': [float(v) for v in g['velocity'][i]],
             'detection_name': det.class_names[int(det.labels[i])],
             'detection_score': score,
-            'attribute_name': '',
+            'attribute_name': default_attribute(
+                det.class_names[int(det.labels[i])],
+                float(np.hypot(*g['velocity'][i][:2]))),
             'ego_translation': [float(tr[k] - ego[k]) for k in range(3)],
         })
     return out

@@ -282,8 +282,8 @@ class TransFusionHead(nn.Module):
             local_max[:, small] = heatmap[:, small]
         return heatmap * (heatmap == local_max)
 
-    def select_proposals(self, heatmap: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor,
-                                                              torch.Tensor]:
+    def select_proposals(self, heatmap: torch.Tensor
+                         ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Top-P proposals from a probability heatmap ``(B, C, X, Y)``.
 
         Returns:
