@@ -28,10 +28,23 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
                                          if k in SWITCHES})
 
 
-def export_deploy(model: SCAFusion, path: str, extra_metadata: Optional[dict] = None) -> int:
-    """Write the deploy weights of ``model`` (safetensors); return the tensor count."""
+# Frozen view-transform geometry (pixel / metre coordinates): kept in float32 by ``half``.
+_GEOMETRY_KEYS = ('vtransform.frustum', 'vtransform.dx', 'vtransform.bx', 'vtransform.nx')
+
+
+def export_deploy(model: SCAFusion, path: str, extra_metadata: Optional[dict] = None,
+                  half: bool = False) -> int:
+    """Write the deploy weights of ``model`` (safetensors); return the tensor count.
+
+    With ``half`` every float32 tensor except the frozen frustum geometry is stored as float16
+    (half the file size); loading casts back to the model's float32 parameters.
+    """
     state = deploy_state_dict(model)
+    if half:
+        state = {k: (v.half() if v.is_floating_point() and k not in _GEOMETRY_KEYS else v)
+                 for k, v in state.items()}
     meta = config_metadata(model.cfg)
+    meta['stored_dtype'] = 'float16' if half else 'float32'
     meta.update(extra_metadata or {})
     save_safetensors(path, state, meta)
     return len(state)

@@ -178,3 +178,26 @@ def test_mismatched_checkpoints_name_the_keys(trained_checkpoint, tmp_path, caps
     trunc.write_bytes(other.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match='not a readable safetensors'):
         deploy.load_deploy(str(trunc))
+
+
+def test_half_precision_export_round_trips(tmp_path):
+    """``export --half`` stores float16 (geometry float32) and loads back into float32."""
+    import torch
+
+    from scafusion_core.checkpoint import read_safetensors
+    from scafusion_core.config import get_preset
+    from scafusion_core.deploy import export_deploy, load_deploy
+    from scafusion_core.model import SCAFusion
+    torch.manual_seed(0)
+    model = SCAFusion(get_preset('lunar-lite'), build_training_branches=False).eval()
+    path = str(tmp_path / 'half.safetensors')
+    export_deploy(model, path, half=True)
+    state, meta = read_safetensors(path)
+    assert meta['stored_dtype'] == 'float16'
+    assert state['vtransform.frustum'].dtype == torch.float32
+    assert state['head.shared_conv.weight'].dtype == torch.float16
+    loaded = load_deploy(path)
+    w0 = model.state_dict()['head.shared_conv.weight']
+    w1 = loaded.state_dict()['head.shared_conv.weight']
+    assert w1.dtype == torch.float32
+    torch.testing.assert_close(w1, w0.half().float(), rtol=0, atol=0)

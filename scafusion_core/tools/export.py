@@ -12,6 +12,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='scafusion export', description=__doc__)
     ap.add_argument('checkpoint', help='training checkpoint (.pt) written by scafusion train')
     ap.add_argument('--out', required=True, help='output .safetensors path')
+    ap.add_argument('--half', action='store_true',
+                    help='store weights as float16 (the frustum geometry stays float32)')
     args = ap.parse_args(argv)
     if not args.out.endswith('.safetensors'):
         print('scafusion export: --out must end in .safetensors', file=sys.stderr)
@@ -26,7 +28,7 @@ def main(argv=None) -> int:
     except CheckpointError as exc:
         print(f'scafusion export: {exc}', file=sys.stderr)
         return 2
-    n = export_deploy(model, args.out)
+    n = export_deploy(model, args.out, half=args.half)
     print(f'wrote {args.out}: {n} tensors, preset {cfg.name}, no training-only modules')
     return 0
 
