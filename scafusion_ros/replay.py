@@ -10,6 +10,7 @@ ground-truth keyframes with ``--keyframes-only``). Extrinsics come from the bag'
 - ``results_nusc.json``: nuScenes results (global = odometry frame), one sample per keyframe
   of ``ground_truth.json`` (or per frame without it), with the sample tokens that
   ``scafusion bag2nus`` gives the same bag (:func:`scafusion_core.data.bag2nus.token`);
+- ``gt_nusc.json`` (when ``ground_truth.json`` exists): the ground truth in the same format;
 - ``eval/`` (when ``ground_truth.json`` exists): the report and PNG figures of
   :func:`scafusion_core.eval.cli.run`;
 - ``summary.json``: counts, timings and the headline metrics.
@@ -235,6 +236,10 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
             'use_external': False}
     with open(out / 'results_nusc.json', 'w') as f:
         json.dump({'meta': meta, 'results': results}, f, sort_keys=True)
+    if gt_res is not None:
+        # the ground truth in the same format, for `scafusion eval --gt-json` and pooling scenes
+        with open(out / 'gt_nusc.json', 'w') as f:
+            json.dump({'meta': meta, 'results': gt_res}, f, sort_keys=True)
     summary = {'bag': str(bag), 'out': str(out), 'frames': len(frames),
                'degraded_frames': sum(1 for f in frames if f[2]),
                'detections': sum(len(f[1]) for f in frames), 'wall_s': wall,

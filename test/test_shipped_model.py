@@ -1,0 +1,55 @@
+"""The shipped lunar-lite model still detects hazards on fresh held-out scenes.
+
+Two short scenes are simulated from benchmark seeds (never used for training), replayed through
+the node's offline pipeline with the shipped deploy checkpoint, and evaluated. The mAP floor is
+set well below the model card's figure so this fails when the model is broken, not on noise.
+"""
+import os
+
+import pytest
+
+from scafusion_core.data.benchmark import BENCHMARK_SEEDS
+
+pytestmark = pytest.mark.slow
+
+SEEDS = (9007, 9008)
+#: Measured 0.356 on exactly these two scenes (and 0.578 on the 4-scene benchmark of the model
+#: card, scafusion_core/weights/MODEL_CARD.md); the floor is far below both.
+MAP_FLOOR = 0.15
+
+
+def test_shipped_checkpoint_exists_and_is_deployable():
+    from scafusion_ros.pipeline import default_checkpoint, load_model
+    path = default_checkpoint()
+    assert os.path.getsize(path) <= 25 * 1024 * 1024
+    model = load_model(path)
+    assert model.cfg.name == 'lunar-lite'
+    assert model.training_branches is None
+    assert not any(p.requires_grad for p in model.parameters())
+
+
+def test_shipped_model_clears_the_floor_on_held_out_scenes(tmp_path):
+    from scafusion_core.eval.metrics import evaluate, EvalConfig
+    from scafusion_core.sim.record import record
+    from scafusion_ros.pipeline import load_model
+    from scafusion_ros.replay import replay
+    assert set(SEEDS) <= set(BENCHMARK_SEEDS)
+    model = load_model()
+    preds, gts = {}, {}
+    for seed in SEEDS:
+        bag = str(tmp_path / f'held_out_{seed}')
+        record(bag, seed, 4.0, 640, 400, 'mcap', False, 2.0, progress=False)
+        summary = replay(bag, out=str(tmp_path / f'replay_{seed}'), model=model,
+                         keyframes_only=True, progress=False, evaluate=True, plots=False,
+                         write_bag=False, verbose=False)
+        assert summary['frames'] >= 8
+        import json
+        with open(summary['results']) as f:
+            preds.update(json.load(f)['results'])
+        with open(os.path.join(os.path.dirname(summary['results']), 'gt_nusc.json')) as f:
+            gts.update(json.load(f)['results'])
+    rng = 25.6
+    metrics = evaluate(preds, gts, EvalConfig(class_range={'meteor': rng, 'platform': rng},
+                                              yaw_period_pi=('meteor', 'platform')))
+    print(f'held-out mAP {metrics.mean_ap:.3f}, NDS {metrics.nd_score:.3f}')
+    assert metrics.mean_ap >= MAP_FLOOR, f'mAP {metrics.mean_ap:.3f} < floor {MAP_FLOOR}'
