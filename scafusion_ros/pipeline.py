@@ -171,6 +171,9 @@ class Result:
     timings_ms: Dict[str, float]
     degraded: bool
     reasons: List[str]
+    # every finite detection in the cloud frame, before the score thresholds: what an
+    # evaluation needs (AP ranks all scores); the published outputs use ``detections``
+    detections_all: Optional[Detections] = None
 
 
 class DetectionPipeline:
@@ -465,6 +468,7 @@ class DetectionPipeline:
                               fr.frame_id, fr.stamp_ns, fr.degraded).finite()
             thr = {c: self.cfg.score_thresholds.get(c, self.cfg.default_score_threshold)
                    for c in dets.class_names}
+            dets_all = dets
             dets = dets.above(thr)
             out = self.to_output_frame(dets)
             t3 = time.perf_counter()
@@ -477,7 +481,7 @@ class DetectionPipeline:
         timings = {'preprocess': (t1 - t0) * 1e3, 'inference': (t2 - t1) * 1e3,
                    'postprocess': (t3 - t2) * 1e3, 'total': (t3 - t0) * 1e3,
                    'pipeline_latency': (t3 - fr.arrival_wall) * 1e3}
-        return Result(fr, out, dets, timings, fr.degraded, list(fr.reasons))
+        return Result(fr, out, dets, timings, fr.degraded, list(fr.reasons), dets_all)
 
     def to_output_frame(self, dets: Detections) -> Detections:
         """Move lidar-frame detections into ``output_frame`` (the cloud frame or the base)."""

@@ -221,7 +221,8 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                         write(key, msgs[key], t_ns)
                     write('diagnostics', builder.diagnostics(pipe, res.frame.stamp_ns, {
                         'model': model.cfg.name}), t_ns)
-                    frames.append((res.frame.stamp_ns, res.detections_lidar, res.degraded))
+                    # results JSON / evaluation: all scores (AP ranks them), not thresholded
+                    frames.append((res.frame.stamp_ns, res.detections_all, res.degraded))
             if pipe.check_timeout(t_ns):
                 msgs = builder.clear(cfg.output_frame or lidar_frame, t_ns)
                 write('markers', msgs['markers'], t_ns)

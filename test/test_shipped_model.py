@@ -13,9 +13,9 @@ from scafusion_core.data.benchmark import BENCHMARK_SEEDS
 pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
-#: Measured 0.356 on exactly these two scenes (and 0.578 on the 4-scene benchmark of the model
+#: Measured 0.555 on exactly these two scenes (and 0.578 on the 4-scene benchmark of the model
 #: card, scafusion_core/weights/MODEL_CARD.md); the floor is far below both.
-MAP_FLOOR = 0.15
+MAP_FLOOR = 0.25
 
 
 def test_shipped_checkpoint_exists_and_is_deployable():
