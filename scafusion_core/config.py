@@ -22,6 +22,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Tuple
 
+from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from scafusion_core.models.attention import SCAConfig
 from scafusion_core.models.backbone import SwinConfig
 from scafusion_core.models.bev_backbone import SECONDConfig, SECONDFPNConfig
@@ -32,14 +33,7 @@ from scafusion_core.models.neck import GeneralizedLSSFPNConfig
 from scafusion_core.models.voxelize import VoxelizationConfig
 from scafusion_core.models.vtransform import DepthLSSConfig
 from scafusion_core.training_only.cam import CAMConfig
-from scafusion_core.training_only.catb import CATBConfig
-
-NUSCENES_CLASSES = ('car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
-                    'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone')
-NUSCENES_CAMERAS = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK',
-                    'CAM_BACK_LEFT', 'CAM_BACK_RIGHT')
-LUNAR_CLASSES = ('meteor', 'platform')
-LUNAR_TASKS = (('meteor',), ('platform',))
+from scafusion_core.training_only.catb import CATBConfig, LUNAR_TASKS
 
 
 @dataclass

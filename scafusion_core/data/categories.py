@@ -1,4 +1,15 @@
-"""nuScenes category -> detection class (the devkit's ``category_to_detection_name``)."""
+"""Class, camera and category names shared by the presets, the reader and the evaluator."""
+
+#: The 10 nuScenes detection classes in BEVFusion's label order.
+NUSCENES_CLASSES = ('car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
+                    'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone')
+#: The paper's lunar classes.
+LUNAR_CLASSES = ('meteor', 'platform')
+#: nuScenes camera channels in BEVFusion's order.
+NUSCENES_CAMERAS = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK',
+                    'CAM_BACK_LEFT', 'CAM_BACK_RIGHT')
+
+# nuScenes category -> detection class (the devkit's ``category_to_detection_name``).
 
 CATEGORY_TO_DETECTION = {
     'movable_object.barrier': 'barrier', 'vehicle.bicycle': 'bicycle',

@@ -30,13 +30,10 @@ import torch
 
 from scafusion_core.data import augment
 from scafusion_core.data import geometry as geo
-from scafusion_core.data.categories import CATEGORY_TO_DETECTION
+from scafusion_core.data.categories import (CATEGORY_TO_DETECTION, LUNAR_CLASSES,  # noqa: F401
+                                            NUSCENES_CAMERAS, NUSCENES_CLASSES)
 
-NUSCENES_CLASSES = ('car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
-                    'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone')
-LUNAR_CLASSES = ('meteor', 'platform')
-CAMERA_ORDER = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK', 'CAM_BACK_LEFT',
-                'CAM_BACK_RIGHT')
+CAMERA_ORDER = NUSCENES_CAMERAS
 
 
 def detection_name(category):

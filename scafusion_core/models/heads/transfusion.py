@@ -21,14 +21,12 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CLASSES
+
 from ..assigner import HungarianAssigner3D, HungarianAssignerConfig
 from ..losses import gaussian_focal_loss, l1_loss, sigmoid_focal_loss
 from ..target_utils import clip_sigmoid, draw_heatmap_gaussian, gaussian_radius
 from .bbox_coder import TransFusionBBoxCoder
-
-NUSCENES_CLASSES = ('car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
-                    'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone')
-LUNAR_CLASSES = ('meteor', 'platform')
 
 
 @dataclass
