@@ -32,8 +32,6 @@ def test_param_counts_and_grid():
     assert cfg.feature_map_size == (180, 180) and cfg.code_size == 10
     assert _nparams(TransFusionHead(cfg)) == 1_034_910
     assert _nparams(TransFusionHead(TransFusionHeadConfig.lunar())) == 1_024_142
-    lite = TransFusionHeadConfig.lunar_lite()
-    assert lite.num_classes == 2 and lite.feature_map_size == (128, 128)
     keys = TransFusionHead(_tiny_cfg()).state_dict().keys()
     for k in ('shared_conv.weight', 'heatmap_head.0.conv.weight', 'heatmap_head.0.bn.weight',
               'heatmap_head.1.bias', 'class_encoding.weight', 'decoder.0.self_attn.in_proj_weight',

@@ -30,3 +30,13 @@ def test_unknown_preset_is_a_clear_error():
     with pytest.raises(ValueError, match='unknown preset'):
         get_preset('kitti')
     assert set(PRESETS) == {'nuscenes', 'lunar', 'lunar-lite'}
+
+
+@pytest.mark.parametrize('preset', sorted(PRESETS))
+def test_head_and_catb_grids_match_the_bev_of_the_preset(preset):
+    cfg = get_preset(preset)
+    vt = cfg.vtransform
+    bev = tuple(int(round((b[1] - b[0]) / b[2])) // vt.downsample for b in (vt.xbound, vt.ybound))
+    assert cfg.head.feature_map_size == bev
+    assert cfg.catb.feature_map_size == bev
+    assert cfg.head.num_classes == len(cfg.class_names)

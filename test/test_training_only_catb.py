@@ -34,7 +34,6 @@ def test_catb_params_nuscenes():
 def test_lunar_head_params():
     assert _count(CenterHead(256, [1, 1], 64, 64, 3)) == 604_182
     assert _count(CameraAuxBranch(CATBConfig.lunar()).head) == 604_182
-    assert CATBConfig.lunar_lite().feature_map_size == (128, 128)
 
 
 def test_stage_shapes_nuscenes_widths():

@@ -94,16 +94,6 @@ class CATBConfig:
         """Return the nuScenes-width branch with the lunar tasks ``[[meteor], [platform]]``."""
         return cls(tasks=LUNAR_TASKS)
 
-    @classmethod
-    def lunar_lite(cls) -> 'CATBConfig':
-        """Return a small preset: +-32 m, 128 x 128 BEV, half-width ResNet / FPN / head."""
-        return cls(
-            resnet_blocks=((2, 64, 2), (2, 128, 2), (2, 256, 1)),
-            fpn_in_channels=(256, 64), fpn_out_channels=128,
-            share_conv_channel=32, head_conv=32, tasks=LUNAR_TASKS,
-            point_cloud_range=(-32.0, -32.0, -5.0, 32.0, 32.0, 3.0),
-            voxel_size=(0.25, 0.25), out_size_factor=2, max_objs=100)
-
 
 # ---------------------------------------------------------------- layers
 

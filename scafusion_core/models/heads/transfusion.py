@@ -94,20 +94,6 @@ class TransFusionHeadConfig:
         kw.update(overrides)
         return cls(**kw)
 
-    @classmethod
-    def lunar_lite(cls, **overrides) -> 'TransFusionHeadConfig':
-        """Return a small 2-class preset: +-32 m, 0.25 m voxels, factor 2 -> 128 x 128 BEV.
-
-        Matches ``CATBConfig.lunar_lite``'s grid; 100 proposals; override ``in_channels`` etc.
-        to fit the BEV neck in use.
-        """
-        kw = dict(num_classes=2, class_names=LUNAR_CLASSES, small_kernel_classes=(),
-                  num_proposals=100, point_cloud_range=(-32.0, -32.0, -5.0, 32.0, 32.0, 3.0),
-                  voxel_size=(0.25, 0.25), out_size_factor=2,
-                  post_center_range=(-40.0, -40.0, -10.0, 40.0, 40.0, 10.0))
-        kw.update(overrides)
-        return cls(**kw)
-
 
 # ---------------------------------------------------------------- layers
 
