@@ -79,7 +79,7 @@ def test_resume_is_exact(root, tmp_path, tiny_preset):  # noqa: F811
     assert [r['lr'] for r in la] == [r['lr'] for r in lb]
 
 
-def test_ablate_writes_table(root, tmp_path, tiny_preset):  # noqa: F811
+def test_ablate_writes_table(root, tmp_path, tiny_preset, capsys):  # noqa: F811
     work = tmp_path / 'abl'
     rc = cli.main(['ablate', '--preset', 'tiny-test', '--dataroot', str(root), '--version',
                    'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
@@ -93,3 +93,51 @@ def test_ablate_writes_table(root, tmp_path, tiny_preset):  # noqa: F811
     data = json.loads((work / 'ablation.json').read_text())
     assert [r['row'] for r in data['rows']] == ['01']
     assert set(data['rows'][0]['class_ap']) == {'meteor', 'platform'}
+    # a second call reuses the trained row and its evaluation: nothing is rewritten
+    log = work / 'row_01' / 'log.jsonl'
+    summary = work / 'row_01' / 'eval' / 'metrics_summary.json'
+    stamps = (log.stat().st_mtime_ns, summary.stat().st_mtime_ns)
+    assert cli.main(['ablate', '--preset', 'tiny-test', '--dataroot', str(root), '--version',
+                     'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
+                     '--work-dir', str(work), '--rows', '01', '--max-iters', '1',
+                     '--batch-size', '2', '--threads', '1', '--no-progress']) == 0
+    assert (log.stat().st_mtime_ns, summary.stat().st_mtime_ns) == stamps
+    # other eval settings re-evaluate; another budget is refused, naming the field
+    assert cli.main(['ablate', '--preset', 'tiny-test', '--dataroot', str(root), '--version',
+                     'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
+                     '--work-dir', str(work), '--rows', '01', '--max-iters', '1',
+                     '--batch-size', '2', '--classes', 'meteor:10,platform:10',
+                     '--yaw-period-pi', 'meteor', '--no-progress']) == 0
+    assert log.stat().st_mtime_ns == stamps[0]
+    assert summary.stat().st_mtime_ns > stamps[1]
+    args = json.loads((work / 'row_01' / 'eval' / 'ablate_eval_args.json').read_text())
+    assert args[args.index('--classes') + 1] == 'meteor:10,platform:10'
+    assert cli.main(['ablate', '--preset', 'tiny-test', '--dataroot', str(root), '--version',
+                     'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
+                     '--work-dir', str(work), '--rows', '01', '--max-iters', '2',
+                     '--no-progress']) == 1
+    assert 'max_iters 1 (asked 2)' in capsys.readouterr().err
+
+
+def test_ablate_parallel_rows(root, tmp_path):
+    """--jobs 2 trains two rows in their own processes (a real preset: subprocesses do not see
+    the test-only one), from one --load-from start, and evaluates on a separate eval dataroot."""
+    work = tmp_path / 'abl'
+    init = tmp_path / 'init'
+    assert cli.main(['train', '--preset', 'lunar-lite', '--dataroot', str(root), '--version',
+                     'v1.0-lunar', '--split', 'train', '--work-dir', str(init), '--threads',
+                     '1', '--no-progress', '--max-iters', '1', '--batch-size', '1']) == 0
+    rc = cli.main(['ablate', '--preset', 'lunar-lite', '--dataroot', str(root), '--version',
+                   'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
+                   '--eval-dataroot', str(root), '--work-dir', str(work), '--rows', '01,04',
+                   '--max-iters', '1', '--batch-size', '1', '--threads', '1', '--jobs', '2',
+                   '--load-from', str(init / 'latest.pt'), '--no-progress'])
+    assert rc == 0
+    for row in ('01', '04'):
+        assert (work / f'row_{row}' / 'latest.pt').is_file()
+        log = (work / f'row_{row}.log').read_text()
+        assert 'start at 0' in log and f'--load-from {init / "latest.pt"}' in log
+    data = json.loads((work / 'ablation.json').read_text())
+    assert [r['row'] for r in data['rows']] == ['01', '04']
+    assert data['load_from'] == str(init / 'latest.pt')
+    assert [r['switches']['use_sca'] for r in data['rows']] == [False, True]

@@ -1,20 +1,30 @@
 r"""``scafusion ablate``: train and evaluate the paper's Table II rows with one budget.
 
-Example::
+Example (the lunar-lite table in ``docs/ablation_lunar_lite.md``)::
 
     scafusion ablate --preset lunar-lite --dataroot data/lunar --version v1.0-lunar \
-        --train-split lunar_train --eval-split lunar_val --work-dir work/ablate \
-        --rows 01,07 --epochs 8 --threads 2
+        --train-split lunar_train --load-from work/stage1/latest.pt \
+        --eval-dataroot data/lunar_bench --eval-split lunar_benchmark \
+        --classes meteor:25.6,platform:25.6 --yaw-period-pi meteor --yaw-period-pi platform \
+        --work-dir work/ablate --max-iters 350 --seed 1 --threads 1 --jobs 2
 
-Every row trains in ``WORK/row_XX`` with the same seed, data, schedule and budget
-(``--max-iters`` or ``--epochs``), then ``scafusion eval --checkpoint`` runs on the eval split
-into ``WORK/row_XX/eval``. The summary goes to ``WORK/ablation.md`` (mAP, NDS and per-class
-AP per row) and ``WORK/ablation.json``. A row whose ``latest.pt`` already finished its schedule
-is not trained again (delete the folder to retrain); an interrupted row resumes.
+Every row trains in ``WORK/row_XX`` with the same seed, data, initialisation (``--load-from``),
+schedule and budget (``--max-iters`` or ``--epochs``); ``--jobs N`` trains N rows at once, each
+in its own process with ``--threads`` torch threads and its log in ``WORK/row_XX.log``. Then
+``scafusion eval --checkpoint`` runs every row on the eval split (``--eval-dataroot``, default
+the training dataroot) into ``WORK/row_XX/eval``. The summary goes to ``WORK/ablation.md``
+(mAP, NDS and per-class AP per row) and ``WORK/ablation.json``.
+
+Reuse: a row whose ``latest.pt`` finished its schedule is not trained again (delete the folder
+to retrain) and an interrupted row resumes; a finished row trained with another budget, batch,
+learning rate or seed is refused, so the table never mixes budgets. An evaluation is reused
+when its folder holds the same eval arguments and is newer than the checkpoint.
 """
 import argparse
+import concurrent.futures
 import json
 import os
+import subprocess
 import sys
 from typing import List, Optional, Sequence
 
@@ -24,6 +34,7 @@ from scafusion_core.data.benchmark import BENCHMARK_SPLIT
 
 ROW_NAMES = {'01': 'BEVFusion', '02': '+CAM', '03': '+CATB', '04': '+SCA', '05': 'CAM+CATB',
              '06': 'CAM+CATB+SCA', '07': 'SCAFusion'}
+EVAL_ARGS_FILE = 'ablate_eval_args.json'
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -31,10 +42,16 @@ def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='scafusion ablate', description=__doc__.split('\n')[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--preset', default='lunar-lite')
-    p.add_argument('--dataroot', required=True)
+    p.add_argument('--dataroot', required=True, help='training dataroot')
     p.add_argument('--version', required=True)
     p.add_argument('--train-split', required=True)
     p.add_argument('--eval-split', required=True)
+    p.add_argument('--eval-dataroot', default=None, help='default: --dataroot')
+    p.add_argument('--eval-version', default=None, help='default: --version')
+    p.add_argument('--classes', default=None,
+                   help='eval classes name:range_m,... (default: the model classes)')
+    p.add_argument('--yaw-period-pi', action='append', default=[], metavar='CLASS',
+                   help='evaluate the orientation of CLASS modulo pi (repeatable)')
     p.add_argument('--work-dir', required=True)
     p.add_argument('--rows', default=','.join(sorted(config_mod.TABLE2_ROWS)),
                    help='comma list of Table II rows (default: all)')
@@ -44,10 +61,13 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--batch-size', type=int, default=None)
     p.add_argument('--lr', type=float, default=None)
     p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--threads', type=int, default=None)
+    p.add_argument('--threads', type=int, default=None, help='torch threads per training')
+    p.add_argument('--jobs', type=int, default=1, help='rows trained at the same time')
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
     p.add_argument('--amp', action='store_true')
     p.add_argument('--num-workers', type=int, default=0)
+    p.add_argument('--load-from', default=None, metavar='CKPT',
+                   help='initialise every row from this checkpoint (e.g. the stage-1 model)')
     p.add_argument('--pretrained-swin', default=None,
                    help='backbone init for every row (e.g. a --stage camera checkpoint)')
     p.add_argument('--no-progress', action='store_true')
@@ -69,8 +89,8 @@ def _train_argv(args, row: str, work: str, resume: Optional[str]) -> List[str]:
             str(args.seed), '--device', args.device, '--num-workers', str(args.num_workers)]
     for flag, value in (('--max-iters', args.max_iters), ('--epochs', args.epochs),
                         ('--batch-size', args.batch_size), ('--lr', args.lr),
-                        ('--threads', args.threads), ('--pretrained-swin', args.pretrained_swin),
-                        ('--resume', resume)):
+                        ('--threads', args.threads), ('--load-from', args.load_from),
+                        ('--pretrained-swin', args.pretrained_swin), ('--resume', resume)):
         if value is not None:
             argv += [flag, str(value)]
     if args.amp:
@@ -80,12 +100,82 @@ def _train_argv(args, row: str, work: str, resume: Optional[str]) -> List[str]:
     return argv
 
 
-def _finished(path: str) -> Optional[bool]:
-    """Return True if finished, False if resumable, None if there is no checkpoint."""
+def _state(path: str, args) -> Optional[bool]:
+    """Return True if finished, False if resumable, None if there is no checkpoint.
+
+    Raises ValueError when the checkpoint was trained with another budget than ``args``.
+    """
     if not os.path.isfile(path):
         return None
     ck = ckpt_io.read_torch(path)
-    return int(ck['iter']) >= int(ck['train_cfg']['max_iters'])
+    cfg = ck['train_cfg']
+    want = {'max_iters': args.max_iters, 'epochs': args.epochs if not args.max_iters else None,
+            'batch_size': args.batch_size, 'lr': args.lr, 'seed': args.seed}
+    diff = {k: (cfg.get(k), v) for k, v in want.items() if v is not None and cfg.get(k) != v}
+    if diff:
+        text = ', '.join(f'{k} {have} (asked {v})' for k, (have, v) in diff.items())
+        raise ValueError(f'{path} was trained with another budget: {text}; delete its folder '
+                         f'to retrain it')
+    return int(ck['iter']) >= int(cfg['max_iters'])
+
+
+def _train_rows(args, todo: List[tuple]) -> None:
+    """Train ``[(row, work, resume), ...]``, ``args.jobs`` at a time."""
+    from scafusion_core.training import train as train_mod
+    if args.jobs <= 1:
+        for row, work, resume in todo:
+            print(f'scafusion ablate: row {row} ({ROW_NAMES[row]}): training', file=sys.stderr)
+            train_mod.train(train_mod.make_parser().parse_args(
+                _train_argv(args, row, work, resume)))
+        return
+
+    def one(item):
+        row, work, resume = item
+        log = f'{work}.log'
+        print(f'scafusion ablate: row {row} ({ROW_NAMES[row]}): training, log {log}',
+              file=sys.stderr)
+        cmd = [sys.executable, '-m', 'scafusion_core.cli', 'train'] + \
+            _train_argv(args, row, work, resume)
+        with open(log, 'a') as f:
+            rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+        if rc != 0:
+            raise RuntimeError(f'training row {row} failed (exit {rc}); see {log}')
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        for fut in [pool.submit(one, item) for item in todo]:
+            fut.result()
+
+
+def _eval_argv(args, row: str, latest: str) -> List[str]:
+    argv = ['--checkpoint', latest, '--dataroot', args.eval_dataroot or args.dataroot,
+            '--version', args.eval_version or args.version, '--split', args.eval_split,
+            '--method-name', f'{row} {ROW_NAMES[row]}', '--device', args.device]
+    if args.classes:
+        argv += ['--classes', args.classes]
+    for name in args.yaw_period_pi:
+        argv += ['--yaw-period-pi', name]
+    return argv
+
+
+def _evaluate(args, row: str, latest: str, eval_dir: str) -> dict:
+    """Evaluate one row (or reuse a current evaluation); return its metrics summary."""
+    from scafusion_core.eval import cli as eval_cli
+    argv = _eval_argv(args, row, latest)
+    summary_path = os.path.join(eval_dir, 'metrics_summary.json')
+    args_path = os.path.join(eval_dir, EVAL_ARGS_FILE)
+    fresh = False
+    if os.path.isfile(summary_path) and os.path.isfile(args_path):
+        with open(args_path) as f:
+            fresh = json.load(f) == argv and \
+                os.path.getmtime(summary_path) >= os.path.getmtime(latest)
+    if not fresh:
+        rc = eval_cli.main(argv + ['--out', eval_dir])
+        if rc != 0:
+            raise RuntimeError(f'evaluation of row {row} failed (exit {rc})')
+        with open(args_path, 'w') as f:
+            json.dump(argv, f)
+    with open(summary_path) as f:
+        return json.load(f)
 
 
 def markdown(rows: List[dict], class_names: Sequence[str]) -> str:
@@ -104,32 +194,27 @@ def markdown(rows: List[dict], class_names: Sequence[str]) -> str:
 
 def run(args) -> List[dict]:
     """Train + evaluate every row; write the table and JSON; return the row summaries."""
-    from scafusion_core.eval import cli as eval_cli
-    from scafusion_core.training import train as train_mod
     if BENCHMARK_SPLIT in (args.train_split,):
         raise ValueError(f'{BENCHMARK_SPLIT!r} is held out; do not train on it')
+    if args.jobs < 1:
+        raise ValueError(f'--jobs must be >= 1, got {args.jobs}')
     rows = _rows(args.rows)
     os.makedirs(args.work_dir, exist_ok=True)
-    out = []
     class_names = config_mod.get_preset(args.preset).class_names
+    todo = []
     for row in rows:
         work = os.path.join(args.work_dir, f'row_{row}')
         latest = os.path.join(work, 'latest.pt')
-        state = _finished(latest)
+        state = _state(latest, args)
         if not state:
-            print(f'scafusion ablate: row {row} ({ROW_NAMES[row]}): training', file=sys.stderr)
-            targs = train_mod.make_parser().parse_args(
-                _train_argv(args, row, work, latest if state is False else None))
-            train_mod.train(targs)
+            todo.append((row, work, latest if state is False else None))
+    _train_rows(args, todo)
+    out = []
+    for row in rows:
+        work = os.path.join(args.work_dir, f'row_{row}')
+        latest = os.path.join(work, 'latest.pt')
         eval_dir = os.path.join(work, 'eval')
-        argv = ['--checkpoint', latest, '--dataroot', args.dataroot, '--version', args.version,
-                '--split', args.eval_split, '--out', eval_dir, '--method-name',
-                f'{row} {ROW_NAMES[row]}', '--device', args.device]
-        rc = eval_cli.main(argv)
-        if rc != 0:
-            raise RuntimeError(f'evaluation of row {row} failed (exit {rc})')
-        with open(os.path.join(eval_dir, 'metrics_summary.json')) as f:
-            summary = json.load(f)
+        summary = _evaluate(args, row, latest, eval_dir)
         mona, cam, catb, sca = config_mod.TABLE2_ROWS[row]
         out.append({'row': row, 'name': ROW_NAMES[row],
                     'switches': {'use_mona': mona, 'use_cam': cam, 'use_catb': catb,
@@ -141,12 +226,16 @@ def run(args) -> List[dict]:
     table = markdown(out, class_names)
     budget = (f'{args.max_iters} iterations' if args.max_iters else
               f'{args.epochs} epochs' if args.epochs else 'the preset schedule')
+    init = f', init {args.load_from}' if args.load_from else ''
     with open(os.path.join(args.work_dir, 'ablation.md'), 'w') as f:
         f.write(f'# Table II ablation: {args.preset}, train {args.train_split}, eval '
-                f'{args.eval_split}, {budget}, seed {args.seed}\n\n{table}')
+                f'{args.eval_split}, {budget}{init}, seed {args.seed}\n\n{table}')
     with open(os.path.join(args.work_dir, 'ablation.json'), 'w') as f:
         json.dump({'preset': args.preset, 'train_split': args.train_split,
                    'eval_split': args.eval_split, 'budget': budget, 'seed': args.seed,
+                   'load_from': args.load_from,
+                   'eval': {'dataroot': args.eval_dataroot or args.dataroot,
+                            'classes': args.classes, 'yaw_period_pi': args.yaw_period_pi},
                    'rows': out}, f, indent=1)
     print(table)
     return out

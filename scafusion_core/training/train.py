@@ -334,7 +334,13 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
     model = SCAFusion(cfg, build_training_branches=True)
     if resume is None:
         if args.load_from:
-            load_model_weights(model, args.load_from)
+            rep = load_model_weights(model, args.load_from)
+            if info.is_main:
+                n_model = len(model.state_dict())
+                print(f'scafusion train: --load-from {args.load_from}: '
+                      f'{n_model - len(rep["missing"])} of {n_model} tensors loaded, '
+                      f'{len(rep["missing"])} new, {len(rep["unexpected"])} unused',
+                      file=sys.stderr)
         if args.pretrained_swin:
             load_backbone(model.backbone, args.pretrained_swin)
     if args.freeze_backbone or args.stage == 'full':
