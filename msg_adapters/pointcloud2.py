@@ -177,7 +177,12 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
         if out is None:
             out = _column_copy(raw, dtype, cols)
     dropped = 0
-    if remove_nans and n and not np.isfinite(out).all():
+    # Fast pre-check: NaN / inf propagate through a dot product, so a finite sum of squares
+    # proves every value finite; a non-finite one (or a float32 overflow of values beyond
+    # 1e19) takes the exact per-point path below. One BLAS pass, about half the cost of
+    # np.isfinite(out).all() (bench/adapters.py).
+    flat_out = out.reshape(-1)
+    if remove_nans and n and not np.isfinite(np.dot(flat_out, flat_out)):
         check = [i for i, c in enumerate(cols) if c in ('x', 'y', 'z')]
         if not check:
             check = [i for i, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']

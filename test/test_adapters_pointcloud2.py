@@ -135,6 +135,25 @@ def test_nan_filtering_and_dense():
     assert len(read_points(msg, remove_nans=False)) == 4
 
 
+
+def test_nan_filter_precheck_edge_cases():
+    """The sum-of-squares pre-check: huge finite values overflow it but drop nothing; a NaN in
+    an unchecked column (intensity) keeps the point; -inf alone is caught."""
+    n = 1000
+    x = np.linspace(-50, 50, n).astype(np.float32)
+    arrays = {'x': x.copy(), 'y': x[::-1].copy(), 'z': np.zeros(n, np.float32),
+              'intensity': np.ones(n, np.float32)}
+    arrays['x'][10] = 3e38                        # finite, its square overflows float32
+    arrays['intensity'][20] = np.nan
+    msg = to_pointcloud2(arrays)
+    pts, dropped = read_points(msg, ('x', 'y', 'z', 'intensity'), return_num_dropped=True)
+    assert dropped == 0 and len(pts) == n and np.isnan(pts[20, 3])
+    arrays['y'][30] = -np.inf
+    pts, dropped = read_points(to_pointcloud2(arrays), ('x', 'y', 'z'),
+                               return_num_dropped=True)
+    assert dropped == 1 and np.isfinite(pts).all() and len(pts) == n - 1
+
+
 def test_big_endian_not_mutated():
     vals = np.arange(12, dtype='>f4')
     data = vals.tobytes()

@@ -66,6 +66,41 @@ def test_mona_shapes_and_count():
         m(x, (6, 7))
 
 
+
+def test_mona_op_fused_eval_equals_training_form():
+    """Eval mode runs the re-parameterised 7x7 + 1x1 form: same outputs as the three convs,
+    rebuilt after an in-place weight change, never in the state dict, and the training form
+    whenever gradients must reach the weights."""
+    from scafusion_core.models.mona import MonaOp
+    torch.manual_seed(0)
+    op = MonaOp(16)
+    for p in op.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    x = torch.randn(2, 16, 9, 13, dtype=torch.float64)
+    op = op.double()
+
+    def reference(x):
+        y = (op.conv1(x) + op.conv2(x) + op.conv3(x)) / 3.0 + x
+        return y + op.projector(y)
+
+    keys = set(op.state_dict())
+    with torch.no_grad():
+        op.eval()
+        assert torch.allclose(op(x), reference(x), atol=1e-12)
+        first = op.fused_weights()[0]
+        op.conv2.weight.mul_(-2.0)                   # an optimiser step would do the same
+        assert op.fused_weights()[0] is not first
+        assert torch.allclose(op(x), reference(x), atol=1e-12)
+    assert set(op.state_dict()) == keys
+    with torch.inference_mode():
+        op.conv1.bias.add_(0.5)
+        y_inf = op(x)
+    assert torch.allclose(y_inf, reference(x).detach(), atol=1e-12)
+    out = op(x)                                  # eval mode, grad enabled, weights trainable
+    out.sum().backward()
+    assert op.conv1.weight.grad is not None and op.conv2.weight.grad.abs().sum() > 0
+
+
 def test_swin_output_shapes_full_and_tiny():
     model = SwinTransformer(SwinConfig(mona=True)).eval()
     with torch.no_grad():

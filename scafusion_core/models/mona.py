@@ -24,7 +24,12 @@ class MonaConfig:
 class MonaOp(nn.Module):
     """Average of depthwise 3/5/7 convs plus identity, then a 1x1 projection residual.
 
-    ``(B, hidden, H, W)`` -> same.
+    ``(B, hidden, H, W)`` -> same. In training mode (or whenever gradients flow to the
+    weights) the three convs run as written; otherwise the same linear map runs
+    re-parameterised (RepVGG-style): one depthwise 7x7 conv whose kernel is
+    ``(pad(k3) + pad(k5) + k7) / 3 + delta`` and one 1x1 conv with weight ``I + P``.
+    The fused kernels are derived from the current weights and rebuilt whenever a weight changes
+    (tracked by the tensors' version counters), so they are never stale and never saved.
     """
 
     def __init__(self, channels: int):
@@ -33,10 +38,35 @@ class MonaOp(nn.Module):
         self.conv2 = nn.Conv2d(channels, channels, 5, padding=2, groups=channels)
         self.conv3 = nn.Conv2d(channels, channels, 7, padding=3, groups=channels)
         self.projector = nn.Conv2d(channels, channels, 1)
+        self._fused = None          # (key, dw_weight, dw_bias, pw_weight, pw_bias)
+
+    def _params(self):
+        return (self.conv1.weight, self.conv1.bias, self.conv2.weight, self.conv2.bias,
+                self.conv3.weight, self.conv3.bias, self.projector.weight, self.projector.bias)
+
+    @torch.no_grad()
+    def fused_weights(self) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Return ``(dw (C,1,7,7), dw_bias (C,), pw (C,C,1,1), pw_bias (C,))`` of the fused op."""
+        params = self._params()
+        key = tuple((id(t), t._version, t.device, t.dtype) for t in params)
+        if self._fused is None or self._fused[0] != key:
+            w1, b1, w2, b2, w3, b3, wp, bp = params
+            with torch.inference_mode(False):   # plain tensors, usable outside inference mode
+                dw = (F.pad(w1, (2, 2, 2, 2)) + F.pad(w2, (1, 1, 1, 1)) + w3) / 3.0
+                dw[:, 0, 3, 3] += 1.0
+                c = wp.shape[0]
+                pw = wp + torch.eye(c, dtype=wp.dtype, device=wp.device).view(c, c, 1, 1)
+                self._fused = (key, dw.contiguous(), (b1 + b2 + b3) / 3.0, pw.contiguous(),
+                               bp.clone())
+        return self._fused[1:]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = (self.conv1(x) + self.conv2(x) + self.conv3(x)) / 3.0 + x
-        return y + self.projector(y)
+        if self.training or (torch.is_grad_enabled() and self.conv1.weight.requires_grad):
+            y = (self.conv1(x) + self.conv2(x) + self.conv3(x)) / 3.0 + x
+            return y + self.projector(y)
+        dw, db, pw, pb = self.fused_weights()
+        y = F.conv2d(x, dw, db, padding=3, groups=dw.shape[0])
+        return F.conv2d(y, pw, pb)
 
 
 class Mona(nn.Module):
