@@ -26,9 +26,20 @@ $(DEVKIT_STAMP):
 	$(DEVKIT)/bin/python -m pip install -q 'numpy<2' nuscenes-devkit
 	touch $(DEVKIT_STAMP)
 
-setup: $(STAMP) $(DEVKIT_STAMP)
+# colcon (the ROS 2 build tool) for the test that builds the package as a ROS 2 workspace
+# would; colcon-core pins its own pytest plugins, so it gets its own environment too.
+COLCON := .venv-colcon
+COLCON_STAMP := $(COLCON)/.installed
 
-test: $(STAMP) $(DEVKIT_STAMP)
+$(COLCON_STAMP):
+	$(PYTHON) -m venv $(COLCON)
+	$(COLCON)/bin/python -m pip install -q setuptools colcon-core==0.21.3 colcon-ros==0.5.0 \
+		colcon-python-setup-py==0.2.9
+	touch $(COLCON_STAMP)
+
+setup: $(STAMP) $(DEVKIT_STAMP) $(COLCON_STAMP)
+
+test: $(STAMP) $(DEVKIT_STAMP) $(COLCON_STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP)
@@ -41,4 +52,4 @@ bench: $(STAMP)
 	for b in bench/*.py; do $(PY) $$b || exit 1; done
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(DEVKIT) $(COLCON)
