@@ -135,7 +135,6 @@ def test_nan_filtering_and_dense():
     assert len(read_points(msg, remove_nans=False)) == 4
 
 
-
 def test_nan_filter_precheck_edge_cases():
     """The sum-of-squares pre-check: huge finite values overflow it but drop nothing; a NaN in
     an unchecked column (intensity) keeps the point; -inf alone is caught."""

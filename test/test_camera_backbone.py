@@ -66,7 +66,6 @@ def test_mona_shapes_and_count():
         m(x, (6, 7))
 
 
-
 def test_mona_op_fused_eval_equals_training_form():
     """Eval mode runs the re-parameterised 7x7 + 1x1 form: same outputs as the three convs,
     rebuilt after an in-place weight change, never in the state dict, and the training form

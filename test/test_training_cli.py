@@ -141,3 +141,7 @@ def test_ablate_parallel_rows(root, tmp_path):
     assert [r['row'] for r in data['rows']] == ['01', '04']
     assert data['load_from'] == str(init / 'latest.pt')
     assert [r['switches']['use_sca'] for r in data['rows']] == [False, True]
+    boot = data['bootstrap']
+    assert boot['reference'] == '01 BEVFusion' and set(boot['delta']) == {'04 +SCA'}
+    assert boot['point']['04 +SCA']['mAP'] == pytest.approx(data['rows'][1]['mAP'], abs=1e-12)
+    assert '04 +SCA' in (work / 'ablation.md').read_text().split('paired bootstrap')[1]

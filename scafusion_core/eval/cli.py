@@ -84,6 +84,73 @@ def run(pred_results: dict, gt: dict, cfg: EvalConfig, out_dir: str, meta: Optio
     return metrics
 
 
+def write_bootstrap(metrics: DetectionMetrics, cfg: EvalConfig, out_dir: str, method_name: str,
+                    rounds: int, seed: int = 0, baseline=None) -> dict:
+    """Run the paired bootstrap of ``metrics``; write ``OUT/bootstrap.{json,md}``.
+
+    ``baseline``: an optional ``(name, raw predictions)`` scored on the same draws (the
+    reference of the deltas). Returns the :func:`~.bootstrap.paired_bootstrap` result.
+    """
+    import os
+    from . import bootstrap
+    from .metrics import filter_boxes
+    preds = {method_name: metrics.pred_boxes}
+    ref = method_name
+    if baseline is not None:
+        name, raw = baseline
+        if name == method_name:
+            name += ' (baseline)'
+        base = {t: list(v) for t, v in raw.items() if t in metrics.gt_boxes}
+        preds = {name: filter_boxes(base, cfg.class_range)[0], method_name: metrics.pred_boxes}
+        ref = name
+    res = bootstrap.paired_bootstrap(metrics.gt_boxes, preds, cfg, n=rounds, seed=seed,
+                                     reference=ref)
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, 'bootstrap.json'), 'w') as f:
+        json.dump(res, f, indent=1)
+    pct = int(round(100 * res['level']))
+    lines = [f'# Paired bootstrap: {rounds} rounds over {res["samples"]} samples, seed {seed}',
+             '', f'| Method | metric | value | {pct}% CI |', '|---|---|---|---|']
+    for m, vals in res['methods'].items():
+        for k, v in vals.items():
+            lines.append(f'| {m} | {k} | {100 * res["point"][m][k]:.1f} | '
+                         f'[{100 * v["lo"]:.1f}, {100 * v["hi"]:.1f}] |')
+    text = '\n'.join(lines) + '\n'
+    if res['delta']:
+        keys = ['mAP', 'NDS'] + [f'AP {c}' for c in cfg.class_names]
+        text += '\n' + bootstrap.markdown(res, keys)
+    with open(os.path.join(out_dir, 'bootstrap.md'), 'w') as f:
+        f.write(text)
+    print(text)
+    return res
+
+
+def bootstrap_results(results: Dict[str, str], dataroot: str, version: str,
+                      split: Optional[str], cfg: EvalConfig, rounds: int, seed: int = 0,
+                      reference: Optional[str] = None) -> dict:
+    """Run the paired bootstrap of several results JSONs ``{method: path}`` on one split.
+
+    GT, range and ``num_pts`` filters are those of :func:`main`.
+    """
+    from . import bootstrap
+    from .metrics import filter_boxes
+    nus = loaders.NuScenesGT(dataroot, version, split, cfg.class_names)
+    gt = loaders.filter_bike_racks(nus.boxes, nus.bike_racks)
+    gt_f = filter_boxes(gt, cfg.class_range)[0]
+    preds = {}
+    for name, path in results.items():
+        pred, _ = loaders.load_results(path)
+        unknown = [t for t in pred if t not in nus.ego_xyz]
+        if unknown:
+            raise ValueError(f'{path}: {len(unknown)} samples are not in the GT split, e.g. '
+                             f'{unknown[0]!r}')
+        pred = loaders.attach_ego_translation(pred, nus.ego_xyz)
+        pred = loaders.filter_bike_racks(pred, nus.bike_racks)
+        preds[name] = filter_boxes(pred, cfg.class_range)[0]
+    return bootstrap.paired_bootstrap(gt_f, preds, cfg, n=rounds, seed=seed,
+                                      reference=reference)
+
+
 def make_parser() -> argparse.ArgumentParser:
     """Return the argument parser of ``scafusion eval``."""
     p = argparse.ArgumentParser(prog='scafusion eval', description=__doc__.split('\n')[0],
@@ -114,7 +181,19 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--method-name', default='SCAFusion', help='row name in the table')
     p.add_argument('--device', default='cpu', help='device of --checkpoint inference')
     p.add_argument('--batch-size', type=int, default=1, help='batch of --checkpoint inference')
+    p.add_argument('--bootstrap', type=int, default=0, metavar='N',
+                   help='N paired bootstrap rounds over the samples: 95%% intervals of mAP, '
+                   'NDS and per-class AP in OUT/bootstrap.{json,md}')
+    p.add_argument('--baseline', default=None, metavar='[NAME=]RESULTS',
+                   help='with --bootstrap: also score this results JSON on the same draws '
+                   'and report (this method - baseline) with its interval')
+    p.add_argument('--bootstrap-seed', type=int, default=0)
     return p
+
+
+def _baseline_arg(text: str):
+    name, sep, path = text.partition('=')
+    return (name, path) if sep and name and path else ('baseline', text)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -167,8 +246,26 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         pred = loaders.filter_bike_racks(pred, nus.bike_racks)
     else:
         gt = loaders.load_gt_json(args.gt_json)
+    if args.baseline and not args.bootstrap:
+        p.error('--baseline needs --bootstrap N')
+    base = None
+    if args.baseline:
+        base_name, base_path = _baseline_arg(args.baseline)
+        base, _ = loaders.load_results(base_path)
+        if ego_xyz is not None:
+            unknown = [t for t in base if t not in ego_xyz]
+            if unknown:
+                print(f'scafusion eval: {len(unknown)} baseline samples are not in the GT '
+                      f'split, e.g. {unknown[0]!r}', file=sys.stderr)
+                return 1
+            base = loaders.attach_ego_translation(base, ego_xyz)
+            base = loaders.filter_bike_racks(base, nus.bike_racks)
     try:
-        run(pred, gt, cfg, args.out, meta, args.method_name, args.plots, ego_xyz)
+        metrics = run(pred, gt, cfg, args.out, meta, args.method_name, args.plots, ego_xyz)
+        if args.bootstrap:
+            write_bootstrap(metrics, cfg, args.out, args.method_name, args.bootstrap,
+                            args.bootstrap_seed,
+                            None if base is None else (base_name, base))
     except ValueError as e:
         print(f'scafusion eval: {e}', file=sys.stderr)
         return 1

@@ -323,19 +323,29 @@ def accumulate(gt_boxes: Dict[str, List[dict]], pred_boxes: Dict[str, List[dict]
                prepared: Optional[tuple] = None) -> MetricData:
     """Match one class at one distance threshold and build its 101-point curves."""
     m = match_class(gt_boxes, pred_boxes, class_name, dist_th, yaw_period, prepared)
-    if m['npos'] == 0 or len(m['conf']) == 0:
+    return curves(m['is_tp'], m['score'], m['npos'], m)
+
+
+def curves(is_tp: np.ndarray, score: np.ndarray, npos: int, tp: Dict[str, np.ndarray]
+           ) -> MetricData:
+    """Build the 101-point curves of one matched class (the second half of :func:`accumulate`).
+
+    ``is_tp`` / ``score``: per prediction in processing order; ``tp``: per-TP arrays (in the
+    same order) of every TP metric and ``conf``.
+    """
+    if npos == 0 or len(tp['conf']) == 0:
         return MetricData.no_predictions()
-    tp = np.cumsum(m['is_tp']).astype(float)
-    fp = np.cumsum(~m['is_tp']).astype(float)
-    prec = tp / (fp + tp)
-    rec = tp / float(m['npos'])
+    tp_cum = np.cumsum(is_tp).astype(float)
+    fp_cum = np.cumsum(~is_tp).astype(float)
+    prec = tp_cum / (fp_cum + tp_cum)
+    rec = tp_cum / float(npos)
     rec_interp = np.linspace(0, 1, NELEM)
     prec = np.interp(rec_interp, rec, prec, right=0)
-    conf = np.interp(rec_interp, rec, m['score'], right=0)
+    conf = np.interp(rec_interp, rec, score, right=0)
     errs = {}
     for key in TP_METRICS:
-        tmp = cummean(m[key])
-        errs[key] = np.interp(conf[::-1], m['conf'][::-1], tmp[::-1])[::-1]
+        tmp = cummean(tp[key])
+        errs[key] = np.interp(conf[::-1], tp['conf'][::-1], tmp[::-1])[::-1]
     return MetricData(recall=rec_interp, precision=prec, confidence=conf, **errs)
 
 
@@ -435,6 +445,14 @@ def compute_metrics(gt_boxes: Dict[str, List[dict]], pred_boxes: Dict[str, List[
         prepared = prepare_class(gt_boxes, pred_boxes, c)
         for d in cfg.dist_ths:
             metrics.md[(c, d)] = accumulate(gt_boxes, pred_boxes, c, d, period, prepared)
+    finalize(metrics)
+    metrics.eval_time = time.time() - start
+    return metrics
+
+
+def finalize(metrics: DetectionMetrics) -> DetectionMetrics:
+    """Fill ``label_aps`` / ``label_tp_errors`` from the curves in ``metrics.md``."""
+    cfg = metrics.cfg
     for c in cfg.class_names:
         metrics.label_aps[c] = {d: calc_ap(metrics.md[(c, d)], cfg.min_recall,
                                            cfg.min_precision) for d in cfg.dist_ths}
@@ -442,7 +460,6 @@ def compute_metrics(gt_boxes: Dict[str, List[dict]], pred_boxes: Dict[str, List[
         metrics.label_tp_errors[c] = {
             m: (float('nan') if cfg.tp_ignored(c, m) else calc_tp(md_tp, cfg.min_recall, m))
             for m in TP_METRICS}
-    metrics.eval_time = time.time() - start
     return metrics
 
 

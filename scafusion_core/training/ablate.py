@@ -31,6 +31,7 @@ from typing import List, Optional, Sequence
 from scafusion_core import checkpoint as ckpt_io
 from scafusion_core import config as config_mod
 from scafusion_core.data.benchmark import BENCHMARK_SPLIT
+from scafusion_core.eval import bootstrap as bootstrap_mod
 
 ROW_NAMES = {'01': 'BEVFusion', '02': '+CAM', '03': '+CATB', '04': '+SCA', '05': 'CAM+CATB',
              '06': 'CAM+CATB+SCA', '07': 'SCAFusion'}
@@ -70,6 +71,8 @@ def make_parser() -> argparse.ArgumentParser:
                    help='initialise every row from this checkpoint (e.g. the stage-1 model)')
     p.add_argument('--pretrained-swin', default=None,
                    help='backbone init for every row (e.g. a --stage camera checkpoint)')
+    p.add_argument('--bootstrap', type=int, default=1000, metavar='N',
+                   help='paired bootstrap rounds for the row-vs-baseline intervals (0: none)')
     p.add_argument('--no-progress', action='store_true')
     return p
 
@@ -192,6 +195,28 @@ def markdown(rows: List[dict], class_names: Sequence[str]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def _bootstrap(args, out: List[dict], class_names: Sequence[str]) -> dict:
+    """Paired bootstrap of every row against the baseline row (01, else the first)."""
+    from scafusion_core.eval import cli as eval_cli
+    argv = _eval_argv(args, out[0]['row'], 'CKPT') + ['--out', '-']
+    eargs = eval_cli.make_parser().parse_args(argv)
+    eargs.classes = eargs.classes or ','.join(class_names)
+    cfg = eval_cli.build_config(eargs)
+    results = {f'{r["row"]} {r["name"]}': os.path.join(r['eval_dir'], 'results_nusc.json')
+               for r in out}
+    ref = next((k for k in results if k.startswith('01 ')), next(iter(results)))
+    return eval_cli.bootstrap_results(results, eargs.dataroot, eargs.version, eargs.split, cfg,
+                                      args.bootstrap, seed=args.seed, reference=ref)
+
+
+def _bootstrap_note(boot: dict) -> str:
+    pct = 100 * boot['level']
+    return (f'Row minus {boot["reference"]}, percentage points, with the {pct:.0f}% '
+            f'interval of a paired bootstrap over the {boot["samples"]} eval samples '
+            f'({boot["n"]} rounds; consecutive key frames are correlated, so the intervals are '
+            f'if anything too narrow):\n')
+
+
 def run(args) -> List[dict]:
     """Train + evaluate every row; write the table and JSON; return the row summaries."""
     if BENCHMARK_SPLIT in (args.train_split,):
@@ -224,6 +249,11 @@ def run(args) -> List[dict]:
                     'tp_errors': summary.get('tp_errors', {}),
                     'checkpoint': latest, 'eval_dir': eval_dir})
     table = markdown(out, class_names)
+    boot = None
+    if args.bootstrap and len(out) > 1:
+        boot = _bootstrap(args, out, class_names)
+        table += '\n' + _bootstrap_note(boot) + '\n' + bootstrap_mod.markdown(
+            boot, ['mAP', 'NDS'] + [f'AP {c}' for c in class_names])
     budget = (f'{args.max_iters} iterations' if args.max_iters else
               f'{args.epochs} epochs' if args.epochs else 'the preset schedule')
     init = f', init {args.load_from}' if args.load_from else ''
@@ -236,7 +266,7 @@ def run(args) -> List[dict]:
                    'load_from': args.load_from,
                    'eval': {'dataroot': args.eval_dataroot or args.dataroot,
                             'classes': args.classes, 'yaw_period_pi': args.yaw_period_pi},
-                   'rows': out}, f, indent=1)
+                   'rows': out, 'bootstrap': boot}, f, indent=1)
     print(table)
     return out
 
