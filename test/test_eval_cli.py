@@ -63,6 +63,20 @@ def test_cli_errors(tmp_path):
                   '--ignore-tp', 'nosuch=attr'])
 
 
+def test_cli_bad_files_name_the_file(tmp_path, capsys):
+    gt = write(tmp_path / 'g.json', {'meta': {}, 'results': {'s1': []}})
+    bad = tmp_path / 'bad.json'
+    bad.write_text('{"results": ')
+    missing = str(tmp_path / 'missing.json')
+    for results in (str(bad), missing):
+        assert cli.main(['--results', results, '--gt-json', gt, '--out',
+                         str(tmp_path / 'o')]) == 1
+        err = capsys.readouterr().err
+        assert results in err and 'Traceback' not in err
+    assert cli.main(['--results', gt, '--gt-json', str(bad), '--out', str(tmp_path / 'o')]) == 1
+    assert f'{bad} is not valid JSON' in capsys.readouterr().err
+
+
 def make_dataroot(root, version='v1.0-lunar'):
     d = root / version
     d.mkdir(parents=True)

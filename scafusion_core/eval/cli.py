@@ -125,6 +125,17 @@ def write_bootstrap(metrics: DetectionMetrics, cfg: EvalConfig, out_dir: str, me
     return res
 
 
+def on_split(pred: Dict[str, List[dict]], nus: 'loaders.NuScenesGT', what: str = 'prediction'
+             ) -> Dict[str, List[dict]]:
+    """Attach ego translations and drop bike-rack boxes; ValueError if a sample is unknown."""
+    unknown = [t for t in pred if t not in nus.ego_xyz]
+    if unknown:
+        raise ValueError(f'{len(unknown)} {what} samples are not in the GT split, e.g. '
+                         f'{unknown[0]!r}')
+    pred = loaders.attach_ego_translation(pred, nus.ego_xyz)
+    return loaders.filter_bike_racks(pred, nus.bike_racks)
+
+
 def bootstrap_results(results: Dict[str, str], dataroot: str, version: str,
                       split: Optional[str], cfg: EvalConfig, rounds: int, seed: int = 0,
                       reference: Optional[str] = None) -> dict:
@@ -139,13 +150,7 @@ def bootstrap_results(results: Dict[str, str], dataroot: str, version: str,
     gt_f = filter_boxes(gt, cfg.class_range)[0]
     preds = {}
     for name, path in results.items():
-        pred, _ = loaders.load_results(path)
-        unknown = [t for t in pred if t not in nus.ego_xyz]
-        if unknown:
-            raise ValueError(f'{path}: {len(unknown)} samples are not in the GT split, e.g. '
-                             f'{unknown[0]!r}')
-        pred = loaders.attach_ego_translation(pred, nus.ego_xyz)
-        pred = loaders.filter_bike_racks(pred, nus.bike_racks)
+        pred = on_split(loaders.load_results(path)[0], nus, path)
         preds[name] = filter_boxes(pred, cfg.class_range)[0]
     return bootstrap.paired_bootstrap(gt_f, preds, cfg, n=rounds, seed=seed,
                                       reference=reference)
@@ -202,6 +207,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.dataroot and not args.version:
         p.error('--dataroot needs --version')
+    if args.baseline and not args.bootstrap:
+        p.error('--baseline needs --bootstrap N')
+    try:
+        return _main(p, args)
+    except OSError as e:             # a missing / unreadable results, GT or dataroot file
+        print(f'scafusion eval: cannot read {e.filename or ""}: {e.strerror or e}',
+              file=sys.stderr)
+    except ValueError as e:          # malformed JSON or tables (json errors are ValueErrors)
+        print(f'scafusion eval: {e}', file=sys.stderr)
+    return 1
+
+
+def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     model = None
     if args.checkpoint:
         if not args.dataroot:
@@ -236,31 +254,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.dataroot:
         nus = loaders.NuScenesGT(args.dataroot, args.version, args.split, cfg.class_names)
         gt, ego_xyz = nus.boxes, nus.ego_xyz
-        unknown = [t for t in pred if t not in ego_xyz]
-        if unknown:
-            print(f'scafusion eval: {len(unknown)} prediction samples are not in the GT split, '
-                  f'e.g. {unknown[0]!r}', file=sys.stderr)
-            return 1
-        pred = loaders.attach_ego_translation(pred, ego_xyz)
         gt = loaders.filter_bike_racks(gt, nus.bike_racks)
-        pred = loaders.filter_bike_racks(pred, nus.bike_racks)
     else:
+        nus = None
         gt = loaders.load_gt_json(args.gt_json)
-    if args.baseline and not args.bootstrap:
-        p.error('--baseline needs --bootstrap N')
     base = None
-    if args.baseline:
-        base_name, base_path = _baseline_arg(args.baseline)
-        base, _ = loaders.load_results(base_path)
-        if ego_xyz is not None:
-            unknown = [t for t in base if t not in ego_xyz]
-            if unknown:
-                print(f'scafusion eval: {len(unknown)} baseline samples are not in the GT '
-                      f'split, e.g. {unknown[0]!r}', file=sys.stderr)
-                return 1
-            base = loaders.attach_ego_translation(base, ego_xyz)
-            base = loaders.filter_bike_racks(base, nus.bike_racks)
     try:
+        if nus is not None:
+            pred = on_split(pred, nus)
+        if args.baseline:
+            base_name, base_path = _baseline_arg(args.baseline)
+            base, _ = loaders.load_results(base_path)
+            if nus is not None:
+                base = on_split(base, nus, 'baseline')
         metrics = run(pred, gt, cfg, args.out, meta, args.method_name, args.plots, ego_xyz)
         if args.bootstrap:
             write_bootstrap(metrics, cfg, args.out, args.method_name, args.bootstrap,

@@ -57,16 +57,22 @@ def parse_results(data: dict, is_gt: bool = False) -> Tuple[Dict[str, List[dict]
     return out, dict(data.get('meta') or {})
 
 
+def _read_json(path: str):
+    with open(path) as f:
+        try:
+            return json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f'{path} is not valid JSON ({e})') from None
+
+
 def load_results(path: str) -> Tuple[Dict[str, List[dict]], dict]:
     """Load a prediction results JSON: ``({sample_token: [box]}, meta)``."""
-    with open(path) as f:
-        return parse_results(json.load(f), is_gt=False)
+    return parse_results(_read_json(path), is_gt=False)
 
 
 def load_gt_json(path: str) -> Dict[str, List[dict]]:
     """Load GT stored in the results format (scores ignored, every sample key evaluated)."""
-    with open(path) as f:
-        return parse_results(json.load(f), is_gt=True)[0]
+    return parse_results(_read_json(path), is_gt=True)[0]
 
 
 def attach_ego_translation(boxes: Dict[str, List[dict]], ego_xyz: Dict[str, Sequence[float]]
