@@ -119,7 +119,7 @@ def test_ablate_writes_table(root, tmp_path, tiny_preset, capsys):  # noqa: F811
     assert 'max_iters 1 (asked 2)' in capsys.readouterr().err
 
 
-def test_ablate_parallel_rows(root, tmp_path):
+def test_ablate_parallel_rows(root, tmp_path, capsys):
     """--jobs 2 trains two rows in their own processes (a real preset: subprocesses do not see
     the test-only one), from one --load-from start, and evaluates on a separate eval dataroot."""
     work = tmp_path / 'abl'
@@ -145,3 +145,9 @@ def test_ablate_parallel_rows(root, tmp_path):
     assert boot['reference'] == '01 BEVFusion' and set(boot['delta']) == {'04 +SCA'}
     assert boot['point']['04 +SCA']['mAP'] == pytest.approx(data['rows'][1]['mAP'], abs=1e-12)
     assert '04 +SCA' in (work / 'ablation.md').read_text().split('paired bootstrap')[1]
+    # the same rows without the common initialisation are refused, not silently reused
+    assert cli.main(['ablate', '--preset', 'lunar-lite', '--dataroot', str(root), '--version',
+                     'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
+                     '--work-dir', str(work), '--rows', '01', '--max-iters', '1',
+                     '--batch-size', '1', '--no-progress']) == 1
+    assert 'load_from' in capsys.readouterr().err

@@ -16,9 +16,9 @@ the training dataroot) into ``WORK/row_XX/eval``. The summary goes to ``WORK/abl
 (mAP, NDS and per-class AP per row) and ``WORK/ablation.json``.
 
 Reuse: a row whose ``latest.pt`` finished its schedule is not trained again (delete the folder
-to retrain) and an interrupted row resumes; a finished row trained with another budget, batch,
-learning rate or seed is refused, so the table never mixes budgets. An evaluation is reused
-when its folder holds the same eval arguments and is newer than the checkpoint.
+to retrain) and an interrupted row resumes; a row trained with another budget, batch, learning
+rate, seed or initialisation is refused, so the table never mixes budgets. An evaluation is
+reused when its folder holds the same eval arguments and is newer than the checkpoint.
 """
 import argparse
 import concurrent.futures
@@ -106,7 +106,8 @@ def _train_argv(args, row: str, work: str, resume: Optional[str]) -> List[str]:
 def _state(path: str, args) -> Optional[bool]:
     """Return True if finished, False if resumable, None if there is no checkpoint.
 
-    Raises ValueError when the checkpoint was trained with another budget than ``args``.
+    Raises ValueError when the checkpoint was trained with another budget or initialisation
+    (``--load-from`` / ``--pretrained-swin``) than ``args``.
     """
     if not os.path.isfile(path):
         return None
@@ -115,6 +116,14 @@ def _state(path: str, args) -> Optional[bool]:
     want = {'max_iters': args.max_iters, 'epochs': args.epochs if not args.max_iters else None,
             'batch_size': args.batch_size, 'lr': args.lr, 'seed': args.seed}
     diff = {k: (cfg.get(k), v) for k, v in want.items() if v is not None and cfg.get(k) != v}
+    run_cfg = os.path.join(os.path.dirname(path), 'config.json')
+    if os.path.isfile(run_cfg):         # the initialisation is in the run's argv
+        with open(run_cfg) as f:
+            argv = json.load(f).get('argv', {})
+        for k in ('load_from', 'pretrained_swin'):
+            have, asked = argv.get(k), getattr(args, k)
+            if (have and os.path.realpath(have)) != (asked and os.path.realpath(asked)):
+                diff[k] = (have, asked)
     if diff:
         text = ', '.join(f'{k} {have} (asked {v})' for k, (have, v) in diff.items())
         raise ValueError(f'{path} was trained with another budget: {text}; delete its folder '
