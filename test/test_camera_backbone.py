@@ -100,6 +100,36 @@ def test_mona_op_fused_eval_equals_training_form():
     assert op.conv1.weight.grad is not None and op.conv2.weight.grad.abs().sum() > 0
 
 
+def test_mona_linear_init_options():
+    """Inside the Swin, Mona's Linear layers get trunc_normal(0.02) / zero bias like every
+    other Linear (the Mona reference; default) or keep PyTorch's init ('torch', SCAFusion's
+    code); anything else is refused by name."""
+    from scafusion_core.models.mona import MonaConfig as MC
+
+    def mona_linears(init):
+        torch.manual_seed(0)
+        swin = SwinTransformer(_tiny_cfg(mona=True, mona_cfg=MC(linear_init=init)))
+        return [m for n, m in swin.named_modules()
+                if isinstance(m, torch.nn.Linear) and 'mona' in n], swin
+
+    ref, swin = mona_linears('trunc_normal')
+    assert ref and all(float(m.bias.abs().max()) == 0.0 for m in ref)
+    w = torch.cat([m.weight.reshape(-1) for m in ref])
+    assert abs(float(w.std()) - 0.02) < 0.002
+    kept, swin_t = mona_linears('torch')
+    assert all(float(m.bias.abs().max()) > 0.0 for m in kept)     # PyTorch's uniform bias
+    assert float(torch.cat([m.weight.reshape(-1) for m in kept]).std()) > 0.04
+    qkv = [m for n, m in swin_t.named_modules() if n.endswith('attn.qkv')]
+    assert qkv and all(float(m.bias.abs().max()) == 0.0 for m in qkv)   # the rest unchanged
+    with pytest.raises(ValueError, match='linear_init'):
+        MonaConfig(linear_init='zeros')
+    from scafusion_core.training import train
+    args = train.make_parser().parse_args(['--preset', 'lunar-lite', '--dataroot', 'x',
+                                           '--version', 'v', '--work-dir', 'w', '--row', '07',
+                                           '--mona-init', 'torch'])
+    assert train.config_from_args(args).backbone.mona_cfg.linear_init == 'torch'
+
+
 def test_swin_output_shapes_full_and_tiny():
     model = SwinTransformer(SwinConfig(mona=True)).eval()
     with torch.no_grad():

@@ -313,7 +313,14 @@ class SwinTransformer(nn.Module):
             self.freeze_non_mona()
 
     def _init_linear(self):
-        for m in self.modules():
+        """Init every Linear with trunc_normal(0.02) / zero bias and LayerNorms with 1 / 0.
+
+        Mona's Linear layers keep PyTorch's init when ``mona_cfg.linear_init`` is 'torch'.
+        """
+        keep_mona = self.cfg.mona_cfg.linear_init == 'torch'
+        for name, m in self.named_modules():
+            if keep_mona and isinstance(m, nn.Linear) and '.mona' in f'.{name}':
+                continue
             if isinstance(m, nn.Linear):
                 nn.init.trunc_normal_(m.weight, std=0.02)
                 if m.bias is not None:

@@ -11,6 +11,9 @@ from torch import nn
 import torch.nn.functional as F
 
 
+LINEAR_INITS = ('torch', 'trunc_normal')
+
+
 @dataclass
 class MonaConfig:
     """Mona settings (hidden width fixed at 64 in the reference code)."""
@@ -19,6 +22,18 @@ class MonaConfig:
     dropout: float = 0.1
     gamma_init: float = 1e-6
     gammax_init: float = 1.0
+    # Init of the two Linear layers inside a Swin (applied by SwinTransformer._init_linear):
+    # 'trunc_normal' = trunc_normal(std 0.02) weights and zero biases like every other Swin
+    # Linear, as the Mona reference code does (this project's default and the shipped
+    # model's); 'torch' = PyTorch's default init, as SCAFusion's code leaves them. Neither
+    # zeroes project2, so fresh adapters change a loaded backbone's features at init
+    # (bench/mona_init_perturbation.py measures by how much).
+    linear_init: str = 'trunc_normal'
+
+    def __post_init__(self):
+        if self.linear_init not in LINEAR_INITS:
+            raise ValueError(f'MonaConfig.linear_init {self.linear_init!r}: choose one of '
+                             f'{LINEAR_INITS}')
 
 
 class MonaOp(nn.Module):

@@ -60,6 +60,7 @@ from scafusion_core.data.benchmark import BENCHMARK_SPLIT
 from scafusion_core.data.collate import collate
 from scafusion_core.deploy import config_metadata, SWITCHES
 from scafusion_core.model import SCAFusion
+from scafusion_core.models.mona import LINEAR_INITS
 from scafusion_core.training import distributed as dist_mod
 from scafusion_core.training.inference import build_dataset, to_device
 from scafusion_core.training.schedule import build_scheduler
@@ -96,6 +97,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help='backbone weights: a training checkpoint of this project or a Swin file')
     p.add_argument('--freeze-backbone', action='store_true',
                    help='freeze every non-Mona Swin weight')
+    p.add_argument('--mona-init', choices=LINEAR_INITS, default=None,
+                   help="Mona Linear init: 'torch' (default, as SCAFusion's code) or "
+                   "'trunc_normal' (std 0.02, zero bias, as the Mona reference code)")
     p.add_argument('--stage', choices=('camera', 'full'), default=None,
                    help='Mona recipe stage (see the module docstring)')
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
@@ -134,6 +138,9 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
     over = {k: v for k, v in (('lr', args.lr), ('epochs', args.epochs),
                               ('batch_size', args.batch_size)) if v is not None}
     cfg.train = dataclasses.replace(cfg.train, **over)
+    if args.mona_init:
+        cfg.backbone = dataclasses.replace(cfg.backbone, mona_cfg=dataclasses.replace(
+            cfg.backbone.mona_cfg, linear_init=args.mona_init))
     return cfg
 
 
