@@ -43,6 +43,20 @@ def test_train_cli_and_eval_checkpoint(root, tmp_path, tiny_preset):  # noqa: F8
     assert set(summary['label_aps']) == {'meteor', 'platform'}
     res = json.loads((out / 'results_nusc.json').read_text())
     assert len(res['results']) == 3
+    # export with precise BN: only BatchNorm running statistics change, and they are recorded
+    from scafusion_core.checkpoint import read_safetensors
+    plain, pbn = str(tmp_path / 'plain.safetensors'), str(tmp_path / 'pbn.safetensors')
+    assert cli.main(['export', str(work / 'latest.pt'), '--out', plain]) == 0
+    assert cli.main(['export', str(work / 'latest.pt'), '--out', pbn, '--precise-bn', '3',
+                     '--dataroot', str(root), '--version', 'v1.0-lunar', '--split',
+                     'train']) == 0
+    (a, _), (b, meta) = read_safetensors(plain), read_safetensors(pbn)
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert changed and all(k.endswith(('running_mean', 'running_var', 'num_batches_tracked'))
+                           for k in changed)
+    assert meta['precise_bn'].startswith('3 samples of')
+    with pytest.raises(SystemExit):
+        cli.main(['export', str(work / 'latest.pt'), '--out', pbn, '--precise-bn', '3'])
 
 
 def test_train_refuses_bad_input(root, tmp_path, tiny_preset):  # noqa: F811

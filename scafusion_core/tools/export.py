@@ -14,7 +14,16 @@ def main(argv=None) -> int:
     ap.add_argument('--out', required=True, help='output .safetensors path')
     ap.add_argument('--half', action='store_true',
                     help='store weights as float16 (the frustum geometry stays float32)')
+    ap.add_argument('--precise-bn', type=int, default=0, metavar='N',
+                    help='first recompute the BatchNorm statistics over N training samples '
+                    'with the eval-mode forward (scafusion_core.training.precise_bn); needs '
+                    '--dataroot / --version / --split')
+    ap.add_argument('--dataroot', help='training dataroot of --precise-bn')
+    ap.add_argument('--version', help='table folder of --dataroot')
+    ap.add_argument('--split', help='split of --dataroot (the training split)')
     args = ap.parse_args(argv)
+    if args.precise_bn and not (args.dataroot and args.version):
+        ap.error('--precise-bn needs --dataroot and --version (and usually --split)')
     if not args.out.endswith('.safetensors'):
         print('scafusion export: --out must end in .safetensors', file=sys.stderr)
         return 2
@@ -28,7 +37,20 @@ def main(argv=None) -> int:
     except CheckpointError as exc:
         print(f'scafusion export: {exc}', file=sys.stderr)
         return 2
-    n = export_deploy(model, args.out, half=args.half)
+    extra = {}
+    if args.precise_bn:
+        from scafusion_core.training.inference import build_dataset
+        from scafusion_core.training.precise_bn import recalibrate_bn
+        try:
+            dataset = build_dataset(cfg, args.dataroot, args.version, args.split)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f'scafusion export: --precise-bn data: {exc}', file=sys.stderr)
+            return 2
+        n_bn = recalibrate_bn(model, dataset, args.precise_bn)
+        extra['precise_bn'] = f'{min(args.precise_bn, len(dataset))} samples of ' \
+            f'{args.dataroot} {args.version} {args.split}'
+        print(f'precise BN: {n_bn} BatchNorm layers recomputed ({extra["precise_bn"]})')
+    n = export_deploy(model, args.out, half=args.half, extra_metadata=extra)
     print(f'wrote {args.out}: {n} tensors, preset {cfg.name}, no training-only modules')
     return 0
 

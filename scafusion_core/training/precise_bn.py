@@ -1,0 +1,62 @@
+"""Precise BN: recompute every BatchNorm's running statistics under the test-time forward.
+
+Why: Mona puts a Dropout(0.1) into each of its adapters (two per Swin block), and the Swin
+keeps DropPath; in training the BatchNorms behind the camera branch (neck, view transform,
+fuser, BEV backbone) accumulate running statistics of these noisy activations, which do not
+match the activations of the dropout-free eval forward (the dropout / BN "variance shift").
+On lunar-lite, row 07 of the ablation scored 18.5 mAP with its running statistics and 50.6
+with per-batch statistics (docs/ablation_lunar_lite.md).
+
+The fix recomputes the statistics (cumulative average, ``momentum=None``) over ``num_samples``
+training samples with the model otherwise in eval mode: dropout / DropPath off, the test
+pipeline, no gradients, no other weight touched.
+"""
+from typing import Optional, Sequence
+
+import torch
+from torch import nn
+
+from scafusion_core.data.collate import collate
+
+
+def batchnorms(model: nn.Module):
+    """Every BatchNorm module of ``model``."""
+    return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
+@torch.no_grad()
+def recalibrate_bn(model: nn.Module, dataset, num_samples: int = 100, device: str = 'cpu',
+                   indices: Optional[Sequence[int]] = None) -> int:
+    """Recompute the running mean / var of every BatchNorm of ``model``; return their count.
+
+    Args:
+        model: a SCAFusion model (training or deploy); left in eval mode.
+        dataset: a test-pipeline dataset (``training.inference.build_dataset``) of training
+            samples.
+        num_samples: samples forwarded one at a time (evenly spaced over the dataset).
+        device: where the model runs.
+        indices: explicit sample indices (overrides ``num_samples``).
+    """
+    from scafusion_core.training.inference import to_device
+    if indices is None:
+        if num_samples < 1:
+            raise ValueError(f'precise BN needs >= 1 sample, got {num_samples}')
+        n = min(num_samples, len(dataset))
+        indices = [i * len(dataset) // n for i in range(n)]
+    if not len(indices):
+        raise ValueError('precise BN: the dataset is empty')
+    bns = batchnorms(model)
+    model.eval()
+    momenta = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None          # cumulative average over the batches below
+        m.train()
+    try:
+        for i in indices:
+            model(to_device(collate([dataset[int(i)]]), device))
+    finally:
+        for m, mom in zip(bns, momenta):
+            m.momentum = mom
+            m.eval()
+    return len(bns)
