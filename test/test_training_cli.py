@@ -1,5 +1,6 @@
 """``scafusion train`` end to end on a converted fixture bag, exact resume, eval --checkpoint."""
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -145,7 +146,8 @@ def test_ablate_parallel_rows(root, tmp_path, capsys):
                    'v1.0-lunar', '--train-split', 'train', '--eval-split', 'train',
                    '--eval-dataroot', str(root), '--work-dir', str(work), '--rows', '01,04',
                    '--max-iters', '1', '--batch-size', '1', '--threads', '1', '--jobs', '2',
-                   '--load-from', str(init / 'latest.pt'), '--no-progress'])
+                   '--load-from', str(init / 'latest.pt'), '--precise-bn', '2',
+                   '--no-progress'])
     assert rc == 0
     for row in ('01', '04'):
         assert (work / f'row_{row}' / 'latest.pt').is_file()
@@ -155,6 +157,11 @@ def test_ablate_parallel_rows(root, tmp_path, capsys):
     assert [r['row'] for r in data['rows']] == ['01', '04']
     assert data['load_from'] == str(init / 'latest.pt')
     assert [r['switches']['use_sca'] for r in data['rows']] == [False, True]
+    assert data['precise_bn'] == 2 and len(data['rows_as_trained']) == 2
+    for r in data['rows']:              # the table reports the recomputed-BN evaluation
+        assert r['checkpoint'].endswith('precise_bn.safetensors')
+        assert (Path(r['eval_dir']) / 'metrics_summary.json').is_file()
+    assert 'As trained' in (work / 'ablation.md').read_text()
     boot = data['bootstrap']
     assert boot['reference'] == '01 BEVFusion' and set(boot['delta']) == {'04 +SCA'}
     assert boot['point']['04 +SCA']['mAP'] == pytest.approx(data['rows'][1]['mAP'], abs=1e-12)

@@ -71,6 +71,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help='initialise every row from this checkpoint (e.g. the stage-1 model)')
     p.add_argument('--pretrained-swin', default=None,
                    help='backbone init for every row (e.g. a --stage camera checkpoint)')
+    p.add_argument('--precise-bn', type=int, default=0, metavar='N',
+                   help='also evaluate every row after recomputing its BatchNorm statistics '
+                   'over N training samples (the table then reports that result)')
     p.add_argument('--bootstrap', type=int, default=1000, metavar='N',
                    help='paired bootstrap rounds for the row-vs-baseline intervals (0: none)')
     p.add_argument('--no-progress', action='store_true')
@@ -204,6 +207,20 @@ def markdown(rows: List[dict], class_names: Sequence[str]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def _precise_bn_export(args, latest: str, work: str) -> str:
+    """``WORK/row_XX/precise_bn.safetensors`` (rebuilt when older than the checkpoint)."""
+    from scafusion_core.tools import export
+    path = os.path.join(work, 'precise_bn.safetensors')
+    if os.path.isfile(path) and os.path.getmtime(path) >= os.path.getmtime(latest):
+        return path
+    rc = export.main([latest, '--out', path, '--precise-bn', str(args.precise_bn),
+                      '--dataroot', args.dataroot, '--version', args.version,
+                      '--split', args.train_split])
+    if rc != 0:
+        raise RuntimeError(f'precise BN export of {latest} failed (exit {rc})')
+    return path
+
+
 def _bootstrap(args, out: List[dict], class_names: Sequence[str]) -> dict:
     """Paired bootstrap of every row against the baseline row (01, else the first)."""
     from scafusion_core.eval import cli as eval_cli
@@ -243,21 +260,32 @@ def run(args) -> List[dict]:
         if not state:
             todo.append((row, work, latest if state is False else None))
     _train_rows(args, todo)
-    out = []
+    out, as_trained = [], []
     for row in rows:
         work = os.path.join(args.work_dir, f'row_{row}')
         latest = os.path.join(work, 'latest.pt')
-        eval_dir = os.path.join(work, 'eval')
-        summary = _evaluate(args, row, latest, eval_dir)
+        evaluated = [(latest, os.path.join(work, 'eval'))]
+        if args.precise_bn:
+            evaluated.append((_precise_bn_export(args, latest, work),
+                              os.path.join(work, 'eval_precise_bn')))
         mona, cam, catb, sca = config_mod.TABLE2_ROWS[row]
-        out.append({'row': row, 'name': ROW_NAMES[row],
-                    'switches': {'use_mona': mona, 'use_cam': cam, 'use_catb': catb,
-                                 'use_sca': sca},
-                    'mAP': summary['mean_ap'], 'NDS': summary['nd_score'],
-                    'class_ap': summary.get('mean_dist_aps', {}),
-                    'tp_errors': summary.get('tp_errors', {}),
-                    'checkpoint': latest, 'eval_dir': eval_dir})
+        for ckpt, eval_dir in evaluated:
+            summary = _evaluate(args, row, ckpt, eval_dir)
+            rec = {'row': row, 'name': ROW_NAMES[row],
+                   'switches': {'use_mona': mona, 'use_cam': cam, 'use_catb': catb,
+                                'use_sca': sca},
+                   'mAP': summary['mean_ap'], 'NDS': summary['nd_score'],
+                   'class_ap': summary.get('mean_dist_aps', {}),
+                   'tp_errors': summary.get('tp_errors', {}),
+                   'checkpoint': ckpt, 'eval_dir': eval_dir}
+            if ckpt == latest:
+                as_trained.append(rec)
+        out.append(rec)             # the precise-BN result when asked, else as trained
     table = markdown(out, class_names)
+    if args.precise_bn:
+        table = (f'With precise BN ({args.precise_bn} training samples):\n\n{table}\n'
+                 f'As trained (running BatchNorm statistics of training):\n\n'
+                 f'{markdown(as_trained, class_names)}')
     boot = None
     if args.bootstrap and len(out) > 1:
         boot = _bootstrap(args, out, class_names)
@@ -275,7 +303,8 @@ def run(args) -> List[dict]:
                    'load_from': args.load_from,
                    'eval': {'dataroot': args.eval_dataroot or args.dataroot,
                             'classes': args.classes, 'yaw_period_pi': args.yaw_period_pi},
-                   'rows': out, 'bootstrap': boot}, f, indent=1)
+                   'precise_bn': args.precise_bn, 'rows': out, 'rows_as_trained': as_trained,
+                   'bootstrap': boot}, f, indent=1)
     print(table)
     return out
 

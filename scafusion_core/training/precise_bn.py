@@ -1,11 +1,13 @@
 """Precise BN: recompute every BatchNorm's running statistics under the test-time forward.
 
-Why: Mona puts a Dropout(0.1) into each of its adapters (two per Swin block), and the Swin
-keeps DropPath; in training the BatchNorms behind the camera branch (neck, view transform,
-fuser, BEV backbone) accumulate running statistics of these noisy activations, which do not
-match the activations of the dropout-free eval forward (the dropout / BN "variance shift").
-On lunar-lite, row 07 of the ablation scored 18.5 mAP with its running statistics and 50.6
-with per-batch statistics (docs/ablation_lunar_lite.md).
+Why: BatchNorm keeps running statistics of the *training* forward (momentum 0.1), which can
+differ from the activations of the eval forward: Mona adds a Dropout(0.1) to each of its
+adapters and the Swin keeps DropPath, so the layers behind the camera branch see noisier
+activations in training (the dropout / BN "variance shift"), and features that change quickly
+leave the running averages behind. On lunar-lite, ablation row 07 (350 iterations) scored 18.5
+mAP with its running statistics, 50.6 with per-batch statistics and 50.8 after this
+recomputation; the 1000-iteration shipped model moved only from 57.8 to 58.0
+(docs/ablation_lunar_lite.md).
 
 The fix recomputes the statistics (cumulative average, ``momentum=None``) over ``num_samples``
 training samples with the model otherwise in eval mode: dropout / DropPath off, the test
