@@ -13,6 +13,8 @@ class _Net(nn.Module):
         super().__init__()
         self.drop = nn.Dropout(0.5)
         self.bn = nn.BatchNorm1d(4)
+        self.unused_bn = nn.BatchNorm1d(4)           # like CATB: not on the eval path
+        self.unused_bn.running_mean.fill_(3.0)
 
     def forward(self, batch):
         return self.bn(self.drop(batch['x']))
@@ -44,6 +46,7 @@ def test_recalibrated_stats_match_the_eval_activations(monkeypatch):
     assert (trained_var > 1.5 * allx.var(0)).all()          # dropout inflated the variance
     weight = net.bn.weight.detach().clone()
     assert precise_bn.recalibrate_bn(net, _Data(xs), num_samples=8) == 1
+    assert float(net.unused_bn.running_mean.min()) == 3.0           # left as it was
     assert not net.training and not net.bn.training and net.bn.momentum is None
     mean_of_vars = torch.stack([x.var(0) for x in xs]).mean(0)     # cumulative average
     torch.testing.assert_close(net.bn.running_mean, allx.mean(0), rtol=0, atol=1e-5)

@@ -46,7 +46,11 @@ def main(argv=None) -> int:
         except (OSError, ValueError, KeyError) as exc:
             print(f'scafusion export: --precise-bn data: {exc}', file=sys.stderr)
             return 2
-        n_bn = recalibrate_bn(model, dataset, args.precise_bn)
+        try:
+            n_bn = recalibrate_bn(model, dataset, args.precise_bn)
+        except ValueError as exc:
+            print(f'scafusion export: --precise-bn: {exc}', file=sys.stderr)
+            return 2
         extra['precise_bn'] = f'{min(args.precise_bn, len(dataset))} samples of ' \
             f'{args.dataroot} {args.version} {args.split}'
         print(f'precise BN: {n_bn} BatchNorm layers recomputed ({extra["precise_bn"]})')

@@ -29,7 +29,9 @@ def batchnorms(model: nn.Module):
 @torch.no_grad()
 def recalibrate_bn(model: nn.Module, dataset, num_samples: int = 100, device: str = 'cpu',
                    indices: Optional[Sequence[int]] = None) -> int:
-    """Recompute the running mean / var of every BatchNorm of ``model``; return their count.
+    """Recompute the running mean / var of the BatchNorms on the eval path; return their count.
+
+    BatchNorms the eval forward never reaches (training-only branches) keep their statistics.
 
     Args:
         model: a SCAFusion model (training or deploy); left in eval mode.
@@ -49,16 +51,21 @@ def recalibrate_bn(model: nn.Module, dataset, num_samples: int = 100, device: st
         raise ValueError('precise BN: the dataset is empty')
     bns = batchnorms(model)
     model.eval()
-    momenta = [m.momentum for m in bns]
+    saved = [(m.momentum, {k: v.clone() for k, v in m.state_dict().items()}) for m in bns]
     for m in bns:
         m.reset_running_stats()
         m.momentum = None          # cumulative average over the batches below
         m.train()
+    recomputed = 0
     try:
         for i in indices:
             model(to_device(collate([dataset[int(i)]]), device))
     finally:
-        for m, mom in zip(bns, momenta):
+        for m, (mom, state) in zip(bns, saved):
             m.momentum = mom
             m.eval()
-    return len(bns)
+            if int(m.num_batches_tracked) == 0:     # not on the eval path (e.g. CATB): as before
+                m.load_state_dict(state)
+            else:
+                recomputed += 1
+    return recomputed
