@@ -181,8 +181,7 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     # proves every value finite; a non-finite one (or a float32 overflow of values beyond
     # 1e19) takes the exact per-point path below. One BLAS pass, about half the cost of
     # np.isfinite(out).all() (bench/adapters.py).
-    flat_out = out.reshape(-1)
-    if remove_nans and n and not np.isfinite(np.dot(flat_out, flat_out)):
+    if remove_nans and n and not np.isfinite(np.dot(out.reshape(-1), out.reshape(-1))):
         check = [i for i, c in enumerate(cols) if c in ('x', 'y', 'z')]
         if not check:
             check = [i for i, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']

@@ -30,10 +30,8 @@ import torch
 
 from scafusion_core.data import augment
 from scafusion_core.data import geometry as geo
-from scafusion_core.data.categories import (CATEGORY_TO_DETECTION, LUNAR_CLASSES,  # noqa: F401
-                                            NUSCENES_CAMERAS, NUSCENES_CLASSES)
-
-CAMERA_ORDER = NUSCENES_CAMERAS
+from scafusion_core.data.categories import (CATEGORY_TO_DETECTION, NUSCENES_CAMERAS,
+                                            NUSCENES_CLASSES)
 
 
 def detection_name(category):
@@ -115,7 +113,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
         if cameras is None:
             chans = {self._channel(sd) for sd in tab['sample_data']
                      if self._modality(sd) == 'camera'}
-            cameras = [c for c in CAMERA_ORDER if c in chans] + sorted(chans - set(CAMERA_ORDER))
+            cameras = [c for c in NUSCENES_CAMERAS if c in chans] + \
+                sorted(chans - set(NUSCENES_CAMERAS))
         self.cameras = list(cameras)
         scenes = None
         if split not in (None, 'all'):

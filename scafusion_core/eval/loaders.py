@@ -16,7 +16,6 @@ import numpy as np
 
 from scafusion_core.data.categories import CATEGORY_TO_DETECTION
 
-NUSCENES_CATEGORY_MAP = CATEGORY_TO_DETECTION
 BIKE_RACK = 'static_object.bicycle_rack'
 LIDAR_CHANNEL = 'LIDAR_TOP'
 BOX_FIELDS = ('translation', 'size', 'rotation', 'velocity', 'detection_name')
@@ -98,7 +97,7 @@ def _load_table(dataroot: str, version: str, name: str) -> list:
 
 def default_category_map(category_name: str, class_names: Sequence[str]) -> Optional[str]:
     """Map a nuScenes category to a detection class (devkit table, else the name itself)."""
-    name = NUSCENES_CATEGORY_MAP.get(category_name)
+    name = CATEGORY_TO_DETECTION.get(category_name)
     if name is not None and name in class_names:
         return name
     if category_name in class_names:

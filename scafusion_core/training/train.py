@@ -98,8 +98,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--freeze-backbone', action='store_true',
                    help='freeze every non-Mona Swin weight')
     p.add_argument('--mona-init', choices=LINEAR_INITS, default=None,
-                   help="Mona Linear init: 'torch' (default, as SCAFusion's code) or "
-                   "'trunc_normal' (std 0.02, zero bias, as the Mona reference code)")
+                   help="Mona Linear init: 'trunc_normal' (default: std 0.02, zero bias, as "
+                   "the Mona reference code) or 'torch' (PyTorch's default, as SCAFusion's code)")
     p.add_argument('--stage', choices=('camera', 'full'), default=None,
                    help='Mona recipe stage (see the module docstring)')
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
