@@ -27,7 +27,8 @@ setup(
     packages=find_packages(exclude=['test', 'test.*', 'bench']),
     package_data={
         'scafusion_ros': ['config/*.yaml'],
-        'scafusion_core': ['weights/*.safetensors', 'weights/*.json', 'weights/*.md'],
+        'scafusion_core': ['weights/*.safetensors', 'weights/*.json', 'weights/*.md',
+                           'models/csrc/*.c'],
     },
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),

@@ -1,0 +1,139 @@
+"""The C sparse-conv kernels (real pairs only) against the gather-GEMM-scatter reference."""
+import pytest
+import torch
+
+from scafusion_core.models import sparse_native
+from scafusion_core.models.sparse_conv_cpu import apply_table, build_table
+from scafusion_core.models.sparse_reference import sparse_conv3d_reference
+
+pytestmark = pytest.mark.skipif(not sparse_native.available(),
+                                reason=f'C kernels unavailable: {sparse_native.load_error()}')
+
+CASES = [
+    (True, (3, 3, 3), (1, 1, 1), (1, 1, 1)),     # SubM 3x3x3
+    (False, (3, 3, 3), (2, 2, 2), (1, 1, 1)),    # strided encoder conv
+    (False, (3, 3, 3), (2, 2, 2), (1, 1, 0)),    # stage-3 padding [1, 1, 0]
+    (False, (1, 1, 3), (1, 1, 2), (0, 0, 0)),    # conv_out
+    (False, (3, 3, 3), (1, 1, 1), (0, 0, 0)),    # stride 1, no padding
+    (False, (3, 3, 3), (3, 3, 3), (1, 1, 1)),    # stride 3 (generic division path)
+]
+# every specialised output width (8, 16, 32, 64, 128) and generic ones (5, 7, 24)
+WIDTHS = [(5, 8), (8, 16), (16, 16), (16, 32), (32, 64), (64, 64), (64, 128), (13, 7),
+          (8, 5), (24, 24)]
+
+
+def _coords(n, shape, seed, batches=2):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.stack([torch.randint(0, batches, (n,), generator=g)]
+                    + [torch.randint(0, s, (n,), generator=g) for s in shape], 1)
+    return torch.unique(c, dim=0).int()
+
+
+def _rel(a, b):
+    return float((a.double() - b).abs().max() / b.abs().max().clamp_min(1e-30))
+
+
+@pytest.mark.parametrize('subm,ks,stride,pad', CASES)
+def test_native_table_equals_vectorised_table(subm, ks, stride, pad):
+    shape = (24, 20, 11)
+    coords = _coords(1500, shape, 3)
+    fast = build_table(coords, shape, ks, stride, pad, subm)
+    slow = build_table(coords, shape, ks, stride, pad, subm, native=False)
+    assert torch.equal(fast.out_coords, slow.out_coords)
+    assert torch.equal(fast.table, slow.table)
+    # the compacted pairs are exactly the table's real entries, in row and offset order
+    row_ptr, pairs = fast.pairs()
+    valid = fast.table < fast.n_in
+    assert torch.equal(row_ptr[1:] - row_ptr[:-1], valid.sum(1))
+    nz = valid.nonzero()
+    assert torch.equal(pairs[:, 0].long(), nz[:, 1])
+    assert torch.equal(pairs[:, 1].long(), fast.table[valid])
+
+
+@pytest.mark.parametrize('subm,ks,stride,pad', CASES)
+@pytest.mark.parametrize('c_in,c_out', WIDTHS)
+def test_native_conv_matches_reference_forward_and_backward(subm, ks, stride, pad, c_in, c_out):
+    shape = (24, 20, 11)
+    coords = _coords(1500, shape, 5)
+    g = torch.Generator().manual_seed(6)
+    feats = torch.randn(len(coords), c_in, dtype=torch.float64, generator=g, requires_grad=True)
+    weight = torch.randn(c_out, *ks, c_in, dtype=torch.float64, generator=g, requires_grad=True)
+    ref, ref_coords = sparse_conv3d_reference(feats, coords, shape, weight, stride, pad, subm)
+    rules = build_table(coords, shape, ks, stride, pad, subm)
+    f32 = feats.detach().float().requires_grad_()
+    w32 = weight.detach().float().requires_grad_()
+    out = apply_table(f32, w32, rules)
+    assert out.dtype == torch.float32
+    assert torch.equal(ref_coords, rules.out_coords)
+    assert _rel(out, ref) < 1e-5
+    up = torch.randn(ref.shape, dtype=torch.float64, generator=g)
+    g_ref = torch.autograd.grad((ref * up).sum(), [feats, weight])
+    g_out = torch.autograd.grad((out * up.float()).sum(), [f32, w32])
+    for a, b in zip(g_out, g_ref):
+        assert a.shape == b.shape
+        assert _rel(a, b) < 1e-5
+
+
+def test_native_is_deterministic_and_thread_count_independent_forward():
+    shape = (40, 40, 9)
+    coords = _coords(6000, shape, 7, batches=1)
+    rules = build_table(coords, shape, (3, 3, 3), subm=True)
+    feats = torch.randn(len(coords), 16)
+    weight = torch.randn(32, 3, 3, 3, 16)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = apply_table(feats, weight, rules)
+        torch.set_num_threads(2)
+        two = apply_table(feats, weight, rules)
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(one, two)          # each output row is summed by one thread
+    assert torch.equal(two, apply_table(feats, weight, rules))
+
+
+def test_native_handles_empty_input_and_isolated_sites():
+    empty = torch.zeros((0, 4), dtype=torch.int32)
+    for subm, stride in ((True, 1), (False, 2)):
+        rules = build_table(empty, (8, 8, 8), (3, 3, 3), (stride,) * 3, (1, 1, 1), subm)
+        assert rules.table.shape == (0, 27)
+        out = apply_table(torch.zeros((0, 4)), torch.randn(8, 3, 3, 3, 4), rules)
+        assert out.shape == (0, 8)
+    coords = torch.tensor([[0, 0, 0, 0], [0, 5, 5, 5]], dtype=torch.int32)
+    rules = build_table(coords, (8, 8, 8), (3, 3, 3), subm=True)
+    feats = torch.randn(2, 4)
+    weight = torch.randn(8, 3, 3, 3, 4)
+    out = apply_table(feats, weight, rules)
+    # isolated sites see only the centre tap
+    torch.testing.assert_close(out, feats @ weight[:, 1, 1, 1, :].t())
+
+
+def test_feature_rows_must_match_the_rulebook():
+    coords = _coords(50, (6, 6, 6), 1)
+    rules = build_table(coords, (6, 6, 6), (3, 3, 3), subm=True)
+    with pytest.raises(ValueError, match='feature rows'):
+        apply_table(torch.randn(len(coords) + 1, 4), torch.randn(4, 3, 3, 3, 4), rules)
+
+
+def test_encoder_native_equals_torch_table_path():
+    from scafusion_core.models.lidar_encoder import SparseEncoder, SparseEncoderConfig
+    import scafusion_core.models.lidar_encoder as le
+    torch.manual_seed(0)
+    cfg = SparseEncoderConfig(in_channels=5, voxel_size=(0.4, 0.4, 0.2),
+                              point_cloud_range=(-6.4, -6.4, -5.0, 6.4, 6.4, 3.0),
+                              base_channels=8, output_channels=16,
+                              encoder_channels=((8, 16), (16, 32), (32, 64), (64,)),
+                              encoder_paddings=((0, 1), (0, 1), (0, (1, 1, 0)), (0,)))
+    enc = SparseEncoder(cfg).eval()
+    x, y, z = cfg.get_sparse_shape()
+    coords = _coords(900, (x, y, z), 11)
+    feats = torch.randn(len(coords), 5)
+    with torch.no_grad():
+        fast = enc(feats, coords, 2)
+        orig = le.apply_table
+        try:
+            le.apply_table = lambda f, w, r: orig(f, w, r, native=False)
+            slow = enc(feats, coords, 2)
+        finally:
+            le.apply_table = orig
+    assert _rel(fast, slow.double()) < 1e-5
