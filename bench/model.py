@@ -1,18 +1,41 @@
-"""Model benchmark on CPU: eval forward time and peak memory per preset, SCAFusion / BEVFusion
-forward-time ratio, lean vs straightforward BEV pooling.
+"""Model benchmark: frame cost against the machine's own GEMM roof, per preset and per stage.
 
-``python bench/model.py [--quick]``; the last stdout line is one JSON object:
+``python bench/model.py [--quick] [--device cpu|cuda] [--presets a,b]``; the last stdout line is
+one JSON object. Every ratio comes from one run of this script (the two sides measured
+interleaved in the same process), so it holds on a machine whose absolute speed drifts.
 
-- ``presets.<name>``: ``forward_s`` (median, batch 1, eval, no_grad), ``peak_rss_gib`` (peak
-  resident memory of a fresh process running that preset), ``points`` / ``voxels``.
-- ``scafusion_over_baseline``: lunar preset, SCAFusion deploy model (Mona + SCA) over the
-  BEVFusion baseline (all four parts off), interleaved runs, ratio of medians (goal <= 1.035).
-- ``lean_pool_memory_ratio``: peak extra memory of the lean BEV pool over the
-  straightforward (outer product) pool at nuScenes sizes (goal <= 0.5), with both times.
+Per preset (``presets.<name>``, each in a fresh process):
+
+- ``forward_s``: median eval forward, batch 1 (``torch.inference_mode``), over ``runs`` (>= 5).
+- ``gemm_gflops``: a 2048 x 2048 fp32 GEMM timed before every forward, median.
+- ``frame_cost_gemm_gflop = forward_s * gemm_gflops``: what one frame costs in units of this
+  machine's GEMM roof (machine-independent; 50 on lunar-lite means 5 Hz at 250 GFLOP/s).
+- ``useful_gflop``: dense FLOPs (``torch.utils.flop_counter``) plus sparse-conv FLOPs over the
+  real (input, output) pairs only, ``2 * pairs * C_in * C_out``; ``sparse_gflop`` the latter.
+- ``roof_fraction = useful_gflop / frame_cost_gemm_gflop``.
+- ``stages_ms``: median per stage (forward hooks), ``other`` = post-processing and glue.
+- ``peak_rss_gib``, ``points``, ``voxels``.
+
+lunar-lite only:
+
+- ``torch_table_forward_s`` / ``speedup_over_torch_table``: the same forward with the sparse
+  encoder on the pure-torch neighbour-table path (the CPU path before the C kernels),
+  interleaved with the default path.
+- ``contended_over_quiet``: forward with one busy process pinned to CPU 0 beside it, over the
+  quiet forward (blocks alternated).
+- ``train_cost_gemm_gflop_per_sample``: one training iteration of the full SCAFusion (forward,
+  backward, AdamW step, batch 2) times ``gemm_gflops``, per sample; the same on the torch-table
+  path as ``train_cost_torch_table_gemm_gflop_per_sample`` and their ratio.
+- ``sim_frames``: the forward on real simulator frames (``scafusion sim`` scene, 32-beam,
+  640 x 400, replayed through the node's pipeline): median forward and frame cost.
+
+Also ``scafusion_over_baseline`` (lunar preset, SCAFusion deploy model over the BEVFusion
+baseline, interleaved, goal <= 1.035) and ``lean_pool_memory_ratio`` (goal <= 0.5).
 
 Point clouds are synthetic 32-beam sweeps (57,600 points per sweep for the lunar presets,
 34,688 for nuScenes, as in the real scene-0061 sweep) times the preset's sweep count,
-restricted to the point-cloud range.
+restricted to the point-cloud range. Run it on a quiet machine: another busy process makes
+absolute times 4-10x off (the ratios hold better).
 """
 import argparse
 import json
@@ -20,6 +43,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -27,9 +51,13 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, 'test'))
+
+from scafusion_core.testing.fixtures import synthetic_batch  # noqa: E402
 
 POINTS_PER_SWEEP = {'lunar-lite': 57_600, 'lunar': 57_600, 'nuscenes': 34_688}
+STAGES = ('backbone', 'neck', 'vtransform', 'voxelize', 'lidar_encoder', 'fuser', 'attention',
+          'bev_backbone', 'bev_neck', 'head')
+TARGETS = {'lunar-lite': 50.0, 'lunar': 1000.0, 'nuscenes': 2500.0}
 
 
 def synthetic_sweeps(n_per_sweep, sweeps, pcr, seed=0, height=1.8):
@@ -53,13 +81,24 @@ def synthetic_sweeps(n_per_sweep, sweeps, pcr, seed=0, height=1.8):
     return torch.from_numpy(p[keep])
 
 
-def preset_batch(cfg):
-    """Batch 1 for ``cfg``: random images and matrices, realistic point counts."""
-    from model_fixtures import synthetic_batch
-    batch = synthetic_batch(cfg, batch_size=1, n_points=10, n_boxes=1)
+def preset_batch(cfg, batch_size=1, n_boxes=1):
+    """Random images and matrices, realistic point counts, ``n_boxes`` GT boxes per sample."""
+    batch = synthetic_batch(cfg, batch_size=batch_size, n_points=10, n_boxes=n_boxes)
     batch['points'] = [synthetic_sweeps(POINTS_PER_SWEEP[cfg.name], cfg.data.sweeps,
-                                        cfg.voxelize.point_cloud_range)]
+                                        cfg.voxelize.point_cloud_range, seed=b)
+                       for b in range(batch_size)]
     return batch
+
+
+def to_device(batch, device):
+    """Move every tensor of ``batch`` (lists included) to ``device``."""
+    def mv(v):
+        if torch.is_tensor(v):
+            return v.to(device)
+        if isinstance(v, list):
+            return [mv(x) for x in v]
+        return v
+    return {k: mv(v) for k, v in batch.items()}
 
 
 def _peak_gib():
@@ -71,27 +110,255 @@ def _peak_gib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
 
 
-def _forward_s(model, batch):
+def _sync(device):
+    if str(device).startswith('cuda'):
+        torch.cuda.synchronize()
+
+
+class GemmProbe:
+    """A 2048^2 fp32 GEMM on ``device``: this machine's dense roof, measured between forwards."""
+
+    def __init__(self, device='cpu', n=2048):
+        g = torch.Generator().manual_seed(0)
+        self.a = torch.randn(n, n, generator=g).to(device)
+        self.b = torch.randn(n, n, generator=g).to(device)
+        self.flop = 2.0 * n ** 3
+        self.device = device
+        self.samples = []
+        self()
+
+    def __call__(self):
+        _sync(self.device)
+        t0 = time.perf_counter()
+        torch.mm(self.a, self.b)
+        _sync(self.device)
+        dt = time.perf_counter() - t0
+        self.samples.append(self.flop / dt / 1e9)
+        return self.samples[-1]
+
+    def gflops(self):
+        return statistics.median(self.samples[1:] or self.samples)
+
+
+class StageTimer:
+    """Wall time per top-level stage of :class:`SCAFusion`, via forward hooks."""
+
+    def __init__(self, model, device='cpu'):
+        self.device = device
+        self.ms = {}
+        self._t0 = {}
+        for name in STAGES:
+            mod = getattr(model, name, None)
+            if mod is None:
+                continue
+            mod.register_forward_pre_hook(self._pre(name))
+            mod.register_forward_hook(self._post(name))
+
+    def _pre(self, name):
+        def hook(_m, _a):
+            _sync(self.device)
+            self._t0[name] = time.perf_counter()
+        return hook
+
+    def _post(self, name):
+        def hook(_m, _a, _o):
+            _sync(self.device)
+            self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - self._t0[name]) * 1e3
+        return hook
+
+
+class SparsePairCounter:
+    """Counts the SparseEncoder's real pairs and their FLOPs (``2 * pairs * C_in * C_out``)."""
+
+    def __init__(self):
+        import scafusion_core.models.lidar_encoder as le
+        self.le = le
+        self.orig = le.apply_table
+        self.flop = 0
+
+    def __enter__(self):
+        def counted(feats, weight, rules, **kw):
+            pairs = int((rules.table < rules.n_in).sum())
+            self.flop += 2 * pairs * weight.shape[0] * weight.shape[-1]
+            return self.orig(feats, weight, rules, **kw)
+        self.le.apply_table = counted
+        return self
+
+    def __exit__(self, *exc):
+        self.le.apply_table = self.orig
+
+
+def _forward_s(model, batch, device):
+    _sync(device)
     t0 = time.perf_counter()
-    with torch.no_grad():
+    with torch.inference_mode():
         model(batch)
+    _sync(device)
     return time.perf_counter() - t0
 
 
-def run_preset(name, repeats):
-    """Child process: one preset's forward time and peak RSS."""
+def useful_flop(model, batch):
+    """(dense FLOPs counted by torch, sparse FLOPs over real pairs) of one eval forward."""
+    from torch.utils.flop_counter import FlopCounterMode
+    with SparsePairCounter() as sp, FlopCounterMode(display=False) as fc, \
+            torch.inference_mode():
+        model(batch)
+    return fc.get_total_flops(), sp.flop
+
+
+def run_preset(name, repeats, device):
+    """Child process: one preset's forward time, frame cost, FLOPs, stages and peak RSS."""
     from scafusion_core.config import get_preset
     from scafusion_core.model import SCAFusion
     torch.manual_seed(0)
     cfg = get_preset(name)
-    model = SCAFusion(cfg, build_training_branches=False).eval()
-    batch = preset_batch(cfg)
-    with torch.no_grad():
+    model = SCAFusion(cfg, build_training_branches=False).eval().to(device)
+    model.prepare_for_inference()
+    batch = to_device(preset_batch(cfg), device)
+    with torch.inference_mode():
         n_vox = model.voxelize(batch['points'])[0].shape[0]
-    times = [_forward_s(model, batch) for _ in range(repeats)]
-    return {'forward_s': round(statistics.median(times), 3), 'runs': len(times),
-            'peak_rss_gib': round(_peak_gib(), 3), 'points': int(batch['points'][0].shape[0]),
-            'voxels': int(n_vox)}
+    probe = GemmProbe(device)
+    _forward_s(model, batch, device)                      # warm-up (kernels, caches)
+    timer = StageTimer(model, device)
+    times, stage_runs = [], []
+    for _ in range(repeats):
+        probe()
+        timer.ms = {}
+        times.append(_forward_s(model, batch, device))
+        stage_runs.append(dict(timer.ms))
+    fwd = statistics.median(times)
+    gf = probe.gflops()
+    stages = {k: round(statistics.median(r.get(k, 0.0) for r in stage_runs), 1)
+              for k in STAGES if any(k in r for r in stage_runs)}
+    stages['other'] = round(fwd * 1e3 - sum(stages.values()), 1)
+    dense, sparse = useful_flop(model, batch)
+    useful = (dense + sparse) / 1e9
+    cost = fwd * gf
+    res = {'forward_s': round(fwd, 4), 'runs': len(times), 'gemm_gflops': round(gf, 1),
+           'frame_cost_gemm_gflop': round(cost, 1), 'useful_gflop': round(useful, 2),
+           'sparse_gflop': round(sparse / 1e9, 2), 'roof_fraction': round(useful / cost, 3),
+           'stages_ms': stages, 'peak_rss_gib': round(_peak_gib(), 3),
+           'points': int(batch['points'][0].shape[0]), 'voxels': int(n_vox),
+           'target_frame_cost': TARGETS.get(name)}
+    if name == 'lunar-lite' and device == 'cpu':
+        res.update(torch_table_comparison(model, batch, probe, repeats))
+    return res
+
+
+def torch_table_comparison(model, batch, probe, repeats):
+    """Default sparse path vs the pure-torch table path, interleaved, same process."""
+    new, old = [], []
+    for i in range(repeats):
+        for native in ((True, False) if i % 2 == 0 else (False, True)):
+            model.lidar_encoder.set_cpu_backend('native' if native else 'torch')
+            probe()
+            (new if native else old).append(_forward_s(model, batch, 'cpu'))
+    model.lidar_encoder.set_cpu_backend('native')
+    mn, mo = statistics.median(new), statistics.median(old)
+    return {'torch_table_forward_s': round(mo, 4),
+            'torch_table_frame_cost_gemm_gflop': round(mo * probe.gflops(), 1),
+            'speedup_over_torch_table': round(mo / mn, 2)}
+
+
+_BUSY = ('import os\n'
+         'os.sched_setaffinity(0, {0})\n'
+         'x = 0\n'
+         'while True:\n'
+         '    x += 1\n')
+
+
+def run_contended(repeats):
+    """Child process: lite forward quiet vs beside one busy process pinned to CPU 0."""
+    from scafusion_core.config import get_preset
+    from scafusion_core.model import SCAFusion
+    torch.manual_seed(0)
+    cfg = get_preset('lunar-lite')
+    model = SCAFusion(cfg, build_training_branches=False).eval()
+    model.prepare_for_inference()
+    batch = preset_batch(cfg)
+    _forward_s(model, batch, 'cpu')
+    quiet, busy = [], []
+    for i in range(repeats):
+        quiet.append(_forward_s(model, batch, 'cpu'))
+        proc = subprocess.Popen([sys.executable, '-c', _BUSY])
+        try:
+            time.sleep(0.2)
+            busy.append(_forward_s(model, batch, 'cpu'))
+        finally:
+            proc.kill()
+            proc.wait()
+    q, b = statistics.median(quiet), statistics.median(busy)
+    return {'contended_over_quiet': round(b / q, 3), 'quiet_forward_s': round(q, 4),
+            'contended_forward_s': round(b, 4), 'runs_each': repeats,
+            'torch_threads': torch.get_num_threads(),
+            'omp_wait_policy': os.environ.get('OMP_WAIT_POLICY', '')}
+
+
+def run_train(repeats):
+    """Child process: lite training iteration cost per sample, C kernels vs torch table."""
+    from scafusion_core.config import get_preset
+    from scafusion_core.model import SCAFusion
+    from scafusion_core.training.train import loss_terms
+    torch.manual_seed(0)
+    cfg = get_preset('lunar-lite')
+    model = SCAFusion(cfg).train()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    batch = preset_batch(cfg, batch_size=2, n_boxes=4)
+    probe = GemmProbe('cpu')
+
+    def step():
+        t0 = time.perf_counter()
+        total = loss_terms(model(batch))
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+        return time.perf_counter() - t0
+    step()
+    new, old = [], []
+    for i in range(repeats):
+        for native in ((True, False) if i % 2 == 0 else (False, True)):
+            model.lidar_encoder.set_cpu_backend('native' if native else 'torch')
+            probe()
+            (new if native else old).append(step())
+    model.lidar_encoder.set_cpu_backend('native')
+    gf = probe.gflops()
+    tn, to = statistics.median(new), statistics.median(old)
+    return {'train_iter_s': round(tn, 3), 'train_iter_torch_table_s': round(to, 3),
+            'train_cost_gemm_gflop_per_sample': round(tn * gf / 2, 1),
+            'train_cost_torch_table_gemm_gflop_per_sample': round(to * gf / 2, 1),
+            'train_cost_ratio': round(tn / to, 3), 'gemm_gflops': round(gf, 1),
+            'runs_each': repeats, 'batch_size': 2}
+
+
+def run_sim(frames):
+    """Child process: the shipped lite model on real simulator frames through the pipeline."""
+    from scafusion_core.sim.record import record
+    from scafusion_ros.pipeline import load_model
+    from scafusion_ros.replay import replay
+    model = load_model()
+    probe = GemmProbe('cpu')
+    times = []
+    t0 = {}
+
+    def pre(_m, _a):
+        probe()
+        t0['t'] = time.perf_counter()
+
+    def post(_m, _a, _o):
+        times.append(time.perf_counter() - t0['t'])
+    model.register_forward_pre_hook(pre)
+    model.register_forward_hook(post)
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = os.path.join(tmp, 'scene')
+        record(bag, 9005, 3.0, 640, 400, 'mcap', False, 2.0, progress=False)
+        replay(bag, out=os.path.join(tmp, 'out'), model=model, max_frames=frames + 1,
+               progress=False, evaluate=False, plots=False, write_bag=False, verbose=False)
+    times = times[1:]          # the first frame warms up
+    fwd = statistics.median(times)
+    gf = probe.gflops()
+    return {'forward_s': round(fwd, 4), 'frames': len(times), 'gemm_gflops': round(gf, 1),
+            'frame_cost_gemm_gflop': round(fwd * gf, 1), 'seed': 9005, 'image': [640, 400],
+            'lidar_beams': 32}
 
 
 def run_ratio(repeats):
@@ -101,14 +368,16 @@ def run_ratio(repeats):
     torch.manual_seed(0)
     full = SCAFusion(get_preset('lunar'), build_training_branches=False).eval()
     base = SCAFusion(baseline('lunar'), build_training_branches=False).eval()
+    for m in (full, base):
+        m.prepare_for_inference()
     batch = preset_batch(full.cfg)
-    _forward_s(full, batch)  # warm-up both
-    _forward_s(base, batch)
+    _forward_s(full, batch, 'cpu')  # warm-up both
+    _forward_s(base, batch, 'cpu')
     tf, tb = [], []
     for i in range(repeats):
         order = (full, base) if i % 2 == 0 else (base, full)
         for m in order:
-            (tf if m is full else tb).append(_forward_s(m, batch))
+            (tf if m is full else tb).append(_forward_s(m, batch, 'cpu'))
     mf, mb = statistics.median(tf), statistics.median(tb)
     return {'scafusion_over_baseline': round(mf / mb, 4), 'scafusion_forward_s': round(mf, 3),
             'baseline_forward_s': round(mb, 3), 'runs_each': repeats}
@@ -143,44 +412,79 @@ def pool_timing(repeats=3):
     return out
 
 
-def _child(args):
+def _child(args, env=None):
     proc = subprocess.run([sys.executable, os.path.abspath(__file__)] + args,
-                          capture_output=True, text=True, check=True)
+                          capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f'bench child {args} failed:\n{proc.stderr[-4000:]}')
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None):
-    """Run every measurement (each preset in its own process) and print the JSON line."""
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument('--quick', action='store_true', help='fewer repeats')
+    """Run every measurement (each in its own process) and print the JSON line."""
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--quick', action='store_true', help='fewer repeats (smoke run)')
+    ap.add_argument('--device', default='cpu', help='cpu or cuda')
+    ap.add_argument('--presets', default='lunar-lite,lunar,nuscenes')
     ap.add_argument('--child', nargs=2, metavar=('KIND', 'ARG'), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         kind, arg = args.child
         if kind == 'preset':
             name, reps = arg.split(':')
-            res = run_preset(name, int(reps))
+            res = run_preset(name, int(reps), args.device)
+        elif kind == 'contended':
+            res = run_contended(int(arg))
+        elif kind == 'train':
+            res = run_train(int(arg))
+        elif kind == 'sim':
+            res = run_sim(int(arg))
         else:
             res = run_ratio(int(arg))
         print(json.dumps(res))
         return 0
     t0 = time.perf_counter()
     quick = args.quick
-    reps = {'lunar-lite': 2 if quick else 3, 'lunar': 1 if quick else 2, 'nuscenes': 1}
-    result = {'device': 'cpu', 'torch_threads': torch.get_num_threads(), 'presets': {}}
-    for name, r in reps.items():
-        result['presets'][name] = _child(['--child', 'preset', f'{name}:{r}'])
-    result.update(_child(['--child', 'ratio', str(2 if quick else 5)]))
-    from scafusion_core.models.bev_pool import pool_memory_benchmark
-    mem = pool_memory_benchmark()
-    t = pool_timing(2 if quick else 3)
-    result['lean_pool_memory_ratio'] = round(mem['ratio'], 4)
-    result['pool'] = {'lean_peak_mib': round(mem['lean'] / 2 ** 20, 1),
-                      'reference_peak_mib': round(mem['reference'] / 2 ** 20, 1),
-                      'lean_s': t['lean'], 'reference_s': t['reference']}
-    result['goals'] = {'scafusion_over_baseline<=1.035': result['scafusion_over_baseline']
-                       <= 1.035, 'lean_pool_memory_ratio<=0.5':
-                       result['lean_pool_memory_ratio'] <= 0.5}
+    reps = 2 if quick else 5
+    dev = args.device
+    result = {'device': dev, 'torch_threads': torch.get_num_threads(),
+              'cpu_count': os.cpu_count(), 'presets': {}}
+    from scafusion_core.models import sparse_native
+    result['sparse_kernels'] = 'c' if sparse_native.available() else \
+        f'torch ({sparse_native.load_error()})'
+    dev_arg = ['--device', dev]
+    for name in [p for p in args.presets.split(',') if p]:
+        result['presets'][name] = _child(['--child', 'preset', f'{name}:{reps}'] + dev_arg)
+    if dev == 'cpu':
+        result['contended'] = _child(['--child', 'contended', str(3 if quick else 5)])
+        result['contended_over_quiet'] = result['contended']['contended_over_quiet']
+        result['train'] = _child(['--child', 'train', str(2 if quick else 3)])
+        result['train_cost_gemm_gflop_per_sample'] = \
+            result['train']['train_cost_gemm_gflop_per_sample']
+        result['sim_frames'] = _child(['--child', 'sim', str(3 if quick else 6)])
+        result.update(_child(['--child', 'ratio', str(2 if quick else 5)]))
+        from scafusion_core.models.bev_pool import pool_memory_benchmark
+        mem = pool_memory_benchmark()
+        t = pool_timing(2 if quick else 3)
+        result['lean_pool_memory_ratio'] = round(mem['ratio'], 4)
+        result['pool'] = {'lean_peak_mib': round(mem['lean'] / 2 ** 20, 1),
+                          'reference_peak_mib': round(mem['reference'] / 2 ** 20, 1),
+                          'lean_s': t['lean'], 'reference_s': t['reference']}
+    goals = {}
+    for name, r in result['presets'].items():
+        if name in TARGETS:
+            goals[f'{name}_frame_cost<={TARGETS[name]:g}'] = r['frame_cost_gemm_gflop'] \
+                <= TARGETS[name]
+    lite = result['presets'].get('lunar-lite')
+    if lite:
+        goals['lunar-lite_roof_fraction>=0.3'] = lite['roof_fraction'] >= 0.3
+    if 'contended_over_quiet' in result:
+        goals['contended_over_quiet<=2.5'] = result['contended_over_quiet'] <= 2.5
+        goals['train_cost_ratio<=0.333'] = result['train']['train_cost_ratio'] <= 1 / 3
+        goals['scafusion_over_baseline<=1.035'] = result['scafusion_over_baseline'] <= 1.035
+        goals['lean_pool_memory_ratio<=0.5'] = result['lean_pool_memory_ratio'] <= 0.5
+    result['goals'] = goals
     result['bench_s'] = round(time.perf_counter() - t0, 1)
     print(json.dumps(result))
     return 0

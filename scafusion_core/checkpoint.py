@@ -89,6 +89,9 @@ def read_torch(path: str) -> dict:
 
 def deploy_state_dict(model: nn.Module) -> Dict[str, torch.Tensor]:
     """Return the model's state dict without any training-only module."""
+    if getattr(model, 'inference_prepared', False):
+        raise CheckpointError('cannot export a model prepared for inference (its BatchNorms '
+                              'are folded); export the trained model instead')
     return {k: v for k, v in model.state_dict().items()
             if not k.startswith(TRAINING_ONLY_PREFIXES)}
 

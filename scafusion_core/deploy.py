@@ -50,11 +50,12 @@ def export_deploy(model: SCAFusion, path: str, extra_metadata: Optional[dict] = 
     return len(state)
 
 
-def load_deploy(path: str, device: str = 'cpu') -> SCAFusion:
+def load_deploy(path: str, device: str = 'cpu', prepare: bool = True) -> SCAFusion:
     """Load a deploy checkpoint (safetensors) or a training checkpoint (``.pt``) for inference.
 
     The returned model is in eval mode, has ``requires_grad=False`` everywhere and builds no
-    training-only module.
+    training-only module. With ``prepare`` (default) it is also turned into the lean deploy
+    graph (:meth:`SCAFusion.prepare_for_inference`: BatchNorms folded).
     """
     if path.endswith('.safetensors'):
         state, meta = read_safetensors(path)
@@ -70,4 +71,6 @@ def load_deploy(path: str, device: str = 'cpu') -> SCAFusion:
     model = SCAFusion(cfg, build_training_branches=False)
     load_into(model, state, strict=True, source=path)
     model.eval().requires_grad_(False)
+    if prepare:
+        model.prepare_for_inference()
     return model.to(device)

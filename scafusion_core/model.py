@@ -60,6 +60,29 @@ class SCAFusion(nn.Module):
             self.training_branches = TrainingBranches(cfg)
         if cfg.use_mona:
             self.backbone.freeze_non_mona()
+        self.inference_prepared = False
+
+    def prepare_for_inference(self) -> 'SCAFusion':
+        """Turn this model into the lean deploy graph, in place; returns ``self``.
+
+        Eval mode, no gradients, every BatchNorm folded into its conv / linear
+        (:func:`~scafusion_core.models.fuse.fold_batchnorm`). Outputs equal the unprepared
+        eval model's to float rounding; the state dict changes (BatchNorms gone, conv biases
+        added), so a prepared model is never exported or trained again.
+        """
+        if not self.inference_prepared:
+            from scafusion_core.models.fuse import fold_batchnorm
+            self.eval().requires_grad_(False)
+            self.folded_batchnorms = fold_batchnorm(self)
+            self.inference_prepared = True
+        return self
+
+    def train(self, mode: bool = True) -> 'SCAFusion':
+        """As :meth:`nn.Module.train`; a model prepared for inference cannot train."""
+        if mode and getattr(self, 'inference_prepared', False):
+            raise RuntimeError('this SCAFusion was prepared for inference (BatchNorms folded); '
+                               'load the checkpoint again to train it')
+        return super().train(mode)
 
     # ------------------------------------------------------------------ stages
     def extract_camera_features(self, img: torch.Tensor) -> torch.Tensor:

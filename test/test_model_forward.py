@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from model_fixtures import synthetic_batch
+from scafusion_core.testing.fixtures import synthetic_batch
 from scafusion_core import deploy
 from scafusion_core.checkpoint import CheckpointError, read_safetensors, save_safetensors
 from scafusion_core.cli import main as cli_main
@@ -138,7 +138,7 @@ def test_export_then_load_deploy_matches_original(trained_checkpoint, tmp_path, 
     state, meta = read_safetensors(str(out))
     assert not any(k.startswith('training_branches.') for k in state)
     assert meta['preset'] == 'lunar-lite'
-    loaded = deploy.load_deploy(str(out))
+    loaded = deploy.load_deploy(str(out), prepare=False)
     assert loaded.training_branches is None and not loaded.training
     assert not any(p.requires_grad for p in loaded.parameters())
     assert set(loaded.state_dict()) == set(state)
@@ -196,7 +196,7 @@ def test_half_precision_export_round_trips(tmp_path):
     assert meta['stored_dtype'] == 'float16'
     assert state['vtransform.frustum'].dtype == torch.float32
     assert state['head.shared_conv.weight'].dtype == torch.float16
-    loaded = load_deploy(path)
+    loaded = load_deploy(path, prepare=False)
     w0 = model.state_dict()['head.shared_conv.weight']
     w1 = loaded.state_dict()['head.shared_conv.weight']
     assert w1.dtype == torch.float32

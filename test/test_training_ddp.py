@@ -16,7 +16,7 @@ import socket
 import torch
 import torch.multiprocessing as mp
 
-from model_fixtures import synthetic_batch
+from scafusion_core.testing.fixtures import synthetic_batch
 from scafusion_core.model import SCAFusion
 from scafusion_core.training import distributed
 from scafusion_core.training.train import loss_terms

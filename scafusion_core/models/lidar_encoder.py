@@ -19,6 +19,7 @@ from torch import nn
 from .sparse_conv_cpu import apply_table, build_table
 
 Pad = Union[int, Tuple[int, int, int]]
+CPU_BACKENDS = ('native', 'torch', 'spconv')
 
 
 def _cpu_stream() -> int:
@@ -47,15 +48,19 @@ def enable_spconv_cpu_backward() -> bool:
 
 
 class _TorchOnCPU:
-    """Mixin for spconv conv modules: compute on CPU with the pure-torch path.
+    """Mixin for spconv conv modules: compute on CPU with this project's sparse conv.
 
     spconv 2.3.8's CPU kernels race with more than one torch thread (see
     :mod:`.sparse_reference`), so CPU inputs go through :func:`.sparse_conv_cpu.apply_table`
-    (weights and state-dict layout unchanged); CUDA inputs, or ``torch_cpu=False``, use spconv
-    itself. Rulebooks are cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``.
+    (weights and state-dict layout unchanged): the C kernels over real pairs when ``native``
+    and built (:mod:`.sparse_native`), else the pure-torch table path. CUDA inputs, or
+    ``torch_cpu=False``, use spconv itself. Rulebooks are built once per indice key and frame
+    and cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``, so every layer
+    with that key reuses them.
     """
 
     torch_cpu: bool = True
+    native: bool = True
 
     def forward(self, x: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
         if x.features.is_cuda or not self.torch_cpu:
@@ -64,10 +69,10 @@ class _TorchOnCPU:
         rules = x.indice_dict.get(key) if key else None
         if rules is None:
             rules = build_table(x.indices, x.spatial_shape, self.kernel_size,
-                                self.stride, self.padding, subm=self.subm)
+                                self.stride, self.padding, subm=self.subm, native=self.native)
             if key:
                 x.indice_dict[key] = rules
-        out = apply_table(x.features, self.weight, rules)
+        out = apply_table(x.features, self.weight, rules, native=self.native)
         if self.bias is not None:
             out = out + self.bias
         if self.subm:
@@ -116,9 +121,11 @@ class SparseEncoderConfig:
     conv_out_stride: Tuple[int, int, int] = (1, 1, 2)
     bn_eps: float = 1e-3
     bn_momentum: float = 0.01
-    # CPU compute: 'torch' (exact, any thread count) or 'spconv' (its CPU kernels; exact only
-    # with torch.set_num_threads(1)). CUDA always uses spconv.
-    cpu_backend: str = 'torch'
+    # CPU compute: 'native' (C kernels over real pairs, built on first use; 'torch' where they
+    # cannot be built), 'torch' (pure-torch neighbour table, every neighbour gathered) or
+    # 'spconv' (its CPU kernels; exact only with torch.set_num_threads(1)). CUDA always uses
+    # spconv.
+    cpu_backend: str = 'native'
 
     def get_sparse_shape(self) -> Tuple[int, int, int]:
         """Sparse grid ``(X, Y, Z)``."""
@@ -224,15 +231,17 @@ class SparseEncoder(nn.Module):
                          stride=tuple(cfg.conv_out_stride), padding=0, bias=False,
                          indice_key='spconv_down2'), cfg, cfg.output_channels)
 
-        if cfg.cpu_backend not in ('torch', 'spconv'):
-            raise ValueError(f'cpu_backend must be torch or spconv, got {cfg.cpu_backend!r}')
         self.set_cpu_backend(cfg.cpu_backend)
 
     def set_cpu_backend(self, backend: str) -> None:
-        """Select the CPU compute path of every sparse conv: ``'torch'`` or ``'spconv'``."""
+        """Select the CPU compute path of every sparse conv: ``'native'``, ``'torch'`` or
+        ``'spconv'`` (see :class:`SparseEncoderConfig`)."""
+        if backend not in CPU_BACKENDS:
+            raise ValueError(f'cpu_backend must be one of {CPU_BACKENDS}, got {backend!r}')
         for m in self.modules():
             if isinstance(m, _TorchOnCPU):
-                m.torch_cpu = backend == 'torch'
+                m.torch_cpu = backend != 'spconv'
+                m.native = backend == 'native'
 
     @property
     def out_channels(self) -> int:

@@ -1,4 +1,4 @@
-"""Shared builders of small synthetic batches for model tests (not a test module)."""
+"""Small synthetic batches for model tests and benchmarks (shared by test/ and bench/)."""
 import numpy as np
 import torch
 
