@@ -272,6 +272,8 @@ def run_contended(repeats):
     from scafusion_core.config import get_preset
     from scafusion_core.model import SCAFusion
     torch.manual_seed(0)
+    if os.environ.get('SCAFUSION_BENCH_THREADS'):
+        torch.set_num_threads(int(os.environ['SCAFUSION_BENCH_THREADS']))
     cfg = get_preset('lunar-lite')
     model = SCAFusion(cfg, build_training_branches=False).eval()
     model.prepare_for_inference()
@@ -457,8 +459,15 @@ def main(argv=None):
     for name in [p for p in args.presets.split(',') if p]:
         result['presets'][name] = _child(['--child', 'preset', f'{name}:{reps}'] + dev_arg)
     if dev == 'cpu':
-        result['contended'] = _child(['--child', 'contended', str(3 if quick else 5)])
+        n = str(3 if quick else 5)
+        result['contended'] = _child(['--child', 'contended', n])
         result['contended_over_quiet'] = result['contended']['contended_over_quiet']
+        # the same with OpenMP's spinning waits (torch's default) and with one torch thread
+        env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
+        result['contended_omp_active'] = _child(['--child', 'contended', n],
+                                                env={**env, 'OMP_WAIT_POLICY': 'ACTIVE'})
+        result['contended_1_thread'] = _child(['--child', 'contended', n],
+                                              env={**env, 'SCAFUSION_BENCH_THREADS': '1'})
         result['train'] = _child(['--child', 'train', str(2 if quick else 3)])
         result['train_cost_gemm_gflop_per_sample'] = \
             result['train']['train_cost_gemm_gflop_per_sample']

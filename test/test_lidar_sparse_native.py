@@ -74,22 +74,28 @@ def test_native_conv_matches_reference_forward_and_backward(subm, ks, stride, pa
         assert _rel(a, b) < 1e-5
 
 
-def test_native_is_deterministic_and_thread_count_independent_forward():
+def test_native_is_deterministic_and_thread_count_independent():
     shape = (40, 40, 9)
     coords = _coords(6000, shape, 7, batches=1)
     rules = build_table(coords, shape, (3, 3, 3), subm=True)
-    feats = torch.randn(len(coords), 16)
-    weight = torch.randn(32, 3, 3, 3, 16)
+    feats = torch.randn(len(coords), 16, requires_grad=True)
+    weight = torch.randn(32, 3, 3, 3, 16, requires_grad=True)
+    up = torch.randn(len(coords), 32)
+
+    def run():
+        out = apply_table(feats, weight, rules)
+        return (out.detach(), *torch.autograd.grad((out * up).sum(), [feats, weight]))
     old = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = apply_table(feats, weight, rules)
+        one = run()
         torch.set_num_threads(2)
-        two = apply_table(feats, weight, rules)
+        two = run()
     finally:
         torch.set_num_threads(old)
-    assert torch.equal(one, two)          # each output row is summed by one thread
-    assert torch.equal(two, apply_table(feats, weight, rules))
+    # rows are summed by one thread each and the weight gradient in fixed chunks: same bits
+    for a, b, c in zip(one, two, run()):
+        assert torch.equal(a, b) and torch.equal(b, c)
 
 
 def test_native_handles_empty_input_and_isolated_sites():
@@ -117,7 +123,6 @@ def test_feature_rows_must_match_the_rulebook():
 
 def test_encoder_native_equals_torch_table_path():
     from scafusion_core.models.lidar_encoder import SparseEncoder, SparseEncoderConfig
-    import scafusion_core.models.lidar_encoder as le
     torch.manual_seed(0)
     cfg = SparseEncoderConfig(in_channels=5, voxel_size=(0.4, 0.4, 0.2),
                               point_cloud_range=(-6.4, -6.4, -5.0, 6.4, 6.4, 3.0),
@@ -130,10 +135,8 @@ def test_encoder_native_equals_torch_table_path():
     feats = torch.randn(len(coords), 5)
     with torch.no_grad():
         fast = enc(feats, coords, 2)
-        orig = le.apply_table
-        try:
-            le.apply_table = lambda f, w, r: orig(f, w, r, native=False)
-            slow = enc(feats, coords, 2)
-        finally:
-            le.apply_table = orig
+        enc.set_cpu_backend('torch')
+        slow = enc(feats, coords, 2)
     assert _rel(fast, slow.double()) < 1e-5
+    with pytest.raises(ValueError, match='cpu_backend'):
+        enc.set_cpu_backend('cuda')

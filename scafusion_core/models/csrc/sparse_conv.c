@@ -5,8 +5,9 @@
  * Plain C with pthreads (no torch headers, no OpenMP runtime beside torch's), compiled at first
  * use by scafusion_core/models/sparse_native.py and called through ctypes on contiguous
  * tensors' data pointers. Every function is deterministic for a given thread count; the
- * forward and the input gradient are deterministic for any thread count (each output row is
- * summed by one thread, offsets in a fixed order).
+ * forward, the input gradient and the weight gradient give the same bits for any thread count
+ * (each output row is summed by one thread, offsets in a fixed order; the weight gradient is
+ * summed in fixed chunks added in order).
  *
  * Layouts (row-major):
  *   coords (N, 4) int32 (b, d0, d1, d2);   table (M, K) int64, input row or N for "none";
@@ -20,51 +21,56 @@
 #include <string.h>
 
 /* ------------------------------------------------------------------ threads */
-typedef void (*range_fn)(void *ctx, int64_t lo, int64_t hi, int tid);
+/* fn(ctx, lo, hi, chunk): rows [lo, hi) of chunk number `chunk`. */
+typedef void (*range_fn)(void *ctx, int64_t lo, int64_t hi, int chunk);
 
 typedef struct {
     range_fn fn;
     void *ctx;
-    int64_t lo, hi;
-    int tid;
-} range_job;
+    int64_t n;
+    int nchunks;
+    volatile int next;      /* next chunk to take (atomic) */
+} chunk_pool;
 
-static void *run_job(void *p) {
-    range_job *j = (range_job *)p;
-    j->fn(j->ctx, j->lo, j->hi, j->tid);
+static void *run_chunks(void *p) {
+    chunk_pool *pool = (chunk_pool *)p;
+    while (1) {
+        int c = __sync_fetch_and_add(&pool->next, 1);
+        if (c >= pool->nchunks) break;
+        pool->fn(pool->ctx, pool->n * c / pool->nchunks, pool->n * (c + 1) / pool->nchunks, c);
+    }
     return NULL;
 }
 
-/* Split [0, n) into `threads` contiguous chunks; the calling thread takes the first. */
-static void parallel_for(int threads, int64_t n, int64_t min_chunk, range_fn fn, void *ctx) {
-    if (threads < 1) threads = 1;
+/* Split [0, n) into `nchunks` contiguous chunks taken dynamically by `threads` threads (the
+ * calling thread included): a thread slowed by a busy neighbour process takes fewer chunks
+ * instead of holding up the others. Which thread runs a chunk never changes its result. */
+static void parallel_chunks(int threads, int64_t n, int nchunks, range_fn fn, void *ctx) {
+    if (nchunks < 1) nchunks = 1;
+    if (threads > nchunks) threads = nchunks;
     if (threads > 64) threads = 64;
-    if (min_chunk < 1) min_chunk = 1;
-    if (n / threads < min_chunk) threads = (int)(n / min_chunk) > 0 ? (int)(n / min_chunk) : 1;
+    chunk_pool pool = {fn, ctx, n, nchunks, 0};
     if (threads <= 1) {
-        fn(ctx, 0, n, 0);
+        run_chunks(&pool);
         return;
     }
     pthread_t th[64];
-    range_job jobs[64];
     int started[64];
-    for (int t = 0; t < threads; t++) {
-        jobs[t].fn = fn;
-        jobs[t].ctx = ctx;
-        jobs[t].lo = n * t / threads;
-        jobs[t].hi = n * (t + 1) / threads;
-        jobs[t].tid = t;
-        started[t] = 0;
-    }
     for (int t = 1; t < threads; t++)
-        started[t] = pthread_create(&th[t], NULL, run_job, &jobs[t]) == 0;
-    run_job(&jobs[0]);
-    for (int t = 1; t < threads; t++) {
-        if (started[t])
-            pthread_join(th[t], NULL);
-        else
-            run_job(&jobs[t]);  /* could not start a thread: do its share here */
-    }
+        started[t] = pthread_create(&th[t], NULL, run_chunks, &pool) == 0;
+    run_chunks(&pool);
+    for (int t = 1; t < threads; t++)
+        if (started[t]) pthread_join(th[t], NULL);
+}
+
+/* Rows in chunks of at least min_chunk, about 8 chunks per thread. */
+static void parallel_for(int threads, int64_t n, int64_t min_chunk, range_fn fn, void *ctx) {
+    if (threads < 1) threads = 1;
+    if (min_chunk < 1) min_chunk = 1;
+    int64_t nchunks = n / min_chunk;
+    if (nchunks > 8 * (int64_t)threads) nchunks = 8 * (int64_t)threads;
+    if (nchunks < 1) nchunks = 1;
+    parallel_chunks(threads, n, (int)nchunks, fn, ctx);
 }
 
 /* --------------------------------------------------------------- hash table */
@@ -336,8 +342,9 @@ typedef float v8f __attribute__((vector_size(32), aligned(4)));
 typedef float v16f __attribute__((vector_size(64), aligned(4)));
 
 /* out[i, :] = sum over row i's pairs (k, j) of x[j, :] @ w[k] for a compile-time width CO
- * (a multiple of the vector width VW): NS interleaved accumulator sets over the input channels, so that NS * CO/8
- * independent FMA chains hide the FMA latency at small widths. Only real pairs are visited. */
+ * (a multiple of the vector width VW): NS pairs at a time, each into its own accumulator set,
+ * so that NS * CO/VW independent FMA chains hide the FMA latency at small widths whatever
+ * C_in is. Only real pairs are visited. */
 #define DEFINE_CONV_VEC(CO, VT, VW, NS)                                                     \
     static void conv_rows_##CO(void *p, int64_t lo, int64_t hi, int tid) {                  \
         (void)tid;                                                                          \
@@ -347,21 +354,30 @@ typedef float v16f __attribute__((vector_size(64), aligned(4)));
         for (int64_t i = lo; i < hi; i++) {                                                 \
             VT acc[NS][NV];                                                                 \
             for (int s = 0; s < NS; s++)                                                    \
-                for (int n = 0; n < NV; n++) acc[s][n] = (VT){0};                            \
-            for (int64_t e = c->row_ptr[i]; e < c->row_ptr[i + 1]; e++) {                   \
-                const float *xr = c->x + (int64_t)c->pairs[2 * e + 1] * ci;                 \
-                const float *wk = c->w + (int64_t)c->pairs[2 * e] * ci * (CO);              \
-                int64_t q = 0;                                                              \
-                for (; q + NS <= ci; q += NS)                                               \
+                for (int n = 0; n < NV; n++) acc[s][n] = (VT){0};                           \
+            int64_t e = c->row_ptr[i];                                                      \
+            const int64_t end = c->row_ptr[i + 1];                                          \
+            for (; e + NS <= end; e += NS) {                                                \
+                const float *xr[NS];                                                        \
+                const float *wk[NS];                                                        \
+                for (int s = 0; s < NS; s++) {                                              \
+                    xr[s] = c->x + (int64_t)c->pairs[2 * (e + s) + 1] * ci;                 \
+                    wk[s] = c->w + (int64_t)c->pairs[2 * (e + s)] * ci * (CO);              \
+                }                                                                           \
+                for (int64_t q = 0; q < ci; q++)                                            \
                     for (int s = 0; s < NS; s++) {                                          \
-                        const float v = xr[q + s];                                          \
-                        const VT *wr = (const VT *)(wk + (q + s) * (CO));                   \
+                        const float v = xr[s][q];                                           \
+                        const VT *wr = (const VT *)(wk[s] + q * (CO));                      \
                         for (int n = 0; n < NV; n++) acc[s][n] += v * wr[n];                \
                     }                                                                       \
-                for (; q < ci; q++) {                                                       \
+            }                                                                               \
+            for (int s = 0; e < end; e++, s++) {                                            \
+                const float *xr = c->x + (int64_t)c->pairs[2 * e + 1] * ci;                 \
+                const float *wk = c->w + (int64_t)c->pairs[2 * e] * ci * (CO);              \
+                for (int64_t q = 0; q < ci; q++) {                                          \
                     const float v = xr[q];                                                  \
                     const VT *wr = (const VT *)(wk + q * (CO));                             \
-                    for (int n = 0; n < NV; n++) acc[0][n] += v * wr[n];                    \
+                    for (int n = 0; n < NV; n++) acc[s][n] += v * wr[n];                    \
                 }                                                                           \
             }                                                                               \
             for (int s = 1; s < NS; s++)                                                    \
@@ -371,16 +387,16 @@ typedef float v16f __attribute__((vector_size(64), aligned(4)));
     }
 
 /* 16-wide where AVX-512 has the registers, 8-wide otherwise; 8 or more chains at each width. */
-DEFINE_CONV_VEC(8, v8f, 8, 8)
+DEFINE_CONV_VEC(8, v8f, 8, 4)
 #if defined(__AVX512F__)
-DEFINE_CONV_VEC(16, v16f, 16, 8)
+DEFINE_CONV_VEC(16, v16f, 16, 4)
 DEFINE_CONV_VEC(32, v16f, 16, 4)
 DEFINE_CONV_VEC(64, v16f, 16, 2)
 DEFINE_CONV_VEC(128, v16f, 16, 1)
 #else
 DEFINE_CONV_VEC(16, v8f, 8, 4)
 DEFINE_CONV_VEC(32, v8f, 8, 2)
-DEFINE_CONV_VEC(64, v8f, 8, 1)
+DEFINE_CONV_VEC(64, v8f, 8, 2)
 DEFINE_CONV_VEC(128, v8f, 8, 1)
 #endif
 
@@ -424,8 +440,7 @@ int scaf_conv_forward(const float *x, int64_t ci, const float *w, int64_t co,
     return 0;
 }
 
-/* Weight gradient gw (K, Ci, Co) = sum over pairs (i; k, j) of x[j]^T grad_out[i]: each thread
- * sums its rows into a private buffer, the buffers are added in thread order. */
+/* Weight gradient gw (K, Ci, Co) = sum over pairs (i; k, j) of x[j]^T grad_out[i]. */
 typedef struct {
     const float *x, *go;
     const int64_t *row_ptr;
@@ -434,10 +449,10 @@ typedef struct {
     int64_t ci, co, K;
 } wgrad_ctx;
 
-static void wgrad_rows(void *p, int64_t lo, int64_t hi, int tid) {
+static void wgrad_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     const wgrad_ctx *c = (const wgrad_ctx *)p;
     const int64_t ci = c->ci, co = c->co, K = c->K;
-    float *g = c->bufs + (int64_t)tid * K * ci * co;
+    float *g = c->bufs + (int64_t)chunk * K * ci * co;
     memset(g, 0, sizeof(float) * K * ci * co);
     for (int64_t i = lo; i < hi; i++) {
         const float *gr = c->go + i * co;
@@ -456,18 +471,19 @@ static void wgrad_rows(void *p, int64_t lo, int64_t hi, int tid) {
 int scaf_conv_weight_grad(const float *x, int64_t ci, const float *go, int64_t co, int64_t K,
                           const int64_t *row_ptr, const int32_t *pairs, int64_t n_out,
                           float *gw, int threads) {
-    if (threads < 1) threads = 1;
-    if (threads > 64) threads = 64;
-    if (n_out / threads < 512) threads = n_out / 512 > 0 ? (int)(n_out / 512) : 1;
-    if (threads > 64) threads = 64;
+    /* a fixed number of chunks (not threads), each summed into its own buffer and the buffers
+     * added in chunk order: the result does not depend on the thread count */
+    int64_t nchunks = n_out / 1024;
+    if (nchunks > 16) nchunks = 16;
+    if (nchunks < 1) nchunks = 1;
     const int64_t sz = K * ci * co;
-    float *bufs = (float *)malloc(sizeof(float) * sz * threads);
+    float *bufs = (float *)malloc(sizeof(float) * sz * nchunks);
     if (!bufs) return -1;
     wgrad_ctx ctx = {x, go, row_ptr, pairs, bufs, ci, co, K};
-    parallel_for(threads, n_out, 512, wgrad_rows, &ctx);
+    parallel_chunks(threads, n_out, (int)nchunks, wgrad_rows, &ctx);
     memcpy(gw, bufs, sizeof(float) * sz);
-    for (int t = 1; t < threads; t++)
-        for (int64_t e = 0; e < sz; e++) gw[e] += bufs[(int64_t)t * sz + e];
+    for (int64_t t = 1; t < nchunks; t++)
+        for (int64_t e = 0; e < sz; e++) gw[e] += bufs[t * sz + e];
     free(bufs);
     return 0;
 }
