@@ -460,14 +460,16 @@ def main(argv=None):
         result['presets'][name] = _child(['--child', 'preset', f'{name}:{reps}'] + dev_arg)
     if dev == 'cpu':
         n = str(3 if quick else 5)
-        result['contended'] = _child(['--child', 'contended', n])
-        result['contended_over_quiet'] = result['contended']['contended_over_quiet']
-        # the same with OpenMP's spinning waits (torch's default) and with one torch thread
+        # as the node runs (OpenMP waits passive, see scafusion_ros/__init__.py), then with
+        # OpenMP's default spinning waits, then with one torch thread
         env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
-        result['contended_omp_active'] = _child(['--child', 'contended', n],
-                                                env={**env, 'OMP_WAIT_POLICY': 'ACTIVE'})
+        result['contended'] = _child(['--child', 'contended', n],
+                                     env={**env, 'OMP_WAIT_POLICY': 'PASSIVE'})
+        result['contended_over_quiet'] = result['contended']['contended_over_quiet']
+        result['contended_omp_default'] = _child(['--child', 'contended', n], env=env)
         result['contended_1_thread'] = _child(['--child', 'contended', n],
-                                              env={**env, 'SCAFUSION_BENCH_THREADS': '1'})
+                                              env={**env, 'OMP_WAIT_POLICY': 'PASSIVE',
+                                                   'SCAFUSION_BENCH_THREADS': '1'})
         result['train'] = _child(['--child', 'train', str(2 if quick else 3)])
         result['train_cost_gemm_gflop_per_sample'] = \
             result['train']['train_cost_gemm_gflop_per_sample']

@@ -22,7 +22,7 @@ import threading
 from typing import List, Optional
 
 from scafusion_ros import params as P
-from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
+from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder, set_threads,
                                     PipelineConfig)
 from scafusion_ros.worker import InferenceWorker
 
@@ -63,6 +63,7 @@ def make_node_class():
             super().__init__(NODE_NAME, **kwargs)
             self.p = self._declare_all()
             P.validate(self.p)
+            set_threads(int(self.p['threads']))
             self.model = model if model is not None else load_model(
                 self.p['checkpoint'], self.p['device'], self.p['preset'])
             names = tuple(self.model.cfg.class_names) if hasattr(self.model, 'cfg') else \

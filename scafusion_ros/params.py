@@ -41,6 +41,8 @@ PARAMS: List[ParamDef] = [
     ParamDef('preset', '', 'expected preset of the checkpoint (empty = take the checkpoint\'s)',
              True),
     ParamDef('device', 'cpu', 'torch device: cpu or cuda', True),
+    ParamDef('threads', 0, 'torch CPU threads for inference (0 = torch\'s default, one per '
+             'physical core: measured best on 2 cores, bench/model.py contended_*)', True),
     ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
     ParamDef('max_camera_lidar_delay', 0.12,
              'seconds; a camera whose newest frame is older than the cloud by this much is '
@@ -149,6 +151,8 @@ def validate(p: Dict[str, Any]) -> None:
     """Raise ValueError on inconsistent parameter values."""
     if p['sync.mode'] not in SYNC_MODES:
         raise ValueError(f'sync.mode must be one of {SYNC_MODES}, got {p["sync.mode"]!r}')
+    if not isinstance(p['threads'], int) or isinstance(p['threads'], bool) or p['threads'] < 0:
+        raise ValueError(f'threads must be an integer >= 0, got {p["threads"]!r}')
     if str(p['device']).split(':')[0] not in DEVICES:
         raise ValueError(f'device must be cpu or cuda, got {p["device"]!r}')
     if p['marker.mode'] not in ('replace', 'deleteall'):

@@ -604,6 +604,17 @@ def default_checkpoint() -> str:
     return str(path)
 
 
+def set_threads(threads: int) -> int:
+    """Use ``threads`` torch CPU threads (0 = leave torch's default, one per physical core);
+    returns the count in force."""
+    import torch
+    if threads < 0:
+        raise ValueError(f'threads must be >= 0, got {threads}')
+    if threads:
+        torch.set_num_threads(threads)
+    return torch.get_num_threads()
+
+
 def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = ''):
     """Load a deploy checkpoint (default: the shipped one); check its preset if given."""
     from scafusion_core.deploy import load_deploy

@@ -29,7 +29,7 @@ import numpy as np
 from scafusion_core.data.categories import default_attribute, YAW_PERIOD_PI_CLASSES
 from scafusion_ros import params as P
 from scafusion_ros.pipeline import (CheckpointMissing, DetectionPipeline, load_model,
-                                    OutputBuilder, PipelineConfig)
+                                    OutputBuilder, PipelineConfig, set_threads)
 
 OUT_TOPICS = {'markers': ('/scafusion_node/output/markers',
                           'visualization_msgs/msg/MarkerArray'),
@@ -122,6 +122,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
     out.mkdir(parents=True, exist_ok=True)
     p = P.load(params_file, overrides)
     P.validate(p)
+    set_threads(int(p['threads']))
     if model is None:
         model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'])
     ts = get_typestore(Stores.ROS2_JAZZY)
