@@ -242,6 +242,12 @@ def run_preset(name, repeats, device):
            'target_frame_cost': TARGETS.get(name)}
     if name == 'lunar-lite' and device == 'cpu':
         res.update(torch_table_comparison(model, batch, probe, repeats))
+    if str(device).startswith('cuda'):
+        with torch.autocast('cuda', dtype=torch.float16):
+            _forward_s(model, batch, device)
+            amp = statistics.median(_forward_s(model, batch, device) for _ in range(repeats))
+        res['amp_forward_s'] = round(amp, 4)
+        res['amp_frame_cost_gemm_gflop'] = round(amp * gf, 1)
     return res
 
 

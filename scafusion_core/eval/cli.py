@@ -185,6 +185,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--plots', action='store_true', help='write PNG figures to OUT/plots')
     p.add_argument('--method-name', default='SCAFusion', help='row name in the table')
     p.add_argument('--device', default='cpu', help='device of --checkpoint inference')
+    p.add_argument('--amp', action='store_true',
+                   help='--checkpoint inference in float16 autocast (CUDA only)')
     p.add_argument('--batch-size', type=int, default=1, help='batch of --checkpoint inference')
     p.add_argument('--bootstrap', type=int, default=0, metavar='N',
                    help='N paired bootstrap rounds over the samples: 95%% intervals of mAP, '
@@ -242,7 +244,7 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         from scafusion_core.training import inference
         dataset = inference.build_dataset(model.cfg, args.dataroot, args.version, args.split)
         results = inference.run_inference(model, dataset, batch_size=args.batch_size,
-                                          device=args.device,
+                                          device=args.device, amp=args.amp,
                                           meta={'checkpoint': os.path.abspath(args.checkpoint)})
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, 'results_nusc.json'), 'w') as f:

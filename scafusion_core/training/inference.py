@@ -17,6 +17,7 @@ frame with ``lidar2global = ego2global @ lidar2ego`` of the LiDAR key frame, in 
 dataset tables (:meth:`NuScenesDataset.get_raw`), the inverse of the path
 ``NuScenesDataset.load_boxes`` takes for GT.
 """
+import contextlib
 import sys
 import time
 from typing import Dict, List, Optional
@@ -115,8 +116,13 @@ def sample_poses(dataset: NuScenesDataset, index: int):
 
 def run_inference(model, dataset: NuScenesDataset, batch_size: int = 1, device: str = 'cpu',
                   num_workers: int = 0, progress: bool = True, score_threshold: float = 0.0,
-                  meta: Optional[dict] = None) -> dict:
-    """Detect every sample of ``dataset`` (test-time pipeline); return the results dict."""
+                  meta: Optional[dict] = None, amp: bool = False) -> dict:
+    """Detect every sample of ``dataset`` (test-time pipeline); return the results dict.
+
+    ``amp``: run the forward under ``torch.autocast`` float16 (CUDA only).
+    """
+    if amp and not str(device).startswith('cuda'):
+        raise ValueError('amp (mixed precision) needs a CUDA device')
     was_training = model.training
     model.eval()
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False,
@@ -125,7 +131,9 @@ def run_inference(model, dataset: NuScenesDataset, batch_size: int = 1, device: 
     results: Dict[str, List[dict]] = {}
     t0 = time.time()
     done = 0
-    with torch.no_grad():
+    autocast = torch.autocast('cuda', dtype=torch.float16, enabled=amp) if amp else \
+        contextlib.nullcontext()
+    with torch.inference_mode(), autocast:
         for batch in loader:
             dets = model(to_device(batch, device))
             for det, m in zip(dets, batch['metas']):
