@@ -11,7 +11,9 @@ ROS_PINS = [
     'ros-common-interfaces==5.3.6',
     'ros-rmw-fastrtps-cpp==8.4.3',
 ]
-DEV = [
+# ONNX deploy path (scafusion export --onnx, runtime onnxruntime)
+ONNX = ['onnx==1.23.2', 'onnxruntime==1.32.0', 'onnxscript==0.7.2']
+DEV = ONNX + [
     'pytest',
     'hypothesis',
     'flake8',
@@ -48,7 +50,7 @@ setup(
         'safetensors',
         'matplotlib',
     ],
-    extras_require={'ros': ROS_PINS, 'dev': DEV, 'test': DEV},
+    extras_require={'ros': ROS_PINS, 'dev': DEV, 'test': DEV, 'onnx': ONNX},
     zip_safe=False,
     maintainer='Lunar rover perception team',
     maintainer_email='perception@lunar-rover.example',

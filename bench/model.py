@@ -18,6 +18,8 @@ Per preset (``presets.<name>``, each in a fresh process):
 
 lunar-lite only:
 
+- ``onnxruntime_forward_s`` / ``onnxruntime_over_torch``: the dense parts on onnxruntime
+  (``scafusion_core.onnx_deploy``) vs PyTorch, interleaved; ``onnx_export_s``.
 - ``torch_table_forward_s`` / ``speedup_over_torch_table``: the same forward with the sparse
   encoder on the pure-torch neighbour-table path (the CPU path before the C kernels),
   interleaved with the default path.
@@ -242,6 +244,7 @@ def run_preset(name, repeats, device):
            'target_frame_cost': TARGETS.get(name)}
     if name == 'lunar-lite' and device == 'cpu':
         res.update(torch_table_comparison(model, batch, probe, repeats))
+        res.update(onnxruntime_comparison(model, batch, probe, repeats))
     if str(device).startswith('cuda'):
         with torch.autocast('cuda', dtype=torch.float16):
             _forward_s(model, batch, device)
@@ -264,6 +267,31 @@ def torch_table_comparison(model, batch, probe, repeats):
     return {'torch_table_forward_s': round(mo, 4),
             'torch_table_frame_cost_gemm_gflop': round(mo * probe.gflops(), 1),
             'speedup_over_torch_table': round(mo / mn, 2)}
+
+
+def onnxruntime_comparison(model, batch, probe, repeats):
+    """PyTorch vs onnxruntime for the dense parts (same torch-side sparse path), interleaved."""
+    try:
+        from scafusion_core.onnx_deploy import export_onnx, OnnxRuntimeDetector
+    except ImportError as exc:
+        return {'onnxruntime': f'unavailable: {exc}'}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        export_onnx(model, tmp, batch)
+        export_s = time.perf_counter() - t0
+        det = OnnxRuntimeDetector(model, tmp, threads=torch.get_num_threads())
+        det(batch)
+        pt, ox = [], []
+        for i in range(repeats):
+            for m in ((model, det) if i % 2 == 0 else (det, model)):
+                probe()
+                t0 = time.perf_counter()
+                with torch.inference_mode():
+                    m(batch)
+                (pt if m is model else ox).append(time.perf_counter() - t0)
+    mp, mo = statistics.median(pt), statistics.median(ox)
+    return {'onnxruntime_forward_s': round(mo, 4), 'onnxruntime_over_torch': round(mo / mp, 3),
+            'onnx_export_s': round(export_s, 1)}
 
 
 _BUSY = ('import os\n'

@@ -65,7 +65,8 @@ def make_node_class():
             P.validate(self.p)
             set_threads(int(self.p['threads']))
             self.model = model if model is not None else load_model(
-                self.p['checkpoint'], self.p['device'], self.p['preset'])
+                self.p['checkpoint'], self.p['device'], self.p['preset'], self.p['runtime'],
+                self.p['onnx_dir'], log=self.get_logger().info)
             names = tuple(self.model.cfg.class_names) if hasattr(self.model, 'cfg') else \
                 tuple(getattr(self.model, 'class_names', ()))
             for c in names:

@@ -41,6 +41,10 @@ PARAMS: List[ParamDef] = [
     ParamDef('preset', '', 'expected preset of the checkpoint (empty = take the checkpoint\'s)',
              True),
     ParamDef('device', 'cpu', 'torch device: cpu or cuda', True),
+    ParamDef('runtime', 'torch', 'torch or onnxruntime (dense parts as ONNX graphs on the CPU; '
+             'see scafusion_core/onnx_deploy.py)', True),
+    ParamDef('onnx_dir', '', 'runtime onnxruntime: folder of "scafusion export CKPT --onnx '
+             'DIR" (empty = exported into a cache folder on first start, about 25 s)', True),
     ParamDef('threads', 0, 'torch CPU threads for inference (0 = torch\'s default, one per '
              'physical core: measured best on 2 cores, bench/model.py contended_*)', True),
     ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
@@ -151,6 +155,8 @@ def validate(p: Dict[str, Any]) -> None:
     """Raise ValueError on inconsistent parameter values."""
     if p['sync.mode'] not in SYNC_MODES:
         raise ValueError(f'sync.mode must be one of {SYNC_MODES}, got {p["sync.mode"]!r}')
+    if p['runtime'] not in ('torch', 'onnxruntime'):
+        raise ValueError(f'runtime must be torch or onnxruntime, got {p["runtime"]!r}')
     if not isinstance(p['threads'], int) or isinstance(p['threads'], bool) or p['threads'] < 0:
         raise ValueError(f'threads must be an integer >= 0, got {p["threads"]!r}')
     if str(p['device']).split(':')[0] not in DEVICES:

@@ -604,6 +604,12 @@ def default_checkpoint() -> str:
     return str(path)
 
 
+def torch_threads() -> int:
+    """torch's intra-op thread count (onnxruntime is given the same)."""
+    import torch
+    return torch.get_num_threads()
+
+
 def set_threads(threads: int) -> int:
     """Use ``threads`` torch CPU threads (0 = leave torch's default, one per physical core);
     returns the count in force."""
@@ -615,11 +621,27 @@ def set_threads(threads: int) -> int:
     return torch.get_num_threads()
 
 
-def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = ''):
-    """Load a deploy checkpoint (default: the shipped one); check its preset if given."""
+RUNTIMES = ('torch', 'onnxruntime')
+
+
+def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = '',
+               runtime: str = 'torch', onnx_dir: str = '', log=print):
+    """Load a deploy checkpoint (default: the shipped one); check its preset if given.
+
+    ``runtime='onnxruntime'`` runs the dense parts on onnxruntime (CPU) from the graphs in
+    ``onnx_dir`` (exported there, or into a cache folder when empty, on first use).
+    """
     from scafusion_core.deploy import load_deploy
+    if runtime not in RUNTIMES:
+        raise ValueError(f'runtime must be one of {RUNTIMES}, got {runtime!r}')
     path = checkpoint or default_checkpoint()
-    model = load_deploy(path, device)
+    if runtime == 'onnxruntime':
+        if str(device) != 'cpu':
+            raise ValueError('runtime onnxruntime runs on the CPU; use device cpu')
+        from scafusion_core.onnx_deploy import load_onnx_detector
+        model = load_onnx_detector(path, onnx_dir, torch_threads(), log)
+    else:
+        model = load_deploy(path, device)
     if preset and model.cfg.name != preset:
         raise ValueError(f'{path} holds preset {model.cfg.name!r}, parameter preset is '
                          f'{preset!r}')

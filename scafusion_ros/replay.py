@@ -124,7 +124,8 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
     P.validate(p)
     set_threads(int(p['threads']))
     if model is None:
-        model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'])
+        model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'],
+                           p['runtime'], p['onnx_dir'])
     ts = get_typestore(Stores.ROS2_JAZZY)
     gt_path = bag / 'ground_truth.json' if bag.is_dir() else None
     gt = json.loads(gt_path.read_text()) if gt_path is not None and gt_path.exists() else None
@@ -338,6 +339,9 @@ def build_parser():
     ap.add_argument('--out', default=None, help='output folder (default outputs/replay/NAME)')
     ap.add_argument('--params-file', default=None, help='node parameter YAML')
     ap.add_argument('--device', default=None, help='cpu or cuda')
+    ap.add_argument('--runtime', default=None, choices=('torch', 'onnxruntime'),
+                    help='dense parts on torch (default) or onnxruntime (parameter runtime)')
+    ap.add_argument('--onnx-dir', default=None, help='ONNX graph folder (parameter onnx_dir)')
     ap.add_argument('--keyframes-only', action='store_true',
                     help='run the model on ground-truth keyframes only (2 Hz)')
     ap.add_argument('--max-frames', type=int, default=0, help='stop inferring after N frames')
@@ -350,6 +354,10 @@ def main(argv=None) -> int:
     """Entry point of ``scafusion replay``."""
     args = build_parser().parse_args(argv)
     ov = {'device': args.device} if args.device else {}
+    if args.runtime:
+        ov['runtime'] = args.runtime
+    if args.onnx_dir:
+        ov['onnx_dir'] = args.onnx_dir
     try:
         s = replay(args.bag, args.checkpoint, args.out, args.params_file, ov,
                    keyframes_only=args.keyframes_only, max_frames=args.max_frames,

@@ -185,6 +185,11 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--plots', action='store_true', help='write PNG figures to OUT/plots')
     p.add_argument('--method-name', default='SCAFusion', help='row name in the table')
     p.add_argument('--device', default='cpu', help='device of --checkpoint inference')
+    p.add_argument('--runtime', default='torch', choices=('torch', 'onnxruntime'),
+                   help='--checkpoint inference: dense parts on torch or onnxruntime (CPU, '
+                   'batch size 1; graphs from --onnx-dir or exported to a cache on first use)')
+    p.add_argument('--onnx-dir', default='', help='ONNX graphs of --checkpoint (--runtime '
+                   'onnxruntime; written by "scafusion export CKPT --onnx DIR")')
     p.add_argument('--amp', action='store_true',
                    help='--checkpoint inference in float16 autocast (CUDA only)')
     p.add_argument('--batch-size', type=int, default=1, help='batch of --checkpoint inference')
@@ -229,7 +234,14 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         from scafusion_core.checkpoint import CheckpointError
         from scafusion_core.deploy import load_deploy
         try:
-            model = load_deploy(args.checkpoint, device=args.device)
+            if args.runtime == 'onnxruntime':
+                if args.device != 'cpu' or args.batch_size != 1:
+                    p.error('--runtime onnxruntime runs on --device cpu with --batch-size 1')
+                from scafusion_core.onnx_deploy import load_onnx_detector
+                model = load_onnx_detector(args.checkpoint, args.onnx_dir,
+                                           log=lambda m: print(m, file=sys.stderr))
+            else:
+                model = load_deploy(args.checkpoint, device=args.device)
         except CheckpointError as e:
             print(f'scafusion eval: {e}', file=sys.stderr)
             return 1

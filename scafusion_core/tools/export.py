@@ -1,4 +1,5 @@
-"""``scafusion export``: training checkpoint -> deploy checkpoint (safetensors, no CAM/CATB)."""
+"""``scafusion export``: training checkpoint -> deploy checkpoint (safetensors, no CAM/CATB);
+``--onnx DIR``: a deploy or training checkpoint -> the ONNX graphs of its dense parts."""
 import argparse
 import sys
 
@@ -11,7 +12,11 @@ def main(argv=None) -> int:
     """Export ``CKPT`` (a ``scafusion train`` checkpoint) to ``OUT.safetensors``."""
     ap = argparse.ArgumentParser(prog='scafusion export', description=__doc__)
     ap.add_argument('checkpoint', help='training checkpoint (.pt) written by scafusion train')
-    ap.add_argument('--out', required=True, help='output .safetensors path')
+    ap.add_argument('--out', help='output .safetensors path')
+    ap.add_argument('--onnx', metavar='DIR',
+                    help='write the dense parts as ONNX graphs (camera branch; BEV trunk + '
+                    'head) into DIR (scafusion_core.onnx_deploy); CKPT may be a deploy '
+                    'checkpoint (.safetensors)')
     ap.add_argument('--half', action='store_true',
                     help='store weights as float16 (the frustum geometry stays float32)')
     ap.add_argument('--precise-bn', type=int, default=0, metavar='N',
@@ -22,6 +27,10 @@ def main(argv=None) -> int:
     ap.add_argument('--version', help='table folder of --dataroot')
     ap.add_argument('--split', help='split of --dataroot (the training split)')
     args = ap.parse_args(argv)
+    if not args.out and not args.onnx:
+        ap.error('give --out (deploy checkpoint) and/or --onnx DIR (ONNX graphs)')
+    if args.onnx and not args.out:
+        return export_onnx_graphs(args.checkpoint, args.onnx)
     if args.precise_bn and not (args.dataroot and args.version):
         ap.error('--precise-bn needs --dataroot and --version (and usually --split)')
     if not args.out.endswith('.safetensors'):
@@ -56,8 +65,32 @@ def main(argv=None) -> int:
         print(f'precise BN: {n_bn} BatchNorm layers recomputed ({extra["precise_bn"]})')
     n = export_deploy(model, args.out, half=args.half, extra_metadata=extra)
     print(f'wrote {args.out}: {n} tensors, preset {cfg.name}, no training-only modules')
+    if args.onnx:
+        return export_onnx_graphs(args.out, args.onnx)
     return 0
 
 
-if __name__ == '__main__':
-    sys.exit(main())
+def export_onnx_graphs(checkpoint: str, out_dir: str) -> int:
+    """Export the ONNX graphs of ``checkpoint`` and check onnxruntime against PyTorch."""
+    import time
+
+    from scafusion_core.deploy import load_deploy
+    from scafusion_core.onnx_deploy import (example_batch, export_onnx, OnnxRuntimeDetector,
+                                            reference_outputs)
+    try:
+        model = load_deploy(checkpoint)
+    except (CheckpointError, OSError) as exc:
+        print(f'scafusion export: {exc}', file=sys.stderr)
+        return 2
+    batch = example_batch(model.cfg, seed=1)
+    t0 = time.perf_counter()
+    meta = export_onnx(model, out_dir, batch)
+    det = OnnxRuntimeDetector(model, out_dir)
+    got = det.raw_outputs(batch)
+    ref = reference_outputs(model, batch)
+    worst = max(float((ref[k].float() - got[k].float()).abs().max()
+                      / ref[k].float().abs().max().clamp_min(1e-12)) for k in got)
+    print(f'wrote {out_dir}: {", ".join(meta["graphs"].values())} (preset {meta["preset"]}, '
+          f'opset {meta["opset"]}) in {time.perf_counter() - t0:.1f} s; onnxruntime vs '
+          f'PyTorch head outputs: max relative difference {worst:.2e}')
+    return 0
