@@ -83,3 +83,18 @@ def test_fold_needs_eval_mode_and_folds_conv_transpose_and_linear():
     ref = seq(x)
     assert fold_batchnorm(seq) == 1
     torch.testing.assert_close(seq(x), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_window_attention_fused_inference_path_equals_training_math():
+    from scafusion_core.models.backbone import shifted_window_mask, WindowAttention
+    torch.manual_seed(0)
+    att = WindowAttention(48, 3, 7).eval()
+    torch.nn.init.normal_(att.relative_position_bias_table, std=0.5)
+    x = torch.randn(2 * 4, 49, 48)
+    mask = shifted_window_mask(14, 14, 7, 3)
+    for m in (None, mask):
+        with torch.enable_grad():
+            ref = att(x, m)            # explicit softmax(q k^T + bias) v
+        with torch.no_grad():
+            got = att(x, m)            # fused scaled_dot_product_attention
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)

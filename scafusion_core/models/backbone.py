@@ -130,6 +130,15 @@ class WindowAttention(nn.Module):
         bw, n, c = x.shape
         qkv = self.qkv(x).reshape(bw, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]
+        if not self.training and not torch.is_grad_enabled():
+            # inference: one fused attention kernel, bias (+ shift mask) as its additive mask
+            bias = self.relative_position_bias_table[self.relative_position_index.reshape(-1)]
+            bias = bias.reshape(n, n, -1).permute(2, 0, 1).unsqueeze(0).to(q.dtype)
+            if mask is not None:
+                nw = mask.shape[0]
+                bias = (bias + mask[:, None].to(q.dtype)).repeat(bw // nw, 1, 1, 1)
+            x = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=self.scale)
+            return self.proj(x.transpose(1, 2).reshape(bw, n, c))
         attn = (q * self.scale) @ k.transpose(-2, -1)  # (bw, heads, n, n)
         bias = self.relative_position_bias_table[self.relative_position_index.reshape(-1)]
         bias = bias.reshape(n, n, -1).permute(2, 0, 1)
