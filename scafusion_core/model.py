@@ -66,14 +66,16 @@ class SCAFusion(nn.Module):
         """Turn this model into the lean deploy graph, in place; returns ``self``.
 
         Eval mode, no gradients, every BatchNorm folded into its conv / linear
-        (:func:`~scafusion_core.models.fuse.fold_batchnorm`). Outputs equal the unprepared
-        eval model's to float rounding; the state dict changes (BatchNorms gone, conv biases
+        (:func:`~scafusion_core.models.fuse.fold_batchnorm`), the SparseEncoder's ReLUs and
+        residual adds fused into its convolutions (:func:`~.models.fuse.fuse_sparse_relu`).
+        Outputs equal the unprepared eval model's to float rounding; the state dict changes (BatchNorms gone, conv biases
         added), so a prepared model is never exported or trained again.
         """
         if not self.inference_prepared:
-            from scafusion_core.models.fuse import fold_batchnorm
+            from scafusion_core.models.fuse import fold_batchnorm, fuse_sparse_relu
             self.eval().requires_grad_(False)
             self.folded_batchnorms = fold_batchnorm(self)
+            self.fused_sparse_relus = fuse_sparse_relu(self)
             self.inference_prepared = True
         return self
 

@@ -77,6 +77,34 @@ def _fold_attr_pairs(model: nn.Module) -> int:
     return n
 
 
+def fuse_sparse_relu(model: nn.Module) -> int:
+    """After :func:`fold_batchnorm`: move the SparseEncoder's ReLUs (and the basic blocks'
+    residual adds) into the sparse convolutions' epilogue; return the count.
+
+    Patterns: ``SparseSequential(conv, Identity, ReLU)`` (conv modules) and
+    :class:`~.lidar_encoder.SparseBasicBlock` with both BatchNorms folded.
+    """
+    from .lidar_encoder import _TorchOnCPU, SparseBasicBlock
+    n = 0
+    for m in model.modules():
+        if isinstance(m, spconv.SparseSequential):
+            names = list(m._modules.keys())
+            if len(names) == 3:
+                conv, mid, act = (m._modules[k] for k in names)
+                if isinstance(conv, _TorchOnCPU) and isinstance(mid, nn.Identity) and \
+                        isinstance(act, nn.ReLU):
+                    conv.fused_relu = True
+                    m._modules[names[2]] = nn.Identity()
+                    n += 1
+        elif isinstance(m, SparseBasicBlock) and isinstance(m.bn1, nn.Identity) and \
+                isinstance(m.bn2, nn.Identity) and not m.fused:
+            m.conv1.fused_relu = True
+            m.conv2.fused_relu = True
+            m.fused = True
+            n += 1
+    return n
+
+
 def fold_batchnorm(model: nn.Module) -> int:
     """Fold every eval-mode BatchNorm that follows a conv / linear into it; return the count.
 
@@ -98,4 +126,4 @@ def fold_batchnorm(model: nn.Module) -> int:
     return n
 
 
-__all__ = ['fold_batchnorm', 'fold_bn_into']
+__all__ = ['fold_batchnorm', 'fold_bn_into', 'fuse_sparse_relu']

@@ -16,7 +16,7 @@ import spconv.pytorch as spconv
 import torch
 from torch import nn
 
-from .sparse_conv_cpu import apply_table, build_table
+from .sparse_conv_cpu import apply_table, build_table, epilogue
 
 Pad = Union[int, Tuple[int, int, int]]
 CPU_BACKENDS = ('native', 'torch', 'spconv')
@@ -61,10 +61,17 @@ class _TorchOnCPU:
 
     torch_cpu: bool = True
     native: bool = True
+    fused_relu: bool = False     # set by the deploy graph: ReLU (after the bias) in the kernel
 
-    def forward(self, x: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
+    def forward(self, x: spconv.SparseConvTensor,
+                residual: Optional[torch.Tensor] = None) -> spconv.SparseConvTensor:
+        """``relu?(conv(x) + bias + residual)``; residual ``(M, C_out)`` (SubM only)."""
         if x.features.is_cuda or not self.torch_cpu:
-            return super().forward(x)
+            out = super().forward(x)
+            if residual is not None or self.fused_relu:
+                out = out.replace_feature(epilogue(out.features, None, residual,
+                                                   self.fused_relu))
+            return out
         key = f'torch:{self.indice_key}:{tuple(x.spatial_shape)}' if self.indice_key else None
         rules = x.indice_dict.get(key) if key else None
         if rules is None:
@@ -72,9 +79,8 @@ class _TorchOnCPU:
                                 self.stride, self.padding, subm=self.subm, native=self.native)
             if key:
                 x.indice_dict[key] = rules
-        out = apply_table(x.features, self.weight, rules, native=self.native)
-        if self.bias is not None:
-            out = out + self.bias
+        out = apply_table(x.features, self.weight, rules, native=self.native, bias=self.bias,
+                          residual=residual, relu=self.fused_relu)
         if self.subm:
             return x.replace_feature(out)
         return spconv.SparseConvTensor(out, rules.out_coords, list(rules.out_shape),
@@ -173,8 +179,12 @@ class SparseBasicBlock(spconv.SparseModule):
         self.bn2 = _bn(cfg, channels)
         self.relu = nn.ReLU(inplace=True)
 
+    fused: bool = False    # deploy graph: BNs folded, ReLUs and the residual in the convs
+
     def forward(self, x: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
         identity = x.features
+        if self.fused:
+            return self.conv2(self.conv1(x), residual=identity)
         out = self.conv1(x)
         out = out.replace_feature(self.relu(self.bn1(out.features)))
         out = self.conv2(out)

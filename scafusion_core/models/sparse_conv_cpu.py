@@ -19,7 +19,7 @@ vectorised ``searchsorted``, and ``feats_padded[table].view(M, K * C_in) @ W`` (
 every neighbour, empty ones as zero rows, and one GEMM). Both paths give the same table.
 """
 import itertools
-from typing import Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import torch
 
@@ -221,16 +221,36 @@ def _weight_kio(weight: torch.Tensor) -> torch.Tensor:
 
 
 def _native_conv(lib, x: torch.Tensor, w_kio: torch.Tensor,
-                 pairs: Tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """``(N, C_i)`` -> ``(M, C_o)`` over the compacted real pairs (C kernel)."""
+                 pairs: Tuple[torch.Tensor, torch.Tensor], bias: Optional[torch.Tensor] = None,
+                 residual: Optional[torch.Tensor] = None, relu: bool = False) -> torch.Tensor:
+    """``(N, C_i)`` -> ``(M, C_o)`` over the compacted real pairs (C kernel), with the fused
+    epilogue ``relu?(out + bias + residual)`` (inference only: no autograd through it)."""
     x = x.contiguous()
     _, ci, co = w_kio.shape
     row_ptr, pr = pairs
     m = row_ptr.shape[0] - 1
     out = torch.empty((m, co), dtype=x.dtype)
+    if bias is not None:
+        bias = bias.detach().to(torch.float32).contiguous()
+    if residual is not None:
+        residual = residual.detach().contiguous()
+        if residual.shape != (m, co) or residual.dtype != torch.float32:
+            raise ValueError(f'sparse conv residual must be ({m}, {co}) float32, got '
+                             f'{tuple(residual.shape)} {residual.dtype}')
     lib.scaf_conv_forward(_ptr(x), ci, _ptr(w_kio), co, _ptr(row_ptr), _ptr(pr), m, _ptr(out),
-                          _threads())
+                          None if bias is None else _ptr(bias),
+                          None if residual is None else _ptr(residual), int(relu), _threads())
     return out
+
+
+def epilogue(out: torch.Tensor, bias: Optional[torch.Tensor] = None,
+             residual: Optional[torch.Tensor] = None, relu: bool = False) -> torch.Tensor:
+    """``relu?(out + bias + residual)`` in torch (differentiable; the unfused form)."""
+    if bias is not None:
+        out = out + bias
+    if residual is not None:
+        out = out + residual
+    return torch.relu(out) if relu else out
 
 
 class _NativeSparseConv(torch.autograd.Function):
@@ -266,11 +286,14 @@ class _NativeSparseConv(torch.autograd.Function):
 
 
 def apply_table(feats: torch.Tensor, weight: torch.Tensor, rules: NeighbourTable,
-                native: bool = True) -> torch.Tensor:
-    """``(N, C_in)`` features -> ``(M, C_out)``; weight ``(C_out, k0, k1, k2, C_in)``.
+                native: bool = True, bias: Optional[torch.Tensor] = None,
+                residual: Optional[torch.Tensor] = None, relu: bool = False) -> torch.Tensor:
+    """``(N, C_in)`` features -> ``relu?(conv + bias + residual)`` ``(M, C_out)``; weight
+    ``(C_out, k0, k1, k2, C_in)``, ``bias (C_out,)``, ``residual (M, C_out)``.
 
     float32 CPU tensors go through the C kernels (real pairs only) when they are loaded and
-    ``native``; anything else through one gather and one GEMM over the whole table.
+    ``native`` (in one pass with the epilogue when no gradient is needed); anything else
+    through one gather and one GEMM over the whole table.
     """
     lib = sparse_native.load() if native else None
     if (lib is not None and feats.dtype == torch.float32 and weight.dtype == torch.float32
@@ -278,9 +301,15 @@ def apply_table(feats: torch.Tensor, weight: torch.Tensor, rules: NeighbourTable
         if feats.shape[0] != rules.n_in:
             raise ValueError(f'sparse conv: {feats.shape[0]} feature rows for a rulebook of '
                              f'{rules.n_in} input sites')
-        return _NativeSparseConv.apply(feats, weight, rules, lib)
+        grads = torch.is_grad_enabled() and any(
+            t is not None and t.requires_grad for t in (feats, weight, bias, residual))
+        if not grads:
+            return _native_conv(lib, feats, _weight_kio(weight), rules.pairs(), bias,
+                                residual, relu)
+        return epilogue(_NativeSparseConv.apply(feats, weight, rules, lib), bias, residual,
+                        relu)
     c_out, c_in = weight.shape[0], weight.shape[-1]
     padded = torch.cat([feats, feats.new_zeros((1, c_in))], 0)
     cols = padded[rules.table].reshape(rules.table.shape[0], -1)    # (M, K * C_in)
     w = weight.reshape(c_out, -1, c_in).permute(1, 2, 0).reshape(-1, c_out)
-    return cols @ w
+    return epilogue(cols @ w, bias, residual, relu)

@@ -41,7 +41,7 @@ _SIGNATURES = {
     'scaf_strided_table': [_P, _I, _I, _P, _I, _I, _P],
     'scaf_invert_table': [_P, _I, _I, _I, _P],
     'scaf_compact': [_P, _I, _I, _I, _P, _P],
-    'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, ctypes.c_int],
+    'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, ctypes.c_int, ctypes.c_int],
     'scaf_conv_weight_grad': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
 }
 

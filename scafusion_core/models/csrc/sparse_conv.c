@@ -334,7 +334,23 @@ typedef struct {
     const int32_t *pairs;
     float *out;
     int64_t ci, co;
+    const float *bias;       /* (Co) or NULL */
+    const float *residual;   /* (M, Co) or NULL */
+    int relu;
 } conv_ctx;
+
+/* out = relu?(acc + bias + residual[i]) for one output row (the fused inference epilogue). */
+static inline void epilogue(const conv_ctx *c, int64_t i, float *row) {
+    const int64_t co = c->co;
+    if (c->bias)
+        for (int64_t o = 0; o < co; o++) row[o] += c->bias[o];
+    if (c->residual) {
+        const float *r = c->residual + i * co;
+        for (int64_t o = 0; o < co; o++) row[o] += r[o];
+    }
+    if (c->relu)
+        for (int64_t o = 0; o < co; o++) row[o] = row[o] > 0.f ? row[o] : 0.f;
+}
 
 /* VW floats, unaligned loads allowed: GCC / Clang vector extension (AVX-512, AVX, NEON, or
  * scalar code where the target has no such registers). */
@@ -383,6 +399,7 @@ typedef float v16f __attribute__((vector_size(64), aligned(4)));
             for (int s = 1; s < NS; s++)                                                    \
                 for (int n = 0; n < NV; n++) acc[0][n] += acc[s][n];                        \
             memcpy(c->out + i * (CO), acc[0], sizeof(acc[0]));                              \
+            epilogue(c, i, c->out + i * (CO));                                              \
         }                                                                                   \
     }
 
@@ -417,16 +434,18 @@ static void conv_rows_any(void *p, int64_t lo, int64_t hi, int tid) {
                 for (int64_t o = 0; o < co; o++) acc[o] += v * wr[o];
             }
         }
+        epilogue(c, i, acc);
     }
 }
 
-/* out (M, Co) = gather-GEMM over the real pairs (row_ptr, pairs) of a compacted table. Also
- * the input gradient, called with the compacted inverse table, the output gradient as x and
- * w transposed to (K, Co, Ci). */
+/* out (M, Co) = gather-GEMM over the real pairs (row_ptr, pairs) of a compacted table, then
+ * optionally + bias (Co), + residual (M, Co) and ReLU (inference epilogue; NULL / 0 = none).
+ * Also the input gradient, called with the compacted inverse table, the output gradient as x
+ * and w transposed to (K, Co, Ci). */
 int scaf_conv_forward(const float *x, int64_t ci, const float *w, int64_t co,
                       const int64_t *row_ptr, const int32_t *pairs, int64_t n_out, float *out,
-                      int threads) {
-    conv_ctx ctx = {x, w, row_ptr, pairs, out, ci, co};
+                      const float *bias, const float *residual, int relu, int threads) {
+    conv_ctx ctx = {x, w, row_ptr, pairs, out, ci, co, bias, residual, relu};
     range_fn fn;
     switch (co) {
         case 8: fn = conv_rows_8; break;
