@@ -16,6 +16,8 @@ CASES = [
     (False, (1, 1, 3), (1, 1, 2), (0, 0, 0)),    # conv_out
     (False, (3, 3, 3), (1, 1, 1), (0, 0, 0)),    # stride 1, no padding
     (False, (3, 3, 3), (3, 3, 3), (1, 1, 1)),    # stride 3 (generic division path)
+    (True, (3, 1, 5), (1, 1, 1), (1, 0, 2)),     # SubM, anisotropic odd kernel (symmetric)
+    (True, (2, 3, 3), (1, 1, 1), (1, 1, 1)),     # SubM, even kernel (plain lookups)
 ]
 # every specialised output width (8, 16, 32, 64, 128) and generic ones (5, 7, 24)
 WIDTHS = [(5, 8), (8, 16), (16, 16), (16, 32), (32, 64), (64, 64), (64, 128), (13, 7),

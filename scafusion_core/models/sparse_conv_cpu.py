@@ -18,6 +18,7 @@ Fallback (no compiler, ``SCAFUSION_NATIVE=0``, a dtype other than float32): the 
 vectorised ``searchsorted``, and ``feats_padded[table].view(M, K * C_in) @ W`` (one gather of
 every neighbour, empty ones as zero rows, and one GEMM). Both paths give the same table.
 """
+import ctypes
 import itertools
 from typing import Optional, Sequence, Tuple
 
@@ -94,10 +95,15 @@ def _compact(table: torch.Tensor, n_in: int) -> Tuple[torch.Tensor, torch.Tensor
     lib = sparse_native.load()
     m, k = table.shape
     row_ptr = torch.empty(m + 1, dtype=torch.long)
-    lib.scaf_compact(_ptr(table), m, k, n_in, _ptr(row_ptr), None)
+    lib.scaf_compact(_ptr(table), m, k, n_in, _ptr(row_ptr), None, _threads())
     pairs = torch.empty((int(row_ptr[-1]), 2), dtype=torch.int32)
-    lib.scaf_compact(_ptr(table), m, k, n_in, _ptr(row_ptr), _ptr(pairs))
+    lib.scaf_compact(_ptr(table), m, k, n_in, _ptr(row_ptr), _ptr(pairs), _threads())
     return row_ptr, pairs
+
+
+def _i64(values) -> 'ctypes.Array':
+    """A small int64 array for the C kernels (no tensor allocated)."""
+    return (ctypes.c_int64 * len(values))(*values)
 
 
 def _ptr(t: torch.Tensor) -> int:
@@ -133,15 +139,15 @@ def _native_strided(lib, c: torch.Tensor, ks, stride, padding, out_shape) -> Nei
     c32 = c.int().contiguous()
     cand = torch.empty((n, k_total), dtype=torch.long)
     uniq = torch.empty(max(1, n * k_total), dtype=torch.long)
-    shp, k_, s_, p_ = (torch.tensor(v, dtype=torch.long) for v in (out_shape, ks, stride, padding))
-    m = lib.scaf_strided_outputs(_ptr(c32), n, _ptr(shp), _ptr(k_), _ptr(s_), _ptr(p_),
-                                 _ptr(cand), _ptr(uniq))
+    shp, k_, s_, p_ = (_i64(v) for v in (out_shape, ks, stride, padding))
+    m = lib.scaf_strided_outputs(_ptr(c32), n, shp, k_, s_, p_, _ptr(cand), _ptr(uniq))
     if m < 0:
         raise MemoryError('sparse conv: out of memory building the rulebook hash table')
-    keys = torch.sort(uniq[:m]).values.contiguous()
+    keys, order = torch.sort(uniq[:m])
+    rank = torch.empty(m, dtype=torch.long)
+    rank[order] = torch.arange(m)
     table = torch.empty((m, k_total), dtype=torch.long)
-    if lib.scaf_strided_table(_ptr(cand), n, k_total, _ptr(keys), m, out_shape[2], _ptr(table)):
-        raise MemoryError('sparse conv: out of memory building the rulebook hash table')
+    lib.scaf_strided_table(_ptr(cand), n, k_total, _ptr(rank), m, _ptr(table))
     return NeighbourTable(_decode_keys(keys, out_shape).int(), out_shape, table, n)
 
 
@@ -168,18 +174,20 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
     c = coords.long()
     n = c.shape[0]
     lib = sparse_native.load() if native and not c.is_cuda else None
-    offs = _offsets(ks, c.device)                                    # (K, 3)
     if subm:
         stride, padding = (1, 1, 1), tuple(k // 2 for k in ks)
         out_shape = in_shape
         out_c = c
         if lib is not None:
             c32 = c.int().contiguous()
-            table = torch.empty((n, offs.shape[0]), dtype=torch.long)
-            shp, k_, s_, p_ = (torch.tensor(v, dtype=torch.long)
-                               for v in (in_shape, ks, stride, padding))
-            if lib.scaf_build_table(_ptr(c32), n, _ptr(shp), _ptr(c32), n, _ptr(k_), _ptr(s_),
-                                    _ptr(p_), _ptr(table), _threads()):
+            table = torch.empty((n, ks[0] * ks[1] * ks[2]), dtype=torch.long)
+            shp, k_, s_, p_ = (_i64(v) for v in (in_shape, ks, stride, padding))
+            if all(k % 2 for k in ks):      # point-symmetric kernel: half the lookups
+                rc = lib.scaf_build_table_subm(_ptr(c32), n, shp, k_, _ptr(table), _threads())
+            else:
+                rc = lib.scaf_build_table(_ptr(c32), n, shp, _ptr(c32), n, k_, s_, p_,
+                                          _ptr(table), _threads())
+            if rc:
                 raise MemoryError('sparse conv: out of memory building the rulebook hash table')
             return NeighbourTable(c32, out_shape, table, n)
     else:
@@ -189,6 +197,7 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
                           for a in range(3))
         if lib is not None:
             return _native_strided(lib, c, ks, stride, padding, out_shape)
+        offs = _offsets(ks, c.device)                                # (K, 3)
         # every (input, offset) that hits an output site: out * s = in + p - off
         num = c[:, None, 1:] + torch.tensor(padding, device=c.device) - offs[None]  # (N,K,3)
         s = torch.tensor(stride, device=c.device)
@@ -197,6 +206,7 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
             (o < torch.tensor(out_shape, device=c.device)).all(-1)
         cand = torch.cat([c[:, None, :1].expand(-1, offs.shape[0], 1), o], -1)[ok]
         out_c = _decode_keys(torch.unique(_linear_keys(cand, out_shape)), out_shape)
+    offs = _offsets(ks, c.device)
     # input site read by (output, offset): in = out * s - p + off
     s = torch.tensor(stride, device=c.device)
     p = torch.tensor(padding, device=c.device)

@@ -37,10 +37,11 @@ _P = ctypes.c_void_p
 _I = ctypes.c_int64
 _SIGNATURES = {
     'scaf_build_table': [_P, _I, _P, _P, _I, _P, _P, _P, _P, ctypes.c_int],
+    'scaf_build_table_subm': [_P, _I, _P, _P, _P, ctypes.c_int],
     'scaf_strided_outputs': [_P, _I, _P, _P, _P, _P, _P, _P],
-    'scaf_strided_table': [_P, _I, _I, _P, _I, _I, _P],
+    'scaf_strided_table': [_P, _I, _I, _P, _I, _P],
     'scaf_invert_table': [_P, _I, _I, _I, _P],
-    'scaf_compact': [_P, _I, _I, _I, _P, _P],
+    'scaf_compact': [_P, _I, _I, _I, _P, _P, ctypes.c_int],
     'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, ctypes.c_int, ctypes.c_int],
     'scaf_conv_weight_grad': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
 }

@@ -209,10 +209,80 @@ int scaf_build_table(const int32_t *in_coords, int64_t n_in, const int64_t *in_s
     return 0;
 }
 
+/* Submanifold table with the kernel's point symmetry: offset k of site i reads j exactly
+ * when offset K-1-k of site j reads i, so only the offsets before the centre are looked up and
+ * each hit fills both entries (half the hash probes). Needs odd kernel sizes, stride 1 and
+ * centred padding (a SubM convolution). */
+typedef struct {
+    const int32_t *coords;
+    const hash_t *h;
+    const int64_t *shape, *off, *pad;
+    int64_t n, K;
+    int64_t *table;
+} subm_ctx;
+
+static void subm_init_rows(void *p, int64_t lo, int64_t hi, int tid) {
+    (void)tid;
+    const subm_ctx *c = (const subm_ctx *)p;
+    const int64_t centre = c->K / 2;
+    for (int64_t i = lo; i < hi; i++) {
+        int64_t *row = c->table + i * c->K;
+        for (int64_t k = centre + 1; k < c->K; k++) row[k] = c->n;
+        row[centre] = i;
+    }
+}
+
+static void subm_lookup_rows(void *p, int64_t lo, int64_t hi, int tid) {
+    (void)tid;
+    const subm_ctx *c = (const subm_ctx *)p;
+    const int64_t centre = c->K / 2;
+    const int64_t s0 = c->shape[0], s1 = c->shape[1], s2 = c->shape[2];
+    for (int64_t i = lo; i < hi; i++) {
+        const int32_t *ic = c->coords + 4 * i;
+        int64_t *row = c->table + i * c->K;
+        for (int64_t k = 0; k < centre; k++) {
+            const int64_t a = ic[1] - c->pad[0] + c->off[3 * k];
+            const int64_t b = ic[2] - c->pad[1] + c->off[3 * k + 1];
+            const int64_t d = ic[3] - c->pad[2] + c->off[3 * k + 2];
+            int64_t j = c->n;
+            if (a >= 0 && b >= 0 && d >= 0 && a < s0 && b < s1 && d < s2)
+                j = hash_get(c->h, col_key(ic[0], a, b, c->shape), d, c->n);
+            row[k] = j;
+            if (j < c->n) c->table[j * c->K + (c->K - 1 - k)] = i;
+        }
+    }
+}
+
+int scaf_build_table_subm(const int32_t *coords, int64_t n, const int64_t *shape,
+                          const int64_t *ks, int64_t *table, int threads) {
+    const int64_t K = ks[0] * ks[1] * ks[2];
+    const int64_t pad[3] = {ks[0] / 2, ks[1] / 2, ks[2] / 2};
+    if (!(ks[0] & 1) || !(ks[1] & 1) || !(ks[2] & 1)) return -2;
+    int64_t *off = (int64_t *)malloc(sizeof(int64_t) * 3 * K);
+    if (!off) return -1;
+    hash_t h;
+    if (hash_init(&h, n, shape[2])) {
+        free(off);
+        return -1;
+    }
+    kernel_offsets(ks, off);
+    for (int64_t i = 0; i < n; i++) {
+        const int32_t *c = coords + 4 * i;
+        hash_put(&h, col_key(c[0], c[1], c[2], shape), c[3], i);
+    }
+    subm_ctx ctx = {coords, &h, shape, off, pad, n, K, table};
+    parallel_for(threads, n, 2048, subm_init_rows, &ctx);   /* all rows before any mirror write */
+    parallel_for(threads, n, 2048, subm_lookup_rows, &ctx);
+    hash_free(&h);
+    free(off);
+    return 0;
+}
+
 /* Regular (strided) convolution, step 1: for every input and offset with in + pad - off
- * divisible by the stride and inside the output grid, the output's linear key in out_shape
- * (cand, (N, K) int64, -1 where none); the distinct keys, unordered, into uniq (room for
- * N * K). Returns their number M, or -1 when out of memory. */
+ * divisible by the stride and inside the output grid, the output site's first-seen id
+ * (cand, (N, K) int64, -1 where none); the distinct output keys (linear index in out_shape)
+ * in first-seen order into uniq (room for N * K). Returns their number M, or -1 when out of
+ * memory. */
 int64_t scaf_strided_outputs(const int32_t *in_coords, int64_t n_in, const int64_t *out_shape,
                              const int64_t *ks, const int64_t *stride, const int64_t *pad,
                              int64_t *cand, int64_t *uniq) {
@@ -250,8 +320,8 @@ int64_t scaf_strided_outputs(const int32_t *in_coords, int64_t n_in, const int64
                 continue;
             }
             const int64_t col = col_key(c[0], o[0], o[1], out_shape);
-            cand[i * K + k] = col * zdim + o[2];
-            if (hash_put(&h, col, o[2], 0)) {
+            if (hash_put(&h, col, o[2], m)) {
+                cand[i * K + k] = m;
                 uniq[m++] = col * zdim + o[2];
                 if ((uint64_t)(2 * m + 1) > h.mask) {   /* grow: keep the load <= 1/2 */
                     hash_t g;
@@ -262,10 +332,13 @@ int64_t scaf_strided_outputs(const int32_t *in_coords, int64_t n_in, const int64
                     }
                     for (uint64_t t = 0; t <= h.mask; t++)
                         if (h.slots[t].key != -1)
-                            hash_put(&g, h.slots[t].key / zdim, h.slots[t].key % zdim, 0);
+                            hash_put(&g, h.slots[t].key / zdim, h.slots[t].key % zdim,
+                                     h.slots[t].val);
                     hash_free(&h);
                     h = g;
                 }
+            } else {
+                cand[i * K + k] = hash_get(&h, col, o[2], -1);
             }
         }
     }
@@ -274,20 +347,17 @@ int64_t scaf_strided_outputs(const int32_t *in_coords, int64_t n_in, const int64
     return m;
 }
 
-/* Step 2: with the M output keys sorted (out_keys), table[row of cand[i, k], k] = i, n_in
- * elsewhere. Each (output, offset) is hit by at most one input. Returns 0 or -1 (memory). */
-int scaf_strided_table(const int64_t *cand, int64_t n_in, int64_t K, const int64_t *out_keys,
-                       int64_t m, int64_t zdim, int64_t *table) {
-    hash_t h;
-    if (hash_init(&h, m, zdim)) return -1;
-    for (int64_t r = 0; r < m; r++) hash_put(&h, out_keys[r] / zdim, out_keys[r] % zdim, r);
+/* Step 2: with rank[id] the sorted position of output id (from sorting uniq[:M]),
+ * table[rank[cand[i, k]], k] = i, n_in elsewhere. Each (output, offset) is hit by at most one
+ * input. */
+int scaf_strided_table(const int64_t *cand, int64_t n_in, int64_t K, const int64_t *rank,
+                       int64_t m, int64_t *table) {
     for (int64_t t = 0; t < m * K; t++) table[t] = n_in;
     for (int64_t i = 0; i < n_in; i++)
         for (int64_t k = 0; k < K; k++) {
-            const int64_t key = cand[i * K + k];
-            if (key >= 0) table[hash_get(&h, key / zdim, key % zdim, 0) * K + k] = i;
+            const int64_t id = cand[i * K + k];
+            if (id >= 0) table[rank[id] * K + k] = i;
         }
-    hash_free(&h);
     return 0;
 }
 
@@ -304,24 +374,50 @@ int scaf_invert_table(const int64_t *table, int64_t n_out, int64_t K, int64_t n_
 }
 
 /* Compact a table to its real pairs, row by row: row_ptr (M + 1) and pairs (P, 2) int32
- * (offset k, input row j). Call with pairs NULL to get row_ptr only (P = row_ptr[M]). */
-int scaf_compact(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in,
-                 int64_t *row_ptr, int32_t *pairs) {
-    int64_t p = 0;
-    row_ptr[0] = 0;
-    for (int64_t i = 0; i < n_out; i++) {
-        const int64_t *row = table + i * K;
-        for (int64_t k = 0; k < K; k++) {
-            const int64_t j = row[k];
-            if (j < n_in) {
-                if (pairs) {
-                    pairs[2 * p] = (int32_t)k;
-                    pairs[2 * p + 1] = (int32_t)j;
-                }
-                p++;
+ * (offset k, input row j). Call with pairs NULL to get row_ptr only (P = row_ptr[M]); then
+ * again with pairs (room for P) to fill them. Counting and filling are split over threads. */
+typedef struct {
+    const int64_t *table;
+    int64_t K, n_in;
+    int64_t *row_ptr;
+    int32_t *pairs;
+} compact_ctx;
+
+static void compact_count(void *p, int64_t lo, int64_t hi, int tid) {
+    (void)tid;
+    const compact_ctx *c = (const compact_ctx *)p;
+    for (int64_t i = lo; i < hi; i++) {
+        const int64_t *row = c->table + i * c->K;
+        int64_t cnt = 0;
+        for (int64_t k = 0; k < c->K; k++) cnt += row[k] < c->n_in;
+        c->row_ptr[i + 1] = cnt;
+    }
+}
+
+static void compact_fill(void *p, int64_t lo, int64_t hi, int tid) {
+    (void)tid;
+    const compact_ctx *c = (const compact_ctx *)p;
+    for (int64_t i = lo; i < hi; i++) {
+        const int64_t *row = c->table + i * c->K;
+        int64_t e = c->row_ptr[i];
+        for (int64_t k = 0; k < c->K; k++)
+            if (row[k] < c->n_in) {
+                c->pairs[2 * e] = (int32_t)k;
+                c->pairs[2 * e + 1] = (int32_t)row[k];
+                e++;
             }
-        }
-        row_ptr[i + 1] = p;
+    }
+}
+
+int scaf_compact(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in,
+                 int64_t *row_ptr, int32_t *pairs, int threads) {
+    compact_ctx ctx = {table, K, n_in, row_ptr, pairs};
+    if (!pairs) {
+        row_ptr[0] = 0;
+        parallel_for(threads, n_out, 4096, compact_count, &ctx);
+        for (int64_t i = 0; i < n_out; i++) row_ptr[i + 1] += row_ptr[i];
+    } else {
+        parallel_for(threads, n_out, 4096, compact_fill, &ctx);
     }
     return 0;
 }
