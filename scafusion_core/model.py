@@ -68,8 +68,9 @@ class SCAFusion(nn.Module):
         Eval mode, no gradients, every BatchNorm folded into its conv / linear
         (:func:`~scafusion_core.models.fuse.fold_batchnorm`), the SparseEncoder's ReLUs and
         residual adds fused into its convolutions (:func:`~.models.fuse.fuse_sparse_relu`).
-        Outputs equal the unprepared eval model's to float rounding; the state dict changes (BatchNorms gone, conv biases
-        added), so a prepared model is never exported or trained again.
+        Outputs equal the unprepared eval model's to float rounding; the state dict changes
+        (BatchNorms gone, conv biases added), so a prepared model is never exported or trained
+        again.
         """
         if not self.inference_prepared:
             from scafusion_core.models.fuse import fold_batchnorm, fuse_sparse_relu

@@ -82,7 +82,7 @@ def pooled_camera_bev(model: SCAFusion, geom, depth, ctx, camera_mask=None):
 
 
 def reference_outputs(model: SCAFusion, batch: Dict) -> Dict[str, torch.Tensor]:
-    """The head outputs PyTorch computes for ``batch`` along the graphs' split."""
+    """Return the head outputs PyTorch computes for ``batch`` along the graphs' split."""
     with torch.inference_mode():
         img, dimg, geom = camera_inputs(model, batch)
         depth, ctx = CameraGraph(model)(img, dimg)
@@ -190,7 +190,7 @@ class OnnxRuntimeDetector:
             return self.model.to_detections(self.model.head.get_bboxes(preds), batch)
 
     def eval(self) -> 'OnnxRuntimeDetector':
-        """No-op (already an inference graph); for code that calls ``model.eval()``."""
+        """Return self: the detector is always in inference mode."""
         return self
 
     @property
@@ -204,7 +204,7 @@ class OnnxRuntimeDetector:
 
 
 def example_batch(cfg, seed: int = 0) -> Dict:
-    """A batch of size 1 with the preset's input shapes (the graphs' static shapes)."""
+    """Return a batch of size 1 with the preset's input shapes (the graphs' static shapes)."""
     from scafusion_core.testing.fixtures import synthetic_batch
     return synthetic_batch(cfg, batch_size=1, n_points=20000, n_boxes=1, seed=seed)
 
@@ -219,8 +219,11 @@ def cached_onnx_dir(checkpoint: str) -> str:
 
 
 def ensure_onnx(model: SCAFusion, checkpoint: str, onnx_dir: str = '', log=print) -> str:
-    """The graph folder of ``checkpoint``: ``onnx_dir`` if it holds graphs, else exported
-    there (or into :func:`cached_onnx_dir` when ``onnx_dir`` is empty; about 25 s on 2 cores)."""
+    """Return the graph folder of ``checkpoint``, exporting the graphs if needed.
+
+    ``onnx_dir`` if it holds graphs, else they are exported there (or into
+    :func:`cached_onnx_dir` when ``onnx_dir`` is empty; about 25 s on 2 cores).
+    """
     out = onnx_dir or cached_onnx_dir(checkpoint)
     if not os.path.exists(os.path.join(out, META_FILE)):
         log(f'exporting the ONNX graphs of {checkpoint} to {out} (once)')

@@ -605,14 +605,16 @@ def default_checkpoint() -> str:
 
 
 def torch_threads() -> int:
-    """torch's intra-op thread count (onnxruntime is given the same)."""
+    """Return torch's intra-op thread count (onnxruntime is given the same)."""
     import torch
     return torch.get_num_threads()
 
 
 def set_threads(threads: int) -> int:
-    """Use ``threads`` torch CPU threads (0 = leave torch's default, one per physical core);
-    returns the count in force."""
+    """Use ``threads`` torch CPU threads and return the count in force.
+
+    0 leaves torch's default (one per physical core).
+    """
     import torch
     if threads < 0:
         raise ValueError(f'threads must be >= 0, got {threads}')

@@ -78,10 +78,10 @@ def _fold_attr_pairs(model: nn.Module) -> int:
 
 
 def fuse_sparse_relu(model: nn.Module) -> int:
-    """After :func:`fold_batchnorm`: move the SparseEncoder's ReLUs (and the basic blocks'
-    residual adds) into the sparse convolutions' epilogue; return the count.
+    """Move the SparseEncoder's ReLUs and residual adds into its convolutions' epilogue.
 
-    Patterns: ``SparseSequential(conv, Identity, ReLU)`` (conv modules) and
+    Run after :func:`fold_batchnorm`; returns the count. Patterns:
+    ``SparseSequential(conv, Identity, ReLU)`` (conv modules) and
     :class:`~.lidar_encoder.SparseBasicBlock` with both BatchNorms folded.
     """
     from .lidar_encoder import _TorchOnCPU, SparseBasicBlock

@@ -244,8 +244,10 @@ class SparseEncoder(nn.Module):
         self.set_cpu_backend(cfg.cpu_backend)
 
     def set_cpu_backend(self, backend: str) -> None:
-        """Select the CPU compute path of every sparse conv: ``'native'``, ``'torch'`` or
-        ``'spconv'`` (see :class:`SparseEncoderConfig`)."""
+        """Select the CPU compute path of every sparse conv.
+
+        One of ``'native'``, ``'torch'`` or ``'spconv'`` (see :class:`SparseEncoderConfig`).
+        """
         if backend not in CPU_BACKENDS:
             raise ValueError(f'cpu_backend must be one of {CPU_BACKENDS}, got {backend!r}')
         for m in self.modules():

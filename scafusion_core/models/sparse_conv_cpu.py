@@ -51,7 +51,7 @@ class NeighbourTable:
         self._inverse_pairs = None
 
     def pairs(self) -> Tuple[torch.Tensor, torch.Tensor]:
-        """The real pairs, compacted per output row (C kernels' layout, built once).
+        """Return the real pairs, compacted per output row (C kernels' layout, built once).
 
         Returns:
             ``row_ptr (M + 1,)`` int64 and ``pairs (P, 2)`` int32 ``(offset k, input row j)``;
@@ -102,7 +102,7 @@ def _compact(table: torch.Tensor, n_in: int) -> Tuple[torch.Tensor, torch.Tensor
 
 
 def _i64(values) -> 'ctypes.Array':
-    """A small int64 array for the C kernels (no tensor allocated)."""
+    """Return a small int64 array for the C kernels (no tensor allocated)."""
     return (ctypes.c_int64 * len(values))(*values)
 
 
@@ -225,7 +225,7 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
 
 
 def _weight_kio(weight: torch.Tensor) -> torch.Tensor:
-    """spconv ``(C_out, k0, k1, k2, C_in)`` -> ``(K, C_in, C_out)`` contiguous."""
+    """Reorder a spconv weight ``(C_out, k0, k1, k2, C_in)`` to ``(K, C_in, C_out)``."""
     c_out, c_in = weight.shape[0], weight.shape[-1]
     return weight.reshape(c_out, -1, c_in).permute(1, 2, 0).contiguous()
 
@@ -233,8 +233,11 @@ def _weight_kio(weight: torch.Tensor) -> torch.Tensor:
 def _native_conv(lib, x: torch.Tensor, w_kio: torch.Tensor,
                  pairs: Tuple[torch.Tensor, torch.Tensor], bias: Optional[torch.Tensor] = None,
                  residual: Optional[torch.Tensor] = None, relu: bool = False) -> torch.Tensor:
-    """``(N, C_i)`` -> ``(M, C_o)`` over the compacted real pairs (C kernel), with the fused
-    epilogue ``relu?(out + bias + residual)`` (inference only: no autograd through it)."""
+    """Convolve ``(N, C_i)`` -> ``(M, C_o)`` over the compacted real pairs (C kernel).
+
+    The fused epilogue ``relu?(out + bias + residual)`` is applied in the same pass
+    (inference only: no autograd through it).
+    """
     x = x.contiguous()
     _, ci, co = w_kio.shape
     row_ptr, pr = pairs
@@ -264,8 +267,11 @@ def epilogue(out: torch.Tensor, bias: Optional[torch.Tensor] = None,
 
 
 class _NativeSparseConv(torch.autograd.Function):
-    """Sparse conv over real pairs; backward is the transposed conv (inverse table) and a
-    per-offset weight-gradient sum, both over real pairs."""
+    """Sparse conv over real pairs, differentiable.
+
+    The backward is the transposed conv (inverse table) and a per-offset weight-gradient
+    sum, both over real pairs.
+    """
 
     @staticmethod
     def forward(ctx, feats, weight, rules, lib):
@@ -298,8 +304,9 @@ class _NativeSparseConv(torch.autograd.Function):
 def apply_table(feats: torch.Tensor, weight: torch.Tensor, rules: NeighbourTable,
                 native: bool = True, bias: Optional[torch.Tensor] = None,
                 residual: Optional[torch.Tensor] = None, relu: bool = False) -> torch.Tensor:
-    """``(N, C_in)`` features -> ``relu?(conv + bias + residual)`` ``(M, C_out)``; weight
-    ``(C_out, k0, k1, k2, C_in)``, ``bias (C_out,)``, ``residual (M, C_out)``.
+    """Compute ``relu?(conv(feats) + bias + residual)``: ``(N, C_in)`` -> ``(M, C_out)``.
+
+    Weight ``(C_out, k0, k1, k2, C_in)``, ``bias (C_out,)``, ``residual (M, C_out)``.
 
     float32 CPU tensors go through the C kernels (real pairs only) when they are loaded and
     ``native`` (in one pass with the epilogue when no gradient is needed); anything else

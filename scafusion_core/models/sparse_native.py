@@ -122,8 +122,10 @@ def build(cc: Optional[str] = None) -> str:
 
 
 def load() -> Optional[ctypes.CDLL]:
-    """The kernels as a :class:`ctypes.CDLL`, building them on first use; ``None`` if
-    unavailable (see :func:`load_error`)."""
+    """Return the kernels as a :class:`ctypes.CDLL`, building them on first use.
+
+    ``None`` if they are unavailable (see :func:`load_error`).
+    """
     global _lib, _error, _tried
     if _tried:
         return _lib
@@ -154,5 +156,5 @@ def load_error() -> Optional[str]:
 
 
 def available() -> bool:
-    """True when the C kernels are built and loaded."""
+    """Return True when the C kernels are built and loaded."""
     return load() is not None

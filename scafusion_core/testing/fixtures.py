@@ -30,7 +30,7 @@ def camera_matrices(image_size, n_cams=1, height=0.3):
 
 
 def synthetic_batch(cfg, batch_size=1, n_points=3000, n_boxes=3, seed=0):
-    """A random but well-formed batch for ``cfg`` (images, points, matrices, GT)."""
+    """Return a random but well-formed batch for ``cfg`` (images, points, matrices, GT)."""
     g = torch.Generator().manual_seed(seed)
     h, w = cfg.data.image_size
     n = len(cfg.data.cameras)

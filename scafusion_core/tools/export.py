@@ -1,5 +1,8 @@
-"""``scafusion export``: training checkpoint -> deploy checkpoint (safetensors, no CAM/CATB);
-``--onnx DIR``: a deploy or training checkpoint -> the ONNX graphs of its dense parts."""
+"""``scafusion export``: training checkpoint -> deploy checkpoint, and ONNX graphs.
+
+``--out``: safetensors without CAM/CATB; ``--onnx DIR``: a deploy or training checkpoint ->
+the ONNX graphs of its dense parts (:mod:`scafusion_core.onnx_deploy`).
+"""
 import argparse
 import sys
 
