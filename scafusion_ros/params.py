@@ -33,6 +33,16 @@ class ParamDef:
 PARAMS: List[ParamDef] = [
     ParamDef('input.pointcloud', '/pc_scan', 'PointCloud2 topic (x, y, z, intensity)'),
     ParamDef('input.odometry', '/odom', 'nav_msgs/Odometry topic (odom <- base_link)'),
+    ParamDef('intensity_field', 'intensity',
+             'PointCloud2 field read as intensity (kitti2bag: i; Ouster: reflectivity); '
+             'empty = none (zeros)', True),
+    ParamDef('intensity_scale', 1.0,
+             'factor applied to the intensity field: the models were trained on 0-255 '
+             '(255 for a 0-1 reflectance such as KITTI\'s)', True),
+    ParamDef('image_resize', 'fit',
+             'camera input resize: fit (from the incoming image size: the smallest scale '
+             'that covers the model input, then a bottom-centre crop, as BEVFusion\'s test '
+             'pipeline), preset (the preset\'s fixed factor) or a number', True),
     ParamDef('cameras.names', ['front'], 'camera names, in model order', True),
     ParamDef('use_compressed_images', False,
              'subscribe to <image_topic>/compressed (sensor_msgs/CompressedImage)', True),
@@ -57,10 +67,11 @@ PARAMS: List[ParamDef] = [
     ParamDef('marker.lifetime', 0.3, 'seconds; markers vanish if the node stops (2-3 periods)'),
     ParamDef('marker.mode', 'replace', 'replace (re-use ids, delete leftovers) or deleteall'),
     ParamDef('hazard.resolution', 0.2, 'metres per hazard-map cell'),
-    ParamDef('hazard.size', 64.0, 'metres; the square hazard map is centred on the output '
-             'frame origin'),
+    ParamDef('hazard.size', 0.0, 'metres; the square hazard map is centred on the output '
+             'frame origin (0 = the preset\'s point-cloud range: 64 for lunar-lite)'),
     ParamDef('hazard.inflation_radius', 0.5, 'metres added around each hazard footprint'),
-    ParamDef('hazard.sensor_range', 32.0, 'metres; cells farther away are unknown (-1)'),
+    ParamDef('hazard.sensor_range', 0.0, 'metres; cells farther away are unknown (-1) '
+             '(0 = half the preset\'s point-cloud range: 32 for lunar-lite)'),
     ParamDef('hazard.min_score', 0.0, 'detections below this score are not hazards'),
     ParamDef('hazard.classes', [''], 'classes that are hazards ([""] = every class)'),
     ParamDef('sync.mode', 'lidar_triggered',
@@ -157,6 +168,26 @@ def validate(p: Dict[str, Any]) -> None:
         matrix(p[key], key)
     if float(p['max_camera_lidar_delay']) <= 0:
         raise ValueError('max_camera_lidar_delay must be > 0')
+    try:
+        scale = float(p['intensity_scale'])
+    except (TypeError, ValueError):
+        scale = float('nan')
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f'intensity_scale must be a number > 0, got {p["intensity_scale"]!r}')
+    resize_mode(p['image_resize'])
+
+
+def resize_mode(value):
+    """``image_resize`` -> ``'fit'``, ``'preset'`` or a float > 0; ValueError otherwise."""
+    if isinstance(value, str) and value.strip().lower() in ('fit', 'preset'):
+        return value.strip().lower()
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        f = float('nan')
+    if not np.isfinite(f) or f <= 0 or isinstance(value, bool):
+        raise ValueError(f'image_resize must be fit, preset or a number > 0, got {value!r}')
+    return f
 
 
 def matrix(values, name: str = 'matrix') -> np.ndarray:

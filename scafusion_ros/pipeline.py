@@ -43,6 +43,40 @@ from scafusion_ros.sync import ApproxTimeSync
 
 NS = 1_000_000_000
 TOPICS = ('cloud', 'image', 'camera_info', 'odom')
+# intensity range the shipped presets were trained on (nuScenes LIDAR_TOP, the lunar sim)
+MODEL_INTENSITY_MAX = 255.0
+
+
+def fit_resize(width: int, height: int, final_dim) -> float:
+    """Smallest resize of a ``width x height`` image that covers ``final_dim = (H, W)``.
+
+    BEVFusion's test pipeline resizes by a fixed factor, then crops the bottom centre; this is
+    the factor that keeps the most of the image for the incoming size (the crop then removes
+    only the excess of one side). ``int(width * r)`` is guaranteed ``>= W`` (and likewise H).
+    """
+    fh, fw = final_dim
+    r = max(fh / float(height), fw / float(width))
+    while int(width * r) < fw or int(height * r) < fh:
+        r = float(np.nextafter(r, np.inf))
+    return r
+
+
+def camera_projection(intr: CameraIntrinsics):
+    """``(K (3, 3), T_rect_cam (4, 4), uses_p)`` of one camera.
+
+    With a plain monocular CameraInfo (``P``'s last column zero) this is ``K`` and identity.
+    When ``P`` carries a translation (the second camera of a rectified stereo rig, KITTI's
+    ``P2``), a point ``X`` of the camera frame projects as ``P [R X; 1]`` (ROS CameraInfo):
+    ``P = K' [I | t']`` gives ``K = K'`` and ``T_rect_cam = [R | t']``.
+    """
+    p = np.asarray(intr.P, np.float64).reshape(3, 4)
+    kp = p[:, :3]
+    if not np.any(p[:, 3]) or abs(np.linalg.det(kp)) < 1e-12:
+        return intr.K, np.eye(4), False
+    t = np.eye(4)
+    t[:3, :3] = intr.R
+    t[:3, 3] = np.linalg.solve(kp, p[:, 3])
+    return kp.copy(), t, True
 
 
 def stamp_ns_of(msg) -> int:
@@ -93,6 +127,10 @@ class PipelineConfig:
     sync_safe: bool = True
     marker: MarkerConfig = field(default_factory=MarkerConfig)
     hazard: HazardGridConfig = field(default_factory=HazardGridConfig)
+    intensity_field: str = 'intensity'
+    intensity_scale: float = 1.0
+    image_resize: object = 'fit'     # 'fit', 'preset' or a float (params.resize_mode)
+    n_model_cameras: int = 0         # cameras the model was trained with (0 = unknown)
 
     @classmethod
     def from_params(cls, p: dict, model_cfg) -> 'PipelineConfig':
@@ -102,7 +140,11 @@ class PipelineConfig:
         sweeps = int(p['sweeps'])
         cams = [CameraSpec(c, P.matrix(p[f'cameras.{c}.T_base_camera'], c))
                 for c in p['cameras.names']]
-        size = float(p['hazard.size'])
+        pcr = tuple(float(v) for v in model_cfg.data.point_cloud_range)
+        half = max(abs(v) for v in (pcr[0], pcr[1], pcr[3], pcr[4]))
+        # 0 = from the preset's point-cloud range (a params file inherits the preset's map)
+        size = float(p['hazard.size']) or 2.0 * half
+        sensor_range = float(p['hazard.sensor_range']) or half
         classes = [c for c in p['hazard.classes'] if c] or None
         return cls(
             class_names=names, cameras=cams, image_size=tuple(model_cfg.data.image_size),
@@ -125,8 +167,12 @@ class PipelineConfig:
             hazard=HazardGridConfig(resolution=float(p['hazard.resolution']), size_x=size,
                                     size_y=size, x_min=-size / 2, y_min=-size / 2,
                                     inflation_radius=float(p['hazard.inflation_radius']),
-                                    sensor_range=float(p['hazard.sensor_range']),
-                                    min_score=float(p['hazard.min_score']), classes=classes))
+                                    sensor_range=sensor_range,
+                                    min_score=float(p['hazard.min_score']), classes=classes),
+            intensity_field=str(p.get('intensity_field', 'intensity') or ''),
+            intensity_scale=float(p.get('intensity_scale', 1.0)),
+            image_resize=P.resize_mode(p.get('image_resize', 'fit')),
+            n_model_cameras=len(getattr(model_cfg.data, 'cameras', ()) or ()))
 
 
 @dataclass
@@ -184,18 +230,38 @@ class DetectionPipeline:
         cfg: :class:`PipelineConfig`.
         device: torch device of the model.
         clock: ``() -> int`` nanoseconds (node clock / bag clock); default: wall time.
+        log: ``(level, text)`` with level ``'info'`` or ``'warning'``: one line about the
+            input (intensity range, image resize, P projection), each said once; every line
+            is also kept in ``messages``.
+
+    Raises:
+        ValueError: more cameras configured than the model was trained with.
     """
 
     def __init__(self, model, cfg: PipelineConfig, device: str = 'cpu',
-                 clock: Optional[Callable[[], int]] = None):
-        from scafusion_core.data import augment
+                 clock: Optional[Callable[[], int]] = None,
+                 log: Optional[Callable[[str, str], None]] = None):
         self.model = model
         self.cfg = cfg
         self.device = device
         self.clock = clock or time.time_ns
         self.n_cams = len(cfg.cameras)
-        self.image_aug = augment.ImageAugConfig(final_dim=tuple(cfg.image_size),
-                                                test_resize=float(cfg.resize_test))
+        self._log = log
+        self.messages: List[tuple] = []
+        self._said = set()
+        self._aug_cache: Dict[tuple, object] = {}
+        self._intensity_checked = False
+        n_model = int(cfg.n_model_cameras or 0)
+        if n_model and self.n_cams > n_model:
+            raise ValueError(
+                f'cameras.names lists {self.n_cams} cameras '
+                f'({", ".join(c.name for c in cfg.cameras)}) but the model '
+                f'{getattr(getattr(model, "cfg", None), "name", "")!s} was trained with '
+                f'{n_model}; list {n_model} camera(s) in cameras.names or use a '
+                f'{self.n_cams}-camera checkpoint')
+        if n_model and self.n_cams < n_model:
+            self.say('warning', f'{self.n_cams} camera(s) configured, the model was trained '
+                     f'with {n_model}: it sees only the configured ones')
         self._lock = threading.Lock()
         self.stats = {'received': {t: 0 for t in TOPICS}, 'malformed': {t: 0 for t in TOPICS},
                       'frames': 0, 'processed': 0, 'degraded': 0, 'masked_cameras': 0,
@@ -228,6 +294,20 @@ class DetectionPipeline:
                 q.clear()
         if count:
             self.stats['resets'] += 1
+
+    def say(self, level: str, text: str, key: Optional[str] = None) -> None:
+        """Log ``text`` once (per ``key``, default the text) and keep it in ``messages``."""
+        key = text if key is None else key
+        if key in self._said:
+            return
+        self._said.add(key)
+        self.messages.append((level, text))
+        if self._log is not None:
+            self._log(level, text)
+
+    def warnings(self) -> List[str]:
+        """Warnings said so far (for summaries)."""
+        return [t for lv, t in self.messages if lv == 'warning']
 
     def _bad(self, topic: str, err: Exception):
         self.stats['malformed'][topic] += 1
@@ -302,16 +382,24 @@ class DetectionPipeline:
         try:
             stamp = stamp_ns_of(msg)
             names = field_names(msg)
-            cols = ('x', 'y', 'z', 'intensity') if 'intensity' in names else ('x', 'y', 'z')
+            fld = self.cfg.intensity_field
+            cols = ('x', 'y', 'z', fld) if fld and fld in names else ('x', 'y', 'z')
             pts = read_points(msg, cols, remove_nans=True)
             if pts.shape[1] == 3:
                 pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
+            elif self.cfg.intensity_scale != 1.0:
+                pts[:, 3] *= np.float32(self.cfg.intensity_scale)
             if not np.isfinite(pts).all():
                 pts = pts[np.isfinite(pts).all(axis=1)]
             frame_id = str(msg.header.frame_id) or 'lidar'
         except Exception as e:  # noqa: B902
             self._bad('cloud', e)
             return None
+        if fld and fld not in names:
+            self.say('warning', f'the cloud has no field {fld!r} (fields: {", ".join(names)}): '
+                     'intensity is 0; set intensity_field to the intensity field', 'no_field')
+        elif fld and not self._intensity_checked and len(pts):
+            self._check_intensity(pts[:, 3])
         self._arrive('cloud', stamp)
         self.last_cloud_arrival = int(self.clock())
         self.timed_out = False
@@ -319,6 +407,58 @@ class DetectionPipeline:
             out = self.sync.add(0, (stamp, (frame_id, pts)))
             return self._frame_from_set(out) if out else None
         return self._make_frame(stamp, frame_id, pts, self.latest_images)
+
+    def _check_intensity(self, inten: np.ndarray) -> None:
+        """Say once whether the (scaled) intensity range fits the model's 0-255."""
+        self._intensity_checked = True
+        fld, scale = self.cfg.intensity_field, self.cfg.intensity_scale
+        lo, hi = float(inten.min()), float(inten.max())
+        p99 = float(np.percentile(inten, 99))
+        rng = f'intensity ({fld!r} x {scale:g}) spans {lo:.3g}..{hi:.3g}'
+        if 0.0 < hi <= 1.0:
+            self.say('warning', f'{rng}: this looks like a 0-1 reflectance but the model '
+                     f'expects 0-{MODEL_INTENSITY_MAX:.0f}; set intensity_scale: '
+                     f'{MODEL_INTENSITY_MAX * scale:g}', 'intensity_range')
+        elif p99 > 1.5 * MODEL_INTENSITY_MAX:
+            self.say('warning', f'{rng} (99th percentile {p99:.4g}): the model expects '
+                     f'0-{MODEL_INTENSITY_MAX:.0f}; set intensity_scale: '
+                     f'{MODEL_INTENSITY_MAX * scale / hi:.3g}', 'intensity_range')
+        else:
+            self.say('info', rng + f' (model: 0-{MODEL_INTENSITY_MAX:.0f})', 'intensity_range')
+
+    def image_aug(self, index: int, width: int, height: int):
+        """``ImageAugConfig`` of camera ``index`` for an incoming ``width x height`` image."""
+        from scafusion_core.data import augment
+        key = (index, int(width), int(height))
+        aug = self._aug_cache.get(key)
+        if aug is not None:
+            return aug
+        mode = self.cfg.image_resize
+        final = tuple(self.cfg.image_size)
+        if mode == 'fit':
+            r = fit_resize(width, height, final)
+        elif mode == 'preset':
+            r = float(self.cfg.resize_test)
+        else:
+            r = float(mode)
+        aug = augment.ImageAugConfig(final_dim=final, test_resize=r)
+        self._aug_cache[key] = aug
+        _, (nw, nh), crop, _, _ = augment.image_aug_params(width, height, aug, False)
+        fh, fw = final
+        cx0, cy0 = max(crop[0], 0), max(crop[1], 0)
+        cx1, cy1 = min(crop[2], nw), min(crop[3], nh)
+        kept = max(cx1 - cx0, 0) * max(cy1 - cy0, 0) / float(nw * nh)
+        name = self.cfg.cameras[index].name if index < len(self.cfg.cameras) else index
+        text = (f'camera {name}: {width}x{height} image, resize {r:.4g} '
+                f'({mode if isinstance(mode, str) else "fixed"}) to {nw}x{nh}, crop '
+                f'x {crop[0]}..{crop[2]} y {crop[1]}..{crop[3]} -> model input {fw}x{fh} '
+                f'({100 * kept:.0f}% of the image kept)')
+        pad = crop[0] < 0 or crop[1] < 0 or crop[2] > nw or crop[3] > nh
+        self.say('warning' if kept < 0.5 or pad else 'info',
+                 text + ('; padded' if pad else '') + (
+                     '; set image_resize: fit to see the whole image'
+                     if kept < 0.5 and mode != 'fit' else ''), f'resize:{key}')
+        return aug
 
     def _frame_from_set(self, items) -> FrameInput:
         stamp, (frame_id, pts) = items[0]
@@ -425,21 +565,29 @@ class DetectionPipeline:
         for i in range(n):
             intr = fr.intrinsics[i]
             k4 = np.eye(4)
-            if intr is not None:
-                k4[:3, :3] = intr.K
             c2l = fr.camera2lidar[i]
+            if intr is not None:
+                k3, t_rect_cam, uses_p = camera_projection(intr)
+                k4[:3, :3] = k3
+                if uses_p:
+                    c2l = c2l @ np.linalg.inv(t_rect_cam)
+                    self.say('info', f'camera {cfg.cameras[i].name}: CameraInfo P carries a '
+                             f'translation {np.round(intr.P[:, 3], 4).tolist()}: projecting '
+                             'with P and R (rectified stereo image)', f'use_p:{i}')
             l2c = np.linalg.inv(c2l)
             mats['camera_intrinsics'][0, i] = k4
             mats['camera2lidar'][0, i] = c2l
             mats['lidar2camera'][0, i] = l2c
             mats['lidar2image'][0, i] = k4 @ l2c
             if fr.images[i] is not None:
-                out, m = augment.augment_image(fr.images[i], self.image_aug, train=False)
+                h_i, w_i = fr.images[i].shape[:2]
+                out, m = augment.augment_image(fr.images[i], self.image_aug(i, w_i, h_i),
+                                               train=False)
                 img[0, i] = augment.normalize_image(out)
                 mats['img_aug_matrix'][0, i] = m
             elif intr is not None:
                 r, _, crop, flip, rot = augment.image_aug_params(
-                    intr.width, intr.height, self.image_aug, False)
+                    intr.width, intr.height, self.image_aug(i, intr.width, intr.height), False)
                 mats['img_aug_matrix'][0, i] = augment.image_aug_matrix(r, crop, flip, rot)
         dev = self.device
         batch = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in mats.items()}
@@ -602,6 +750,21 @@ def default_checkpoint() -> str:
             'pass a deploy checkpoint (--checkpoint / the "checkpoint" parameter), e.g. one '
             'written by "scafusion export"')
     return str(path)
+
+
+def resolve_device(device: str, log: Optional[Callable[[str, str], None]] = None) -> str:
+    """``device``, or ``cpu`` (with a warning) when CUDA is asked for but unavailable."""
+    device = str(device or 'cpu')
+    if device.startswith('cuda'):
+        import torch
+        if not torch.cuda.is_available():
+            why = ('this torch is a CPU-only build' if torch.version.cuda is None else
+                   'no CUDA device is visible')
+            if log is not None:
+                log('warning', f'device: {device} requested but {why} (torch '
+                    f'{torch.__version__}): running on cpu; set device: cpu to silence this')
+            return 'cpu'
+    return device
 
 
 def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = ''):

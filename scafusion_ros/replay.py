@@ -3,7 +3,11 @@
 The node's :class:`~scafusion_ros.pipeline.DetectionPipeline` is driven in-process in bag
 order with the bag's clock (no DDS, nothing dropped: every frame is processed, or only the
 ground-truth keyframes with ``--keyframes-only``). Extrinsics come from the bag's
-``/tf_static`` when present (else from the parameter file). Writes under ``DIR``:
+``/tf_static`` when present (else from the parameter file). Topics and cameras are the node's
+options (``--params-file``, ``-p NAME:=VALUE``, ``-r FROM:=TO``; :mod:`scafusion_ros.inputs`).
+Every input is reported at start (topic, type, message count); a missing point cloud stops
+with one line (exit 1), a missing camera / camera_info / odometry is a warning, repeated in
+the summary. Without odometry the results use the identity ego pose. Writes under ``DIR``:
 
 - ``bag/``: a rosbag2 (mcap) with ``/scafusion_node/output/{markers,hazard_map,objects}`` and
   ``/diagnostics``, stamped with the bag time of the triggering cloud;
@@ -16,6 +20,7 @@ ground-truth keyframes with ``--keyframes-only``). Extrinsics come from the bag'
 - ``summary.json``: counts, timings and the headline metrics.
 """
 import argparse
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -70,6 +75,8 @@ def _tf_tree(reader, ts):
     from scafusion_core.data import geometry as geo
     tree = bag2nus._TfTree()
     conns = [c for c in reader.connections if c.topic == '/tf_static']
+    if not conns:  # rosbags reads every topic for connections=[]
+        return None
     for conn, _, raw in reader.messages(connections=conns):
         msg = reader.deserialize(raw, conn.msgtype)
         for tr in msg.transforms:
@@ -81,6 +88,8 @@ def _tf_tree(reader, ts):
 
 def _first(reader, topic):
     conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:  # rosbags reads every topic for connections=[]
+        return None
     for conn, _, raw in reader.messages(connections=conns):
         return reader.deserialize(raw, conn.msgtype)
     return None
@@ -106,42 +115,96 @@ def _result_box(token, tr, q, v, lwh, name, score, ego, attr=True):
             'attribute_name': default_attribute(name, speed) if attr else ''}
 
 
+def _stderr_log(verbose=True):
+    def log(level, text):
+        if level == 'warning':
+            print(f'replay: warning: {text}', file=sys.stderr)
+        elif verbose:
+            print(f'replay: {text}', file=sys.stderr)
+    return log
+
+
+def open_bag(bag, ts):
+    """Open a rosbag2 folder / ROS 1 bag with rosbags; ValueError naming the problem."""
+    from rosbags.highlevel import AnyReader
+    bag = Path(bag)
+    if not bag.exists():
+        raise FileNotFoundError(f'{bag}: no such bag')
+    reader = AnyReader([bag], default_typestore=ts)
+    try:
+        reader.open()
+    except Exception as e:  # noqa: B902 (rosbags raises its own error classes)
+        raise ValueError(f'{bag}: not a readable rosbag2 folder or ROS 1 bag '
+                         f'({type(e).__name__}: {e})') from None
+    return reader
+
+
 def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Optional[str] =
            None, overrides: Optional[dict] = None, model=None, keyframes_only: bool = False,
            max_frames: int = 0, progress: bool = True, evaluate: bool = True, plots: bool = True,
-           write_bag: bool = True, verbose: bool = True) -> dict:
-    """Replay ``bag`` through the pipeline; return the summary (see the module docstring)."""
-    from rosbags.highlevel import AnyReader
+           write_bag: bool = True, verbose: bool = True, remaps=(), params=(),
+           log=None) -> dict:
+    """Replay ``bag`` through the pipeline; return the summary (see the module docstring).
+
+    ``remaps`` (``FROM:=TO``) and ``params`` (``NAME:=VALUE``) are the node's ``-r`` / ``-p``;
+    ``overrides`` (a dict) apply last. ``log(level, text)`` receives the input report and the
+    warnings (default: stderr). Raises :class:`~scafusion_ros.inputs.InputError` (a
+    ValueError) when the bag has no usable point cloud.
+    """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import get_typestore, Stores
 
     from scafusion_core.data import bag2nus
     from scafusion_core.data import geometry as geo
+    from scafusion_ros import inputs as I
+    from scafusion_ros.pipeline import resolve_device
+    log = log or _stderr_log(verbose)
+    warnings = []
+
+    def warn(text):
+        warnings.append(text)
+        log('warning', text)
     bag = Path(bag)
+    p = I.load_params(params_file, params, overrides)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    reader = open_bag(bag, ts)
+    try:
+        ins, info_lines, in_warn = I.check_bag(reader, p, remaps, 'replay')
+    except BaseException:
+        reader.close()
+        raise
+    for line in info_lines:
+        log('info', 'input ' + line)
+    for line in in_warn:
+        warn(line)
+    p['device'] = resolve_device(p['device'], lambda lv, t: warn(t))
+    if model is None:
+        try:
+            model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'])
+        except BaseException:
+            reader.close()
+            raise
     out = Path(out or f'outputs/replay/{scene_name_of(bag)}')
     out.mkdir(parents=True, exist_ok=True)
-    p = P.load(params_file, overrides)
-    P.validate(p)
-    if model is None:
-        model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'])
-    ts = get_typestore(Stores.ROS2_JAZZY)
     gt_path = bag / 'ground_truth.json' if bag.is_dir() else None
     gt = json.loads(gt_path.read_text()) if gt_path is not None and gt_path.exists() else None
     scene = scene_name_of(bag)
     clock = {'now': 0}
-    with AnyReader([bag], default_typestore=ts) as reader:
-        lidar_topic = p['input.pointcloud']
+    by_role = {(x.role, x.camera): x.topic for x in ins}
+    types_of = {x.topic: x.types for x in ins}
+    with contextlib.closing(reader):
+        lidar_topic = by_role[('pointcloud', -1)]
+        odom_topic = by_role[('odometry', -1)]
         tree = _tf_tree(reader, ts)
+        if tree is None:
+            log('info', 'no /tf_static in the bag: extrinsics from the parameters '
+                '(T_base_lidar, cameras.*.T_base_camera)')
         cloud0 = _first(reader, lidar_topic)
-        if cloud0 is None:
-            raise ValueError(f'{bag}: no messages on {lidar_topic}')
         lidar_frame = str(cloud0.header.frame_id)
-        compressed = bool(p['use_compressed_images'])
         cam_topics = {}
         for i, cam in enumerate(p['cameras.names']):
-            it = p[f'cameras.{cam}.image_topic']
-            info_t = p[f'cameras.{cam}.camera_info_topic']
-            cam_topics[it + '/compressed' if compressed else it] = ('image', i)
+            info_t = by_role[('camera_info', i)]
+            cam_topics[by_role[('image', i)]] = ('image', i)
             cam_topics[info_t] = ('info', i)
             if tree is not None:
                 info = _first(reader, info_t)
@@ -157,7 +220,14 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
             except KeyError:
                 pass
         cfg = PipelineConfig.from_params(p, model.cfg)
-        pipe = DetectionPipeline(model, cfg, p['device'], clock=lambda: clock['now'])
+
+        def plog(level, text):
+            if level == 'warning':
+                warn(text)
+            else:
+                log(level, text)
+        pipe = DetectionPipeline(model, cfg, p['device'], clock=lambda: clock['now'],
+                                 log=plog)
         builder = OutputBuilder(cfg, ts)
         key_stamps = None
         if gt is not None:
@@ -185,11 +255,10 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         wall0 = time.perf_counter()
         bar = _Progress(reader.message_count, progress)
         for conn, t_ns, raw in reader.messages():
-            bar.update(1, f'{len(frames)} frames')
             clock['now'] = int(t_ns)
             topic = conn.topic
             frame = None
-            if topic == p['input.odometry']:
+            if topic == odom_topic and conn.msgtype == I.ODOMETRY:
                 msg = reader.deserialize(raw, conn.msgtype)
                 pipe.on_odom(msg)
                 try:
@@ -199,9 +268,9 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                                  geo.xyzw_to_wxyz([o.x, o.y, o.z, o.w])))
                 except (AttributeError, TypeError, ValueError):
                     pass
-            elif topic == lidar_topic:
+            elif topic == lidar_topic and conn.msgtype == I.POINTCLOUD2:
                 frame = pipe.on_cloud(reader.deserialize(raw, conn.msgtype))
-            elif topic in cam_topics:
+            elif topic in cam_topics and conn.msgtype in types_of[topic]:
                 kind, i = cam_topics[topic]
                 msg = reader.deserialize(raw, conn.msgtype)
                 if kind == 'image':
@@ -227,11 +296,15 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                 msgs = builder.clear(cfg.output_frame or lidar_frame, t_ns)
                 write('markers', msgs['markers'], t_ns)
                 write('hazard_map', msgs['hazard_map'], t_ns)
+            bar.update(1, f'{len(frames)} frames')
         bar.close()
         wall = time.perf_counter() - wall0
         if writer is not None:
             writer.close()
     t_bl = P.matrix(p['T_base_lidar'])
+    if not odom and frames and not any(x.role == 'odometry' and not x.count for x in ins):
+        warn(f'no odometry on {odom_topic}: results_nusc.json uses the identity ego pose '
+             f'(global = {p["base_frame"]} at every frame)')
     results, gt_res = _nusc(frames, odom, gt, scene, t_bl, key_stamps)
     meta = {'use_camera': True, 'use_lidar': True, 'use_radar': False, 'use_map': False,
             'use_external': False}
@@ -246,7 +319,10 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                'detections': sum(len(f[1]) for f in frames), 'wall_s': wall,
                'forward_s': sum(forward_ms) / 1e3, 'stats': pipe.stats,
                'results': str(out / 'results_nusc.json'),
-               'bag_out': str(out / 'bag') if write_bag else None}
+               'bag_out': str(out / 'bag') if write_bag else None,
+               'inputs': {x.label: {'topic': x.topic, 'type': x.found_type,
+                                    'messages': x.count} for x in ins},
+               'device': str(p['device']), 'warnings': warnings}
     if gt_res is not None and evaluate:
         from scafusion_core.eval.cli import run
         from scafusion_core.eval.metrics import EvalConfig
@@ -271,8 +347,8 @@ def _nusc(frames, odom, gt, scene, t_bl, key_stamps):
     """Results-format predictions (and GT) in the odometry frame, bag2nus tokens."""
     from scafusion_core.data import bag2nus
     from scafusion_core.data import geometry as geo
-    if not odom:
-        return {}, None
+    if not odom:  # identity ego pose (the caller warns)
+        odom = [(0, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])]
     odom.sort(key=lambda r: r[0])
     st = np.array([r[0] for r in odom], np.int64)
     tr = np.array([r[1] for r in odom], float)
@@ -335,7 +411,8 @@ def build_parser():
     ap.add_argument('bag', help='rosbag2 folder (with ground_truth.json for evaluation)')
     ap.add_argument('--checkpoint', default='', help='deploy checkpoint (default: shipped)')
     ap.add_argument('--out', default=None, help='output folder (default outputs/replay/NAME)')
-    ap.add_argument('--params-file', default=None, help='node parameter YAML')
+    from scafusion_ros import inputs as I
+    I.add_arguments(ap)
     ap.add_argument('--device', default=None, help='cpu or cuda')
     ap.add_argument('--keyframes-only', action='store_true',
                     help='run the model on ground-truth keyframes only (2 Hz)')
@@ -347,15 +424,21 @@ def build_parser():
 
 def main(argv=None) -> int:
     """Entry point of ``scafusion replay``."""
-    args = build_parser().parse_args(argv)
+    from scafusion_ros import inputs as I
+    args = build_parser().parse_args(I.strip_ros_args(argv))
     ov = {'device': args.device} if args.device else {}
     try:
         s = replay(args.bag, args.checkpoint, args.out, args.params_file, ov,
                    keyframes_only=args.keyframes_only, max_frames=args.max_frames,
-                   progress=not args.quiet, plots=not args.no_plots)
+                   progress=not args.quiet, plots=not args.no_plots, remaps=args.remap,
+                   params=args.param)
     except (CheckpointMissing, FileNotFoundError, ValueError) as e:
         print(f'scafusion replay: error: {e}', file=sys.stderr)
         return 1
+    if s['warnings']:
+        print(f'replay: {len(s["warnings"])} warning(s):', file=sys.stderr)
+        for w in s['warnings']:
+            print(f'  - {w}', file=sys.stderr)
     print(json.dumps({k: s[k] for k in ('frames', 'detections', 'wall_s', 'forward_s', 'out')
                       if k in s} | {k: s[k] for k in ('mAP', 'NDS') if k in s}))
     return 0
