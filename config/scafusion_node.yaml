@@ -18,6 +18,9 @@ scafusion_node:
                         0.0, -0.9902680687415704, -0.13917310096006544, 1.35,
                         0.0, 0.0, 0.0, 1.0]
     use_compressed_images: false    # true: subscribe <image_topic>/compressed instead
+    image_resize: fit               # fit (from the incoming image size) | preset | a number
+    intensity_field: intensity      # PointCloud2 field read as intensity (kitti2bag: i)
+    intensity_scale: 1.0            # the model expects 0-255 (255 for a 0-1 reflectance)
     checkpoint: ''                  # '' = shipped scafusion_core/weights/lunar_lite.safetensors
     preset: ''                      # '' = the checkpoint's preset (lunar-lite)
     device: cpu                     # cpu | cuda

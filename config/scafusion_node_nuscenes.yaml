@@ -34,9 +34,12 @@ scafusion_node:
         camera_info_topic: /CAM_BACK_RIGHT/camera_info
         T_base_camera: [-0.934776, 0.015876, -0.354884, 1.014878, 0.355075, 0.011370, -0.934769, -0.480568, -0.010805, -0.999809, -0.016266, 1.562395, 0.000000, 0.000000, 0.000000, 1.000000]
     use_compressed_images: false
+    image_resize: preset            # the preset's 0.48 (trained on 1600x900); fit = from the size
+    intensity_field: intensity      # LIDAR_TOP intensity, 0-255
+    intensity_scale: 1.0
     checkpoint: ''                  # a nuScenes deploy checkpoint is required
     preset: nuscenes
-    device: cuda
+    device: cuda                    # falls back to cpu (warning) without CUDA
     score_threshold:
       default: 0.2
     max_camera_lidar_delay: 0.12

@@ -23,7 +23,7 @@ from typing import List, Optional
 
 from scafusion_ros import params as P
 from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
-                                    PipelineConfig)
+                                    PipelineConfig, resolve_device)
 from scafusion_ros.worker import InferenceWorker
 
 NODE_NAME = 'scafusion_node'
@@ -63,6 +63,7 @@ def make_node_class():
             super().__init__(NODE_NAME, **kwargs)
             self.p = self._declare_all()
             P.validate(self.p)
+            self.p['device'] = resolve_device(self.p['device'], self._log)
             self.model = model if model is not None else load_model(
                 self.p['checkpoint'], self.p['device'], self.p['preset'])
             names = tuple(self.model.cfg.class_names) if hasattr(self.model, 'cfg') else \
@@ -74,7 +75,7 @@ def make_node_class():
             self.cfg = PipelineConfig.from_params(self.p, self.model.cfg)
             self.pipeline = DetectionPipeline(
                 self.model, self.cfg, self.p['device'],
-                clock=lambda: self.get_clock().now().nanoseconds)
+                clock=lambda: self.get_clock().now().nanoseconds, log=self._log)
             self.outputs = OutputBuilder(self.cfg)
             self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
             self.skipped_no_subscriber = 0
@@ -90,6 +91,10 @@ def make_node_class():
                 f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
                 f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
                 f'{self.cfg.sync_mode}')
+
+        def _log(self, level: str, text: str):
+            """Pipeline / setup messages (intensity range, image resize, device)."""
+            (self.get_logger().warning if level == 'warning' else self.get_logger().info)(text)
 
         # ----------------------------------------------------------- parameters
         def _declare(self, d: P.ParamDef):

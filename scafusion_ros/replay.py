@@ -156,7 +156,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
 
     from scafusion_core.data import bag2nus
     from scafusion_core.data import geometry as geo
-    from scafusion_ros import inputs as I
+    from scafusion_ros import inputs as ins_mod
     from scafusion_ros.pipeline import resolve_device
     log = log or _stderr_log(verbose)
     warnings = []
@@ -165,11 +165,11 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         warnings.append(text)
         log('warning', text)
     bag = Path(bag)
-    p = I.load_params(params_file, params, overrides)
+    p = ins_mod.load_params(params_file, params, overrides)
     ts = get_typestore(Stores.ROS2_JAZZY)
     reader = open_bag(bag, ts)
     try:
-        ins, info_lines, in_warn = I.check_bag(reader, p, remaps, 'replay')
+        ins, info_lines, in_warn = ins_mod.check_bag(reader, p, remaps, 'replay')
     except BaseException:
         reader.close()
         raise
@@ -258,7 +258,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
             clock['now'] = int(t_ns)
             topic = conn.topic
             frame = None
-            if topic == odom_topic and conn.msgtype == I.ODOMETRY:
+            if topic == odom_topic and conn.msgtype == ins_mod.ODOMETRY:
                 msg = reader.deserialize(raw, conn.msgtype)
                 pipe.on_odom(msg)
                 try:
@@ -268,7 +268,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                                  geo.xyzw_to_wxyz([o.x, o.y, o.z, o.w])))
                 except (AttributeError, TypeError, ValueError):
                     pass
-            elif topic == lidar_topic and conn.msgtype == I.POINTCLOUD2:
+            elif topic == lidar_topic and conn.msgtype == ins_mod.POINTCLOUD2:
                 frame = pipe.on_cloud(reader.deserialize(raw, conn.msgtype))
             elif topic in cam_topics and conn.msgtype in types_of[topic]:
                 kind, i = cam_topics[topic]
@@ -411,8 +411,8 @@ def build_parser():
     ap.add_argument('bag', help='rosbag2 folder (with ground_truth.json for evaluation)')
     ap.add_argument('--checkpoint', default='', help='deploy checkpoint (default: shipped)')
     ap.add_argument('--out', default=None, help='output folder (default outputs/replay/NAME)')
-    from scafusion_ros import inputs as I
-    I.add_arguments(ap)
+    from scafusion_ros import inputs as ins_mod
+    ins_mod.add_arguments(ap)
     ap.add_argument('--device', default=None, help='cpu or cuda')
     ap.add_argument('--keyframes-only', action='store_true',
                     help='run the model on ground-truth keyframes only (2 Hz)')
@@ -424,8 +424,8 @@ def build_parser():
 
 def main(argv=None) -> int:
     """Entry point of ``scafusion replay``."""
-    from scafusion_ros import inputs as I
-    args = build_parser().parse_args(I.strip_ros_args(argv))
+    from scafusion_ros import inputs as ins_mod
+    args = build_parser().parse_args(ins_mod.strip_ros_args(argv))
     ov = {'device': args.device} if args.device else {}
     try:
         s = replay(args.bag, args.checkpoint, args.out, args.params_file, ov,

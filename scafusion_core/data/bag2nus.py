@@ -1,11 +1,21 @@
 """Bag2nuS: convert rosbag2 recordings into a nuScenes-format dataset.
 
-``scafusion bag2nus BAG [BAG ...] --out DATAROOT [--version v1.0-lunar] [--split NAME]``
+``scafusion bag2nus BAG [BAG ...] --out DATAROOT [--version v1.0-lunar] [--split NAME]
+[--params-file F] [-p NAME:=VALUE] [-r FROM:=TO]``
 
-Input per bag (see docs/INTERFACES.md): ``/odom`` (nav_msgs/Odometry), ``/pc_scan``
-(PointCloud2 x, y, z, intensity, ring, time), ``/rgb_data`` (Image rgb8/bgr8/mono8 or
-CompressedImage jpeg) + ``/rgb_data/camera_info``, ``/tf_static`` and the sidecar
-``BAG/ground_truth.json`` whose keyframes (2 Hz LiDAR scan stamps) become the samples.
+Input per bag (see docs/INTERFACES.md): the node's inputs, named as the node names them
+(the parameter file, ``-p`` overrides and ``-r`` remaps of :mod:`scafusion_ros.inputs`;
+default ``config/scafusion_node.yaml``: ``/odom`` (nav_msgs/Odometry), ``/pc_scan``
+(PointCloud2 x, y, z, intensity[, ring]), ``/rgb_data`` (Image rgb8/bgr8/mono8 or
+CompressedImage, also found on ``<topic>/compressed``) + ``/rgb_data/camera_info``),
+``/tf_static`` and the sidecar ``BAG/ground_truth.json`` whose keyframes (LiDAR scan stamps)
+become the samples. Every camera of ``cameras.names`` is converted, as channel
+``CAM_<NAME>`` (``front`` -> ``CAM_FRONT``). The intensity column is ``intensity_field`` x
+``intensity_scale``. Extrinsics come from ``/tf_static`` (else the parameters
+``T_base_lidar`` / ``cameras.<c>.T_base_camera``, with a warning); without odometry every
+ego pose is the identity (with a warning). A CameraInfo whose ``P`` carries a translation
+(rectified stereo, KITTI's P2) is written as the equivalent pinhole camera (intrinsic
+``P[:, :3]``, pose moved by ``R`` and ``P[:, :3]^-1 P[:, 3]``).
 
 Output (``DATAROOT``):
 
@@ -17,8 +27,12 @@ Output (``DATAROOT``):
 - ``<version>/splits.json``: ``{split name: [scene names]}``. A scene goes to
   ``--split`` if given; otherwise to ``lunar_benchmark`` if its seed (``ground_truth.json``
   key ``seed`` or ``seed<N>`` in the bag name) is a benchmark seed (see ``benchmark.py``),
-  else to ``lunar_val`` for 1 in 5 scenes (by a hash of the scene name) and ``lunar_train``
-  for the rest. The lists ``train``/``val`` alias ``lunar_train``/``lunar_val``.
+  else to ``<prefix>_val`` for 1 in 5 scenes (by a hash of the scene name) and
+  ``<prefix>_train`` for the rest; the prefix is ``lunar`` for a ``v1.0-lunar*`` version,
+  else ``--split-prefix`` (default: the version without ``v1.0-``). The lists
+  ``train``/``val`` alias them. ``log.vehicle`` / ``log.location`` are ``--vehicle`` /
+  ``--location`` (default ``lunar-rover`` / ``lunar-south-pole`` for a lunar version, else
+  ``rover`` / ``unknown``).
 - ``maps/lunar_blank.png``: the blank map mask the devkit requires.
 
 Tokens are uuid5 hashes of the bag name and the record's key, so converting the same bags
@@ -58,10 +72,11 @@ def stamp_ns(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def decode_pointcloud2(msg):
+def decode_pointcloud2(msg, intensity_field: str = 'intensity', intensity_scale: float = 1.0):
     """Decode a PointCloud2 into ``(N, 5)`` float32 ``x, y, z, intensity, ring``.
 
-    Missing ``intensity`` / ``ring`` fields are zero; non-finite points are dropped.
+    ``intensity`` is the field ``intensity_field`` times ``intensity_scale``. Missing
+    intensity / ``ring`` fields are zero; non-finite points are dropped.
     """
     endian = '>' if msg.is_bigendian else '<'
     names, formats, offsets = [], [], []
@@ -79,9 +94,11 @@ def decode_pointcloud2(msg):
         raw = raw.reshape(msg.height, msg.row_step)[:, :msg.width * msg.point_step]
     arr = np.frombuffer(np.ascontiguousarray(raw).tobytes(), dtype=dt, count=n)
     out = np.zeros((n, 5), np.float32)
-    for i, name in enumerate(('x', 'y', 'z', 'intensity', 'ring')):
-        if name in arr.dtype.names:
+    for i, name in enumerate(('x', 'y', 'z', intensity_field or '', 'ring')):
+        if name and name in arr.dtype.names:
             out[:, i] = arr[name]
+    if intensity_scale != 1.0:
+        out[:, 3] *= np.float32(intensity_scale)
     return out[np.isfinite(out[:, :3]).all(1)]
 
 
@@ -136,50 +153,176 @@ class _TfTree:
         raise KeyError(f'no static transform {target} -> {source}')
 
 
-def read_bag(path, lidar_topic='/pc_scan', image_topic='/rgb_data', odom_topic='/odom'):
-    """Read one bag into plain numpy data (points kept in memory: bags are small)."""
+def channel_of(camera_name: str) -> str:
+    """nuScenes channel of a node camera name: ``front_left`` -> ``CAM_FRONT_LEFT``."""
+    up = re.sub(r'[^A-Za-z0-9]+', '_', str(camera_name)).strip('_').upper()
+    return up if up.startswith('CAM') else f'CAM_{up}'
+
+
+def bag_options(params_file=None, param_items=(), remaps=(), overrides=None) -> dict:
+    """The node's inputs for bag2nus: ``{p, lidar, odom, cameras: [...], notes}``."""
+    from scafusion_ros import inputs as ins_mod
+    p = ins_mod.load_params(params_file, param_items, overrides)
+    ins, notes = ins_mod.inputs_of(p, remaps)
+    by = {(x.role, x.camera): x.topic for x in ins}
+    cams = []
+    for i, name in enumerate(p['cameras.names']):
+        topic = by[('image', i)]
+        alt = topic[:-len('/compressed')] if topic.endswith('/compressed') else \
+            topic + '/compressed'
+        cams.append({'name': name, 'channel': channel_of(name), 'image': topic, 'alt': alt,
+                     'info': by[('camera_info', i)],
+                     'T_base_camera': np.asarray(p[f'cameras.{name}.T_base_camera'],
+                                                 float).reshape(4, 4)})
+    chans = [c['channel'] for c in cams]
+    if len(set(chans)) != len(chans):
+        raise ValueError(f'cameras.names {list(p["cameras.names"])} give duplicate channels '
+                         f'{chans}')
+    return {'p': p, 'lidar': by[('pointcloud', -1)], 'odom': by[('odometry', -1)],
+            'cameras': cams, 'notes': notes,
+            'intensity_field': str(p['intensity_field'] or ''),
+            'intensity_scale': float(p['intensity_scale']),
+            'T_base_lidar': np.asarray(p['T_base_lidar'], float).reshape(4, 4),
+            'base_frame': str(p['base_frame'])}
+
+
+def _warn(text):
+    print(f'bag2nus: warning: {text}', file=sys.stderr)
+
+
+IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
+
+
+def read_bag(path, opts=None, warn=_warn):
+    """Read one bag into plain numpy data (points kept in memory: bags are small).
+
+    ``opts``: :func:`bag_options` (default: the shipped lunar parameter file). Raises
+    ValueError naming the problem when the bag has no usable point cloud.
+    """
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import get_typestore, Stores
 
+    from scafusion_ros import inputs as ins_mod
+    opts = opts or bag_options()
     ts = get_typestore(Stores.ROS2_JAZZY)
-    out = {'odom': [], 'scans': [], 'images': [], 'tf': _TfTree(), 'camera_info': None,
-           'base_frame': 'base_link', 'lidar_frame': None, 'camera_frame': None}
-    with AnyReader([Path(path)], default_typestore=ts) as reader:
-        for conn, _, raw in reader.messages(connections=reader.connections):
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f'{path}: no such bag')
+    odom_topic, lidar_topic = opts['odom'], opts['lidar']
+    out = {'odom': [], 'scans': [], 'tf': _TfTree(), 'base_frame': opts['base_frame'],
+           'lidar_frame': None, 'cameras': []}
+    try:
+        reader = AnyReader([path], default_typestore=ts)
+        reader.open()
+    except Exception as e:  # noqa: B902 (rosbags raises its own error classes)
+        raise ValueError(f'{path}: not a readable rosbag2 folder or ROS 1 bag '
+                         f'({type(e).__name__}: {e})') from None
+    try:
+        topics = ins_mod.bag_topics(reader)
+        have = ins_mod.has_topic
+        if not have(topics, lidar_topic, ins_mod.POINTCLOUD2):
+            has_pc2 = any(t == ins_mod.POINTCLOUD2 and n for t, n in topics.values())
+            if not has_pc2:
+                raise ValueError(
+                    f'{path.name}: no sensor_msgs/msg/PointCloud2 in the bag: bag2nus needs a '
+                    'PointCloud2 topic; a packets-only recording (Velodyne, Hesai, Ouster '
+                    'driver packets) must be decoded into PointCloud2 first; '
+                    f'{ins_mod.listing(topics)}')
+            raise ValueError(f'{path.name}: no sensor_msgs/msg/PointCloud2 on {lidar_topic} '
+                             f'(input.pointcloud; remap with -r {lidar_topic}:=TOPIC); '
+                             f'{ins_mod.listing(topics)}')
+        if not have(topics, odom_topic, ins_mod.ODOMETRY):
+            warn(f'{path.name}: no odometry on {odom_topic}: every ego pose is the identity '
+                 '(global = base frame)')
+        cams = []   # per camera: dict(image topic used, info, images, frame)
+        route = {}  # topic -> (kind, camera index)
+        for i, c in enumerate(opts['cameras']):
+            use = None
+            for t in (c['image'], c['alt']):
+                if topics.get(t, ('', 0))[0] in IMAGE_TYPES and topics[t][1]:
+                    use = t
+                    break
+            if use is None:
+                warn(f'{path.name}: camera {c["name"]}: no Image/CompressedImage on '
+                     f'{c["image"]}: {c["channel"]} is not converted; '
+                     f'{ins_mod.listing(topics)}')
+            elif use != c['image']:
+                warn(f'{path.name}: camera {c["name"]}: nothing on {c["image"]}, converting '
+                     f'{use} ({topics[use][0]}) instead (use_compressed_images)')
+            if use is not None and not have(topics, c['info'], ins_mod.CAMERA_INFO):
+                raise ValueError(f'{path.name}: camera {c["name"]}: images on {use} but no '
+                                 f'CameraInfo on {c["info"]} (remap with -r '
+                                 f'{c["info"]}:=TOPIC); {ins_mod.listing(topics)}')
+            cams.append({'spec': c, 'topic': use, 'info': None, 'images': [], 'frame': None})
+            if use is not None:
+                route[use] = ('image', i)
+                route[c['info']] = ('info', i)
+        out['cameras'] = cams
+        wanted = {odom_topic, lidar_topic, '/tf_static', *route}
+        conns = [cn for cn in reader.connections if cn.topic in wanted]
+        for conn, _, raw in reader.messages(connections=conns):
             topic = conn.topic
-            if topic not in (odom_topic, lidar_topic, image_topic, image_topic + '/camera_info',
-                             '/tf_static', image_topic + '/compressed'):
-                continue
             msg = reader.deserialize(raw, conn.msgtype)
-            if topic == odom_topic:
+            if topic == odom_topic and conn.msgtype == ins_mod.ODOMETRY:
                 p = msg.pose.pose
-                out['base_frame'] = msg.child_frame_id.lstrip('/') or 'base_link'
+                out['base_frame'] = msg.child_frame_id.lstrip('/') or out['base_frame']
                 out['odom'].append((stamp_ns(msg.header), [p.position.x, p.position.y,
                                     p.position.z], geo.xyzw_to_wxyz(
                     [p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w])))
-            elif topic == lidar_topic:
+            elif topic == lidar_topic and conn.msgtype == ins_mod.POINTCLOUD2:
                 out['lidar_frame'] = msg.header.frame_id
-                out['scans'].append((stamp_ns(msg.header), decode_pointcloud2(msg)))
-            elif topic in (image_topic, image_topic + '/compressed'):
-                out['camera_frame'] = out['camera_frame'] or msg.header.frame_id
-                jpg, w, h = encode_image(msg, conn.msgtype)
-                out['images'].append((stamp_ns(msg.header), jpg, w, h))
-            elif topic == image_topic + '/camera_info':
-                out['camera_info'] = msg
-                out['camera_frame'] = out['camera_frame'] or msg.header.frame_id
-            elif topic == '/tf_static':
+                out['scans'].append((stamp_ns(msg.header), decode_pointcloud2(
+                    msg, opts['intensity_field'], opts['intensity_scale'])))
+                if opts['intensity_field'] and len(out['scans']) == 1 and \
+                        opts['intensity_field'] not in [f.name for f in msg.fields]:
+                    warn(f'{path.name}: the cloud has no field {opts["intensity_field"]!r} '
+                         f'(fields: {", ".join(f.name for f in msg.fields)}): intensity is 0; '
+                         'set intensity_field')
+            elif topic == '/tf_static' and conn.msgtype == ins_mod.TF:
                 for tr in msg.transforms:
                     q = tr.transform.rotation
                     v = tr.transform.translation
                     out['tf'].add(tr.header.frame_id, tr.child_frame_id, geo.transform_matrix(
                         [v.x, v.y, v.z], geo.xyzw_to_wxyz([q.x, q.y, q.z, q.w])))
-    for key in ('odom', 'scans', 'images'):
-        out[key].sort(key=lambda r: r[0])
-    if not out['odom']:
-        raise ValueError(f'{path}: no odometry on {odom_topic}')
+            elif topic in route:
+                kind, i = route[topic]
+                cam = cams[i]
+                if kind == 'image' and conn.msgtype in IMAGE_TYPES:
+                    cam['frame'] = cam['frame'] or msg.header.frame_id
+                    jpg, w, h = encode_image(msg, conn.msgtype)
+                    cam['images'].append((stamp_ns(msg.header), jpg, w, h))
+                elif kind == 'info' and conn.msgtype == ins_mod.CAMERA_INFO:
+                    cam['info'] = msg
+                    cam['frame'] = cam['frame'] or msg.header.frame_id
+    finally:
+        reader.close()
+    out['scans'].sort(key=lambda r: r[0])
+    out['odom'].sort(key=lambda r: r[0])
+    for cam in out['cameras']:
+        cam['images'].sort(key=lambda r: r[0])
     if not out['scans']:
         raise ValueError(f'{path}: no point clouds on {lidar_topic}')
+    if not out['odom']:
+        out['odom'] = [(out['scans'][0][0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])]
+    scan = out['scans'][0][1]
+    if opts['intensity_field'] and len(scan):
+        hi = float(scan[:, 3].max())
+        if 0.0 < hi <= 1.0:
+            warn(f'{path.name}: intensity ({opts["intensity_field"]!r} x '
+                 f'{opts["intensity_scale"]:g}) spans 0..{hi:.3g}: a 0-1 reflectance, but the '
+                 'models are trained on 0-255; set intensity_scale: '
+                 f'{255 * opts["intensity_scale"]:g}')
     return out
+
+
+def _extrinsic(bag, frame, fallback, what, path, warn):
+    """``T_base_frame`` from /tf_static, else the parameter ``what`` (with a warning)."""
+    try:
+        return bag['tf'].lookup(bag['base_frame'], frame)
+    except KeyError:
+        warn(f'{Path(path).name}: no /tf_static transform {bag["base_frame"]} -> {frame}: '
+             f'using the parameter {what}')
+        return fallback
 
 
 def _scene_seed(bag_name, gt):
@@ -189,11 +332,20 @@ def _scene_seed(bag_name, gt):
     return int(m.group(1)) if m else None
 
 
-def _default_split(scene_name, seed):
+def _default_split(scene_name, seed, prefix='lunar'):
     if seed is not None and benchmark.is_benchmark_seed(seed):
         return benchmark.BENCHMARK_SPLIT
     h = int(hashlib.sha1(scene_name.encode()).hexdigest(), 16)
-    return 'lunar_val' if h % 5 == 0 else 'lunar_train'
+    return f'{prefix}_val' if h % 5 == 0 else f'{prefix}_train'
+
+
+def naming(version, split_prefix=None, vehicle=None, location=None):
+    """``(split prefix, vehicle, location)``: lunar names for a lunar version only."""
+    lunar = 'lunar' in str(version).lower()
+    prefix = split_prefix or ('lunar' if lunar else re.sub(
+        r'[^A-Za-z0-9_]+', '_', str(version).removeprefix('v1.0-')).strip('_') or 'data')
+    return (prefix, vehicle or ('lunar-rover' if lunar else 'rover'),
+            location or ('lunar-south-pole' if lunar else 'unknown'))
 
 
 class _Tables:
@@ -210,11 +362,21 @@ def _link(records):
         r['next'] = records[i + 1]['token'] if i + 1 < len(records) else ''
 
 
-def convert_bag(path, scene_name, tables, root, classes_acc):
-    """Append one bag's records to ``tables`` and write its blobs under ``root``."""
+def convert_bag(path, scene_name, tables, root, classes_acc, opts=None, names=None,
+                warn=_warn):
+    """Append one bag's records to ``tables`` and write its blobs under ``root``.
+
+    ``opts``: :func:`bag_options`; ``names``: ``(vehicle, location)``. Returns the seed.
+    """
     path = Path(path)
-    gt = json.loads((path / 'ground_truth.json').read_text())
-    bag = read_bag(path)
+    opts = opts or bag_options()
+    vehicle, location = names or ('lunar-rover', 'lunar-south-pole')
+    bag = read_bag(path, opts, warn)
+    gt_file = (path if path.is_dir() else path.parent) / 'ground_truth.json'
+    if not gt_file.is_file():
+        raise FileNotFoundError(f'{gt_file}: missing; bag2nus needs the keyframes and boxes '
+                                '(schema: scafusion_core/sim/record.py; README "Your own data")')
+    gt = json.loads(gt_file.read_text())
     t = tables.t
     log_tok = token(scene_name, 'log')
     odom_st = np.array([r[0] for r in bag['odom']], np.int64)
@@ -225,32 +387,43 @@ def convert_bag(path, scene_name, tables, root, classes_acc):
         tr, q = geo.interpolate_pose(odom_st, odom_tr, odom_q, ns)
         return tr, q
 
-    base = bag['base_frame']
-    t_base_lidar = bag['tf'].lookup(base, bag['lidar_frame'])
+    t_base_lidar = _extrinsic(bag, bag['lidar_frame'], opts['T_base_lidar'], 'T_base_lidar',
+                              path, warn)
     for cls in gt.get('classes', []):
         if cls not in classes_acc:
             classes_acc.append(cls)
 
     first_us = bag['scans'][0][0] // 1000
-    t['log'].append({'token': log_tok, 'logfile': path.name, 'vehicle': 'lunar-rover',
+    t['log'].append({'token': log_tok, 'logfile': path.name, 'vehicle': vehicle,
                      'date_captured': str(np.datetime64(first_us, 'us').astype('datetime64[D]')),
-                     'location': 'lunar-south-pole'})
+                     'location': location})
     lidar_tr, lidar_q = geo.matrix_to_tq(t_base_lidar)
     cs_lidar = {'token': token(scene_name, 'cs', LIDAR_CHANNEL),
                 'sensor_token': token('sensor', LIDAR_CHANNEL),
                 'translation': lidar_tr, 'rotation': lidar_q, 'camera_intrinsic': []}
     t['calibrated_sensor'].append(cs_lidar)
-    cs_cam = None
-    if bag['images']:
-        if bag['camera_info'] is None:
-            raise ValueError(f'{path}: images but no camera_info')
-        cam_tr, cam_q = geo.matrix_to_tq(bag['tf'].lookup(base, bag['camera_frame']))
-        k = np.asarray(bag['camera_info'].k, float).reshape(3, 3)
-        cs_cam = {'token': token(scene_name, 'cs', CAMERA_CHANNEL),
-                  'sensor_token': token('sensor', CAMERA_CHANNEL),
+    cam_cs = []   # (channel, calibrated_sensor, images)
+    for cam in bag['cameras']:
+        if not cam['images']:
+            continue
+        spec = cam['spec']
+        if cam['info'] is None:
+            raise ValueError(f'{path}: camera {spec["name"]}: images but no CameraInfo on '
+                             f'{spec["info"]}')
+        from msg_adapters.camera_info import camera_info_to_intrinsics
+        from scafusion_ros.pipeline import camera_projection
+        k, t_rect_cam, uses_p = camera_projection(camera_info_to_intrinsics(cam['info']))
+        t_base_cam = _extrinsic(bag, cam['frame'], spec['T_base_camera'],
+                                f'cameras.{spec["name"]}.T_base_camera', path, warn)
+        if uses_p:
+            t_base_cam = t_base_cam @ np.linalg.inv(t_rect_cam)
+        cam_tr, cam_q = geo.matrix_to_tq(t_base_cam)
+        ch = spec['channel']
+        cs_cam = {'token': token(scene_name, 'cs', ch), 'sensor_token': token('sensor', ch),
                   'translation': cam_tr, 'rotation': cam_q,
                   'camera_intrinsic': [[float(v) for v in row] for row in k]}
         t['calibrated_sensor'].append(cs_cam)
+        cam_cs.append((ch, cs_cam, cam['images']))
 
     # keyframes: each GT keyframe -> the LiDAR scan with that stamp (nearest within 50 ms)
     scan_st = np.array([s[0] for s in bag['scans']], np.int64)
@@ -306,20 +479,20 @@ def convert_bag(path, scene_name, tables, root, classes_acc):
         recs.append((us, is_key, s_tok, rel, pts.astype('<f4').tobytes(), 0, 0, 'pcd'))
     add_sd(LIDAR_CHANNEL, cs_lidar, recs)
 
-    if cs_cam is not None:
-        img_us = np.array([im[0] // 1000 for im in bag['images']], np.int64)
+    for ch, cs_cam, images in cam_cs:
+        img_us = np.array([im[0] // 1000 for im in images], np.int64)
         key_img = {}
         for s in samples:
             key_img[int(np.argmin(np.abs(img_us - s['timestamp'])))] = s['token']
         recs = []
-        for i, (ns, jpg, w, h) in enumerate(bag['images']):
+        for i, (ns, jpg, w, h) in enumerate(images):
             us = ns // 1000
             is_key = i in key_img
             folder = 'samples' if is_key else 'sweeps'
-            rel = f'{folder}/{CAMERA_CHANNEL}/{scene_name}__{CAMERA_CHANNEL}__{us}.jpg'
+            rel = f'{folder}/{ch}/{scene_name}__{ch}__{us}.jpg'
             s_tok = key_img[i] if is_key else owner_sample(us)
             recs.append((us, is_key, s_tok, rel, jpg, w, h, 'jpg'))
-        add_sd(CAMERA_CHANNEL, cs_cam, recs)
+        add_sd(ch, cs_cam, recs)
 
     # annotations: global = ego(t) * T_base_lidar * box_lidar
     by_inst = {}
@@ -359,7 +532,7 @@ def convert_bag(path, scene_name, tables, root, classes_acc):
     t['scene'].append({'token': token(scene_name, 'scene'), 'log_token': log_tok,
                        'nbr_samples': len(samples), 'first_sample_token': samples[0]['token'],
                        'last_sample_token': samples[-1]['token'], 'name': scene_name,
-                       'description': f'lunar scene from bag {path.name}'})
+                       'description': f'scene from bag {path.name}'})
     return _scene_seed(path.name, gt)
 
 
@@ -369,9 +542,17 @@ def _write_json(path, obj):
         f.write('\n')
 
 
-def convert(bags, out, version='v1.0-lunar', split=None):
-    """Convert ``bags`` into the nuScenes dataroot ``out`` (must not exist). Returns ``out``."""
+def convert(bags, out, version='v1.0-lunar', split=None, opts=None, split_prefix=None,
+            vehicle=None, location=None, warn=_warn):
+    """Convert ``bags`` into the nuScenes dataroot ``out`` (must not exist). Returns ``out``.
+
+    ``opts``: the inputs (:func:`bag_options`; default the shipped lunar parameter file).
+    """
     out = Path(out)
+    opts = opts or bag_options()
+    for note in opts.get('notes', ()):
+        warn(note)
+    prefix, vehicle, location = naming(version, split_prefix, vehicle, location)
     if out.exists():
         raise FileExistsError(f'{out} exists; remove it or pick another --out')
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -390,16 +571,17 @@ def convert(bags, out, version='v1.0-lunar', split=None):
                 k += 1
                 name = f'{base}-{k}'
             names.add(name)
-            seed = convert_bag(bag, name, tables, tmp, classes)
-            splits.setdefault(split or _default_split(name, seed), []).append(name)
+            seed = convert_bag(bag, name, tables, tmp, classes, opts, (vehicle, location), warn)
+            splits.setdefault(split or _default_split(name, seed, prefix), []).append(name)
         t = tables.t
         t['sensor'] = [{'token': token('sensor', LIDAR_CHANNEL), 'channel': LIDAR_CHANNEL,
-                        'modality': 'lidar'},
-                       {'token': token('sensor', CAMERA_CHANNEL), 'channel': CAMERA_CHANNEL,
-                        'modality': 'camera'}]
+                        'modality': 'lidar'}]
+        for c in opts['cameras']:
+            t['sensor'].append({'token': token('sensor', c['channel']), 'channel': c['channel'],
+                                'modality': 'camera'})
         for cls in classes:
             t['category'].append({'token': token('category', cls), 'name': cls,
-                                  'description': f'lunar {cls}'})
+                                  'description': cls})
             for state in ('moving', 'static'):
                 t['attribute'].append({'token': token('attribute', cls, state),
                                        'name': f'{cls}.{state}',
@@ -419,7 +601,7 @@ def convert(bags, out, version='v1.0-lunar', split=None):
         for name in _Tables.NAMES:
             _write_json(vdir / f'{name}.json', t[name])
         splits = {k: sorted(v) for k, v in sorted(splits.items())}
-        for alias, src in (('train', 'lunar_train'), ('val', 'lunar_val')):
+        for alias, src in (('train', f'{prefix}_train'), ('val', f'{prefix}_val')):
             if src in splits and alias not in splits:
                 splits[alias] = splits[src]
         _write_json(vdir / 'splits.json', splits)
@@ -438,9 +620,18 @@ def main(argv=None) -> int:
     ap.add_argument('--version', default='v1.0-lunar', help='table folder name')
     ap.add_argument('--split', default=None,
                     help='put every scene into this split (default: by seed / hash)')
-    args = ap.parse_args(argv)
+    ap.add_argument('--split-prefix', default=None,
+                    help='default split names PREFIX_train / PREFIX_val (default: lunar for a '
+                         'lunar version, else the version name)')
+    ap.add_argument('--vehicle', default=None, help='log.vehicle (default: by version)')
+    ap.add_argument('--location', default=None, help='log.location (default: by version)')
+    from scafusion_ros import inputs as ins_mod
+    ins_mod.add_arguments(ap)
+    args = ap.parse_args(ins_mod.strip_ros_args(argv))
     try:
-        out = convert(args.bags, args.out, args.version, args.split)
+        opts = bag_options(args.params_file, args.param, args.remap)
+        out = convert(args.bags, args.out, args.version, args.split, opts, args.split_prefix,
+                      args.vehicle, args.location)
     except (FileExistsError, FileNotFoundError, ValueError, KeyError) as e:
         print(f'bag2nus: error: {e}', file=sys.stderr)
         return 1
