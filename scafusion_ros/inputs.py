@@ -110,7 +110,7 @@ def load_params(params_file: Optional[str], param_items: Sequence[str] = (),
 
 
 def inputs_of(p: dict, remaps: Sequence[str] = ()) -> Tuple[List[Input], List[str]]:
-    """The subscribed inputs after remapping, and a warning per remap that matched nothing."""
+    """Return the inputs after remapping, and a warning per remap that matched nothing."""
     compressed = bool(p['use_compressed_images'])
     img_types = (COMPRESSED,) if compressed else (IMAGE,)
     ins = [Input('pointcloud', _abs(p['input.pointcloud']), (POINTCLOUD2,)),
@@ -142,7 +142,7 @@ def bag_topics(reader) -> Dict[str, Tuple[str, int]]:
 
 
 def listing(topics: Dict[str, Tuple[str, int]]) -> str:
-    """``the bag has: /a (type, n), ...``."""
+    """Return ``the bag has: /a (type, n), ...``."""
     if not topics:
         return 'the bag has no topics'
     return 'the bag has: ' + ', '.join(f'{t} ({typ}, {n})' for t, (typ, n) in

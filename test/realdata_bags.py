@@ -73,17 +73,19 @@ class _Bag:
 
     def tf_static(self, ns, transforms):
         T = self.T
-        trs = [T['geometry_msgs/msg/TransformStamped'](
-            header=self.header(ns, parent), child_frame_id=child,
-            transform=T['geometry_msgs/msg/Transform'](translation=self.vec(m[:3, 3]),
-                                                       rotation=self.quat(m[:3, :3])))
-            for parent, child, m in transforms]
+        trs = []
+        for parent, child, m in transforms:
+            tr = T['geometry_msgs/msg/Transform'](translation=self.vec(m[:3, 3]),
+                                                  rotation=self.quat(m[:3, :3]))
+            trs.append(T['geometry_msgs/msg/TransformStamped'](
+                header=self.header(ns, parent), child_frame_id=child, transform=tr))
         self.add('/tf_static', ns, T['tf2_msgs/msg/TFMessage'](transforms=trs))
 
     def odom(self, topic, ns, m, child='base_link'):
         T = self.T
-        p = T['geometry_msgs/msg/Pose'](position=T['geometry_msgs/msg/Point'](
-            x=float(m[0, 3]), y=float(m[1, 3]), z=float(m[2, 3])), orientation=self.quat(m[:3, :3]))
+        pos = T['geometry_msgs/msg/Point'](x=float(m[0, 3]), y=float(m[1, 3]),
+                                           z=float(m[2, 3]))
+        p = T['geometry_msgs/msg/Pose'](position=pos, orientation=self.quat(m[:3, :3]))
         tw = T['geometry_msgs/msg/Twist'](linear=self.vec([0, 0, 0]), angular=self.vec([0, 0, 0]))
         self.add(topic, ns, T['nav_msgs/msg/Odometry'](
             header=self.header(ns, 'odom'), child_frame_id=child,
@@ -183,9 +185,8 @@ def write_nuscenes_bag(path, style='foxglove', compressed=True, storage='mcap', 
         for dt in (-200_000_000, 0, 200_000_000):  # the LiDAR's ego pose, held constant
             b.odom('/odom', t_lidar + dt, pose(ego))
     pts = np.fromfile(files['LIDAR_TOP'], np.float32).reshape(-1, 5)
-    b.cloud(lidar_topic, t_lidar, 'LIDAR_TOP', [('x', pts[:, 0]), ('y', pts[:, 1]),
-                                                 ('z', pts[:, 2]), ('intensity', pts[:, 3]),
-                                                 ('ring', pts[:, 4])])
+    cols = [(n, pts[:, i]) for i, n in enumerate(('x', 'y', 'z', 'intensity', 'ring'))]
+    b.cloud(lidar_topic, t_lidar, 'LIDAR_TOP', cols)
     for c in CAMERAS:
         t_cam = int(files[c].name.split('__')[-1].split('.')[0]) * 1000
         img = cv2.imread(str(files[c]))

@@ -139,7 +139,8 @@ def test_replay_camera_problems_warn_at_start_and_in_summary(nus_bags, tmp_path)
     # a typo in the camera_info remap
     model = CaptureModel('lunar-lite')
     s, msgs = _replay(nus_bags['foxglove'], tmp_path / 'r', model,
-                      remaps=['/pc_scan:=/LIDAR_TOP', '/rgb_data:=/CAM_FRONT/image_rect_compressed',
+                      remaps=['/pc_scan:=/LIDAR_TOP',
+                              '/rgb_data:=/CAM_FRONT/image_rect_compressed',
                               '/rgb_data/camera_infoo:=/CAM_FRONT/camera_info'])
     assert s['frames'] == 1
     w = s['warnings']

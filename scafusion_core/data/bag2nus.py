@@ -154,13 +154,13 @@ class _TfTree:
 
 
 def channel_of(camera_name: str) -> str:
-    """nuScenes channel of a node camera name: ``front_left`` -> ``CAM_FRONT_LEFT``."""
+    """Return the nuScenes channel of a camera name: ``front_left`` -> ``CAM_FRONT_LEFT``."""
     up = re.sub(r'[^A-Za-z0-9]+', '_', str(camera_name)).strip('_').upper()
     return up if up.startswith('CAM') else f'CAM_{up}'
 
 
 def bag_options(params_file=None, param_items=(), remaps=(), overrides=None) -> dict:
-    """The node's inputs for bag2nus: ``{p, lidar, odom, cameras: [...], notes}``."""
+    """Resolve the node's inputs for bag2nus: ``{p, lidar, odom, cameras: [...], notes}``."""
     from scafusion_ros import inputs as ins_mod
     p = ins_mod.load_params(params_file, param_items, overrides)
     ins, notes = ins_mod.inputs_of(p, remaps)
