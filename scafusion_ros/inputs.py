@@ -101,7 +101,9 @@ def load_params(params_file: Optional[str], param_items: Sequence[str] = (),
     ov = param_overrides(param_items)
     ov.update(overrides or {})
     p = P.load(params_file, ov)
-    unknown = sorted(k for k in ov if k not in p and not k.startswith('score_threshold.'))
+    known = set(P.PARAM_BY_NAME) | {'use_sim_time'} | {
+        d.name for c in p['cameras.names'] for d in P.camera_param_defs(c)}
+    unknown = sorted(k for k in ov if k not in known and not k.startswith('score_threshold.'))
     if unknown:
         raise ValueError(f'unknown parameter(s) {", ".join(unknown)} (see scafusion_ros/'
                          'params.py)')

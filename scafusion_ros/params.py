@@ -68,10 +68,10 @@ PARAMS: List[ParamDef] = [
     ParamDef('marker.mode', 'replace', 'replace (re-use ids, delete leftovers) or deleteall'),
     ParamDef('hazard.resolution', 0.2, 'metres per hazard-map cell'),
     ParamDef('hazard.size', 0.0, 'metres; the square hazard map is centred on the output '
-             'frame origin (0 = the preset\'s point-cloud range: 64 for lunar-lite)'),
+             'frame origin (0 = twice the preset\'s point-cloud range: 51.2 for lunar-lite)'),
     ParamDef('hazard.inflation_radius', 0.5, 'metres added around each hazard footprint'),
     ParamDef('hazard.sensor_range', 0.0, 'metres; cells farther away are unknown (-1) '
-             '(0 = half the preset\'s point-cloud range: 32 for lunar-lite)'),
+             '(0 = the preset\'s point-cloud range: 25.6 for lunar-lite)'),
     ParamDef('hazard.min_score', 0.0, 'detections below this score are not hazards'),
     ParamDef('hazard.classes', [''], 'classes that are hazards ([""] = every class)'),
     ParamDef('sync.mode', 'lidar_triggered',

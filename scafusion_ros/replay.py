@@ -130,8 +130,8 @@ def open_bag(bag, ts):
     bag = Path(bag)
     if not bag.exists():
         raise FileNotFoundError(f'{bag}: no such bag')
-    reader = AnyReader([bag], default_typestore=ts)
     try:
+        reader = AnyReader([bag], default_typestore=ts)
         reader.open()
     except Exception as e:  # noqa: B902 (rosbags raises its own error classes)
         raise ValueError(f'{bag}: not a readable rosbag2 folder or ROS 1 bag '
@@ -166,6 +166,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         log('warning', text)
     bag = Path(bag)
     p = ins_mod.load_params(params_file, params, overrides)
+    ins_mod.inputs_of(p, remaps)  # malformed remaps fail before the bag is opened
     ts = get_typestore(Stores.ROS2_JAZZY)
     reader = open_bag(bag, ts)
     try:

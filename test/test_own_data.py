@@ -338,3 +338,66 @@ def test_bag2nus_kitti_i_field_and_p2(kitti_bags, tmp_path):
     # KITTI's R0_rect (6 decimals) is not exactly a rotation: as a quaternion it is off by
     # ~1e-6, i.e. < 1e-4 px (replay keeps the matrix itself)
     np.testing.assert_allclose(uvw[on, :2] / uvw[on, 2:], ref[on, :2] / ref[on, 2:], atol=1e-4)
+
+
+# ------------------------------------------------------------------ no real data needed
+def test_fit_resize_keeps_the_trained_factor_and_fits_other_sizes():
+    from scafusion_ros.pipeline import fit_resize
+    assert fit_resize(640, 400, (160, 256)) == 0.4           # lunar-lite on the sim camera
+    for w, h in ((1600, 900), (1242, 375), (1224, 370), (333, 777), (257, 161)):
+        r = fit_resize(w, h, (160, 256))
+        assert int(w * r) >= 256 and int(h * r) >= 160
+        assert int(w * r) == 256 or int(h * r) == 160            # one side fits exactly
+
+
+def test_params_file_without_hazard_keys_inherits_the_preset_map(tmp_path):
+    from scafusion_ros import params as P
+    from scafusion_ros.pipeline import PipelineConfig
+    f = tmp_path / 'p.yaml'
+    f.write_text('scafusion_node:\n  ros__parameters:\n    input:\n      pointcloud: /x\n')
+    p = P.load(str(f))
+    nus = PipelineConfig.from_params(p, get_preset('nuscenes'))
+    assert (nus.hazard.size_x, nus.hazard.sensor_range) == (108.0, 54.0)
+    lunar = PipelineConfig.from_params(p, get_preset('lunar-lite'))
+    assert (lunar.hazard.size_x, lunar.hazard.sensor_range) == (51.2, 25.6)
+    shipped = PipelineConfig.from_params(P.load(), get_preset('lunar-lite'))
+    assert (shipped.hazard.size_x, shipped.hazard.sensor_range) == (64.0, 32.0)
+
+
+def test_cuda_request_falls_back_to_cpu_with_one_warning(monkeypatch):
+    import torch
+    from scafusion_ros.pipeline import resolve_device
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: False)
+    said = []
+    assert resolve_device('cuda', lambda lv, t: said.append((lv, t))) == 'cpu'
+    assert len(said) == 1 and said[0][0] == 'warning' and 'device: cuda requested' in said[0][1]
+    assert resolve_device('cpu', lambda lv, t: said.append(t)) == 'cpu' and len(said) == 1
+
+
+@pytest.mark.parametrize('argv, expect', [
+    (['-r', '/pc_scan'], "remap '/pc_scan': expected FROM:=TO"),
+    (['-p', 'intensity_scal:=255'], 'unknown parameter(s) intensity_scal'),
+    (['-p', 'intensity_scale:=0'], 'intensity_scale must be a number > 0'),
+    (['-p', 'image_resize:=huge'], 'image_resize must be fit, preset or a number'),
+])
+def test_bad_options_give_one_line_and_exit_1(argv, expect, tmp_path, capsys):
+    from scafusion_core.data import bag2nus
+    from scafusion_ros.replay import main
+    bag = tmp_path / 'bag'
+    bag.mkdir()
+    assert main([str(bag), '--out', str(tmp_path / 'r'), '--quiet'] + argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0], err
+    assert bag2nus.main([str(bag), '--out', str(tmp_path / 'ds')] + argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0], err
+
+
+def test_progress_bar_ends_with_every_frame(capsys):
+    from scafusion_ros.replay import _Progress
+    bar = _Progress(4)
+    for k in range(4):  # replay updates after the message is processed
+        bar.update(1, f'{k + 1} frames')
+    bar.close()
+    last = capsys.readouterr().err.strip().split('\r')[-1]
+    assert '100.0%' in last and '4 frames' in last
