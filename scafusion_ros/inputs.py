@@ -203,23 +203,61 @@ def check_bag(reader, p: dict, remaps: Sequence[str] = (), who: str = 'replay'
                 if cloud.found_type else f'no messages on {cloud.topic}')
         raise InputError(f'{what} (input.pointcloud){_hint(cloud, p, topics)}; '
                          f'{listing(topics)}')
-    listed = False
-    for x in ins[1:]:
+    warnings += missing_input_lines(ins[1:], p, topics)
+    return ins, info, warnings
+
+
+def missing_input_lines(ins: Sequence[Input], p: dict, topics: Dict[str, Tuple[str, int]],
+                        what_has: str = 'the bag', unit: str = 'messages') -> List[str]:
+    """One warning per input without messages (``count`` 0): what is wrong, its effect, a fix."""
+    out, listed = [], False
+    for x in ins:
         if x.count:
             continue
         what = (f'{x.topic} holds {x.found_type}, not {"/".join(x.types)}' if x.found_type
-                else f'no messages on {x.topic}')
-        if x.role == 'odometry':
+                else f'no {unit} on {x.topic}')
+        if x.role == 'pointcloud':
+            effect = 'nothing is detected'
+        elif x.role == 'odometry':
             effect = ('ego pose = identity (global = base frame in results_nusc.json), no '
                       'past sweeps merged, no ego-motion compensation')
         elif x.role == 'image':
             effect = f'camera {x.camera_name} is masked (LiDAR only)'
         else:
             effect = f'camera {x.camera_name} has no intrinsics and is masked (LiDAR only)'
-        warnings.append(f'{x.label}: {what}: {effect}{_hint(x, p, topics)}; '
-                        + (listing(topics) if not listed else 'bag topics listed above'))
+        lst = listing(topics).replace('the bag', what_has, 1)
+        out.append(f'{x.label}: {what}: {effect}{_hint(x, p, topics)}; '
+                   + (lst if not listed else f'{what_has} topics listed above'))
         listed = True
-    return ins, info, warnings
+    return out
+
+
+def graph_check(p: dict, subscribed: Sequence[Tuple[str, str, int]],
+                graph: Dict[str, Sequence[str]], publishers) -> List[str]:
+    """Warnings for the live node: subscribed inputs that nobody publishes.
+
+    ``subscribed``: ``(role, resolved topic, camera index)`` per subscription (after the ROS
+    remaps); ``graph``: ``{topic: [types]}`` (``get_topic_names_and_types``);
+    ``publishers(topic) -> int``.
+    """
+    ins, _ = inputs_of(p)
+    by_role = {(x.role, x.camera): x for x in ins}
+    topics = {}  # published topics only (the node's own subscriptions are in the graph too)
+    for t, types in graph.items():
+        n = int(publishers(t))
+        if n and types:
+            topics[t] = (types[0], n)
+    checked = []
+    for role, topic, cam in subscribed:
+        x = by_role.get((role, cam))
+        if x is None:
+            continue
+        x.topic = topic
+        typ, n = topics.get(topic, ('', 0))
+        x.found_type = typ
+        x.count = n if typ in x.types else 0
+        checked.append(x)
+    return missing_input_lines(checked, p, topics, 'the ROS graph', 'publisher')
 
 
 def has_topic(topics: Dict[str, Tuple[str, int]], topic: str, msgtype: str) -> bool:

@@ -28,6 +28,7 @@ from scafusion_ros.worker import InferenceWorker
 
 NODE_NAME = 'scafusion_node'
 DEBUG_STAGES = ('preprocess', 'inference', 'postprocess', 'total', 'pipeline_latency')
+INPUT_CHECK_S = 5.0  # seconds after start: warn about inputs nobody publishes
 
 
 def _qos():
@@ -87,6 +88,7 @@ def make_node_class():
             self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
             self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics)
             self.create_timer(0.1, self._check_timeout)
+            self._input_timer = self.create_timer(INPUT_CHECK_S, self._check_inputs_once)
             self.get_logger().info(
                 f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
                 f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
@@ -145,6 +147,20 @@ def make_node_class():
             self.pub_debug = {s: self.create_publisher(Float64, f'~/debug/{s}_ms', output(1))
                               for s in DEBUG_STAGES}
             self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', output(10))
+
+        def check_inputs(self) -> List[str]:
+            """Warnings for subscribed inputs that nobody publishes (topic, type, a fix)."""
+            from scafusion_ros import inputs as ins_mod
+            roles = [('pointcloud', -1), ('odometry', -1)] + [
+                (r, i) for i in range(len(self.cfg.cameras)) for r in ('image', 'camera_info')]
+            subscribed = [(r, sub.topic_name, i) for (r, i), sub in zip(roles, self.subs)]
+            graph = {t: list(ty) for t, ty in self.get_topic_names_and_types()}
+            return ins_mod.graph_check(self.p, subscribed, graph, self.count_publishers)
+
+        def _check_inputs_once(self):
+            self._input_timer.cancel()
+            for line in self.check_inputs():
+                self.get_logger().warning(line)
 
         def _sub_incompatible(self, event):
             self.get_logger().error(

@@ -401,3 +401,41 @@ def test_progress_bar_ends_with_every_frame(capsys):
     bar.close()
     last = capsys.readouterr().err.strip().split('\r')[-1]
     assert '100.0%' in last and '4 frames' in last
+
+
+@pytest.mark.ros
+def test_live_node_warns_about_inputs_nobody_publishes():
+    rclpy = pytest.importorskip('rclpy')
+    import os
+    import time
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    from rclpy.node import Node
+    from sensor_msgs.msg import CompressedImage, PointCloud2
+
+    from scafusion_ros import params as P
+    from scafusion_ros.node import make_node_class
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', P.default_config_path(),
+                                  '-r', '/pc_scan:=/my/points'])
+    try:
+        node = make_node_class()(model=CaptureModel('lunar-lite'), context=ctx)
+        pub = Node('fake_driver', context=ctx)
+        pub.create_publisher(CompressedImage, '/rgb_data/compressed', 1)
+        pub.create_publisher(PointCloud2, '/my/points', 1)
+        end = time.monotonic() + 10
+        while time.monotonic() < end:
+            lines = node.check_inputs()
+            if not any(x.startswith('pointcloud') for x in lines) and any(
+                    'compressed' in x for x in lines):
+                break
+            time.sleep(0.2)
+        assert not any(x.startswith('pointcloud') for x in lines), lines  # remapped, published
+        img = [x for x in lines if x.startswith('camera front image')]
+        assert len(img) == 1 and 'no publisher on /rgb_data' in img[0]
+        assert 'set use_compressed_images: true' in img[0]
+        assert any(x.startswith('odometry: no publisher on /odom') for x in lines)
+        node.shutdown()
+        node.destroy_node()
+        pub.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
