@@ -439,3 +439,22 @@ def test_live_node_warns_about_inputs_nobody_publishes():
         pub.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+
+
+@need_nus
+def test_bag2nus_bad_inputs_one_line(nus_bags, tmp_path, capsys):
+    from scafusion_core.data import bag2nus
+    bag = str(nus_bags['foxglove'])
+    base = [bag, '--out', str(tmp_path / 'ds'), '-r', '/pc_scan:=/LIDAR_TOP']
+    # images found, CameraInfo not (default /rgb_data/camera_info)
+    assert bag2nus.main(base + ['-r', '/rgb_data:=/CAM_FRONT/image_rect_compressed']) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'images on /CAM_FRONT/image_rect_compressed but no CameraInfo ' \
+        'on /rgb_data/camera_info' in err[0], err
+    # no ground_truth.json next to the bag
+    bare = R.write_nuscenes_bag(tmp_path / 'no_gt', gt=False)
+    assert bag2nus.main([str(bare), '--out', str(tmp_path / 'ds2'), '-r',
+                         '/pc_scan:=/LIDAR_TOP']) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith('bag2nus: error: ') and 'ground_truth.json: missing' in err[-1]
+    assert not (tmp_path / 'ds').exists() and not (tmp_path / 'ds2').exists()
