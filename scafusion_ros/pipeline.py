@@ -573,7 +573,9 @@ class DetectionPipeline:
                     c2l = c2l @ np.linalg.inv(t_rect_cam)
                     self.say('info', f'camera {cfg.cameras[i].name}: CameraInfo P carries a '
                              f'translation {np.round(intr.P[:, 3], 4).tolist()}: projecting '
-                             'with P and R (rectified stereo image)', f'use_p:{i}')
+                             'with P and R (rectified stereo image; T_base_camera / the tf '
+                             'frame is the pair\'s reference camera, as in ROS CameraInfo)',
+                             f'use_p:{i}')
             l2c = np.linalg.inv(c2l)
             mats['camera_intrinsics'][0, i] = k4
             mats['camera2lidar'][0, i] = c2l
