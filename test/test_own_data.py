@@ -234,6 +234,18 @@ def test_bag2nus_six_cameras_gives_back_the_tables(nus_bags, style, tmp_path):
     ref_heading = geo.quat_to_rot(ann['rotation'])[:, 0]
     assert abs(np.arctan2(heading[1], heading[0]) - np.arctan2(ref_heading[1],
                                                                ref_heading[0])) < 1e-3
+    # the training reader takes the dataroot with all six cameras, geometry as the tables
+    from scafusion_core.config import nuscenes
+    from scafusion_core.training.inference import build_dataset
+    item = build_dataset(nuscenes(), str(out), 'v1.0-nusc')[0]
+    assert item['images'].shape == (6, 3, 256, 704) and item['camera_mask'].tolist() == [1] * 6
+    xyz = pts[::50, :3].astype(np.float64)
+    for i, ch in enumerate(R.CAMERAS):
+        uv_ref, z = _table_projection(ch, xyz)
+        m = item['lidar2image'][i]
+        uvw = xyz @ m[:3, :3].T + m[:3, 3]
+        on = z > 1.0
+        np.testing.assert_allclose(uvw[on, :2] / uvw[on, 2:3], uv_ref[on], atol=1e-4)
 
 
 # ------------------------------------------------------------------ KITTI: i field, P2
