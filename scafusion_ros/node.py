@@ -22,12 +22,13 @@ import threading
 from typing import List, Optional
 
 from scafusion_ros import params as P
-from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder, set_threads,
-                                    PipelineConfig)
+from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
+                                    PipelineConfig, resolve_device, set_threads)
 from scafusion_ros.worker import InferenceWorker
 
 NODE_NAME = 'scafusion_node'
 DEBUG_STAGES = ('preprocess', 'inference', 'postprocess', 'total', 'pipeline_latency')
+INPUT_CHECK_S = 5.0  # seconds after start: warn about inputs nobody publishes
 
 
 def _qos():
@@ -63,6 +64,7 @@ def make_node_class():
             super().__init__(NODE_NAME, **kwargs)
             self.p = self._declare_all()
             P.validate(self.p)
+            self.p['device'] = resolve_device(self.p['device'], self._log)
             set_threads(int(self.p['threads']))
             self.model = model if model is not None else load_model(
                 self.p['checkpoint'], self.p['device'], self.p['preset'], self.p['runtime'],
@@ -76,7 +78,7 @@ def make_node_class():
             self.cfg = PipelineConfig.from_params(self.p, self.model.cfg)
             self.pipeline = DetectionPipeline(
                 self.model, self.cfg, self.p['device'],
-                clock=lambda: self.get_clock().now().nanoseconds)
+                clock=lambda: self.get_clock().now().nanoseconds, log=self._log)
             self.outputs = OutputBuilder(self.cfg)
             self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
             self.skipped_no_subscriber = 0
@@ -88,10 +90,15 @@ def make_node_class():
             self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
             self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics)
             self.create_timer(0.1, self._check_timeout)
+            self._input_timer = self.create_timer(INPUT_CHECK_S, self._check_inputs_once)
             self.get_logger().info(
                 f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
                 f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
                 f'{self.cfg.sync_mode}')
+
+        def _log(self, level: str, text: str):
+            """Pipeline / setup messages (intensity range, image resize, device)."""
+            (self.get_logger().warning if level == 'warning' else self.get_logger().info)(text)
 
         # ----------------------------------------------------------- parameters
         def _declare(self, d: P.ParamDef):
@@ -142,6 +149,20 @@ def make_node_class():
             self.pub_debug = {s: self.create_publisher(Float64, f'~/debug/{s}_ms', output(1))
                               for s in DEBUG_STAGES}
             self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', output(10))
+
+        def check_inputs(self) -> List[str]:
+            """Warnings for subscribed inputs that nobody publishes (topic, type, a fix)."""
+            from scafusion_ros import inputs as ins_mod
+            roles = [('pointcloud', -1), ('odometry', -1)] + [
+                (r, i) for i in range(len(self.cfg.cameras)) for r in ('image', 'camera_info')]
+            subscribed = [(r, sub.topic_name, i) for (r, i), sub in zip(roles, self.subs)]
+            graph = {t: list(ty) for t, ty in self.get_topic_names_and_types()}
+            return ins_mod.graph_check(self.p, subscribed, graph, self.count_publishers)
+
+        def _check_inputs_once(self):
+            self._input_timer.cancel()
+            for line in self.check_inputs():
+                self.get_logger().warning(line)
 
         def _sub_incompatible(self, event):
             self.get_logger().error(
