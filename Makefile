@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint bench setup clean-venv
+.PHONY: demo test lint bench setup interfaces clean-venv
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,20 @@ $(STAMP): setup.py setup.cfg package.xml | $(VENV)/bin/python
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[ros,dev]'
 	touch $(STAMP)
+
+# tf2_msgs / vision_msgs have no wheels: their Python type support (the subsets in interfaces/)
+# is built with cmake + the rosidl generator wheels and installed into .venv (about 25 s the
+# first time, 5 s when a definition changes; docs/ros_interfaces.md). Exit 3 = no cmake or
+# compiler here: skipped, the node then runs without TF input and ~/output/detections.
+IFACE_STAMP := $(VENV)/.interfaces
+IFACE_SRC := tools/build_interfaces.sh interfaces/requirements.txt \
+	$(wildcard interfaces/cmake/*.cmake interfaces/*/package.xml interfaces/*/CMakeLists.txt \
+	interfaces/*/msg/*.msg)
+
+$(IFACE_STAMP): $(IFACE_SRC) $(STAMP)
+	tools/build_interfaces.sh $(VENV) --stamp $(IFACE_STAMP) || [ $$? -eq 3 ]
+
+interfaces: $(IFACE_STAMP)
 
 # The official nuscenes-devkit needs numpy < 2: it lives in its own environment, used only by
 # the tests that compare our evaluator and converter against it.
@@ -37,12 +51,12 @@ $(COLCON_STAMP):
 		colcon-python-setup-py==0.2.9
 	touch $(COLCON_STAMP)
 
-setup: $(STAMP) $(DEVKIT_STAMP) $(COLCON_STAMP)
+setup: $(STAMP) $(IFACE_STAMP) $(DEVKIT_STAMP) $(COLCON_STAMP)
 
-test: $(STAMP) $(DEVKIT_STAMP) $(COLCON_STAMP)
+test: $(STAMP) $(IFACE_STAMP) $(DEVKIT_STAMP) $(COLCON_STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-demo: $(STAMP)
+demo: $(STAMP) $(IFACE_STAMP)
 	$(VENV)/bin/scafusion demo
 
 lint: $(STAMP)
@@ -52,4 +66,4 @@ bench: $(STAMP)
 	for b in bench/*.py; do $(PY) $$b || exit 1; done
 
 clean-venv:
-	rm -rf $(VENV) $(DEVKIT) $(COLCON)
+	rm -rf $(VENV) $(DEVKIT) $(COLCON) build/interfaces
