@@ -34,6 +34,12 @@ scafusion_node:
                    0.0, 0.0, 1.0, 1.6,
                    0.0, 0.0, 0.0, 1.0]
     base_frame: base_link
+    tf:
+      enabled: true                 # extrinsics from /tf_static + /tf when present (the
+                                    # matrices above are the fallback); missing -> diagnostics
+      odom_frame: odom              # odometry_source tf: odom_frame -> base_frame on /tf
+      cache_time: 10.0              # s of /tf history
+    odometry_source: odom           # odom (input.odometry topic) | tf
     output_frame: ''                # '' = the cloud frame (lidar); or base_link
     marker:
       lifetime: 0.3                 # s, 3 LiDAR periods

@@ -9,11 +9,20 @@ Inputs (parameters, see ``config/scafusion_node.yaml``): the cloud, per camera a
 ``<topic>/compressed``) and camera_info, odometry; all best-effort (cloud and images depth 1,
 odometry ``odom_qos_depth``). Outputs (reliable, volatile): ``~/output/markers``
 (MarkerArray, depth 5), ``~/output/hazard_map`` (OccupancyGrid), ``~/output/objects``
-(PointCloud2 detection table, docs/planner_interface.md), ``~/debug/<stage>_ms``
+(PointCloud2 detection table, docs/planner_interface.md), ``~/output/detections``
+(vision_msgs/Detection3DArray, depth 1, when vision_msgs is importable), ``~/debug/<stage>_ms``
 (std_msgs/Float64 for preprocess, inference, postprocess, total, pipeline_latency) and
 ``/diagnostics``. Output headers carry the cloud's stamp (and the cloud or output frame).
 Inference is skipped while nobody subscribes to markers, hazard map or objects, unless
-``evaluation_mode``. Incompatible-QoS events are logged, malformed messages counted and logged
+``evaluation_mode``.
+
+TF (``tf.enabled``, when tf2_msgs is importable): ``/tf_static`` (reliable, transient-local,
+depth 1, as tf2's static listener) and ``/tf`` (reliable, volatile, depth 100) feed a
+:class:`~scafusion_ros.tf_input.TfInput`, which sets the LiDAR and camera extrinsics from
+``base_frame <- <header frame>`` when present (the parameters otherwise; a missing transform is
+logged once and reported in ``/diagnostics`` with both frame names) and, with
+``odometry_source: tf``, replaces the odometry topic by ``tf.odom_frame -> base_frame``.
+Incompatible-QoS events are logged, malformed messages counted and logged
 (throttled). SIGINT shuts down cleanly.
 """
 import argparse
@@ -24,6 +33,7 @@ from typing import List, Optional
 from scafusion_ros import params as P
 from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
                                     PipelineConfig)
+from scafusion_ros.tf_input import TfInput, TfInputConfig
 from scafusion_ros.worker import InferenceWorker
 
 NODE_NAME = 'scafusion_node'
@@ -45,6 +55,15 @@ def _qos():
     return sensor, output
 
 
+def _optional_msg(module: str, name: str):
+    """Return the message class ``module.name``, or None when its package is not importable."""
+    import importlib
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):
+        return None
+
+
 def make_node_class():
     """Build the Node subclass lazily so that importing this module needs no rclpy."""
     from diagnostic_msgs.msg import DiagnosticArray
@@ -55,6 +74,10 @@ def make_node_class():
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
     from std_msgs.msg import Float64
     from visualization_msgs.msg import MarkerArray
+
+    # no wheels on PyPI: built by `make` (interfaces/), system packages on a ROS install
+    TFMessage = _optional_msg('tf2_msgs.msg', 'TFMessage')
+    Detection3DArray = _optional_msg('vision_msgs.msg', 'Detection3DArray')
 
     class ScafusionNode(Node):
         """The detector node; ``model`` may be injected (tests), else loaded from params."""
@@ -75,7 +98,8 @@ def make_node_class():
             self.pipeline = DetectionPipeline(
                 self.model, self.cfg, self.p['device'],
                 clock=lambda: self.get_clock().now().nanoseconds)
-            self.outputs = OutputBuilder(self.cfg)
+            self.outputs = OutputBuilder(self.cfg, detections3d=Detection3DArray is not None)
+            self.tf = TfInput(TfInputConfig.from_params(self.p), self.pipeline)
             self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
             self.skipped_no_subscriber = 0
             self.published = 0
@@ -113,10 +137,12 @@ def make_node_class():
             pub_ev = PublisherEventCallbacks(incompatible_qos=self._pub_incompatible)
             self.subs = [
                 self.create_subscription(PointCloud2, p['input.pointcloud'], self._on_cloud,
-                                         sensor(1), event_callbacks=sub_ev),
-                self.create_subscription(Odometry, p['input.odometry'], self._on_odom,
-                                         sensor(int(p['odom_qos_depth'])),
-                                         event_callbacks=sub_ev)]
+                                         sensor(1), event_callbacks=sub_ev)]
+            if p['odometry_source'] == 'odom':
+                self.subs.append(self.create_subscription(
+                    Odometry, p['input.odometry'], self._on_odom,
+                    sensor(int(p['odom_qos_depth'])), event_callbacks=sub_ev))
+            self._setup_tf(sub_ev)
             compressed = bool(p['use_compressed_images'])
             for i, cam in enumerate(self.cfg.cameras):
                 topic = p[f'cameras.{cam.name}.image_topic']
@@ -137,9 +163,43 @@ def make_node_class():
                                                     output(1), event_callbacks=pub_ev)
             self.pub_objects = self.create_publisher(PointCloud2, '~/output/objects', output(1),
                                                      event_callbacks=pub_ev)
+            self.pub_detections = None
+            if Detection3DArray is not None:
+                self.pub_detections = self.create_publisher(
+                    Detection3DArray, '~/output/detections', output(1), event_callbacks=pub_ev)
+            else:
+                self.get_logger().warning(
+                    'vision_msgs is not importable: ~/output/detections is not published '
+                    '(make builds it into .venv; on ROS 2: ros-jazzy-vision-msgs)')
             self.pub_debug = {s: self.create_publisher(Float64, f'~/debug/{s}_ms', output(1))
                               for s in DEBUG_STAGES}
             self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', output(10))
+
+        def _setup_tf(self, sub_ev):
+            from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
+                                   ReliabilityPolicy)
+            if not self.p['tf.enabled']:
+                return
+            if TFMessage is None:
+                self.get_logger().error(
+                    'tf.enabled but tf2_msgs is not importable: extrinsics from the parameters'
+                    + (', and no odometry (odometry_source tf)'
+                       if self.p['odometry_source'] == 'tf' else ''))
+                return
+
+            def qos(depth, durability):
+                return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                  reliability=ReliabilityPolicy.RELIABLE, durability=durability)
+            self.subs.append(self.create_subscription(
+                TFMessage, '/tf_static', lambda m: self._on_tf(m, True),
+                qos(1, DurabilityPolicy.TRANSIENT_LOCAL), event_callbacks=sub_ev))
+            self.subs.append(self.create_subscription(
+                TFMessage, '/tf', lambda m: self._on_tf(m, False),
+                qos(100, DurabilityPolicy.VOLATILE), event_callbacks=sub_ev))
+
+        def _log_tf(self):
+            for level, text in self.tf.take_warnings():
+                (self.get_logger().info if level == 'info' else self.get_logger().warning)(text)
 
         def _sub_incompatible(self, event):
             self.get_logger().error(
@@ -152,8 +212,8 @@ def make_node_class():
                 f'{event.last_policy_kind})')
 
         def _has_subscribers(self) -> bool:
-            return any(pub.get_subscription_count() > 0 for pub in (
-                self.pub_markers, self.pub_hazard, self.pub_objects))
+            return any(pub is not None and pub.get_subscription_count() > 0 for pub in (
+                self.pub_markers, self.pub_hazard, self.pub_objects, self.pub_detections))
 
         def _after_input(self):
             n = sum(self.pipeline.stats['malformed'].values())
@@ -173,11 +233,20 @@ def make_node_class():
 
         # ----------------------------------------------------------- callbacks
         def _on_cloud(self, msg):
+            self.tf.before_cloud(_frame_id(msg))
+            self._log_tf()
             self._submit(self.pipeline.on_cloud(msg))
             self._after_input()
 
         def _on_image(self, i, msg):
+            self.tf.before_image(i, _frame_id(msg))
+            self._log_tf()
             self._submit(self.pipeline.on_image(i, msg))
+            self._after_input()
+
+        def _on_tf(self, msg, static):
+            self.tf.on_tf(msg, static)
+            self._log_tf()
             self._after_input()
 
         def _on_info(self, i, msg):
@@ -204,6 +273,8 @@ def make_node_class():
                 self.pub_markers.publish(msgs['markers'])
                 self.pub_hazard.publish(msgs['hazard_map'])
                 self.pub_objects.publish(msgs['objects'])
+                if self.pub_detections is not None:
+                    self.pub_detections.publish(msgs['detections'])
                 for s in DEBUG_STAGES:
                     self.pub_debug[s].publish(Float64(data=float(timings.get(s, 0.0))))
                 self.published += 1
@@ -216,7 +287,7 @@ def make_node_class():
             return {'model': self.model_name, 'dropped': self.worker.dropped,
                     'skipped_no_subscriber': self.skipped_no_subscriber,
                     'published': self.published, 'sync_mode': self.cfg.sync_mode,
-                    'worker_errors': self.worker.errors}
+                    'worker_errors': self.worker.errors, **self.tf.diagnostics()}
 
         def _publish_diagnostics(self):
             msg = self.outputs.diagnostics(
@@ -233,6 +304,8 @@ def make_node_class():
                 with self._pub_lock:
                     self.pub_markers.publish(msgs['markers'])
                     self.pub_hazard.publish(msgs['hazard_map'])
+                    if self.pub_detections is not None:
+                        self.pub_detections.publish(msgs['detections'])
                 self.get_logger().warning('no point cloud for '
                                           f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
 
@@ -241,6 +314,14 @@ def make_node_class():
             self.worker.stop()
 
     return ScafusionNode
+
+
+def _frame_id(msg) -> str:
+    """Header frame of a message ('' when it has none: the pipeline counts it malformed)."""
+    try:
+        return str(msg.header.frame_id)
+    except AttributeError:
+        return ''
 
 
 def build_argparser() -> argparse.ArgumentParser:

@@ -5,6 +5,9 @@ Definitions (default, description, read-only) are used by the node and by offlin
 Names are dotted (``hazard.resolution``), as ROS 2 flattens nested YAML keys. Cameras are
 listed by name in ``cameras.names``; camera ``c`` reads ``cameras.c.image_topic``,
 ``cameras.c.camera_info_topic`` and ``cameras.c.T_base_camera`` (16 floats, row-major 4x4).
+Extrinsics come from TF when ``tf.enabled`` and the transform exists (the matrices are the
+fallback); odometry from ``input.odometry`` or, with ``odometry_source: tf``, from
+``tf.odom_frame -> base_frame``.
 Per-class score thresholds are ``score_threshold.<class>`` with ``score_threshold.default``
 for the other classes. ``use_sim_time`` is rclpy's own parameter (set it in the YAML or on the
 command line); it is not declared here.
@@ -52,6 +55,14 @@ PARAMS: List[ParamDef] = [
              '|y|) are dropped, as LoadPointsFromMultiSweeps'),
     ParamDef('T_base_lidar', list(IDENTITY16), 'base_link <- lidar, 16 floats row-major', True),
     ParamDef('base_frame', 'base_link', 'odometry child frame (the rig frame)', True),
+    ParamDef('tf.enabled', True, 'take LiDAR and camera extrinsics from /tf_static and /tf '
+             '(base_frame <- the cloud / image frame) when present; T_base_lidar and '
+             'cameras.<c>.T_base_camera are the fallback', True),
+    ParamDef('tf.odom_frame', 'odom', 'parent frame of the TF odometry (odometry_source tf)',
+             True),
+    ParamDef('tf.cache_time', 10.0, 'seconds of /tf history kept', True),
+    ParamDef('odometry_source', 'odom', 'odom (the input.odometry topic) or tf (tf.odom_frame '
+             '-> base_frame on /tf)', True),
     ParamDef('output_frame', '', 'frame of the outputs: empty = the cloud frame, or the base '
              'frame (boxes moved with T_base_lidar)'),
     ParamDef('marker.lifetime', 0.3, 'seconds; markers vanish if the node stops (2-3 periods)'),
@@ -155,6 +166,10 @@ def validate(p: Dict[str, Any]) -> None:
         raise ValueError('marker.mode must be replace or deleteall')
     for key in ['T_base_lidar'] + [f'cameras.{c}.T_base_camera' for c in p['cameras.names']]:
         matrix(p[key], key)
+    if p['odometry_source'] not in ('odom', 'tf'):
+        raise ValueError(f'odometry_source must be odom or tf, got {p["odometry_source"]!r}')
+    if p['odometry_source'] == 'tf' and not p['tf.enabled']:
+        raise ValueError('odometry_source tf needs tf.enabled true')
     if float(p['max_camera_lidar_delay']) <= 0:
         raise ValueError('max_camera_lidar_delay must be > 0')
 

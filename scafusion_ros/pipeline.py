@@ -264,6 +264,40 @@ class DetectionPipeline:
         self.poses.add(sample)
         return None
 
+    def on_pose(self, stamp_ns: int, pose: np.ndarray) -> None:
+        """Odometry as a pose ``odom <- base`` (4, 4) at ``stamp_ns`` (from TF)."""
+        try:
+            stamp = int(stamp_ns)
+            pose = np.asarray(pose, np.float64)
+            if stamp < 0 or pose.shape != (4, 4) or not np.isfinite(pose).all():
+                raise ValueError(f'pose at {stamp} ns: need stamp >= 0 and a finite (4, 4)')
+        except (TypeError, ValueError) as e:
+            self._bad('odom', e)
+            return None
+        self._arrive('odom', stamp)
+        self.poses.add(stamp, pose)
+        return None
+
+    def set_extrinsics(self, T_base_lidar: Optional[np.ndarray] = None,
+                       cameras: Optional[Dict[int, np.ndarray]] = None) -> bool:
+        """Replace ``T_base_lidar`` and/or ``T_base_camera`` of cameras ``{index: (4, 4)}``.
+
+        Used when TF provides the extrinsics; frames built afterwards use them. Return True
+        when a value changed.
+        """
+        changed = False
+        with self._lock:
+            if T_base_lidar is not None and not np.array_equal(T_base_lidar,
+                                                               self.cfg.T_base_lidar):
+                self.cfg.T_base_lidar = np.array(T_base_lidar, np.float64)
+                changed = True
+            for i, T in (cameras or {}).items():
+                cam = self.cfg.cameras[i]
+                if T is not None and not np.array_equal(T, cam.T_base_camera):
+                    cam.T_base_camera = np.array(T, np.float64)
+                    changed = True
+        return changed
+
     def on_camera_info(self, index: int, msg) -> None:
         """Take the CameraInfo of camera ``index`` (intrinsics cached; the newest wins)."""
         try:
@@ -516,32 +550,44 @@ def _as_rgb8(img: np.ndarray) -> np.ndarray:
 class OutputBuilder:
     """Messages of one :class:`Result` for a backend (rclpy classes or a rosbags typestore).
 
-    ``build`` returns ``{'markers', 'hazard_map', 'objects'}``; ``clear`` the messages that
-    remove every box (LiDAR timeout); ``diagnostics`` a ``DiagnosticArray``.
+    ``build`` returns ``{'markers', 'hazard_map', 'objects'}`` (+ ``'detections'``, a
+    ``vision_msgs/Detection3DArray``, when ``detections3d``: the backend must know vision_msgs);
+    ``clear`` the messages that remove every box (LiDAR timeout); ``diagnostics`` a
+    ``DiagnosticArray``.
     """
 
-    def __init__(self, cfg: PipelineConfig, backend=None, label_map=None):
+    def __init__(self, cfg: PipelineConfig, backend=None, label_map=None,
+                 detections3d: bool = False):
         from msg_adapters.backend import get_backend
         from msg_adapters.markers import MarkerPublisherState
         self.cfg = cfg
         self.backend = get_backend(backend)
         self.markers = MarkerPublisherState(cfg.marker, self.backend)
         self.label_map = label_map
+        self.detections3d = bool(detections3d)
 
     def build(self, res: Result) -> dict:
         """Markers, hazard map and detection table, stamped with the cloud stamp."""
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         d = res.detections
-        return {'markers': self.markers.build(d),
-                'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend),
-                'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
+        out = {'markers': self.markers.build(d),
+               'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend),
+               'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
+        if self.detections3d:
+            from msg_adapters.vision import detection3d_array_msg
+            out['detections'] = detection3d_array_msg(d, self.backend)
+        return out
 
     def clear(self, frame_id: str, stamp_ns: int) -> dict:
         """Messages that delete every published box and empty the hazard map."""
         from msg_adapters.hazards import hazard_grid_msg
         empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
-        return {'markers': self.markers.clear(frame_id, stamp_ns),
-                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend)}
+        out = {'markers': self.markers.clear(frame_id, stamp_ns),
+               'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend)}
+        if self.detections3d:
+            from msg_adapters.vision import detection3d_array_msg
+            out['detections'] = detection3d_array_msg(empty, self.backend)
+        return out
 
     def diagnostics(self, pipe: DetectionPipeline, stamp_ns: int, extra: Optional[dict] = None,
                     timings: Optional[dict] = None, max_ms: float = 5000.0, name: str =
