@@ -1,0 +1,258 @@
+"""scafusion_node over real DDS: TF input and ~/output/detections (vision_msgs).
+
+Needs rclpy and the tf2_msgs / vision_msgs type support that ``make`` builds into .venv (on a
+ROS 2 install: the system packages); skips cleanly without them. Each test runs in its own
+DDS domain so parallel runs on the machine do not cross-talk.
+"""
+import os
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from msg_adapters.detections import Detections
+from scafusion_ros import params as P
+from test_node_pipeline import CFG, cloud, image, info, NS, odom, T0
+
+pytestmark = pytest.mark.ros
+rclpy = pytest.importorskip('rclpy')
+pytest.importorskip('tf2_msgs.msg', reason='tf2_msgs type support not built (make builds it)')
+pytest.importorskip('vision_msgs.msg',
+                    reason='vision_msgs type support not built (make builds it)')
+
+IDENTITY16 = [float(v) for v in np.eye(4).reshape(-1)]
+
+
+class BoxModel:
+    """Fake SCAFusion: three fixed boxes per frame."""
+
+    cfg = CFG
+    BOXES = [[5.0, 2.0, 0.4, 2.0, 1.0, 0.8, 0.3, 0.0, 0.0],
+             [-3.0, 7.5, 0.1, 4.0, 3.0, 0.2, -2.9, 0.0, 0.0],
+             [10.0, -4.0, 0.3, 1.5, 1.5, 0.6, 1.2, 0.0, 0.0]]
+
+    def __call__(self, batch):
+        return [Detections(self.BOXES, [0.9, 0.6, 0.45], [0, 1, 0], CFG.class_names)]
+
+
+@pytest.fixture
+def ctx():
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    c = rclpy.context.Context()
+    rclpy.init(context=c, domain_id=random.randint(120, 220),
+               args=['--ros-args', '--params-file', P.default_config_path()])
+    yield c
+    rclpy.shutdown(context=c)
+
+
+class Spinner:
+    """Spin nodes in a thread until ``stop()`` (joins before shutting the executor down)."""
+
+    def __init__(self, ctx, nodes):
+        from rclpy.executors import MultiThreadedExecutor
+        self.ex = MultiThreadedExecutor(num_threads=3, context=ctx)
+        for n in nodes:
+            self.ex.add_node(n)
+        self._stop = threading.Event()
+        self.th = threading.Thread(target=self._run, daemon=True)
+        self.th.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def stop(self):
+        self._stop.set()
+        self.th.join(10)
+        self.ex.shutdown()
+
+
+def wait_for(cond, timeout=20.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def make_node(ctx, name, overrides):
+    from rclpy.parameter import Parameter
+    from scafusion_ros.node import make_node_class, NODE_NAME
+    node = make_node_class()(model=BoxModel(), context=ctx, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()],
+        **({} if name == NODE_NAME else {'namespace': name}))
+    return node
+
+
+def test_tf_publisher_and_parameters_agree(ctx):
+    """Node A: wrong matrices + the rig on /tf_static, odometry on /tf; node B: parameters."""
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from msg_adapters.tf import tf_message
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+    from tf2_msgs.msg import TFMessage
+    p = P.load()
+    T_bl = P.matrix(p['T_base_lidar'])
+    T_bc = P.matrix(p['cameras.front.T_base_camera'])
+    common = {'evaluation_mode': True, 'input.pointcloud': '/tfdds/cloud',
+              'input.odometry': '/tfdds/odom', 'cameras.front.image_topic': '/tfdds/image',
+              'cameras.front.camera_info_topic': '/tfdds/info'}
+    a = make_node(ctx, 'from_tf', dict(common, **{
+        'T_base_lidar': IDENTITY16, 'cameras.front.T_base_camera': IDENTITY16,
+        'odometry_source': 'tf'}))
+    b = make_node(ctx, 'from_params', dict(common, **{
+        'tf.enabled': False, 'T_base_lidar': [float(v) for v in T_bl.reshape(-1)],
+        'cameras.front.T_base_camera': [float(v) for v in T_bc.reshape(-1)]}))
+    frames = {'a': [], 'b': []}
+    # capture the frames (no inference needed here)
+    a._submit = lambda fr: fr is None or frames['a'].append(fr)
+    b._submit = lambda fr: fr is None or frames['b'].append(fr)
+    src = Node('rig', context=ctx)
+    static_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub_static = src.create_publisher(TFMessage, '/tf_static', static_qos)
+    pub_tf = src.create_publisher(TFMessage, '/tf', 100)
+    pubs = {'cloud': src.create_publisher(PointCloud2, '/tfdds/cloud', 10),
+            'odom': src.create_publisher(Odometry, '/tfdds/odom', 10),
+            'image': src.create_publisher(Image, '/tfdds/image', 10),
+            'info': src.create_publisher(CameraInfo, '/tfdds/info', 10)}
+    # static: base_link <- lidar, and base_link <- mast <- camera (a chain, as a URDF gives)
+    T_bm = np.eye(4)
+    T_bm[:3, 3] = [0.2, 0.0, 1.0]
+    pub_static.publish(tf_message([('base_link', 'lidar', T_bl), ('base_link', 'mast', T_bm),
+                                   ('mast', 'camera', np.linalg.inv(T_bm) @ T_bc)], T0))
+    sp = Spinner(ctx, [a, b, src])
+    try:
+        assert wait_for(lambda: all(pub.get_subscription_count() >= 2
+                                    for pub in pubs.values() if pub is not pubs['odom'])
+                        and pubs['odom'].get_subscription_count() >= 1
+                        and pub_tf.get_subscription_count() >= 1)
+        assert wait_for(lambda: a.tf.buffer.can_transform('base_link', 'camera'))
+        for k in range(12):
+            t = T0 + k * NS // 10
+            x, yaw = 0.3 * k / 10, 0.05 * k / 10
+            o = odom(t, x=x, yaw=yaw)
+            pubs['odom'].publish(o)
+            Tp = np.eye(4)
+            Tp[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+            Tp[0, 3] = x
+            pub_tf.publish(tf_message([('odom', 'base_link', Tp)], t))
+            if k >= 2:
+                pubs['info'].publish(info(t - NS // 50))
+                pubs['image'].publish(image(t - NS // 50))
+                time.sleep(0.05)
+                pubs['cloud'].publish(cloud(t, seed=k))
+            time.sleep(0.05)
+        assert wait_for(lambda: len(frames['a']) >= 8 and len(frames['b']) >= 8)
+    finally:
+        sp.stop()
+    np.testing.assert_allclose(a.pipeline.cfg.T_base_lidar, T_bl, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.pipeline.cfg.cameras[0].T_base_camera, T_bc, rtol=0,
+                               atol=1e-9)
+    assert a.tf.source == {'lidar': 'tf', 'camera:front': 'tf'}
+    fa = {f.stamp_ns: f for f in frames['a']}
+    fb = {f.stamp_ns: f for f in frames['b']}
+    both = sorted(set(fa) & set(fb))
+    assert len(both) >= 6
+    compared = 0
+    for s in both:
+        ra, rb = fa[s], fb[s]
+        assert ra.reasons == rb.reasons
+        if 'no_odometry' in ra.reasons or ra.camera_mask[0] == 0:
+            continue
+        compared += 1
+        np.testing.assert_allclose(ra.camera2lidar[0], rb.camera2lidar[0], rtol=0, atol=1e-9)
+        assert len(ra.past) == len(rb.past)
+        for (la, _, Ta), (lb, _, Tb) in zip(ra.past, rb.past):
+            assert la == lb
+            np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9)
+    assert compared >= 4
+    for t in (T0 + NS // 2, T0 + 9 * NS // 10):       # odometry from /tf == /odom
+        np.testing.assert_allclose(a.pipeline.poses.lookup(t), b.pipeline.poses.lookup(t),
+                                   rtol=0, atol=1e-9)
+    diag = a.diagnostics_extra()
+    assert diag['extrinsics_lidar'] == 'tf' and diag['tf_missing'] == ''
+    assert diag['odometry_source'] == 'tf' and int(diag['tf_pose_samples']) >= 10
+    for n in (a, b, src):
+        if hasattr(n, 'shutdown'):
+            n.shutdown()
+        n.destroy_node()
+
+
+def test_missing_transform_is_a_diagnostic_not_a_crash(ctx):
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+    node = make_node(ctx, 'no_tf', {'evaluation_mode': True, 'input.pointcloud': '/notf/cloud'})
+    src = Node('src', context=ctx)
+    pub = src.create_publisher(PointCloud2, '/notf/cloud', 10)
+    sp = Spinner(ctx, [node, src])
+    try:
+        assert wait_for(lambda: pub.get_subscription_count() >= 1)
+        for k in range(3):
+            pub.publish(cloud(T0 + k * NS // 10, frame='velodyne'))
+            time.sleep(0.1)
+        assert wait_for(lambda: node.published >= 1)
+    finally:
+        sp.stop()
+    d = node.diagnostics_extra()
+    assert d['extrinsics_lidar'] == 'parameters' and d['frame_lidar'] == 'velodyne'
+    assert 'base_link <- velodyne' in d['tf_missing']
+    assert node.worker.errors == 0
+    node.shutdown()
+    node.destroy_node()
+    src.destroy_node()
+
+
+def test_detection3d_array_subscriber_receives_what_the_markers_show(ctx):
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from vision_msgs.msg import Detection3DArray
+    from visualization_msgs.msg import MarkerArray
+    from msg_adapters.markers import box_corners, LINE_LIST, TEXT_VIEW_FACING
+    from msg_adapters.vision import read_detection3d_array
+    node = make_node(ctx, 'scafusion_node', {
+        'input.pointcloud': '/det3d/cloud', 'score_threshold.default': 0.5})
+    rec = Node('rec', context=ctx)
+    got = {'markers': {}, 'dets': {}}
+    q = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE)
+
+    def stamp(m):
+        return m.header.stamp.sec * NS + m.header.stamp.nanosec
+    rec.create_subscription(MarkerArray, '/scafusion_node/output/markers',
+                            lambda m: got['markers'].setdefault(
+                                stamp(m.markers[0]) if m.markers else -1, m), q)
+    rec.create_subscription(Detection3DArray, '/scafusion_node/output/detections',
+                            lambda m: got['dets'].setdefault(stamp(m), m), q)
+    pub = rec.create_publisher(PointCloud2, '/det3d/cloud', 10)
+    sp = Spinner(ctx, [node, rec])
+    try:
+        assert wait_for(lambda: pub.get_subscription_count() >= 1 and
+                        node.pub_detections.get_subscription_count() >= 1)
+        for k in range(3):
+            pub.publish(cloud(T0 + k * NS // 10))
+            time.sleep(0.3)
+        assert wait_for(lambda: len(set(got['dets']) & set(got['markers'])) >= 2)
+    finally:
+        sp.stop()
+    for s in sorted(set(got['dets']) & set(got['markers'])):
+        arr, ma = got['dets'][s], got['markers'][s]
+        assert arr.header.frame_id == 'lidar'
+        wires = [m for m in ma.markers if m.type == LINE_LIST and m.action == 0]
+        texts = [m for m in ma.markers if m.type == TEXT_VIEW_FACING and m.action == 0]
+        assert len(arr.detections) == len(wires) == len(texts) == 2   # score 0.45 is below
+        dets = read_detection3d_array(arr, CFG.class_names)
+        for k, d in enumerate(arr.detections):
+            hyp = d.results[0].hypothesis
+            name, score = texts[k].text.split()
+            assert hyp.class_id == name == wires[k].ns
+            assert f'{hyp.score:.2f}' == score
+            pts = {tuple(np.round([p.x, p.y, p.z], 4)) for p in wires[k].points}
+            assert pts == {tuple(np.round(c, 4)) for c in box_corners(dets.boxes[k:k + 1])[0]}
+    node.shutdown()
+    node.destroy_node()
+    rec.destroy_node()
