@@ -187,7 +187,11 @@ class TfBuffer:
     def add_message(self, msg, static: bool = False) -> List[Tuple[str, str, int]]:
         """Add every transform of a TFMessage; return the ``(parent, child, stamp)`` added."""
         added = []
-        for tr in getattr(msg, 'transforms', None) or []:
+        try:
+            transforms = list(getattr(msg, 'transforms', None) or [])
+        except TypeError:
+            transforms = [msg]          # not a sequence: counted as one malformed transform
+        for tr in transforms:
             try:
                 parent, child, stamp, T = transform_to_matrix(tr)
                 self.add(parent, child, T, stamp, static)

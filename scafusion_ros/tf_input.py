@@ -94,7 +94,10 @@ class TfInput:
             self._resets = self.pipeline.stats['resets']
             self._jump()
         if not static:
-            stamps = [_stamp(tr) for tr in getattr(msg, 'transforms', None) or []]
+            try:
+                stamps = [_stamp(tr) for tr in getattr(msg, 'transforms', None) or []]
+            except TypeError:
+                stamps = []
             stamps = [s for s in stamps if s is not None]
             tol = int(self.cfg.time_jump_tolerance_s * 1e9)
             if stamps and self._newest_dynamic is not None and \

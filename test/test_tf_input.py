@@ -199,3 +199,21 @@ def test_odometry_from_tf_missing_chain_reported():
     assert len(pipe.poses) == 0
     d = tf.diagnostics()
     assert 'no transform odom <- base_link' in d['tf_odometry_missing']
+
+
+def test_tf_input_survives_garbage():
+    from msg_adapters.backend import get_backend
+    pipe, _ = make_pipeline(params={'odometry_source': 'tf'})
+    tf = TfInput(TfInputConfig(odometry_source='tf'), pipe)
+    Junk = type('Junk', (), {'transforms': 7})
+    header = get_backend(None).new('std_msgs/msg/Header')
+    for junk in (None, 3, 'x', object(), header, Junk(),
+                 TS.types['tf2_msgs/msg/TFMessage'](transforms=[None, 3, header])):
+        for static in (True, False):
+            assert tf.on_tf(junk, static) == 0
+    for frame in (None, 3, '', '/lidar'):
+        tf.before_cloud(frame)
+        tf.before_image(0, frame)
+        tf.before_image(5, frame)
+    assert tf.buffer.malformed == 2 * (1 + 3) and tf.buffer.frames == []
+    assert 'extrinsics_lidar' in tf.diagnostics()
