@@ -121,3 +121,31 @@ def test_interface_definitions_and_colcon_ignore():
         cmake = (IFACES / pkg / 'CMakeLists.txt').read_text()
         assert f'"msg/{msg}.msg"' in cmake
     assert (IFACES / 'COLCON_IGNORE').is_file()
+
+
+# RIHS01 type hashes of the stock Jazzy types (what `ros2 topic info -v` reports for /tf of
+# robot_state_publisher, and published tables of vision_msgs hashes): identical definitions
+# give identical hashes, so the types built from interfaces/ are the stock ones on the wire.
+STOCK_HASHES = {
+    'tf2_msgs/msg/TFMessage':
+        'RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087',
+    'vision_msgs/msg/Detection3DArray':
+        'RIHS01_793f5eab9595ac1c0da07873cc859db42eae51f0ee76056db8562515d830e018',
+}
+
+
+@pytest.mark.parametrize('typename', sorted(STOCK_HASHES))
+def test_built_type_hash_is_the_stock_one(typename):
+    import json
+    import os
+    import sys
+    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    for prefix in prefixes + [sys.prefix]:
+        f = Path(prefix) / 'share' / f'{typename}.json'
+        if f.is_file():
+            break
+    else:
+        pytest.skip(f'{typename} type description not installed (make builds it)')
+    desc = json.loads(f.read_text())
+    got = {h['type_name']: h['hash_string'] for h in desc['type_hashes']}
+    assert got[typename] == STOCK_HASHES[typename]
