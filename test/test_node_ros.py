@@ -97,6 +97,20 @@ def test_play_node_record(ros_context, tmp_path):
     assert 'rate_cloud_hz' in keys and 'dropped' in keys and 'malformed_cloud' in keys
     assert node.worker.errors == 0 and node.pipeline.stats['process_errors'] == 0
     assert node.pipeline.stats['received']['cloud'] >= 5
+    try:
+        import tf2_msgs.msg  # noqa: F401 (built by make; the player then republishes /tf_static)
+    except ImportError:
+        pass
+    else:
+        # the bag's /tf_static gave the extrinsics, equal to the rig parameters it was made with
+        from scafusion_ros import params as P
+        p = P.load()
+        assert node.tf.source == {'lidar': 'tf', 'camera:front': 'tf'}, node.tf.missing
+        np.testing.assert_allclose(node.pipeline.cfg.T_base_lidar, P.matrix(p['T_base_lidar']),
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(node.pipeline.cfg.cameras[0].T_base_camera,
+                                   P.matrix(p['cameras.front.T_base_camera']), rtol=0,
+                                   atol=1e-9)
     node.destroy_node()
     rec.destroy_node()
     pnode.destroy_node()
