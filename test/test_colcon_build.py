@@ -51,6 +51,10 @@ def test_colcon_build_installs_an_ament_python_package(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     inst = ws / 'install' / PKG
+    # interfaces/ (tf2_msgs, vision_msgs subsets for pip installs) is COLCON_IGNOREd: a ROS 2
+    # workspace keeps the system packages
+    for iface in ('tf2_msgs', 'vision_msgs'):
+        assert not (ws / 'install' / iface).exists() and not (ws / 'build' / iface).exists()
     share = inst / 'share' / PKG
     assert (inst / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
     for rel in ('package.xml', 'config/scafusion_node.yaml',
