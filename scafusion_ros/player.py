@@ -1,15 +1,16 @@
 """``scafusion play BAG [--rate R] [--loop]``: publish a bag into the live ROS graph.
 
-What ``ros2 bag play --clock`` does, with rclpy only (ros.md §5.3): one publisher per topic
-of the native rclpy type (types rclpy cannot import, e.g. ``tf2_msgs`` where ``make`` did not
+What ``ros2 bag play --clock`` does, with rclpy only (ros.md §5.3): one publisher per topic of
+the native rclpy type (types rclpy cannot import, e.g. ``tf2_msgs`` where ``make`` did not
 build it, are skipped with a warning), offering the recorded QoS when every recorded publisher
 of the topic agrees on reliability and durability (else the rosbag2 default: reliable,
 volatile), depth 10. The raw CDR bytes of each message are republished as they are
-(``Publisher.publish(bytes)``: no deserialisation). ``/clock`` (rosgraph_msgs/Clock) carries the bag time before every message,
-so nodes with ``use_sim_time`` follow the bag. Before playing, the player waits (bounded) for
-a subscriber on each of ``--wait-for`` (default: the bag's sensor topics) so the first
-messages are not lost. ``--rate 0`` plays as fast as possible; ``--loop`` restarts at the end
-(stamps and /clock jump back: subscribers see a time jump).
+(``Publisher.publish(bytes)``: no deserialisation). ``/clock`` (rosgraph_msgs/Clock) carries
+the bag time before every message, so nodes with ``use_sim_time`` follow the bag. Before
+playing, the player waits (bounded) for a subscriber on each of ``--wait-for`` (default: the
+bag's sensor topics) so the first messages are not lost. ``--rate 0`` plays as fast as
+possible; ``--loop`` restarts at the end (stamps and /clock jump back: subscribers see a time
+jump).
 """
 import argparse
 import importlib
