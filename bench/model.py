@@ -24,7 +24,9 @@ lunar-lite only:
   encoder on the pure-torch neighbour-table path (the CPU path before the C kernels),
   interleaved with the default path.
 - ``contended_over_quiet``: forward with one busy process pinned to CPU 0 beside it, over the
-  quiet forward (blocks alternated).
+  quiet forward (alternated), with the OpenMP spin bound the node uses (``GOMP_SPINCOUNT``
+  3000); ``contended_omp_default`` / ``contended_omp_passive`` / ``contended_1_thread`` the
+  same with libgomp's default spinning, with passive waits, and with one torch thread.
 - ``train_cost_gemm_gflop_per_sample``: one training iteration of the full SCAFusion (forward,
   backward, AdamW step, batch 2) times ``gemm_gflops``, per sample; the same on the torch-table
   path as ``train_cost_torch_table_gemm_gflop_per_sample`` and their ratio.
@@ -327,7 +329,8 @@ def run_contended(repeats):
     return {'contended_over_quiet': round(b / q, 3), 'quiet_forward_s': round(q, 4),
             'contended_forward_s': round(b, 4), 'runs_each': repeats,
             'torch_threads': torch.get_num_threads(),
-            'omp_wait_policy': os.environ.get('OMP_WAIT_POLICY', '')}
+            'omp_wait_policy': os.environ.get('OMP_WAIT_POLICY', ''),
+            'gomp_spincount': os.environ.get('GOMP_SPINCOUNT', '')}
 
 
 def run_train(repeats):
@@ -494,15 +497,18 @@ def main(argv=None):
         result['presets'][name] = _child(['--child', 'preset', f'{name}:{reps}'] + dev_arg)
     if dev == 'cpu':
         n = str(3 if quick else 5)
-        # as the node runs (OpenMP waits passive, see scafusion_ros/__init__.py), then with
-        # OpenMP's default spinning waits, then with one torch thread
-        env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
+        # as the node runs (libgomp spins 3000 iterations, see scafusion_ros/__init__.py),
+        # with libgomp's default spinning, passive waits, and one torch thread
+        env = {k: v for k, v in os.environ.items()
+               if k not in ('OMP_WAIT_POLICY', 'GOMP_SPINCOUNT')}
         result['contended'] = _child(['--child', 'contended', n],
-                                     env={**env, 'OMP_WAIT_POLICY': 'PASSIVE'})
+                                     env={**env, 'GOMP_SPINCOUNT': '3000'})
         result['contended_over_quiet'] = result['contended']['contended_over_quiet']
         result['contended_omp_default'] = _child(['--child', 'contended', n], env=env)
+        result['contended_omp_passive'] = _child(['--child', 'contended', n],
+                                                 env={**env, 'OMP_WAIT_POLICY': 'PASSIVE'})
         result['contended_1_thread'] = _child(['--child', 'contended', n],
-                                              env={**env, 'OMP_WAIT_POLICY': 'PASSIVE',
+                                              env={**env, 'GOMP_SPINCOUNT': '3000',
                                                    'SCAFUSION_BENCH_THREADS': '1'})
         result['train'] = _child(['--child', 'train', str(2 if quick else 3)])
         result['train_cost_gemm_gflop_per_sample'] = \

@@ -58,8 +58,10 @@ PARAMS: List[ParamDef] = [
              'see scafusion_core/onnx_deploy.py)', True),
     ParamDef('onnx_dir', '', 'runtime onnxruntime: folder of "scafusion export CKPT --onnx '
              'DIR" (empty = exported into a cache folder on first start, about 25 s)', True),
-    ParamDef('threads', 0, 'torch CPU threads for inference (0 = torch\'s default, one per '
-             'physical core: measured best on 2 cores, bench/model.py contended_*)', True),
+    ParamDef('threads', 0, 'torch CPU threads for inference: 0 = torch\'s default (one per '
+             'physical core; fastest on a quiet 2-core machine), 1 when the cores are shared '
+             'with busy processes (2-core lite: 0.33 -> 0.38 s quiet, 0.68 -> 0.40 s beside '
+             'a busy process; bench/model.py contended_*)', True),
     ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
     ParamDef('max_camera_lidar_delay', 0.12,
              'seconds; a camera whose newest frame is older than the cloud by this much is '

@@ -25,12 +25,14 @@ def test_threads_parameter_validates_and_sets_torch_threads():
         torch.set_num_threads(old)
 
 
-def test_node_package_selects_passive_openmp_waits_before_torch_loads():
-    env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
-    code = ('import scafusion_ros, os, torch; print(os.environ["OMP_WAIT_POLICY"])')
-    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True,
-                         check=True).stdout.split()
-    assert out[-1] == 'PASSIVE'
-    out = subprocess.run([sys.executable, '-c', code], env=dict(env, OMP_WAIT_POLICY='ACTIVE'),
-                         capture_output=True, text=True, check=True).stdout.split()
-    assert out[-1] == 'ACTIVE'               # an explicit choice is kept
+def test_node_package_bounds_openmp_spinning_before_torch_loads():
+    env = {k: v for k, v in os.environ.items() if k not in ('OMP_WAIT_POLICY', 'GOMP_SPINCOUNT')}
+    code = ('import scafusion_ros, os, torch; '
+            'print(os.environ.get("GOMP_SPINCOUNT"), os.environ.get("OMP_WAIT_POLICY"))')
+
+    def run(**extra):
+        return subprocess.run([sys.executable, '-c', code], env=dict(env, **extra),
+                              capture_output=True, text=True, check=True).stdout.split()[-2:]
+    assert run() == ['3000', 'None']
+    assert run(OMP_WAIT_POLICY='ACTIVE') == ['None', 'ACTIVE']   # an explicit choice is kept
+    assert run(GOMP_SPINCOUNT='100') == ['100', 'None']
