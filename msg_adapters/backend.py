@@ -82,6 +82,14 @@ class RclpyBackend:
             v = np.ascontiguousarray(v, dtype=dt)
             return array.array(_TYPECODES[dt], v.tobytes())
         base = ftype.split('[')[0]
+        if '[' not in ftype and base in ('byte', 'octet', 'uint8', 'int8'):
+            # a scalar byte field: rosidl wants bytes of length 1 (or an int for uint8)
+            if isinstance(v, (bytes, bytearray, memoryview)):
+                v = bytes(v)
+                if len(v) != 1:
+                    raise ValueError(f'scalar {ftype} field needs 1 byte, got {len(v)}')
+                return v if base in ('byte', 'octet') else v[0]
+            return v
         if isinstance(v, (bytes, bytearray, memoryview)):
             return np.frombuffer(v, _PRIM_DTYPES[base]).copy()
         return np.asarray(v, dtype=_PRIM_DTYPES[base])

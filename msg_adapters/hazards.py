@@ -83,10 +83,17 @@ def rasterize_hazards(dets: Detections, cfg: Optional[HazardGridConfig] = None) 
 
 
 def hazard_grid_msg(dets: Detections, cfg: Optional[HazardGridConfig] = None, backend=None,
-                    frame_id: Optional[str] = None, stamp_ns: Optional[int] = None):
-    """``nav_msgs/OccupancyGrid`` of :func:`rasterize_hazards` (rclpy or rosbags backend)."""
+                    frame_id: Optional[str] = None, stamp_ns: Optional[int] = None,
+                    fill: Optional[int] = None):
+    """``nav_msgs/OccupancyGrid`` of :func:`rasterize_hazards` (rclpy or rosbags backend).
+
+    ``fill`` (e.g. ``UNKNOWN`` for a blind sensor) sets every cell instead.
+    """
     cfg = cfg or HazardGridConfig()
-    grid = rasterize_hazards(dets, cfg)
+    if fill is None:
+        grid = rasterize_hazards(dets, cfg)
+    else:
+        grid = np.full(cfg.shape(), int(fill), np.int8)
     be = get_backend(backend)
     frame = frame_id or cfg.frame_id or dets.frame_id
     stamp = dets.stamp_ns if stamp_ns is None else stamp_ns

@@ -9,6 +9,7 @@ ROS and OpenCV name Bayer patterns differently: ROS ``bayer_rggb8`` is OpenCV ``
 ``bggr`` -> ``BayerRG``, ``gbrg`` -> ``BayerGR``, ``grbg`` -> ``BayerGB``.
 """
 import re
+from typing import Optional, Tuple
 
 import cv2
 import numpy as np
@@ -114,8 +115,55 @@ def _parse_format(fmt: str):
     return enc.strip() or None, codec, 'compressed rgb' not in rest.lower(), False
 
 
-def compressed_to_numpy(msg) -> np.ndarray:
-    """Decode a CompressedImage (jpeg/png, compressedDepth png): as :func:`image_to_numpy`."""
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def compressed_header_size(buf) -> Tuple[str, int, int]:
+    """``(codec, width, height)`` read from a JPEG (SOF marker) or PNG (IHDR) header.
+
+    ValueError when the data is neither, or the header is truncated. Reads only the header,
+    so the size can be checked before a (possibly huge) decode.
+    """
+    b = bytes(buf[:32]) if not isinstance(buf, (bytes, bytearray)) else bytes(buf[:32])
+    if b[:8] == b'\x89PNG\r\n\x1a\n':
+        if len(b) < 24 or b[12:16] != b'IHDR':
+            raise ValueError('CompressedImage: truncated PNG header')
+        w, h = int.from_bytes(b[16:20], 'big'), int.from_bytes(b[20:24], 'big')
+        return 'png', w, h
+    if b[:2] != b'\xff\xd8':
+        raise ValueError('CompressedImage: data is neither JPEG nor PNG')
+    data = memoryview(buf if isinstance(buf, (bytes, bytearray)) else bytes(buf))
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise ValueError('CompressedImage: corrupt JPEG marker stream')
+        marker = data[i + 1]
+        if marker == 0xFF:        # fill byte
+            i += 1
+            continue
+        if marker in (0x01,) or 0xD0 <= marker <= 0xD8:
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], 'big')
+        if marker in _SOF:
+            if i + 9 > n:
+                break
+            h = int.from_bytes(data[i + 5:i + 7], 'big')
+            w = int.from_bytes(data[i + 7:i + 9], 'big')
+            return 'jpeg', w, h
+        if marker == 0xDA or seg < 2:   # scan data before any frame header
+            break
+        i += 2 + seg
+    raise ValueError('CompressedImage: JPEG without a frame header (SOF)')
+
+
+def compressed_to_numpy(msg, max_pixels: Optional[int] = None,
+                        max_size: Optional[Tuple[int, int]] = None) -> np.ndarray:
+    """Decode a CompressedImage (jpeg/png, compressedDepth png): as :func:`image_to_numpy`.
+
+    With ``max_pixels`` (and / or ``max_size = (width, height)``) the size in the JPEG / PNG
+    header is checked *before* decoding (ValueError beyond it; other codecs are refused).
+    """
     try:
         fmt, data = msg.format, msg.data
     except AttributeError as e:
@@ -132,6 +180,16 @@ def compressed_to_numpy(msg) -> np.ndarray:
         buf = buf[12:]
     if buf.size == 0:
         raise ValueError('CompressedImage: empty data')
+    if max_pixels is not None or max_size is not None:
+        _, w, h = compressed_header_size(buf)
+        if w == 0 or h == 0:
+            raise ValueError(f'CompressedImage: header size {w}x{h} is empty')
+        if max_pixels is not None and w * h > int(max_pixels):
+            raise ValueError(f'CompressedImage: header size {w}x{h} exceeds {int(max_pixels)} '
+                             'pixels (not decoded)')
+        if max_size is not None and (w > max_size[0] or h > max_size[1]):
+            raise ValueError(f'CompressedImage: header size {w}x{h} exceeds '
+                             f'{max_size[0]}x{max_size[1]} (camera_info; not decoded)')
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f'CompressedImage: could not decode {codec} data (format {fmt!r})')

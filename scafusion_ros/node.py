@@ -17,8 +17,10 @@ Inference is skipped while nobody subscribes to markers, hazard map or objects, 
 (throttled). SIGINT shuts down cleanly.
 """
 import argparse
+import signal
 import sys
 import threading
+import time
 from typing import List, Optional
 
 from scafusion_ros import params as P
@@ -51,6 +53,7 @@ def make_node_class():
     from nav_msgs.msg import OccupancyGrid, Odometry
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+    from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
     from std_msgs.msg import Float64
@@ -72,9 +75,12 @@ def make_node_class():
                                          self.p['score_threshold.default'],
                                          f'score threshold of {c}'))
             self.cfg = PipelineConfig.from_params(self.p, self.model.cfg)
+            # stamps are checked against the node clock; the watchdog, camera wait and rates
+            # run on the monotonic wall clock (they must work when /clock stops)
             self.pipeline = DetectionPipeline(
                 self.model, self.cfg, self.p['device'],
-                clock=lambda: self.get_clock().now().nanoseconds)
+                clock=lambda: self.get_clock().now().nanoseconds,
+                watchdog_clock=time.monotonic_ns)
             self.outputs = OutputBuilder(self.cfg)
             self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
             self.skipped_no_subscriber = 0
@@ -84,8 +90,15 @@ def make_node_class():
             self._last_malformed = 0
             self._setup_io()
             self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
-            self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics)
-            self.create_timer(0.1, self._check_timeout)
+            # image decoding runs off the executor thread (newest image per camera wins)
+            self.decoders = [InferenceWorker(lambda m, i=i: self._decode(i, m), None,
+                                             name=f'scafusion-decode-{i}')
+                             for i in range(len(self.cfg.cameras))]
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics,
+                              clock=steady)
+            self.create_timer(0.1, self._check_timeout, clock=steady)
+            self.create_timer(0.02, self._poll, clock=steady)
             self.get_logger().info(
                 f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
                 f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
@@ -164,12 +177,15 @@ def make_node_class():
                     throttle_duration_sec=5.0)
 
         def _submit(self, frame):
-            if frame is None:
-                return
-            if not (self.p['evaluation_mode'] or self._has_subscribers()):
-                self.skipped_no_subscriber += 1
-                return
-            self.worker.submit(frame)
+            frames = ([frame] if frame is not None else []) + self.pipeline.poll()
+            for fr in frames:
+                if not (self.p['evaluation_mode'] or self._has_subscribers()):
+                    self.skipped_no_subscriber += 1
+                    continue
+                self.worker.submit(fr)
+
+        def _poll(self):
+            self._submit(None)
 
         # ----------------------------------------------------------- callbacks
         def _on_cloud(self, msg):
@@ -177,7 +193,16 @@ def make_node_class():
             self._after_input()
 
         def _on_image(self, i, msg):
-            self._submit(self.pipeline.on_image(i, msg))
+            self.decoders[i].submit(msg)
+
+        def _decode(self, i, msg):
+            try:
+                frame = self.pipeline.decode_image(i, msg)
+            except Exception as e:  # noqa: B902 (malformed: counted, logged, skipped)
+                self.pipeline._bad('image', e)
+                self._after_input()
+                return
+            self._submit(self.pipeline.ingest_image(i, frame))
             self._after_input()
 
         def _on_info(self, i, msg):
@@ -201,6 +226,9 @@ def make_node_class():
                 timings['pipeline_latency'] = (now - res.frame.stamp_ns) / 1e6
             self.last_timings = timings
             with self._pub_lock:
+                # never publish anything older than the last clear or than what went out
+                if not self.pipeline.admit(res.frame):
+                    return
                 self.pub_markers.publish(msgs['markers'])
                 self.pub_hazard.publish(msgs['hazard_map'])
                 self.pub_objects.publish(msgs['objects'])
@@ -216,29 +244,38 @@ def make_node_class():
             return {'model': self.model_name, 'dropped': self.worker.dropped,
                     'skipped_no_subscriber': self.skipped_no_subscriber,
                     'published': self.published, 'sync_mode': self.cfg.sync_mode,
-                    'worker_errors': self.worker.errors}
+                    'worker_errors': self.worker.errors,
+                    'image_decode_dropped': sum(d.dropped for d in self.decoders),
+                    'cloud_publishers': self.subs[0].get_publisher_count()}
 
         def _publish_diagnostics(self):
             msg = self.outputs.diagnostics(
                 self.pipeline, max(self.get_clock().now().nanoseconds, 0),
                 self.diagnostics_extra(), self.last_timings,
-                float(self.p['diagnostics.max_processing_time_ms']))
+                float(self.p['diagnostics.max_processing_time_ms']),
+                transport={'cloud_publishers': self.subs[0].get_publisher_count()})
             with self._pub_lock:
                 self.pub_diag.publish(msg)
 
         def _check_timeout(self):
-            if self.pipeline.check_timeout():
-                frame = self.cfg.output_frame or 'lidar'
-                msgs = self.outputs.clear(frame, max(self.get_clock().now().nanoseconds, 0))
-                with self._pub_lock:
-                    self.pub_markers.publish(msgs['markers'])
-                    self.pub_hazard.publish(msgs['hazard_map'])
-                self.get_logger().warning('no point cloud for '
-                                          f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
+            with self._pub_lock:
+                if not self.pipeline.check_timeout():
+                    return
+                # the epoch moved on: queued and in-flight frames will not be published
+                self.worker.discard_pending()
+                msgs = self.outputs.clear(self.pipeline.clear_frame_id(),
+                                          max(self.get_clock().now().nanoseconds, 0))
+                self.pub_markers.publish(msgs['markers'])
+                self.pub_hazard.publish(msgs['hazard_map'])
+                self.pub_objects.publish(msgs['objects'])
+            self.get_logger().warning('no point cloud for '
+                                      f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
 
-        def shutdown(self):
-            """Stop the worker (the running frame finishes first)."""
-            self.worker.stop()
+        def shutdown(self, timeout: float = 10.0):
+            """Stop the decoders and the worker (the running frame finishes first)."""
+            for d in self.decoders:
+                d.stop(timeout)
+            self.worker.stop(timeout)
 
     return ScafusionNode
 
@@ -271,9 +308,16 @@ def ros_args(opts, extra: List[str]) -> List[str]:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Run the node until SIGINT; return the exit code."""
+    """Run the node until SIGINT / SIGTERM; return the exit code (0 on a signal).
+
+    rclpy's signal handler is not installed: it shuts the context down under a running
+    executor (``RCLError: failed to initialize wait set``). Our handler only sets a flag;
+    the loop spins in 0.1 s steps, then stops the decoders and the worker (at most 1 s for
+    a running frame), destroys the node and shuts rclpy down.
+    """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
     argv = list(sys.argv[1:] if argv is None else argv)
     if '--ros-args' in argv:
         k = argv.index('--ros-args')
@@ -281,14 +325,19 @@ def main(argv: Optional[List[str]] = None) -> int:
     else:
         own, extra = argv, []
     opts = build_argparser().parse_args(own)
-    rclpy.init(args=ros_args(opts, extra))
+    stop = threading.Event()
+    old = {sig: signal.signal(sig, lambda *_: stop.set())
+           for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=ros_args(opts, extra), signal_handler_options=SignalHandlerOptions.NO)
     node = None
+    executor = None
     rc = 0
     try:
         node = make_node_class()()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (FileNotFoundError, ValueError) as e:
@@ -296,9 +345,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         rc = 1
     finally:
         if node is not None:
-            node.shutdown()
+            node.shutdown(timeout=1.0)
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, h in old.items():
+            signal.signal(sig, h)
     return rc
 
 

@@ -79,6 +79,21 @@ PARAMS: List[ParamDef] = [
     ParamDef('diagnostics.period', 1.0, 'seconds between /diagnostics messages'),
     ParamDef('diagnostics.max_processing_time_ms', 5000.0,
              'total processing time above which diagnostics report WARN'),
+    # robustness (issue 12)
+    ParamDef('camera_wait', 0.05,
+             'seconds (wall time); lidar_triggered mode holds a frame at most this long for '
+             'a camera image that may still match it (0 = never wait)'),
+    ParamDef('lidar_min_points', 1, 'finite points inside the model range below which the '
+             'LiDAR is blind (all-unknown hazard map, no boxes, diagnostics ERROR)'),
+    ParamDef('max_future_stamp', 5.0, 'seconds; a stamp this far ahead of the node clock is '
+             'an outlier (counted as malformed, skipped)'),
+    ParamDef('max_image_pixels', 4096 * 4096, 'compressed images whose header claims more '
+             'pixels (or over twice the camera_info size) are malformed, never decoded'),
+    ParamDef('camera_timeout', 1.0, 'seconds (wall time) without an image before '
+             'diagnostics report the camera silent'),
+    ParamDef('transport.profile', '', 'Fast DDS XML profile file, "shm" (the shipped '
+             'large shared-memory profile for full 32/128-beam clouds) or "" (middleware '
+             'defaults); read before the node starts (scafusion node)', True),
 ]
 PARAM_BY_NAME = {p.name: p for p in PARAMS}
 
@@ -157,6 +172,10 @@ def validate(p: Dict[str, Any]) -> None:
         matrix(p[key], key)
     if float(p['max_camera_lidar_delay']) <= 0:
         raise ValueError('max_camera_lidar_delay must be > 0')
+    if float(p['camera_wait']) < 0 or float(p['camera_wait']) > 1.0:
+        raise ValueError('camera_wait must be in [0, 1] s')
+    if float(p['lidar_timeout']) <= 0:
+        raise ValueError('lidar_timeout must be > 0')
 
 
 def matrix(values, name: str = 'matrix') -> np.ndarray:

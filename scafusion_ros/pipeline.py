@@ -2,16 +2,42 @@
 
 :class:`DetectionPipeline` is fed by the node's callbacks (or by offline replay) through
 ``on_cloud``, ``on_image``, ``on_camera_info`` and ``on_odom``; each accepts rclpy or rosbags
-messages, never raises (malformed input is counted in ``stats['malformed']`` and skipped) and
-returns a :class:`FrameInput` when a frame is ready for inference, else None. ``process`` turns
-a frame into a :class:`Result` (preprocess -> model forward -> postprocess, each timed).
+messages and never raises (malformed input is counted in ``stats['malformed']`` and skipped).
+``on_cloud`` and ``on_image`` return the next ready :class:`FrameInput` (or None);
+:meth:`DetectionPipeline.poll` returns every frame that became ready since (a camera wait
+that expired); the node calls it from a wall-time timer. ``process`` turns a frame into a
+:class:`Result` (preprocess -> model forward -> postprocess, each timed).
 
 Sync (``sync_mode='lidar_triggered'``, as autoware_bevfusion): every cloud triggers a frame;
-each camera contributes its newest frame if ``cloud_stamp - image_stamp <
-max_camera_lidar_delay`` (signed: newer images always pass), otherwise it is masked
-(``camera_mask`` 0) and the frame is flagged degraded; the node never waits for a camera.
-``sync_mode='approximate'`` uses the message_filters replica of :mod:`scafusion_ros.sync`
-over ``[cloud, camera 0..N-1]`` instead (frames only for complete sets).
+each camera contributes the image of its recent ones whose stamp is closest to the cloud's
+if ``|cloud_stamp - image_stamp| < max_camera_lidar_delay`` (both directions), otherwise it
+is masked (``camera_mask`` 0) and the frame is flagged degraded. When a camera's matching
+image may still be on its way (its newest image is older than the cloud and the next one,
+at the camera's measured period, would still match), the frame waits for it at most
+``camera_wait`` seconds of wall time; images that arrive after their frame left and would
+have matched better are counted in ``stats['late_images']``. ``sync_mode='approximate'``
+uses the message_filters replica of :mod:`scafusion_ros.sync` over ``[cloud, camera
+0..N-1]`` instead; a cloud that finds no complete set within ``sync_slop + camera_wait``
+becomes a degraded LiDAR-only frame (``stats['approx_fallbacks']``), as in LiDAR-triggered
+mode, instead of stalling.
+
+Clocks: stamps are checked per input (the cloud, each camera's images and camera_info,
+odometry). A zero stamp, ``nanosec >= 1e9`` or a stamp more than ``max_future_stamp`` ahead
+of the pipeline clock (of the newest stamp seen while the clock reads 0; three consecutive
+agreeing messages then confirm a real jump) is malformed (``stats['stamp_outliers']``). A
+stamp more than ``time_jump_tolerance`` behind its own input's newest (a bag loop, a
+restarted driver) resets only what that input owns (``stats['resets']``): the sweeps and
+the pending frame (cloud), that camera's images, the pose buffer (odometry); intrinsics are
+kept across resets. A cloud stamp not newer than the newest accepted one (a repeat, a small
+backwards step) never makes a frame (``stats['out_of_order']``).
+
+Safety: the LiDAR watchdog (:meth:`check_timeout`) runs on ``watchdog_clock`` (the node
+passes the monotonic wall clock, so it works with sim time and after resets) from the first
+message or check on; every clear bumps ``epoch`` and :meth:`admit` refuses results of an
+older epoch or with a stamp not newer than the last published one, so nothing older than a
+clear is ever published. A cloud with fewer than ``lidar_min_points`` finite points inside
+``point_cloud_range`` (empty, all-NaN, out of range) makes a *blind* frame: no model call,
+an all-unknown hazard map, no boxes, diagnostics ERROR.
 
 Geometry: odometry (``odom <- base``) is interpolated at every sensor stamp with a
 :class:`~msg_adapters.PoseBuffer`. Past sweeps (``sweeps`` of them, at most ``max_sweep_age``
@@ -20,9 +46,6 @@ time-lag channel ``t - t_k`` in seconds, the current sweep lag 0 (the 5-channel 
 the dataset reader). ``camera2lidar`` includes the ego motion between the image and cloud
 stamps, as BEVFusion's ``sensor2lidar``. Without odometry at the cloud stamp the frame still
 runs, with the current sweep only and static extrinsics, flagged degraded (``no_odometry``).
-
-A stamp more than ``time_jump_tolerance`` behind the newest one seen (a looping bag, a
-restarted driver) resets every buffer (``stats['resets']``).
 """
 from collections import deque
 from dataclasses import dataclass, field
@@ -34,7 +57,7 @@ import numpy as np
 
 from msg_adapters.camera_info import camera_info_to_intrinsics, CameraIntrinsics
 from msg_adapters.detections import Detections
-from msg_adapters.hazards import HazardGridConfig
+from msg_adapters.hazards import HazardGridConfig, UNKNOWN
 from msg_adapters.image import compressed_to_numpy, image_to_numpy
 from msg_adapters.markers import MarkerConfig
 from msg_adapters.odometry import odometry_to_pose, PoseBuffer, PoseLookupError
@@ -43,17 +66,30 @@ from scafusion_ros.sync import ApproxTimeSync
 
 NS = 1_000_000_000
 TOPICS = ('cloud', 'image', 'camera_info', 'odom')
+MIN_IMAGE_SIDE = 8          # px; smaller images are malformed (the resize would be empty)
+CONFIRM_JUMP = 3            # consecutive agreeing "future" stamps that confirm a real jump
+OK, WARN, ERROR = 0, 1, 2
 
 
 def stamp_ns_of(msg) -> int:
-    """Header stamp in nanoseconds; ValueError when missing or negative."""
+    """Header stamp in nanoseconds; ValueError when missing, zero, negative or unnormalised."""
     try:
         s = msg.header.stamp
-        t = int(s.sec) * NS + int(s.nanosec)
+        sec, nsec = int(s.sec), int(s.nanosec)
     except (AttributeError, TypeError, ValueError) as e:
         raise ValueError(f'message without a valid header stamp ({e})') from None
+    return check_stamp_fields(sec, nsec)
+
+
+def check_stamp_fields(sec: int, nsec: int) -> int:
+    """Nanoseconds of ``(sec, nanosec)``; ValueError for 0, negative or nanosec >= 1e9."""
+    if not 0 <= nsec < NS:
+        raise ValueError(f'stamp nanosec {nsec} outside [0, 1e9)')
+    t = sec * NS + nsec
     if t < 0:
         raise ValueError(f'negative stamp {t}')
+    if t == 0:
+        raise ValueError('zero stamp (unset header)')
     return t
 
 
@@ -93,6 +129,11 @@ class PipelineConfig:
     sync_safe: bool = True
     marker: MarkerConfig = field(default_factory=MarkerConfig)
     hazard: HazardGridConfig = field(default_factory=HazardGridConfig)
+    camera_wait_s: float = 0.05
+    lidar_min_points: int = 1
+    max_future_stamp_s: float = 5.0
+    max_image_pixels: int = 4096 * 4096
+    camera_timeout_s: float = 1.0
 
     @classmethod
     def from_params(cls, p: dict, model_cfg) -> 'PipelineConfig':
@@ -126,15 +167,20 @@ class PipelineConfig:
                                     size_y=size, x_min=-size / 2, y_min=-size / 2,
                                     inflation_radius=float(p['hazard.inflation_radius']),
                                     sensor_range=float(p['hazard.sensor_range']),
-                                    min_score=float(p['hazard.min_score']), classes=classes))
+                                    min_score=float(p['hazard.min_score']), classes=classes),
+            camera_wait_s=float(p['camera_wait']), lidar_min_points=int(p['lidar_min_points']),
+            max_future_stamp_s=float(p['max_future_stamp']),
+            max_image_pixels=int(p['max_image_pixels']),
+            camera_timeout_s=float(p['camera_timeout']))
 
 
 @dataclass
 class CameraFrame:
-    """A decoded camera image (RGB uint8 (H, W, 3)) and its stamp."""
+    """A decoded camera image (RGB uint8 (H, W, 3)), its stamp and wall arrival time."""
 
     stamp_ns: int
     image: np.ndarray
+    arrival_ns: int = 0
 
 
 @dataclass
@@ -154,10 +200,13 @@ class FrameInput:
     reasons: List[str]                       # why degraded (empty: healthy)
     arrival_ns: int = 0                      # pipeline clock at trigger
     arrival_wall: float = 0.0                # time.perf_counter() at trigger
+    epoch: int = 0                           # clear epoch at trigger (see admit)
+    blind: bool = False                      # too few valid points: no model call
+    n_valid: int = 0                         # finite points inside point_cloud_range
 
     @property
     def degraded(self) -> bool:
-        """Tell whether a camera was masked or odometry was missing."""
+        """Tell whether a camera was masked, odometry was missing or the LiDAR is blind."""
         return bool(self.reasons)
 
 
@@ -174,6 +223,75 @@ class Result:
     # every finite detection in the cloud frame, before the score thresholds: what an
     # evaluation needs (AP ranks all scores); the published outputs use ``detections``
     detections_all: Optional[Detections] = None
+    blind: bool = False
+
+
+@dataclass
+class _Pending:
+    """A LiDAR-triggered frame waiting (bounded) for a camera."""
+
+    stamp: int
+    frame_id: str
+    pts: np.ndarray
+    n_valid: int
+    deadline: int
+    arrival_wall: float
+
+
+class _ArrivalRate:
+    """Arrival rate over a sliding wall-time window: decays to 0 when a topic stops."""
+
+    def __init__(self, window_ns: int = 3 * NS):
+        self.window = int(window_ns)
+        self.t = deque(maxlen=512)
+
+    def add(self, now: int):
+        self.t.append(int(now))
+
+    def rate(self, now: int) -> float:
+        while self.t and self.t[0] < now - self.window:
+            self.t.popleft()
+        if len(self.t) < 2 or now <= self.t[0]:
+            return 0.0
+        return (len(self.t) - 1) * NS / (now - self.t[0])
+
+    def clear(self):
+        self.t.clear()
+
+
+def valid_points_in_range(pts: np.ndarray, pcr) -> int:
+    """Count the finite points inside ``point_cloud_range`` (x, y, z)."""
+    if not len(pts):
+        return 0
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    with np.errstate(invalid='ignore'):
+        m = ((x >= pcr[0]) & (x < pcr[3]) & (y >= pcr[1]) & (y < pcr[4]) & (z >= pcr[2])
+             & (z < pcr[5]))
+    return int(np.count_nonzero(m))
+
+
+def decode_cloud(msg):
+    """``(stamp, frame_id, points (P, 4) float32)`` of a cloud; ValueError when unusable.
+
+    ``x``, ``y`` and ``z`` must be single (``count`` 1) fields; ``intensity`` is used when it is
+    a single field, else 0. Non-finite rows are dropped.
+    """
+    stamp = stamp_ns_of(msg)
+    names = field_names(msg)
+    for c in ('x', 'y', 'z'):
+        if c not in names:
+            multi = f'{c}_0' in names
+            raise ValueError(f'PointCloud2: field {c!r} ' + (
+                'has count > 1 (expected a single value per point)' if multi else 'missing'))
+    cols = ('x', 'y', 'z', 'intensity') if 'intensity' in names else ('x', 'y', 'z')
+    pts = read_points(msg, cols, remove_nans=True)
+    if pts.shape[1] == 3:
+        pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
+    if len(pts) and not np.isfinite(pts[:, 3]).all():
+        pts = pts.copy()
+        pts[~np.isfinite(pts[:, 3]), 3] = 0.0
+    frame_id = str(msg.header.frame_id) or 'lidar'
+    return stamp, frame_id, pts
 
 
 class DetectionPipeline:
@@ -184,84 +302,163 @@ class DetectionPipeline:
         cfg: :class:`PipelineConfig`.
         device: torch device of the model.
         clock: ``() -> int`` nanoseconds (node clock / bag clock); default: wall time.
+        watchdog_clock: ``() -> int`` nanoseconds of the LiDAR watchdog, the camera wait and
+            the arrival rates; default ``clock``. The node passes ``time.monotonic_ns``.
     """
 
     def __init__(self, model, cfg: PipelineConfig, device: str = 'cpu',
-                 clock: Optional[Callable[[], int]] = None):
+                 clock: Optional[Callable[[], int]] = None,
+                 watchdog_clock: Optional[Callable[[], int]] = None):
         from scafusion_core.data import augment
         self.model = model
         self.cfg = cfg
         self.device = device
         self.clock = clock or time.time_ns
+        self.wall = watchdog_clock or self.clock
         self.n_cams = len(cfg.cameras)
         self.image_aug = augment.ImageAugConfig(final_dim=tuple(cfg.image_size),
                                                 test_resize=float(cfg.resize_test))
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self.stats = {'received': {t: 0 for t in TOPICS}, 'malformed': {t: 0 for t in TOPICS},
                       'frames': 0, 'processed': 0, 'degraded': 0, 'masked_cameras': 0,
-                      'pose_failures': 0, 'resets': 0, 'process_errors': 0, 'timeouts': 0}
+                      'pose_failures': 0, 'resets': 0, 'process_errors': 0, 'timeouts': 0,
+                      'stamp_outliers': 0, 'out_of_order': 0, 'blind_frames': 0,
+                      'late_images': 0, 'camera_waits': 0, 'approx_fallbacks': 0,
+                      'stale_results': 0, 'resets_by_topic': {t: 0 for t in TOPICS}}
         self.last_error = ''
         self.last_reasons: List[str] = []
-        self._stamps = {t: deque(maxlen=20) for t in TOPICS}
+        self.intrinsics: List[Optional[CameraIntrinsics]] = [None] * self.n_cams
+        self.rates = {t: _ArrivalRate() for t in TOPICS}
+        self.cam_rates = [_ArrivalRate() for _ in range(self.n_cams)]
+        self.newest: Dict[object, int] = {}
+        self._future: Dict[object, List[int]] = {}
+        self.seq = 0
+        # watchdog / safety state: never touched by reset()
+        self.epoch = 0
+        self.last_published_ns: Optional[int] = None
+        self.watch_start: Optional[int] = None
+        self.last_cloud_wall: Optional[int] = None
+        self.timed_out = False
+        self.blind = False
+        self.last_n_valid = 0
+        self.last_frame_id = ''
+        self.last_image_wall: List[Optional[int]] = [None] * self.n_cams
+        self.recent_masks = deque(maxlen=20)   # per frame: camera_mask
+        self.recent_no_odom = deque(maxlen=20)
+        self._ready: deque = deque()
+        self._last_emitted: Optional[tuple] = None   # (cloud stamp, [|dt| per camera])
+        self.sync = None
+        self._sync_clouds: Dict[int, _Pending] = {}
         self.reset(count=False)
 
     # ----------------------------------------------------------------- state
     def reset(self, count: bool = True):
-        """Forget every buffered sensor message (time jump / loop)."""
-        cfg = self.cfg
+        """Forget every buffered sensor message (kept: intrinsics, watchdog, epoch)."""
         with self._lock:
-            self.poses = PoseBuffer(max_size=max(2, cfg.odom_buffer_size),
-                                    max_extrapolation_ns=int(cfg.pose_extrapolation_s * NS))
-            self.sweeps = deque(maxlen=max(cfg.sweeps, 0) + 1)   # (stamp, points)
-            self.latest_images: List[Optional[CameraFrame]] = [None] * self.n_cams
-            self.intrinsics: List[Optional[CameraIntrinsics]] = [None] * self.n_cams
-            self.newest_ns: Optional[int] = None
-            self.last_cloud_arrival: Optional[int] = None
-            self.timed_out = False
-            self.seq = 0 if not hasattr(self, 'seq') else self.seq
-            self.sync = None
-            if cfg.sync_mode == 'approximate':
-                self.sync = ApproxTimeSync(1 + self.n_cams, cfg.sync_queue_size,
-                                           cfg.sync_slop_s, strict_compat=not cfg.sync_safe,
-                                           stamp_getter=lambda item: item[0])
-            for q in self._stamps.values():
-                q.clear()
+            for t in ('cloud', 'image', 'odom'):
+                self._reset_topic(t, count=False)
+            self.newest.clear()
+            self._future.clear()
         if count:
             self.stats['resets'] += 1
+
+    def _reset_topic(self, topic: str, index: Optional[int] = None, count: bool = True):
+        """Reset what ``topic`` (camera ``index``) owns; intrinsics are never dropped."""
+        cfg = self.cfg
+        if topic == 'cloud':
+            self.sweeps = deque(maxlen=max(cfg.sweeps, 0) + 1)   # (stamp, points)
+            self._pending: Optional[_Pending] = None
+            self._last_emitted = None
+            self._sync_clouds = {}
+            self._cloud_stamp_hist = deque(maxlen=40)
+            if cfg.sync_mode == 'approximate':
+                if self.sync is None:
+                    self.sync = ApproxTimeSync(1 + self.n_cams, cfg.sync_queue_size,
+                                               cfg.sync_slop_s, strict_compat=not cfg.sync_safe,
+                                               stamp_getter=lambda item: item[0])
+                self.sync.reset(0)
+        elif topic == 'image':
+            idx = range(self.n_cams) if index is None else [index]
+            if not hasattr(self, 'images'):
+                self.images = [deque(maxlen=4) for _ in range(self.n_cams)]
+            for i in idx:
+                self.images[i].clear()
+                if self.sync is not None:
+                    self.sync.reset(1 + i)
+        elif topic == 'odom':
+            self.poses = PoseBuffer(max_size=max(2, cfg.odom_buffer_size),
+                                    max_extrapolation_ns=int(cfg.pose_extrapolation_s * NS))
+        if count:
+            self.stats['resets'] += 1
+            self.stats['resets_by_topic'][topic] += 1
+
+    @property
+    def latest_images(self) -> List[Optional[CameraFrame]]:
+        """Newest decoded image per camera (None before the first one)."""
+        return [q[-1] if q else None for q in self.images]
 
     def _bad(self, topic: str, err: Exception):
         self.stats['malformed'][topic] += 1
         self.last_error = f'{topic}: {type(err).__name__}: {err}'
 
-    def _arrive(self, topic: str, stamp: int):
-        """Count an arrival and detect backwards time jumps (resets the buffers)."""
-        self.stats['received'][topic] += 1
+    def _check_stamp(self, topic: str, key, stamp: int) -> str:
+        """Per-input stamp checks: 'ok', 'old' (not newer) or 'reset'; ValueError: outlier."""
         tol = int(self.cfg.time_jump_tolerance_s * NS)
-        if self.newest_ns is not None and stamp < self.newest_ns - tol:
-            self.reset()
-        self.newest_ns = stamp if self.newest_ns is None else max(self.newest_ns, stamp)
-        self._stamps[topic].append(stamp)
+        fut = int(self.cfg.max_future_stamp_s * NS)
+        now = int(self.clock())
+        newest = self.newest.get(key)
+        if now > 0:
+            ahead = stamp > now + fut
+            confirmable = False
+        else:
+            ref = max(self.newest.values()) if self.newest else None
+            ahead = ref is not None and stamp > ref + fut
+            confirmable = True
+        if ahead:
+            cand = self._future.setdefault(key, [])
+            if cand and abs(stamp - cand[-1]) > max(tol, fut):
+                cand.clear()
+            cand.append(stamp)
+            if not (confirmable and len(cand) >= CONFIRM_JUMP):
+                self.stats['stamp_outliers'] += 1
+                raise ValueError(f'stamp {stamp / NS:.3f} s is more than '
+                                 f'{self.cfg.max_future_stamp_s:g} s in the future '
+                                 f'(reference {(now if now > 0 else ref) / NS:.3f} s)')
+            self._future.pop(key, None)
+            self.newest[key] = stamp
+            return 'ok'
+        self._future.pop(key, None)
+        if newest is not None and stamp < newest - tol:
+            self.newest[key] = stamp
+            return 'reset'
+        if newest is not None and stamp <= newest:
+            return 'old'
+        self.newest[key] = stamp
+        return 'ok'
 
-    def input_rates(self) -> Dict[str, float]:
-        """Recent input rates in Hz from header stamps (0 when unknown)."""
-        out = {}
-        for t, q in self._stamps.items():
-            s = sorted(q)
-            out[t] = (len(s) - 1) * NS / (s[-1] - s[0]) if len(s) > 1 and s[-1] > s[0] else 0.0
-        return out
+    def input_rates(self, now: Optional[int] = None) -> Dict[str, float]:
+        """Arrival rates in Hz over the last 3 s of ``watchdog_clock`` (0 during an outage)."""
+        now = int(self.wall()) if now is None else int(now)
+        return {t: r.rate(now) for t, r in self.rates.items()}
 
     # ----------------------------------------------------------------- handlers
     def on_odom(self, msg) -> None:
         """Odometry (``odom <- base``) into the pose buffer."""
         try:
             sample = odometry_to_pose(msg)
-            if sample.stamp_ns < 0:
-                raise ValueError('negative stamp')
+            s = msg.header.stamp
+            check_stamp_fields(int(s.sec), int(s.nanosec))
+            with self._lock:
+                verdict = self._check_stamp('odom', 'odom', sample.stamp_ns)
         except Exception as e:  # noqa: B902 (anything malformed is counted, never raised)
             self._bad('odom', e)
             return None
-        self._arrive('odom', sample.stamp_ns)
-        self.poses.add(sample)
+        with self._lock:
+            self._count('odom')
+            if verdict == 'reset':
+                self._reset_topic('odom')
+            self.poses.add(sample)
+            self._expire()
         return None
 
     def on_camera_info(self, index: int, msg) -> None:
@@ -271,58 +468,245 @@ class DetectionPipeline:
                 raise IndexError(f'camera index {index} out of range')
             intr = camera_info_to_intrinsics(msg)
             stamp = stamp_ns_of(msg)
+            with self._lock:
+                self._check_stamp('camera_info', ('camera_info', index), stamp)
         except Exception as e:  # noqa: B902
             self._bad('camera_info', e)
             return None
-        self._arrive('camera_info', stamp)
-        self.intrinsics[index] = intr
+        with self._lock:
+            self._count('camera_info')
+            self.intrinsics[index] = intr
+            self._expire()
         return None
 
+    def decode_image(self, index: int, msg) -> CameraFrame:
+        """Check and decode an Image / CompressedImage (ValueError when malformed).
+
+        Thread-safe and lock-free: the node runs it off the executor thread. A compressed
+        image's header size is checked against ``max_image_pixels`` and the camera's
+        ``camera_info`` (at most twice its width and height) before decoding.
+        """
+        if not 0 <= index < self.n_cams:
+            raise IndexError(f'camera index {index} out of range')
+        stamp = stamp_ns_of(msg)
+        if hasattr(msg, 'format'):
+            intr = self.intrinsics[index]
+            limit = (2 * intr.width, 2 * intr.height) if intr is not None else None
+            img = compressed_to_numpy(msg, max_pixels=self.cfg.max_image_pixels,
+                                      max_size=limit)
+        else:
+            h, w = int(msg.height), int(msg.width)
+            if h * w > self.cfg.max_image_pixels:
+                raise ValueError(f'Image: {w}x{h} exceeds max_image_pixels '
+                                 f'{self.cfg.max_image_pixels}')
+            img = image_to_numpy(msg)
+        return CameraFrame(stamp, _as_rgb8(img))
+
     def on_image(self, index: int, msg) -> Optional[FrameInput]:
-        """Image or CompressedImage of camera ``index`` (decoded now, newest kept)."""
+        """Image or CompressedImage of camera ``index`` (decoded now; see ``ingest_image``)."""
         try:
-            if not 0 <= index < self.n_cams:
-                raise IndexError(f'camera index {index} out of range')
-            stamp = stamp_ns_of(msg)
-            img = compressed_to_numpy(msg) if hasattr(msg, 'format') else image_to_numpy(msg)
-            img = _as_rgb8(img)
+            frame = self.decode_image(index, msg)
         except Exception as e:  # noqa: B902
             self._bad('image', e)
-            return None
-        self._arrive('image', stamp)
-        frame = CameraFrame(stamp, img)
-        if self.sync is not None:
-            out = self.sync.add(1 + index, (stamp, frame))
-            return self._frame_from_set(out) if out else None
-        self.latest_images[index] = frame
-        return None
+            return self._pop_ready()
+        return self.ingest_image(index, frame)
+
+    def ingest_image(self, index: int, frame: CameraFrame) -> Optional[FrameInput]:
+        """Take a decoded camera frame (from :meth:`decode_image`)."""
+        with self._lock:
+            try:
+                verdict = self._check_stamp('image', ('image', index), frame.stamp_ns)
+            except ValueError as e:
+                self._bad('image', e)
+                return self._pop_ready()
+            self._count('image')
+            now = int(self.wall())
+            frame.arrival_ns = now
+            self.cam_rates[index].add(now)
+            self.last_image_wall[index] = now
+            if verdict == 'reset':
+                self._reset_topic('image', index)
+            elif verdict == 'old':
+                self.stats['out_of_order'] += 1
+                return self._pop_ready()
+            self.images[index].append(frame)
+            self._note_late(index, frame.stamp_ns)
+            if self.sync is not None:
+                out = self.sync.add(1 + index, (frame.stamp_ns, frame))
+                if out:
+                    self._frame_from_set(out)
+            elif self._pending is not None and not self._waiting_cams(self._pending.stamp):
+                self._finish_pending()
+            self._expire()
+            return self._pop_ready()
 
     def on_cloud(self, msg) -> Optional[FrameInput]:
         """PointCloud2: updates the sweep history and (lidar-triggered) makes a frame."""
         try:
-            stamp = stamp_ns_of(msg)
-            names = field_names(msg)
-            cols = ('x', 'y', 'z', 'intensity') if 'intensity' in names else ('x', 'y', 'z')
-            pts = read_points(msg, cols, remove_nans=True)
-            if pts.shape[1] == 3:
-                pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
-            if not np.isfinite(pts).all():
-                pts = pts[np.isfinite(pts).all(axis=1)]
-            frame_id = str(msg.header.frame_id) or 'lidar'
+            stamp, frame_id, pts = decode_cloud(msg)
+            with self._lock:
+                verdict = self._check_stamp('cloud', 'cloud', stamp)
         except Exception as e:  # noqa: B902
             self._bad('cloud', e)
-            return None
-        self._arrive('cloud', stamp)
-        self.last_cloud_arrival = int(self.clock())
-        self.timed_out = False
-        if self.sync is not None:
-            out = self.sync.add(0, (stamp, (frame_id, pts)))
-            return self._frame_from_set(out) if out else None
-        return self._make_frame(stamp, frame_id, pts, self.latest_images)
+            with self._lock:
+                return self._pop_ready()
+        with self._lock:
+            self._count('cloud')
+            if verdict == 'reset':
+                self._reset_topic('cloud')
+            elif verdict == 'old':
+                self.stats['out_of_order'] += 1
+                return self._pop_ready()
+            now = int(self.wall())
+            self._cloud_stamp_hist.append(stamp)
+            self.last_cloud_wall = now
+            self.timed_out = False
+            self.last_frame_id = frame_id
+            n_valid = valid_points_in_range(pts, self.cfg.point_cloud_range)
+            self.last_n_valid = n_valid
+            self.blind = n_valid < max(int(self.cfg.lidar_min_points), 1)
+            wait = int(max(self.cfg.camera_wait_s, 0.0) * NS)
+            if self._pending is not None:
+                self._finish_pending()
+            if self.blind:
+                self._emit(self._make_frame(stamp, frame_id, pts, [None] * self.n_cams,
+                                            blind=True, n_valid=n_valid))
+            elif self.sync is not None:
+                self._sync_clouds[stamp] = _Pending(
+                    stamp, frame_id, pts, n_valid,
+                    now + int(self.cfg.sync_slop_s * NS) + wait, time.perf_counter())
+                out = self.sync.add(0, (stamp, (frame_id, pts)))
+                if out:
+                    self._frame_from_set(out)
+            else:
+                p = _Pending(stamp, frame_id, pts, n_valid, now + wait, time.perf_counter())
+                if wait > 0 and self._waiting_cams(stamp):
+                    self.stats['camera_waits'] += 1
+                    self._pending = p
+                else:
+                    self._pending = p
+                    self._finish_pending()
+            self._expire()
+            return self._pop_ready()
 
-    def _frame_from_set(self, items) -> FrameInput:
+    def poll(self, now: Optional[int] = None) -> List[FrameInput]:
+        """Release every frame whose camera wait (or approximate-mode fallback) expired."""
+        with self._lock:
+            self._expire(now)
+            out = list(self._ready)
+            self._ready.clear()
+            return out
+
+    def flush(self) -> List[FrameInput]:
+        """Release every waiting frame now (end of a bag)."""
+        with self._lock:
+            if self._pending is not None:
+                self._finish_pending()
+            for st in sorted(self._sync_clouds):
+                self._fallback(st)
+            out = list(self._ready)
+            self._ready.clear()
+            return out
+
+    # ----------------------------------------------------------------- sync internals
+    def _count(self, topic: str):
+        self.stats['received'][topic] += 1
+        now = int(self.wall())
+        self.rates[topic].add(now)
+        if self.watch_start is None:
+            self.watch_start = now
+
+    def _pop_ready(self) -> Optional[FrameInput]:
+        return self._ready.popleft() if self._ready else None
+
+    def _emit(self, fr: FrameInput):
+        self._ready.append(fr)
+
+    def _cam_period(self, i: int) -> Optional[int]:
+        q = self.images[i]
+        if len(q) < 2:
+            return None
+        d = np.diff([f.stamp_ns for f in q])
+        d = d[d > 0]
+        return int(np.median(d)) if len(d) else None
+
+    def _waiting_cams(self, stamp: int) -> List[int]:
+        """Cameras whose matching image for ``stamp`` may still arrive."""
+        delay = int(self.cfg.max_camera_lidar_delay_s * NS)
+        now = int(self.wall())
+        out = []
+        for i in range(self.n_cams):
+            if self.intrinsics[i] is None or not self.images[i]:
+                continue   # no camera_info / never seen: nothing to wait for
+            last = self.last_image_wall[i]
+            if last is None or now - last > int(self.cfg.camera_timeout_s * NS):
+                continue   # silent camera
+            newest = self.images[i][-1].stamp_ns
+            if newest >= stamp:
+                continue
+            period = self._cam_period(i)
+            if period is not None and newest + period - stamp >= delay:
+                continue   # the next image would not match either
+            out.append(i)
+        return out
+
+    def _best_images(self, stamp: int) -> List[Optional[CameraFrame]]:
+        out = []
+        for q in self.images:
+            out.append(min(q, key=lambda f: abs(f.stamp_ns - stamp)) if q else None)
+        return out
+
+    def _finish_pending(self):
+        p, self._pending = self._pending, None
+        fr = self._make_frame(p.stamp, p.frame_id, p.pts, self._best_images(p.stamp),
+                              n_valid=p.n_valid)
+        fr.arrival_wall = p.arrival_wall
+        self._emit(fr)
+
+    def _note_late(self, i: int, stamp: int):
+        """Count an image that would have matched an already emitted frame better."""
+        if self._last_emitted is None:
+            return
+        c, dts = self._last_emitted
+        delay = int(self.cfg.max_camera_lidar_delay_s * NS)
+        d = abs(stamp - c)
+        if d < delay and (dts[i] is None or d < dts[i]):
+            self.stats['late_images'] += 1
+            dts[i] = d
+
+    def _expire(self, now: Optional[int] = None):
+        now = int(self.wall()) if now is None else int(now)
+        if self._pending is not None and now >= self._pending.deadline:
+            self._finish_pending()
+        for st in sorted(self._sync_clouds):
+            if now >= self._sync_clouds[st].deadline:
+                self._fallback(st)
+
+    def _fallback(self, st: int):
+        """Approximate mode: a cloud without a complete set becomes a LiDAR-only frame."""
+        p = self._sync_clouds.pop(st)
+        self.sync.remove(0, st)
+        if self._last_emitted is not None and st <= self._last_emitted[0]:
+            return
+        self.stats['approx_fallbacks'] += 1
+        fr = self._make_frame(st, p.frame_id, p.pts, self._best_images(st), n_valid=p.n_valid,
+                              extra_reason='approx_fallback')
+        fr.arrival_wall = p.arrival_wall
+        self._emit(fr)
+
+    def _frame_from_set(self, items):
         stamp, (frame_id, pts) = items[0]
-        return self._make_frame(stamp, frame_id, pts, [it[1] for it in items[1:]])
+        p = self._sync_clouds.pop(stamp, None)
+        for st in [s for s in self._sync_clouds if s < stamp]:
+            self._fallback(st)   # older unmatched clouds go first, LiDAR-only
+        if self._last_emitted is not None and stamp <= self._last_emitted[0]:
+            self.stats['out_of_order'] += 1
+            return
+        fr = self._make_frame(stamp, frame_id, pts, [it[1] for it in items[1:]],
+                              n_valid=p.n_valid if p else 0)
+        if p is not None:
+            fr.arrival_wall = p.arrival_wall
+        self._emit(fr)
 
     def _pose(self, stamp: int) -> Optional[np.ndarray]:
         try:
@@ -330,9 +714,12 @@ class DetectionPipeline:
         except PoseLookupError:
             return None
 
-    def _make_frame(self, stamp, frame_id, pts, images) -> FrameInput:
+    def _make_frame(self, stamp, frame_id, pts, images, blind: bool = False, n_valid: int = 0,
+                    extra_reason: str = '') -> FrameInput:
         cfg = self.cfg
-        reasons = []
+        reasons = ['lidar_blind'] if blind else []
+        if extra_reason:
+            reasons.append(extra_reason)
         pose = self._pose(stamp)
         if pose is None:
             self.stats['pose_failures'] += 1
@@ -341,7 +728,7 @@ class DetectionPipeline:
         t_lb = np.linalg.inv(t_bl)
         past = []
         max_age = int(cfg.max_sweep_age_s * NS)
-        if pose is not None and cfg.sweeps > 0:
+        if pose is not None and cfg.sweeps > 0 and not blind:
             inv_cur = t_lb @ np.linalg.inv(pose)
             for s_stamp, s_pts in reversed(self.sweeps):
                 if len(past) >= cfg.sweeps:
@@ -352,19 +739,24 @@ class DetectionPipeline:
                 if p_past is None:
                     continue
                 past.append(((stamp - s_stamp) / NS, s_pts, inv_cur @ p_past @ t_bl))
-        self.sweeps.append((stamp, pts))
-        imgs, img_stamps, intrs, c2l = [], [], [], []
+        if not blind:
+            self.sweeps.append((stamp, pts))
+        imgs, img_stamps, intrs, c2l, dts = [], [], [], [], []
         mask = np.zeros(self.n_cams, np.float32)
         delay = int(cfg.max_camera_lidar_delay_s * NS)
         for i, cam in enumerate(cfg.cameras):
             fr = images[i] if i < len(images) else None
             intr = self.intrinsics[i]
-            ok = fr is not None and intr is not None and (stamp - fr.stamp_ns) < delay
+            dt = None if fr is None else abs(stamp - fr.stamp_ns)
+            dts.append(dt)
+            ok = fr is not None and intr is not None and dt < delay and not blind
             static = t_lb @ cam.T_base_camera
             if not ok:
-                why = 'no_camera_info' if intr is None else (
-                    'no_image' if fr is None else 'stale_image')
-                reasons.append(f'{why}:{cam.name}')
+                if not blind:
+                    why = 'no_camera_info' if intr is None else (
+                        'no_image' if fr is None else (
+                            'stale_image' if fr.stamp_ns < stamp else 'future_image'))
+                    reasons.append(f'{why}:{cam.name}')
                 imgs.append(None)
                 img_stamps.append(None if fr is None else fr.stamp_ns)
                 intrs.append(intr)
@@ -379,24 +771,148 @@ class DetectionPipeline:
             imgs.append(fr.image)
             img_stamps.append(fr.stamp_ns)
             intrs.append(intr)
-        self.stats['masked_cameras'] += int((mask == 0).sum())
+        self._last_emitted = (stamp, dts)
+        if not blind:
+            self.stats['masked_cameras'] += int((mask == 0).sum())
+            self.recent_masks.append(mask.copy())
+            self.recent_no_odom.append(pose is None)
+        else:
+            self.stats['blind_frames'] += 1
         self.seq += 1
         self.stats['frames'] += 1
         self.last_reasons = reasons
         return FrameInput(self.seq, stamp, frame_id, pts, past, imgs, img_stamps, intrs, c2l,
-                          mask, reasons, int(self.clock()), time.perf_counter())
+                          mask, reasons, int(self.clock()), time.perf_counter(), self.epoch,
+                          blind, n_valid)
 
-    # ----------------------------------------------------------------- timeout
+    # ----------------------------------------------------------------- safety
     def check_timeout(self, now_ns: Optional[int] = None) -> bool:
-        """Return True once when no cloud arrived for ``lidar_timeout`` (outputs must clear)."""
-        if self.last_cloud_arrival is None or self.timed_out:
-            return False
-        now = int(self.clock()) if now_ns is None else int(now_ns)
-        if now - self.last_cloud_arrival > self.cfg.lidar_timeout_s * NS:
-            self.timed_out = True
-            self.stats['timeouts'] += 1
-            return True
+        """Return True once when no usable cloud arrived for ``lidar_timeout`` (clear now).
+
+        Counts on ``watchdog_clock`` from the last cloud, or from the first message / call
+        when no cloud ever came. A True return bumps ``epoch`` (see :meth:`admit`).
+        """
+        now = int(self.wall()) if now_ns is None else int(now_ns)
+        with self._lock:
+            if self.watch_start is None:
+                self.watch_start = now
+            if self.timed_out:
+                return False
+            since = self.last_cloud_wall if self.last_cloud_wall is not None else \
+                self.watch_start
+            if now - since > self.cfg.lidar_timeout_s * NS:
+                self.timed_out = True
+                self.stats['timeouts'] += 1
+                self.epoch += 1
+                if self._pending is not None:
+                    self._pending = None
+                self._ready.clear()
+                return True
         return False
+
+    def admit(self, fr: FrameInput) -> bool:
+        """Tell whether a result of ``fr`` may be published now (and record it).
+
+        False when a clear happened after the frame triggered (its epoch is old) or a frame
+        with the same or a newer stamp was published already (``stats['stale_results']``).
+        Call it under the lock that also serialises the clears.
+        """
+        with self._lock:
+            if fr.epoch != self.epoch or (self.last_published_ns is not None and
+                                          fr.stamp_ns <= self.last_published_ns):
+                self.stats['stale_results'] += 1
+                return False
+            self.last_published_ns = fr.stamp_ns
+            return True
+
+    def clear_frame_id(self) -> str:
+        """Frame of the clear messages: ``output_frame``, else the last cloud's frame."""
+        return self.cfg.output_frame or self.last_frame_id or 'lidar'
+
+    # ----------------------------------------------------------------- health
+    def health(self, now: Optional[int] = None, transport: Optional[dict] = None):
+        """``(level, message)`` of the operator's view (OK / WARN / ERROR).
+
+        ERROR: no usable cloud for ``lidar_timeout`` (or never), or the LiDAR is blind. WARN:
+        a camera silent for ``camera_timeout`` or masked in most recent frames, odometry
+        missing, counts (malformed, stamp outliers, resets, process errors, stale results)
+        rising since the previous call, clouds lost in transport (``transport``:
+        ``{'cloud_publishers': n, 'loss': fraction}`` from the node). Each call advances the
+        "previous" counts.
+        """
+        now = int(self.wall()) if now is None else int(now)
+        cfg, st = self.cfg, self.stats
+        errors, warns = [], []
+        transport = transport or {}
+        with self._lock:
+            since = self.last_cloud_wall
+            if since is None:
+                msg = 'no point cloud received'
+                if transport.get('cloud_publishers'):
+                    msg += (f' ({transport["cloud_publishers"]} publisher(s) matched: the '
+                            'transport drops the clouds, see docs/transport.md)')
+                errors.append(msg)
+            elif now - since > cfg.lidar_timeout_s * NS:
+                errors.append(f'no point cloud for {(now - since) / NS:.1f} s (lidar timeout)')
+            elif self.blind:
+                errors.append(f'lidar blind: {self.last_n_valid} valid points in range; no '
+                              'hazards seen')
+            for i, cam in enumerate(cfg.cameras):
+                last = self.last_image_wall[i]
+                if last is None:
+                    warns.append(f'camera {cam.name}: no image received')
+                elif now - last > cfg.camera_timeout_s * NS:
+                    warns.append(f'camera {cam.name} silent for {(now - last) / NS:.1f} s')
+                elif self.intrinsics[i] is None:
+                    warns.append(f'camera {cam.name}: no camera_info')
+            if self.recent_masks:
+                m = np.stack(list(self.recent_masks))
+                n = len(m)
+                for i, cam in enumerate(cfg.cameras):
+                    k = int((m[:, i] == 0).sum())
+                    if k * 2 > n and self.last_image_wall[i] is not None and \
+                            now - self.last_image_wall[i] <= cfg.camera_timeout_s * NS:
+                        warns.append(f'camera {cam.name} masked in {k}/{n} frames (stamps '
+                                     'not within max_camera_lidar_delay)')
+                if sum(self.recent_no_odom) * 2 > len(self.recent_no_odom):
+                    warns.append('no odometry at the cloud stamps')
+            counts = {'malformed': sum(st['malformed'].values()),
+                      'stamp outliers': st['stamp_outliers'], 'resets': st['resets'],
+                      'process errors': st['process_errors'],
+                      'out-of-order stamps': st['out_of_order'],
+                      'late images': st['late_images'],
+                      'approximate-sync fallbacks': st['approx_fallbacks']}
+            prev = getattr(self, '_prev_counts', None) or {k: 0 for k in counts}
+            for k, v in counts.items():
+                if v > prev.get(k, 0):
+                    warns.append(f'{k} +{v - prev.get(k, 0)}')
+            self._prev_counts = counts
+            loss = transport.get('loss')
+            if loss is not None and loss > 0.2:
+                warns.append(f'~{100 * loss:.0f}% of the clouds lost in transport (stamp gaps; '
+                             'see docs/transport.md)')
+        if errors:
+            return ERROR, '; '.join(errors + warns)
+        if warns:
+            return WARN, '; '.join(warns)
+        return OK, 'ok'
+
+    def cloud_loss(self) -> Optional[float]:
+        """Fraction of clouds missing between the last 40 received (from their stamp gaps).
+
+        The nominal period is the 10th percentile of the gaps; None with fewer than 6 clouds.
+        """
+        with self._lock:
+            q = list(self._cloud_stamp_hist)
+        if len(q) < 6:
+            return None
+        d = np.diff(q)
+        d = d[d > 0]
+        if len(d) < 5:
+            return None
+        period = float(np.percentile(d, 10))
+        expected = (q[-1] - q[0]) / period
+        return max(0.0, 1.0 - (len(q) - 1) / expected) if expected > 0 else None
 
     # ----------------------------------------------------------------- batch
     def build_batch(self, fr: FrameInput) -> dict:
@@ -419,6 +935,7 @@ class DetectionPipeline:
         fh, fw = cfg.image_size
         n = self.n_cams
         img = torch.zeros(1, n, 3, fh, fw)
+        mask = np.array(fr.camera_mask, np.float32)
         mats = {k: np.tile(np.eye(4), (1, n, 1, 1)) for k in (
             'camera_intrinsics', 'camera2lidar', 'lidar2camera', 'lidar2image',
             'img_aug_matrix')}
@@ -433,11 +950,17 @@ class DetectionPipeline:
             mats['camera2lidar'][0, i] = c2l
             mats['lidar2camera'][0, i] = l2c
             mats['lidar2image'][0, i] = k4 @ l2c
+            done = False
             if fr.images[i] is not None:
-                out, m = augment.augment_image(fr.images[i], self.image_aug, train=False)
-                img[0, i] = augment.normalize_image(out)
-                mats['img_aug_matrix'][0, i] = m
-            elif intr is not None:
+                try:
+                    out, m = augment.augment_image(fr.images[i], self.image_aug, train=False)
+                    img[0, i] = augment.normalize_image(out)
+                    mats['img_aug_matrix'][0, i] = m
+                    done = True
+                except Exception as e:  # noqa: B902 (one bad image masks its camera only)
+                    mask[i] = 0.0
+                    self.last_error = f'image {cfg.cameras[i].name}: {type(e).__name__}: {e}'
+            if not done and intr is not None:
                 r, _, crop, flip, rot = augment.image_aug_params(
                     intr.width, intr.height, self.image_aug, False)
                 mats['img_aug_matrix'][0, i] = augment.image_aug_matrix(r, crop, flip, rot)
@@ -446,16 +969,29 @@ class DetectionPipeline:
         batch['img'] = img.to(dev)
         batch['points'] = [torch.from_numpy(points).to(dev)]
         batch['lidar_aug_matrix'] = torch.eye(4, device=dev).unsqueeze(0)
-        batch['camera_mask'] = torch.as_tensor(fr.camera_mask, device=dev).view(1, n)
+        batch['camera_mask'] = torch.as_tensor(mask, device=dev).view(1, n)
         batch['metas'] = [{'frame_id': fr.frame_id, 'stamp_ns': fr.stamp_ns,
                            'timestamp': fr.stamp_ns // 1000}]
         return batch
 
     # ----------------------------------------------------------------- run
     def process(self, fr: FrameInput) -> Optional[Result]:
-        """Preprocess, run the model and postprocess one frame (None on a model error)."""
+        """Preprocess, run the model and postprocess one frame (None on a model error).
+
+        A blind frame skips the model: its result has no detections and ``blind`` set.
+        """
         import torch
         t0 = time.perf_counter()
+        if fr.blind:
+            empty = Detections.empty(self.cfg.class_names, fr.frame_id, fr.stamp_ns)
+            empty = Detections(empty.boxes, empty.scores, empty.labels, empty.class_names,
+                               fr.frame_id, fr.stamp_ns, True)
+            self.stats['processed'] += 1
+            self.stats['degraded'] += 1
+            zero = {k: 0.0 for k in ('preprocess', 'inference', 'postprocess', 'total')}
+            zero['pipeline_latency'] = (time.perf_counter() - fr.arrival_wall) * 1e3
+            return Result(fr, self.to_output_frame(empty), empty, zero, True,
+                          list(fr.reasons), empty, blind=True)
         try:
             batch = self.build_batch(fr)
             t1 = time.perf_counter()
@@ -464,8 +1000,13 @@ class DetectionPipeline:
             if str(self.device).startswith('cuda'):
                 torch.cuda.synchronize()
             t2 = time.perf_counter()
+            reasons = list(fr.reasons)
+            masked = [c.name for i, c in enumerate(self.cfg.cameras)
+                      if fr.camera_mask[i] and not float(batch['camera_mask'][0, i])]
+            reasons += [f'bad_image:{n}' for n in masked]
+            degraded = bool(reasons)
             dets = Detections(dets.boxes, dets.scores, dets.labels, dets.class_names,
-                              fr.frame_id, fr.stamp_ns, fr.degraded).finite()
+                              fr.frame_id, fr.stamp_ns, degraded).finite()
             thr = {c: self.cfg.score_thresholds.get(c, self.cfg.default_score_threshold)
                    for c in dets.class_names}
             dets_all = dets
@@ -477,11 +1018,11 @@ class DetectionPipeline:
             self.last_error = f'process: {type(e).__name__}: {e}'
             return None
         self.stats['processed'] += 1
-        self.stats['degraded'] += int(fr.degraded)
+        self.stats['degraded'] += int(degraded)
         timings = {'preprocess': (t1 - t0) * 1e3, 'inference': (t2 - t1) * 1e3,
                    'postprocess': (t3 - t2) * 1e3, 'total': (t3 - t0) * 1e3,
                    'pipeline_latency': (t3 - fr.arrival_wall) * 1e3}
-        return Result(fr, out, dets, timings, fr.degraded, list(fr.reasons), dets_all)
+        return Result(fr, out, dets, timings, degraded, reasons, dets_all)
 
     def to_output_frame(self, dets: Detections) -> Detections:
         """Move lidar-frame detections into ``output_frame`` (the cloud frame or the base)."""
@@ -503,8 +1044,9 @@ def _as_rgb8(img: np.ndarray) -> np.ndarray:
         img = np.repeat(img[..., None], 3, axis=2)
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f'image of shape {img.shape} is not RGB or mono')
-    if img.shape[0] == 0 or img.shape[1] == 0:
-        raise ValueError('empty image')
+    if img.shape[0] < MIN_IMAGE_SIDE or img.shape[1] < MIN_IMAGE_SIDE:
+        raise ValueError(f'image of {img.shape[1]}x{img.shape[0]} px is smaller than '
+                         f'{MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}')
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -517,7 +1059,8 @@ class OutputBuilder:
     """Messages of one :class:`Result` for a backend (rclpy classes or a rosbags typestore).
 
     ``build`` returns ``{'markers', 'hazard_map', 'objects'}``; ``clear`` the messages that
-    remove every box (LiDAR timeout); ``diagnostics`` a ``DiagnosticArray``.
+    remove every box and empty the table (LiDAR timeout); ``diagnostics`` a
+    ``DiagnosticArray``. The marker state is locked (the worker builds, the timer clears).
     """
 
     def __init__(self, cfg: PipelineConfig, backend=None, label_map=None):
@@ -527,26 +1070,37 @@ class OutputBuilder:
         self.backend = get_backend(backend)
         self.markers = MarkerPublisherState(cfg.marker, self.backend)
         self.label_map = label_map
+        self._lock = threading.Lock()
 
     def build(self, res: Result) -> dict:
-        """Markers, hazard map and detection table, stamped with the cloud stamp."""
+        """Markers, hazard map and detection table, stamped with the cloud stamp.
+
+        A blind result deletes every box and publishes an all-unknown hazard map.
+        """
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         d = res.detections
-        return {'markers': self.markers.build(d),
-                'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend),
+        with self._lock:
+            markers = self.markers.clear(d.frame_id, d.stamp_ns) if res.blind else \
+                self.markers.build(d)
+        return {'markers': markers,
+                'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend,
+                                              fill=UNKNOWN if res.blind else None),
                 'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
 
     def clear(self, frame_id: str, stamp_ns: int) -> dict:
-        """Messages that delete every published box and empty the hazard map."""
-        from msg_adapters.hazards import hazard_grid_msg
+        """Messages that delete every published box, empty the hazard map and the table."""
+        from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
-        return {'markers': self.markers.clear(frame_id, stamp_ns),
-                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend)}
+        with self._lock:
+            markers = self.markers.clear(frame_id, stamp_ns)
+        return {'markers': markers,
+                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend),
+                'objects': detection_table_msg(empty, self.backend, label_map=self.label_map)}
 
     def diagnostics(self, pipe: DetectionPipeline, stamp_ns: int, extra: Optional[dict] = None,
                     timings: Optional[dict] = None, max_ms: float = 5000.0, name: str =
-                    'scafusion_node: detector'):
-        """``diagnostic_msgs/DiagnosticArray`` of the pipeline state."""
+                    'scafusion_node: detector', transport: Optional[dict] = None):
+        """``diagnostic_msgs/DiagnosticArray`` of the pipeline state (see ``health``)."""
         be = self.backend
         st = pipe.stats
         values = {'model': str(extra.get('model', '')) if extra else '',
@@ -557,27 +1111,31 @@ class OutputBuilder:
             values[f'malformed_{t}'] = str(st['malformed'][t])
             values[f'received_{t}'] = str(st['received'][t])
         for k in ('frames', 'processed', 'degraded', 'masked_cameras', 'pose_failures',
-                  'resets', 'process_errors', 'timeouts'):
+                  'resets', 'process_errors', 'timeouts', 'stamp_outliers', 'out_of_order',
+                  'blind_frames', 'late_images', 'camera_waits', 'approx_fallbacks',
+                  'stale_results'):
             values[k] = str(st[k])
         for k, v in (extra or {}).items():
             if k != 'model':
                 values[k] = str(v)
         for k, v in (timings or {}).items():
             values[f'{k}_ms'] = f'{v:.1f}'
-        degraded = bool(pipe.last_reasons)
-        values['degraded'] = str(degraded).lower()
+        values['last_frame_degraded'] = str(bool(pipe.last_reasons)).lower()
         values['degraded_reasons'] = ','.join(pipe.last_reasons)
-        level, msg = 0, 'ok'
-        if degraded:
-            level, msg = 1, 'degraded: ' + ','.join(pipe.last_reasons)
-        if timings and timings.get('total', 0.0) > max_ms:
-            level, msg = 1, f'slow: total {timings["total"]:.0f} ms > {max_ms:.0f} ms'
-        if pipe.timed_out:
-            level, msg = 2, 'no point cloud (lidar timeout)'
+        loss = pipe.cloud_loss()
+        tr = dict(transport or {})
+        tr.setdefault('loss', loss)
+        values['cloud_loss_estimate'] = '' if loss is None else f'{loss:.2f}'
+        level, msg = pipe.health(transport=tr)
+        if level < ERROR and timings and timings.get('total', 0.0) > max_ms:
+            slow = f'slow: total {timings["total"]:.0f} ms > {max_ms:.0f} ms'
+            level, msg = WARN, slow if level == OK else f'{msg}; {slow}'
         kvs = [be.new('diagnostic_msgs/msg/KeyValue', key=k, value=v) for k, v in values.items()]
-        status = be.new('diagnostic_msgs/msg/DiagnosticStatus', level=bytes([level]) if
-                        be.name == 'rclpy' else level, name=name, message=msg,
+        status = be.new('diagnostic_msgs/msg/DiagnosticStatus', name=name, message=msg,
                         hardware_id='scafusion', values=kvs)
+        # the level is a single byte: set it after construction (a backend would turn
+        # ``bytes`` into an array)
+        status.level = bytes([level]) if be.name == 'rclpy' else level
         return be.new('diagnostic_msgs/msg/DiagnosticArray', header=be.header('', stamp_ns),
                       status=[status])
 

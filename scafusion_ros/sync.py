@@ -12,7 +12,8 @@
 4. ``itertools.product`` over the candidate lists (last input fastest), ``t`` inserted at i;
    the first combination with ``max - min < slop`` (strict) whose stamps are all still queued
    wins;
-5. its messages are emitted in input order, their keys deleted, and the search stops.
+5. its messages are emitted in input order (the callbacks run first, as
+   ``signalMessage`` precedes the deletion in Jazzy), then their keys are deleted.
 
 ``strict_compat=True`` (the default) is bug-compatible: the callback runs while the lock is
 held and an exception in it leaves the lock held forever; older unmatched messages linger and
@@ -27,11 +28,18 @@ from typing import Callable, Dict, List, Optional
 
 
 def header_stamp_ns(msg) -> Optional[int]:
-    """Return ``msg.header.stamp`` in nanoseconds, or None for a headerless message."""
+    """Return ``msg.header.stamp`` in nanoseconds, or None for a headerless message.
+
+    As message_filters: a message without ``header`` or a header without ``stamp`` is
+    headerless; a stamp with ``nanoseconds`` (``rclpy.time.Time``) is taken as is, any other
+    through ``sec`` / ``nanosec`` (``Time.from_msg``).
+    """
     header = getattr(msg, 'header', None)
-    if header is None:
+    if header is None or not hasattr(header, 'stamp'):
         return None
     stamp = header.stamp
+    if hasattr(stamp, 'nanoseconds'):
+        return int(stamp.nanoseconds)
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
@@ -152,8 +160,11 @@ class ApproxTimeSync:
         if stamps is None:
             self.lock.release()
             return None
-        msgs = self._pop(stamps)
+        msgs = [self.queues[k][s] for k, s in enumerate(stamps)]
         self._signal(msgs)  # raising here leaves the lock held, as in Jazzy
+        for k, s in enumerate(stamps):   # Jazzy deletes after signalMessage
+            self.queues[k].pop(s, None)
+        self.stats['matched'] += 1
         self.lock.release()
         return msgs
 
@@ -177,8 +188,20 @@ class ApproxTimeSync:
             self._signal(msgs)
         return msgs
 
-    def reset(self):
-        """Forget every queued message (e.g. after a time jump)."""
+    def reset(self, index: Optional[int] = None):
+        """Forget every queued message (e.g. after a time jump), or only input ``index``'s.
+
+        Either way the safe mode's "last emitted" mark is cleared (older stamps are valid
+        again after a backwards jump).
+        """
         with self.lock:
-            self.queues = [{} for _ in range(self.n)]
+            if index is None:
+                self.queues = [{} for _ in range(self.n)]
+            else:
+                self.queues[index] = {}
             self.last_emitted_ns = None
+
+    def remove(self, index: int, stamp_ns: int):
+        """Remove the queued message of input ``index`` stamped ``stamp_ns`` (if any)."""
+        with self.lock:
+            return self.queues[index].pop(int(stamp_ns), None)

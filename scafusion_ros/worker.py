@@ -41,6 +41,16 @@ class InferenceWorker:
             self._cv.notify()
         return not dropped
 
+    def discard_pending(self) -> bool:
+        """Drop the waiting job (not the running one); True when one was dropped."""
+        with self._cv:
+            had = self._has_pending
+            if had:
+                self.dropped += 1
+            self._pending, self._has_pending = None, False
+            self._cv.notify_all()
+            return had
+
     @property
     def busy(self) -> bool:
         """Tell whether a job runs or waits."""

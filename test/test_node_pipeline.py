@@ -185,7 +185,10 @@ def test_loop_resets_cleanly():
     drive(pipe, clock, 1.0)
     assert pipe.stats['resets'] == 0
     res = drive(pipe, clock, 1.0)   # same stamps again: a looping bag
-    assert pipe.stats['resets'] == 1
+    # each input resets what it owns, once; camera_info (intrinsics) is never reset
+    assert pipe.stats['resets_by_topic'] == {'cloud': 1, 'image': 1, 'odom': 1,
+                                             'camera_info': 0}
+    assert pipe.stats['resets'] == 3
     assert all(r is not None for _, r in res)
     b = pipe.model.batches[-1]
     assert float(b['points'][0][:, 4].max()) <= 0.1 * CFG.data.sweeps + 1e-6  # fresh sweeps

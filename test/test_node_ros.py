@@ -87,8 +87,11 @@ def test_play_node_record(ros_context, tmp_path):
     hz = {g.header.stamp.sec * 10 ** 9 + g.header.stamp.nanosec: g for g in got['hazard']}
     for o in got['objects']:
         t = o.header.stamp.sec * 10 ** 9 + o.header.stamp.nanosec
-        assert t in stamps and o.header.frame_id == 'lidar'
+        assert o.header.frame_id == 'lidar'   # clears too: the cloud's frame
         dets = read_detection_table(o, model.cfg.class_names)
+        if t not in stamps:   # the LiDAR-timeout clear after the bag: empty, newer
+            assert len(dets) == 0 and t > max(stamps)
+            continue
         g = hz[t]
         grid = np.asarray(g.data, np.int8).reshape(g.info.height, g.info.width)
         expect = rasterize_hazards(dets, node.cfg.hazard)
