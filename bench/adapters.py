@@ -1,4 +1,10 @@
-"""Benchmark of the msg_adapters codecs; prints one JSON line at the end."""
+"""Benchmark of the msg_adapters codecs; prints one JSON line at the end.
+
+PointCloud2: a 32-beam cloud (57,600 points, x y z intensity f4, ring u2, time f4; 24 B
+per point); every ratio divides by a memcpy of the cloud's bytes. Targets (issue 12):
+``pointcloud_decode_over_memcpy`` <= 1.5 (all six fields, dense) and
+``pointcloud_decode_nan_over_memcpy`` <= 4 (10 % of the points NaN, removed).
+"""
 import json
 import time
 
@@ -35,6 +41,14 @@ def main():
     t_pc = best(lambda: read_points(cloud, fields), 300)
     t_pc_copy = best(lambda: np.copy(buf), 300)
     t_pc_raw = best(lambda: read_points(cloud, fields, remove_nans=False), 300)
+    # the same cloud with 10 % of the points NaN (x): NaN removal in the loop
+    nan_arrays = dict(arrays, x=np.where(rng.random(n) < 0.1, np.float32(np.nan),
+                                         arrays['x']).astype(np.float32))
+    cloud_nan = to_pointcloud2(nan_arrays, 'lidar', 1)
+    assert len(read_points(cloud_nan, fields)) < n
+    t_pc_nan = best(lambda: read_points(cloud_nan, fields), 300)
+    # what the node reads: x, y, z, intensity of the padded 24-byte layout
+    t_pc_xyzi = best(lambda: read_points(cloud, ('x', 'y', 'z', 'intensity')), 300)
 
     bgr = rng.integers(0, 256, (1200, 1900, 3), dtype=np.uint8)
     img = numpy_to_image(bgr, encoding='bgr8')
@@ -53,6 +67,8 @@ def main():
         'pointcloud_decode_over_memcpy': round(t_pc / t_pc_copy, 2),
         'pointcloud_decode_ms': round(t_pc * 1e3, 3),
         'pointcloud_decode_no_nan_filter_over_memcpy': round(t_pc_raw / t_pc_copy, 2),
+        'pointcloud_decode_nan_over_memcpy': round(t_pc_nan / t_pc_copy, 2),
+        'pointcloud_decode_xyzi_over_memcpy': round(t_pc_xyzi / t_pc_copy, 2),
         'image_decode_over_memcpy': round(t_im / t_im_copy, 2),
         'image_decode_ms': round(t_im * 1e3, 3),
         'outputs_200_boxes_ms': round(t_out * 1e3, 1),

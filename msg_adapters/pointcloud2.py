@@ -30,11 +30,25 @@ _CODES = {np.dtype(v).str[1:]: k for k, v in DATATYPES.items()}
 _HOST_BIG = sys.byteorder == 'big'
 
 
-def _data_buffer(msg):
+def _data_buffer(msg) -> np.ndarray:
+    """``msg.data`` as a flat uint8 array (zero-copy for bytes / array / contiguous numpy)."""
     data = msg.data
-    if isinstance(data, np.ndarray):
-        return data.reshape(-1).view(np.uint8) if data.dtype.itemsize == 1 else data
-    return data
+    try:
+        if isinstance(data, np.ndarray):
+            if data.dtype.itemsize != 1:
+                raise ValueError(f'data has dtype {data.dtype} (expected uint8)')
+            return np.ascontiguousarray(data.reshape(-1)).view(np.uint8)
+        if isinstance(data, (list, tuple)):
+            arr = np.asarray(data)
+            if arr.size and (arr.dtype.kind not in 'iub' or arr.min() < 0 or arr.max() > 255):
+                raise ValueError('data list holds values outside 0..255')
+            return arr.astype(np.uint8).reshape(-1)
+        mv = memoryview(data)
+        if not mv.contiguous:
+            mv = memoryview(mv.tobytes())
+        return np.frombuffer(mv.cast('B') if mv.format != 'B' else mv, np.uint8)
+    except (TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f'PointCloud2: unusable data ({type(data).__name__}: {e})') from None
 
 
 def _field_tuple(f, i):
@@ -50,10 +64,21 @@ def cloud_dtype(fields, point_step, is_bigendian=False) -> np.dtype:
     return _cloud_dtype(key, int(point_step), bool(is_bigendian))
 
 
+MAX_FIELDS = 4096   # expanded (count > 1) fields; more is malformed, not a sensor
+MAX_POINT_STEP = 2 ** 31 - 1
+
+
 @functools.lru_cache(maxsize=256)
 def _cloud_dtype(key, point_step, is_bigendian):
     order = '>' if is_bigendian else '<'
+    if not 0 <= point_step <= MAX_POINT_STEP:
+        raise ValueError(f'PointCloud2: point_step {point_step} outside [0, 2**31)')
+    total = sum(max(c, 0) for _, _, _, c in key)
+    if total > MAX_FIELDS:
+        raise ValueError(f'PointCloud2: {total} field values per point (counts) exceed '
+                         f'{MAX_FIELDS}')
     names, formats, offsets = [], [], []
+    seen = set()
     for i, (name, off, dt, count) in enumerate(key):
         if dt not in DATATYPES:
             raise ValueError(f'PointCloud2: field {name!r} has unknown datatype {dt} '
@@ -67,8 +92,9 @@ def _cloud_dtype(key, point_step, is_bigendian):
         base = name if name else f'unnamed_field_{i}'
         subs = [base] if count == 1 else [f'{base}_{k}' for k in range(count)]
         for k, n in enumerate(subs):
-            if n in names:
+            if n in seen:
                 raise ValueError(f'PointCloud2: duplicate field name {n!r}')
+            seen.add(n)
             names.append(n)
             formats.append(order + DATATYPES[dt])
             offsets.append(off + k * size)
@@ -90,10 +116,12 @@ def _validated(msg):
         raise ValueError(f'PointCloud2: negative size {height}x{width}')
     dtype = cloud_dtype(fields, point_step, big)
     n = height * width
+    if n and point_step <= 0:
+        raise ValueError(f'PointCloud2: point_step {point_step} for {n} points')
     if n and row_step < width * point_step:
         raise ValueError(f'PointCloud2: row_step {row_step} < width {width} * point_step '
                          f'{point_step}')
-    buf = np.frombuffer(_data_buffer(msg), np.uint8)
+    buf = _data_buffer(msg)
     need = row_step * height
     if n and buf.size < need:
         raise ValueError(f'PointCloud2: data has {buf.size} B, expected row_step*height = '
@@ -120,7 +148,7 @@ def read_structured(msg, organized: bool = False) -> np.ndarray:
             raw = raw.reshape(-1)
         arr = raw.view(dtype)
         if big:
-            arr = arr.astype(dtype.newbyteorder('<'))
+            arr = _to_little(arr, dtype)
     if arr.base is not None and np.shares_memory(arr, buf):
         arr = arr.view()
         arr.flags.writeable = False
@@ -129,13 +157,30 @@ def read_structured(msg, organized: bool = False) -> np.ndarray:
     return arr
 
 
+def _to_little(arr, dtype):
+    """Little-endian copy of a big-endian structured array, field by field.
+
+    ``astype`` would keep the offsets and let overlapping fields overwrite each other's
+    bytes; here each field gets its own slot (packed, in field order).
+    """
+    names = dtype.names or ()
+    if not names:
+        return np.zeros(arr.shape, dtype.newbyteorder('<'))
+    little = np.dtype([(nm, dtype.fields[nm][0].newbyteorder('<')) for nm in names])
+    out = np.empty(arr.shape, little)
+    for nm in names:
+        out[nm] = arr[nm]
+    return out
+
+
 def field_names(msg) -> List[str]:
     """Names of the (expanded) fields of a cloud."""
     return list(cloud_dtype(msg.fields, msg.point_step, msg.is_bigendian).names)
 
 
 def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool = True,
-                organized: bool = False, return_num_dropped: bool = False):
+                organized: bool = False, return_num_dropped: bool = False,
+                dtype=np.float32):
     """Read selected fields as an ``(N, k)`` float32 array (a new array).
 
     Args:
@@ -145,7 +190,15 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
             field) is non-finite, regardless of ``is_dense``. Not allowed with ``organized``.
         organized: return ``(height, width, k)`` instead.
         return_num_dropped: also return the number of dropped points.
+        dtype: ``np.float32`` (default) or ``np.float64`` (keeps float64 fields such as a
+            per-point ``timestamp`` exact).
     """
+    out_dt = np.dtype(dtype)
+    if out_dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise ValueError(f'read_points: dtype must be float32 or float64, got {out_dt}')
+    fields = tuple(fields)
+    if not fields:
+        raise ValueError('read_points: no fields requested')
     height, width, point_step, row_step, big, dtype, buf = _validated(msg)
     names = dtype.names or ()
     cols = []
@@ -164,7 +217,7 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     n = height * width
     k = len(cols)
     if n == 0:
-        out = np.empty((0, k), np.float32)
+        out = np.empty((0, k), out_dt)
     else:
         if row_step == width * point_step:
             flat = buf[:n * point_step]
@@ -173,31 +226,45 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
                 buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
             flat = flat.reshape(-1)
         raw = flat.reshape(n, point_step)
-        out = _word_copy(flat, raw, dtype, cols, point_step, big)
+        out = _word_copy(flat, raw, dtype, cols, point_step, big) \
+            if out_dt == np.float32 else None
         if out is None:
-            out = _column_copy(raw, dtype, cols)
+            out = _column_copy(raw, dtype, cols, out_dt)
     dropped = 0
     # Fast pre-check: NaN / inf propagate through a dot product, so a finite sum of squares
-    # proves every value finite; a non-finite one (or a float32 overflow of values beyond
-    # 1e19) takes the exact per-point path below. One BLAS pass, about half the cost of
-    # np.isfinite(out).all() (bench/adapters.py).
-    if remove_nans and n and not np.isfinite(np.dot(out.reshape(-1), out.reshape(-1))):
-        check = [i for i, c in enumerate(cols) if c in ('x', 'y', 'z')]
-        if not check:
-            check = [i for i, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']
-        if check:
-            ok = np.isfinite(out[:, check]).all(axis=1)
-            if not ok.all():
-                out = out[ok]
-                dropped = n - len(out)
+    # proves every value finite; a non-finite one (or an overflow of values beyond 1e19,
+    # silenced here) takes the exact per-point path below. One BLAS pass, about half the
+    # cost of np.isfinite(out).all() (bench/adapters.py).
+    if remove_nans and n:
+        flat_out = out.reshape(-1)
+        with np.errstate(over='ignore', invalid='ignore'):
+            all_finite = np.isfinite(np.dot(flat_out, flat_out))
+        if not all_finite:
+            check = [i for i, c in enumerate(cols) if c in ('x', 'y', 'z')]
+            if not check:
+                check = [i for i, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']
+            if check:
+                ok = np.isfinite(out[:, check[0]])
+                for j in check[1:]:
+                    ok &= np.isfinite(out[:, j])
+                if not ok.all():
+                    # boolean selection of whole rows through a void view: one item copy
+                    rows = np.ascontiguousarray(out).view(
+                        np.dtype((np.void, out.dtype.itemsize * k))).reshape(n)
+                    out = rows[ok].view(out.dtype).reshape(-1, k)
+                    dropped = n - len(out)
     if organized:
         out = out.reshape(height, width, len(cols))
     return (out, dropped) if return_num_dropped else out
 
 
 def _word_copy(flat, raw, dtype, cols, point_step, big):
-    """Fast path: fields sit in consecutive 4-byte words; copy the words, fix non-f4 ones."""
-    if big or point_step % 4 or flat.ctypes.data % 4:
+    """Fast path: fields sit in consecutive 4-byte words; copy the words, fix non-f4 ones.
+
+    The words are copied as whole items of a void dtype (one ``k * 4``-byte item per point,
+    strided by ``point_step``): about memcpy speed whatever the padding, no alignment needed.
+    """
+    if big or point_step % 4:
         return None
     lo = dtype.fields[cols[0]][1] // 4
     fix = []
@@ -206,20 +273,29 @@ def _word_copy(flat, raw, dtype, cols, point_step, big):
         if off // 4 != lo + j or off % 4 + fmt.itemsize > 4:
             return None
         if fmt != np.dtype('<f4'):
-            fix.append((j, fmt, off))
-    words = flat.view('<f4').reshape(-1, point_step // 4)
-    out = words[:, lo:lo + len(cols)].copy()
-    for j, fmt, off in fix:
-        out[:, j] = raw[:, off:off + fmt.itemsize].view(fmt)[:, 0]
+            fix.append((j, fmt, off - 4 * lo))
+    n, k = raw.shape[0], len(cols)
+    items = np.ndarray((n,), np.dtype((np.void, 4 * k)), buffer=flat, offset=4 * lo,
+                       strides=(point_step,))
+    packed = items.copy()
+    out = packed.view('<f4').reshape(n, k)
+    for j, fmt, off in fix:   # in place: each value only overlaps its own word
+        size = fmt.itemsize
+        if off % size == 0:
+            out[:, j] = packed.view(fmt).reshape(n, 4 * k // size)[:, off // size]
+        else:
+            out[:, j] = packed.view(np.uint8).reshape(n, 4 * k)[:, off:off + size].view(
+                fmt)[:, 0]
     return out
 
 
-def _column_copy(raw, dtype, cols):
+def _column_copy(raw, dtype, cols, out_dt=np.float32):
     """General path: one strided, casting copy per field (handles any offset / byte order)."""
-    out = np.empty((raw.shape[0], len(cols)), np.float32)
-    for j, c in enumerate(cols):
-        fmt, off = dtype.fields[c][:2]
-        out[:, j] = raw[:, off:off + fmt.itemsize].view(fmt)[:, 0]
+    out = np.empty((raw.shape[0], len(cols)), out_dt)
+    with np.errstate(over='ignore', invalid='ignore'):   # float64 beyond 3.4e38 -> inf
+        for j, c in enumerate(cols):
+            fmt, off = dtype.fields[c][:2]
+            out[:, j] = raw[:, off:off + fmt.itemsize].view(fmt)[:, 0]
     return out
 
 

@@ -227,3 +227,101 @@ def test_real_nuscenes_sweep_bit_exact(backend):
     out = read_points(msg, names)
     assert out.shape == (34688, 5)
     assert out.tobytes() == pts.tobytes()
+
+
+# ----------------------------------------------------------------- issue 12: bounded decoding
+def _pc(fields, point_step, width, data, big=False, height=1):
+    return PointCloud2(height=height, width=width, point_step=point_step,
+                       row_step=point_step * width, is_bigendian=big, data=data,
+                       fields=[PointField(name=n, offset=o, datatype=d, count=c)
+                               for n, o, d, c in fields])
+
+
+def test_huge_field_count_rejected_fast():
+    import time
+    m = _pc([('x', 0, 7, 100000)], 400000, 1, bytes(400000))
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match='PointCloud2: 100000 field values'):
+        read_points(m, ('x',))
+    assert time.perf_counter() - t < 0.5
+
+
+def test_no_fields_requested():
+    m = to_pointcloud2({'x': np.zeros(3, np.float32)})
+    with pytest.raises(ValueError, match='no fields requested'):
+        read_points(m, ())
+
+
+def test_values_near_float32_max_no_overflow_warning():
+    xyz = np.full((5, 3), 3e38, np.float32)
+    m = to_pointcloud2({'x': xyz[:, 0], 'y': xyz[:, 1], 'z': xyz[:, 2]})
+    with np.errstate(over='raise', invalid='raise'):
+        out = read_points(m, ('x', 'y', 'z'))
+    assert out.shape == (5, 3) and np.all(out == np.float32(3e38))
+    big = to_pointcloud2({'x': np.array([1e300, 1.0]), 'y': np.zeros(2), 'z': np.zeros(2)})
+    with np.errstate(over='raise', invalid='raise'):
+        out = read_points(big, ('x', 'y', 'z'))
+    assert out.tolist() == [[1.0, 0.0, 0.0]]    # the overflowing point is dropped (inf)
+
+
+def test_big_endian_overlapping_fields_read_structured():
+    # 'a' (u4 at 0) overlaps 'lo' (u2 at 2) and 'b' (u2 at 0)
+    data = struct.pack('>I', 0x11223344) * 2
+    m = _pc([('a', 0, 6, 1), ('b', 0, 4, 1), ('lo', 2, 4, 1)], 4, 2, data, big=True)
+    arr = read_structured(m)
+    assert arr['a'].tolist() == [0x11223344] * 2
+    assert arr['b'].tolist() == [0x1122] * 2 and arr['lo'].tolist() == [0x3344] * 2
+
+
+@pytest.mark.parametrize('case', ['list', 'noncontig', 'step31', 'step0'])
+def test_odd_data_and_steps_give_pointcloud2_messages(case):
+    xyz = np.arange(12, dtype=np.float32).reshape(4, 3)
+    good = to_pointcloud2({'x': xyz[:, 0], 'y': xyz[:, 1], 'z': xyz[:, 2]})
+    if case == 'list':
+        m = make_msg('rosbags', [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1)],
+                     bytes(good.data), 1, 4, 12, 48, False)
+        m.data = list(bytes(good.data))
+        assert np.array_equal(read_points(m, ('x', 'y', 'z')), xyz)   # accepted
+        m.data = [300] * 48
+        with pytest.raises(ValueError, match='PointCloud2: unusable data'):
+            read_points(m, ('x',))
+        return
+    if case == 'noncontig':
+        m = make_msg('rosbags', [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1)],
+                     bytes(good.data), 1, 4, 12, 48, False)
+        m.data = np.frombuffer(bytes(good.data) * 2, np.uint8)[::2]   # strided
+        read_points(m, ('x',))   # decodes (the values are whatever the bytes say)
+        return
+    if case == 'step31':
+        m = _pc([('x', 0, 7, 1)], 2 ** 31, 1, bytes(16))
+        with pytest.raises(ValueError, match='PointCloud2: point_step'):
+            read_points(m, ('x',))
+        return
+    m = _pc([], 0, 4, bytes(16))
+    with pytest.raises(ValueError, match='PointCloud2: point_step 0'):
+        read_structured(m)
+
+
+def test_float64_fields_kept_on_request():
+    ts = 1.7e9 + np.arange(4) * 1e-6
+    m = to_pointcloud2({'x': np.zeros(4, np.float32), 'y': np.zeros(4, np.float32),
+                        'z': np.zeros(4, np.float32), 'timestamp': ts})
+    out = read_points(m, ('x', 'timestamp'), dtype=np.float64)
+    assert out.dtype == np.float64 and np.array_equal(out[:, 1], ts)
+    assert read_points(m, ('timestamp',))[:, 0].dtype == np.float32
+
+
+def test_nan_removal_matches_isfinite_rows():
+    rng = np.random.default_rng(3)
+    n = 1000
+    a = {k: rng.normal(size=n).astype(np.float32) for k in ('x', 'y', 'z', 'intensity')}
+    a['ring'] = (np.arange(n) % 32).astype(np.uint16)
+    a['x'][rng.random(n) < 0.1] = np.nan
+    a['y'][rng.random(n) < 0.05] = np.inf
+    a['intensity'][:10] = np.nan     # not a coordinate: kept
+    m = to_pointcloud2(a)
+    out, dropped = read_points(m, ('x', 'y', 'z', 'intensity', 'ring'), return_num_dropped=True)
+    full = np.stack([a[k].astype(np.float32) for k in ('x', 'y', 'z', 'intensity', 'ring')], 1)
+    keep = np.isfinite(full[:, :3]).all(1)
+    assert dropped == n - keep.sum()
+    assert np.array_equal(out, full[keep], equal_nan=True)
