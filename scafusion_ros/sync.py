@@ -21,6 +21,16 @@ can be emitted after newer sets; ``slop = 0`` never matches. ``strict_compat=Fal
 *safe* mode) adds try/finally around the lock, calls the callbacks after releasing it, drops
 queued messages not newer than the last emitted set, uses the supplied node clock for
 headerless messages and counts ``matched``, ``evicted`` and ``no_candidate``.
+
+Default of the node (``sync.safe: true``), measured with ``bench/sync_modes.py`` (300
+randomised scenarios: 10 Hz cloud, 1-2 cameras at 10/12 Hz, 15 % drops, 0-150 ms arrival
+latency, queue 3/5/10, slop 0.03-0.1 s): safe mode emitted 1.7 % fewer sets than
+message_filters (18,915 vs 19,243), and 0.2 % fewer of the sets a node can publish (those
+newer than every earlier set: 18,915 vs 18,951); a sweep over 10-30 Hz cameras, 1/2/6
+cameras and three latency patterns gave at most 3.4 % and 1.2 %. The sets safe mode loses
+are almost all ones message_filters emits out of order (older than an emitted set), which
+the pipeline would have to drop anyway; it also never deadlocks on a raising callback. We
+could not reproduce a 19-25 % loss on these streams.
 """
 import itertools
 import threading

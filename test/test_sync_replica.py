@@ -117,3 +117,46 @@ def test_three_inputs_strict_spread():
     assert out == []
     s.add(1, msg(130, 'b2'))
     assert out == [('a', 'b2', 'c')]
+
+
+# ----------------------------------------------------------------- issue 12: message_filters
+def test_rclpy_time_stamps_are_accepted():
+    from rclpy.time import Time
+    s = ApproxTimeSync(2, 5, 0.05)
+    out = collect(s)
+    a = SimpleNamespace(header=SimpleNamespace(stamp=Time(nanoseconds=100 * MS)), tag='a')
+    b = SimpleNamespace(header=SimpleNamespace(stamp=Time(nanoseconds=110 * MS)), tag='b')
+    s.add(0, a)
+    s.add(1, b)
+    assert out == [('a', 'b')]
+
+
+def test_header_without_stamp_is_headerless():
+    s = ApproxTimeSync(2, 5, 0.05)
+    s.add(0, SimpleNamespace(header=SimpleNamespace(frame_id='x')))
+    assert s.stats['headerless_dropped'] == 1
+    now = {'t': 100 * MS}
+    s2 = ApproxTimeSync(2, 5, 0.05, allow_headerless=True, clock=lambda: now['t'])
+    out = collect(s2)
+    s2.add(0, SimpleNamespace(header=SimpleNamespace(frame_id='x'), tag='h'))
+    s2.add(1, msg(101, 'b'))
+    assert out == [('h', 'b')]
+
+
+def test_compat_calls_back_before_deleting():
+    s = ApproxTimeSync(2, 5, 0.05, strict_compat=True)
+    seen = []
+    s.registerCallback(lambda a, b: seen.append((len(s.queues[0]), len(s.queues[1]))))
+    s.add(0, msg(100, 'a'))
+    s.add(1, msg(100, 'b'))
+    assert seen == [(1, 1)]                  # still queued while the callback runs
+    assert s.queues == [{}, {}]
+
+
+def test_reset_one_input_and_remove():
+    s = ApproxTimeSync(2, 5, 0.05, strict_compat=False)
+    s.add(0, msg(100, 'a'))
+    s.add(1, msg(300, 'b'))
+    s.reset(1)
+    assert list(s.queues[0]) == [100 * MS] and s.queues[1] == {}
+    assert s.remove(0, 100 * MS).tag == 'a' and s.queues[0] == {}
