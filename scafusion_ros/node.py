@@ -17,6 +17,7 @@ Inference is skipped while nobody subscribes to markers, hazard map or objects, 
 (throttled). SIGINT shuts down cleanly.
 """
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -312,8 +313,10 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     rclpy's signal handler is not installed: it shuts the context down under a running
     executor (``RCLError: failed to initialize wait set``). Our handler only sets a flag;
-    the loop spins in 0.1 s steps, then stops the decoders and the worker (at most 1 s for
-    a running frame), destroys the node and shuts rclpy down.
+    the loop spins in 0.1 s steps, then stops the decoders and the worker (waiting at most
+    1.2 s for a running frame), destroys the node and shuts rclpy down. A frame still in the
+    model after that is abandoned with ``os._exit`` (finalising the interpreter under a
+    running torch thread aborts). Exit 0 within 2 s of the signal (test_node_dds_robustness).
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -345,7 +348,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         rc = 1
     finally:
         if node is not None:
-            node.shutdown(timeout=1.0)
+            node.shutdown(timeout=1.2)   # the running frame gets 1.2 s to finish
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
@@ -353,6 +356,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         rclpy.try_shutdown()
         for sig, h in old.items():
             signal.signal(sig, h)
+    if node is not None and not all(not w.alive for w in [node.worker] + node.decoders):
+        # a frame is still inside the model: interpreter finalisation would abort in torch
+        # ("terminate called without an active exception"); everything ROS is shut down
+        print('scafusion node: a frame was still running at shutdown; exiting without '
+              'waiting for it', file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
     return rc
 
 

@@ -789,17 +789,17 @@ class DetectionPipeline:
     def check_timeout(self, now_ns: Optional[int] = None) -> bool:
         """Return True once when no usable cloud arrived for ``lidar_timeout`` (clear now).
 
-        Counts on ``watchdog_clock`` from the last cloud, or from the first message / call
-        when no cloud ever came. A True return bumps ``epoch`` (see :meth:`admit`).
+        Counts on ``watchdog_clock`` from the last usable cloud (resets do not touch it).
+        Before the first cloud there is nothing to clear (False; :meth:`health` reports
+        ERROR "no point cloud received"). A True return bumps ``epoch`` (see :meth:`admit`).
         """
         now = int(self.wall()) if now_ns is None else int(now_ns)
         with self._lock:
             if self.watch_start is None:
                 self.watch_start = now
-            if self.timed_out:
+            if self.timed_out or self.last_cloud_wall is None:
                 return False
-            since = self.last_cloud_wall if self.last_cloud_wall is not None else \
-                self.watch_start
+            since = self.last_cloud_wall
             if now - since > self.cfg.lidar_timeout_s * NS:
                 self.timed_out = True
                 self.stats['timeouts'] += 1
@@ -835,10 +835,11 @@ class DetectionPipeline:
 
         ERROR: no usable cloud for ``lidar_timeout`` (or never), or the LiDAR is blind. WARN:
         a camera silent for ``camera_timeout`` or masked in most recent frames, odometry
-        missing, counts (malformed, stamp outliers, resets, process errors, stale results)
-        rising since the previous call, clouds lost in transport (``transport``:
-        ``{'cloud_publishers': n, 'loss': fraction}`` from the node). Each call advances the
-        "previous" counts.
+        missing, counts (malformed, stamp outliers, resets, process errors, out-of-order
+        stamps, approximate-sync fallbacks) rising since the previous call (late images are
+        only counted: a camera slower than ``camera_wait`` shows as masked frames), clouds
+        lost in transport (``transport``: ``{'cloud_publishers': n, 'loss': fraction}`` from
+        the node). Each call advances the "previous" counts.
         """
         now = int(self.wall()) if now is None else int(now)
         cfg, st = self.cfg, self.stats
@@ -880,7 +881,6 @@ class DetectionPipeline:
                       'stamp outliers': st['stamp_outliers'], 'resets': st['resets'],
                       'process errors': st['process_errors'],
                       'out-of-order stamps': st['out_of_order'],
-                      'late images': st['late_images'],
                       'approximate-sync fallbacks': st['approx_fallbacks']}
             prev = getattr(self, '_prev_counts', None) or {k: 0 for k in counts}
             for k, v in counts.items():
@@ -1088,13 +1088,15 @@ class OutputBuilder:
                 'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
 
     def clear(self, frame_id: str, stamp_ns: int) -> dict:
-        """Messages that delete every published box, empty the hazard map and the table."""
+        """Messages that delete every published box, empty the table and make the hazard
+        map all unknown (-1: a silent LiDAR has seen nothing, not "free")."""
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
         with self._lock:
             markers = self.markers.clear(frame_id, stamp_ns)
         return {'markers': markers,
-                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend),
+                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend,
+                                              fill=UNKNOWN),
                 'objects': detection_table_msg(empty, self.backend, label_map=self.label_map)}
 
     def diagnostics(self, pipe: DetectionPipeline, stamp_ns: int, extra: Optional[dict] = None,

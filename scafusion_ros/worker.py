@@ -83,6 +83,11 @@ class InferenceWorker:
                     self.done += 1
                     self._cv.notify_all()
 
+    @property
+    def alive(self) -> bool:
+        """Tell whether the thread still runs (a job outlived ``stop``'s timeout)."""
+        return self._thread.is_alive()
+
     def stop(self, timeout: float = 10.0):
         """Stop the thread after the running job (a pending job is discarded)."""
         with self._cv:

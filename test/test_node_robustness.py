@@ -90,6 +90,7 @@ def test_clear_uses_cloud_frame_and_empties_objects():
     assert msgs['markers'].markers and all(
         x.header.frame_id == 'velodyne' and x.action == 2 for x in msgs['markers'].markers)
     assert len(read_detection_table(msgs['objects'], CFG.class_names)) == 0
+    assert (occupancy_grid_to_numpy(msgs['hazard_map']) == UNKNOWN).all()
 
 
 def test_watchdog_survives_resets_and_stopped_sim_clock():
@@ -108,10 +109,11 @@ def test_watchdog_survives_resets_and_stopped_sim_clock():
 
 
 def test_watchdog_without_any_cloud():
+    """Nothing to clear before the first cloud, but diagnostics say ERROR."""
     pipe, c = make()
     assert not pipe.check_timeout()
     tick(c, 0.6)
-    assert pipe.check_timeout()
+    assert not pipe.check_timeout()
     lv, msg = pipe.health()
     assert lv == ERROR and 'no point cloud received' in msg
 

@@ -1,0 +1,246 @@
+"""Issue 12 over real DDS (loopback): diagnostics level bytes, clears, SIGINT exit.
+
+Bounded: every wait has a deadline; the node uses a fake (or slow fake) model except in the
+SIGINT test, which runs ``scafusion node`` with the shipped checkpoint in a subprocess.
+"""
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from test_node_pipeline import CFG, cloud, FakeModel, image, info, odom
+
+pytestmark = pytest.mark.ros
+NS = 1_000_000_000
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope='module')
+def ctx():
+    rclpy = pytest.importorskip('rclpy')
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    from scafusion_ros import params as P
+    c = rclpy.context.Context()
+    rclpy.init(context=c, args=['--ros-args', '--params-file', P.default_config_path()])
+    yield c
+    rclpy.shutdown(context=c)
+
+
+class SlowModel(FakeModel):
+    """A fake model that takes ``delay`` s per frame (frames are in flight for a while)."""
+
+    def __init__(self, delay):
+        super().__init__()
+        self.delay = delay
+
+    def __call__(self, batch):
+        time.sleep(self.delay)
+        return super().__call__(batch)
+
+
+def _setup(ctx, model, overrides, ns):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import OccupancyGrid, Odometry
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from scafusion_ros.node import make_node_class
+    topics = {'input.pointcloud': f'/{ns}/cloud', 'input.odometry': f'/{ns}/odom',
+              'cameras.front.image_topic': f'/{ns}/image',
+              'cameras.front.camera_info_topic': f'/{ns}/info'}
+    params = [Parameter(k, value=v) for k, v in dict(topics, **overrides).items()]
+    node = make_node_class()(model=model, context=ctx, namespace=ns,
+                             parameter_overrides=params)
+    peer = Node(f'{ns}_peer', context=ctx)
+    got = {'diag': [], 'hazard': [], 'objects': []}
+    q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+    def stamp_now(m, key):
+        got[key].append((time.monotonic(), m))
+    peer.create_subscription(DiagnosticArray, '/diagnostics',
+                             lambda m: stamp_now(m, 'diag'), q)
+    peer.create_subscription(OccupancyGrid, f'/{ns}/scafusion_node/output/hazard_map',
+                             lambda m: stamp_now(m, 'hazard'), q)
+    peer.create_subscription(PointCloud2, f'/{ns}/scafusion_node/output/objects',
+                             lambda m: stamp_now(m, 'objects'), q)
+    pubs = {'cloud': peer.create_publisher(PointCloud2, topics['input.pointcloud'],
+                                           qos_profile_sensor_data),
+            'odom': peer.create_publisher(Odometry, topics['input.odometry'],
+                                          qos_profile_sensor_data),
+            'image': peer.create_publisher(Image, topics['cameras.front.image_topic'],
+                                           qos_profile_sensor_data),
+            'info': peer.create_publisher(CameraInfo, topics['cameras.front.camera_info_topic'],
+                                          qos_profile_sensor_data)}
+    ex = MultiThreadedExecutor(num_threads=3, context=ctx)
+    ex.add_node(node)
+    ex.add_node(peer)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+
+    def close():
+        node.shutdown(timeout=5.0)
+        ex.shutdown(timeout_sec=2.0)
+        th.join(5)
+        node.destroy_node()
+        peer.destroy_node()
+    return node, got, pubs, close
+
+
+def _wait(pred, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _levels(got, since=0.0):
+    out = []
+    for t, m in got['diag']:
+        for s in m.status:
+            if s.name.startswith('scafusion_node') and t >= since:
+                out.append((s.level, s.message))
+    return out
+
+
+def _stream(pubs, t0, seconds, cam=True, frame='lidar'):
+    t = t0
+    end = time.monotonic() + seconds
+    k = 0
+    while time.monotonic() < end:
+        pubs['odom'].publish(odom(t))
+        if cam:
+            pubs['info'].publish(info(t))
+            pubs['image'].publish(image(t))
+        pubs['cloud'].publish(cloud(t, seed=k, frame=frame))
+        k += 1
+        t += NS // 10
+        time.sleep(0.1)
+    return t
+
+
+def test_diagnostics_level_bytes_over_dds(ctx):
+    """Level bytes are exactly 0 / 1 / 2 on the wire and follow the sensors."""
+    node, got, pubs, close = _setup(ctx, FakeModel(), {
+        'diagnostics.period': 0.2, 'lidar_timeout': 0.4, 'camera_timeout': 0.5,
+        'evaluation_mode': True}, 'diaglvl')
+    try:
+        # nothing published yet: ERROR "no point cloud received"
+        assert _wait(lambda: any(lv == b'\x02' for lv, _ in _levels(got)), 10.0), \
+            _levels(got)
+        assert all(len(lv) == 1 and lv[0] <= 2 for lv, _ in _levels(got))
+        t = 1_700_000_000 * NS
+        mark = time.monotonic()
+        t = _stream(pubs, t, 2.0)
+        ok = [m for lv, m in _levels(got, mark + 1.0) if lv == b'\x00']
+        assert ok, _levels(got, mark)
+        mark = time.monotonic()
+        t = _stream(pubs, t, 1.5, cam=False)      # camera outage: WARN, camera silent
+        warn = [m for lv, m in _levels(got, mark + 0.8) if lv == b'\x01']
+        assert warn and any('camera front silent' in m for m in warn), _levels(got, mark)
+        mark = time.monotonic()
+        time.sleep(1.0)                           # everything stops: ERROR, lidar timeout
+        err = [m for lv, m in _levels(got, mark + 0.6) if lv == b'\x02']
+        assert err and any('lidar timeout' in m for m in err), _levels(got, mark)
+        assert all(len(lv) == 1 and lv[0] <= 2 for lv, _ in _levels(got))
+    finally:
+        close()
+
+
+def test_no_output_older_than_the_clear_over_dds(ctx):
+    """A frame still in the (slow) worker when the LiDAR times out is never published."""
+    from msg_adapters.hazards import occupancy_grid_to_numpy, read_detection_table
+    node, got, pubs, close = _setup(ctx, SlowModel(0.8), {
+        'lidar_timeout': 0.3, 'evaluation_mode': True, 'camera_wait': 0.0,
+        'diagnostics.period': 5.0}, 'clearng')
+    try:
+        t = 1_700_000_000 * NS
+        # let discovery settle, then 3 clouds; the worker holds one and queues the newest
+        assert _wait(lambda: node.subs[0].get_publisher_count() > 0, 5.0)
+        time.sleep(0.5)
+        _stream(pubs, t, 0.3, frame='velodyne')
+        assert _wait(lambda: node.pipeline.stats['timeouts'] == 1, 5.0)
+        t_clear = time.monotonic()
+        assert _wait(lambda: not node.worker.busy, 5.0)
+        time.sleep(0.5)
+        clears = [(ts, m) for ts, m in got['objects']
+                  if len(read_detection_table(m, CFG.class_names)) == 0]
+        assert clears and all(m.header.frame_id == 'velodyne' for _, m in clears)
+        t_first_clear = min(ts for ts, _ in clears)
+        late = [m for ts, m in got['hazard'] if ts > t_first_clear and
+                (occupancy_grid_to_numpy(m) == 100).any()]
+        assert not late, 'a hazard map older than the clear was published after it'
+        assert node.pipeline.stats['stale_results'] >= 1
+        assert t_first_clear - t_clear < 1.0
+    finally:
+        close()
+
+
+def _run_node_and_interrupt(tmp_env, pubs, t):
+    """Start ``scafusion node`` (shipped model), flood it with clouds, SIGINT it."""
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'scafusion_ros.node', '--evaluation-mode', '--ros-args',
+         '-p', 'input.pointcloud:=/sigint/cloud', '-p', 'input.odometry:=/sigint/odom'],
+        cwd=ROOT, env=tmp_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        assert _wait(lambda: any('scafusion_node ready' in ln for ln in lines), 60.0), lines
+        end = time.monotonic() + 3.0
+        k = 0
+        while time.monotonic() < end:           # keep the executor and the worker busy
+            pubs['odom'].publish(odom(t))
+            pubs['cloud'].publish(cloud(t, n=20000, seed=k))
+            t += NS // 20
+            k += 1
+            time.sleep(0.01)
+        t_sig = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=10)
+        return rc, time.monotonic() - t_sig, lines, t
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+def test_sigint_exits_cleanly_while_busy(ctx):
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+    peer = Node('sigint_peer', context=ctx)
+    pubs = {'cloud': peer.create_publisher(PointCloud2, '/sigint/cloud',
+                                           qos_profile_sensor_data),
+            'odom': peer.create_publisher(Odometry, '/sigint/odom', qos_profile_sensor_data)}
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(peer)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''),
+               PYTHONUNBUFFERED='1')
+    t = 1_700_000_000 * NS
+    try:
+        for _ in range(2):
+            rc, dt, lines, t = _run_node_and_interrupt(env, pubs, t)
+            text = ''.join(lines)
+            assert rc == 0, text[-3000:]
+            assert 'RCLError' not in text and 'Traceback' not in text, text[-3000:]
+            print(f"SIGINT exit after {dt:.2f} s, rc {rc}")
+            assert dt < 2.0, f"exit took {dt:.2f} s"
+    finally:
+        ex.shutdown(timeout_sec=2.0)
+        th.join(5)
+        peer.destroy_node()
+    assert np.isfinite(dt)
