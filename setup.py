@@ -26,13 +26,13 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'bench']),
     package_data={
-        'scafusion_ros': ['config/*.yaml'],
+        'scafusion_ros': ['config/*.yaml', 'config/*.xml'],
         'scafusion_core': ['weights/*.safetensors', 'weights/*.json', 'weights/*.md'],
     },
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        (os.path.join('share', PACKAGE, 'config'), glob('config/*.yaml')),
+        (os.path.join('share', PACKAGE, 'config'), glob('config/*.yaml') + glob('config/*.xml')),
         (os.path.join('share', PACKAGE, 'launch'), glob('launch/*.launch.py')),
     ],
     python_requires='>=3.10',

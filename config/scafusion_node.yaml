@@ -58,3 +58,11 @@ scafusion_node:
     diagnostics:
       period: 1.0
       max_processing_time_ms: 5000.0
+    # robustness (issue 12; see scafusion_ros/params.py)
+    camera_wait: 0.05               # s (wall); LiDAR-triggered frames wait this long for a camera
+    lidar_min_points: 1             # fewer valid points in range: LiDAR blind (ERROR, unknown map)
+    max_future_stamp: 5.0           # s ahead of the node clock: outlier stamp (malformed)
+    max_image_pixels: 16777216      # compressed images claiming more are never decoded
+    camera_timeout: 1.0             # s (wall) without an image: camera silent (WARN)
+    transport:
+      profile: ''                   # '' middleware defaults | shm (big clouds) | a Fast DDS XML

@@ -247,6 +247,7 @@ def make_node_class():
                     'published': self.published, 'sync_mode': self.cfg.sync_mode,
                     'worker_errors': self.worker.errors,
                     'image_decode_dropped': sum(d.dropped for d in self.decoders),
+                    'transport_profile': os.environ.get(P.PROFILE_ENV, ''),
                     'cloud_publishers': self.subs[0].get_publisher_count()}
 
         def _publish_diagnostics(self):
@@ -308,6 +309,31 @@ def ros_args(opts, extra: List[str]) -> List[str]:
     return args + list(extra)
 
 
+def apply_transport_profile(opts, extra: List[str]) -> str:
+    """Select the Fast DDS profile of ``transport.profile`` before rclpy starts.
+
+    The value comes from the parameter file, or ``-p transport.profile:=...`` in the ROS
+    arguments. It sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` unless the environment already
+    names a profile (that one wins). Return the profile file in effect ('' = defaults).
+    """
+    value = P.read_yaml(opts.params_file or P.default_config_path()).get(
+        'transport.profile', '')
+    for i, a in enumerate(extra):
+        nxt = extra[i + 1] if i + 1 < len(extra) else ''
+        if a in ('-p', '--param') and nxt.startswith('transport.profile:='):
+            value = nxt.split(':=', 1)[1]
+    path = P.transport_profile_path(value)
+    current = os.environ.get(P.PROFILE_ENV, '')
+    if current:
+        if path and os.path.abspath(current) != path:
+            print(f'scafusion node: {P.PROFILE_ENV}={current} is set; transport.profile '
+                  f'{value!r} ignored', file=sys.stderr)
+        return current
+    if path:
+        os.environ[P.PROFILE_ENV] = path
+    return path
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the node until SIGINT / SIGTERM; return the exit code (0 on a signal).
 
@@ -328,6 +354,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     else:
         own, extra = argv, []
     opts = build_argparser().parse_args(own)
+    try:
+        apply_transport_profile(opts, extra)
+    except ValueError as e:
+        print(f'scafusion node: error: {e}', file=sys.stderr)
+        return 1
     stop = threading.Event()
     old = {sig: signal.signal(sig, lambda *_: stop.set())
            for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -109,6 +109,23 @@ def camera_param_defs(name: str) -> List[ParamDef]:
     ]
 
 
+SHIPPED_PROFILES = {'shm': 'fastdds_large_shm.xml'}
+PROFILE_ENV = 'FASTRTPS_DEFAULT_PROFILES_FILE'   # Fast DDS 2.x (Jazzy)
+
+
+def transport_profile_path(value: str) -> str:
+    """File of a ``transport.profile`` value: '' (none), 'shm' (shipped) or a path."""
+    value = str(value or '').strip()
+    if not value:
+        return ''
+    if value in SHIPPED_PROFILES:
+        return default_config_path(SHIPPED_PROFILES[value])
+    import os
+    if not os.path.isfile(value):
+        raise ValueError(f'transport.profile: no such file {value!r}')
+    return os.path.abspath(value)
+
+
 def flatten(tree: dict, prefix: str = '') -> Dict[str, Any]:
     """Flatten nested dicts into dotted names."""
     out = {}

@@ -244,3 +244,80 @@ def test_sigint_exits_cleanly_while_busy(ctx):
         th.join(5)
         peer.destroy_node()
     assert np.isfinite(dt)
+
+
+class _DiagListener:
+    """/diagnostics subscriber spinning in a thread (started early: discovery takes time)."""
+
+    def __init__(self, ctx):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        self.node = Node('transport_diag', context=ctx)
+        self.got = []
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.got.append, 50)
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.node)
+        self.th = threading.Thread(target=self.ex.spin, daemon=True)
+        self.th.start()
+
+    def values(self, name_prefix):
+        return [{kv.key: kv.value for kv in s.values} for m in list(self.got)
+                for s in m.status if s.name.startswith(name_prefix)]
+
+    def close(self):
+        self.ex.shutdown(timeout_sec=2.0)
+        self.th.join(5)
+        self.node.destroy_node()
+
+
+def test_transport_profile_delivers_full_clouds():
+    """Pub/sub in two processes: Fast DDS defaults lose big clouds, the shipped profile not."""
+    sys.path.insert(0, os.path.join(ROOT, 'bench'))
+    import transport
+    for beams in (32, 128):
+        shm = transport.measure(beams=beams, count=40, rate=20.0, profile='shm',
+                                topic=f'/transport_test_{beams}')
+        assert shm['published'] == 40 and shm['received'] >= 38, shm
+    dflt = transport.measure(beams=128, count=40, rate=20.0, profile='',
+                             topic='/transport_test_default')
+    assert dflt['received'] < 30, dflt   # the loss the profile exists for
+
+
+def test_node_with_transport_profile_receives_128_beam_clouds(ctx):
+    """``scafusion node`` with ``transport.profile:=shm`` gets every 3.7 MB cloud."""
+    sys.path.insert(0, os.path.join(ROOT, 'bench'))
+    import transport
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''),
+               PYTHONUNBUFFERED='1')
+    env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'scafusion_ros.node', '--ros-args', '-p',
+         'transport.profile:=shm', '-p', 'input.pointcloud:=/transport_node/cloud', '-p',
+         'diagnostics.period:=0.5', '-r', '__node:=scafusion_transport_node'],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
+    diag = _DiagListener(ctx)
+    try:
+        assert _wait(lambda: any('ready' in ln for ln in lines), 60.0), lines
+        assert _wait(lambda: diag.values('scafusion_node'), 10.0), ''.join(lines)[-2000:]
+        # 10 Hz, as a LiDAR (the node's input is best-effort depth 1: a node slower than the
+        # stream would drop samples itself, which is not what this test is about)
+        pub = transport.measure(beams=128, count=30, rate=10.0, profile='shm',
+                                topic='/transport_node/cloud', timeout=30.0)
+        assert pub['published'] == 30
+        time.sleep(1.0)
+        last = diag.values('scafusion_node')[-1]
+        assert last['transport_profile'].endswith('fastdds_large_shm.xml')
+        # >= 90 %: on a loaded 2-core CI machine the niced node itself may miss a sample of
+        # its depth-1 input (Fast DDS defaults deliver 19-26 % of such clouds, bench/transport)
+        assert int(last['received_cloud']) >= 27 and int(last['malformed_cloud']) == 0, last
+    finally:
+        diag.close()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
