@@ -1088,8 +1088,10 @@ class OutputBuilder:
                 'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
 
     def clear(self, frame_id: str, stamp_ns: int) -> dict:
-        """Messages that delete every published box, empty the table and make the hazard
-        map all unknown (-1: a silent LiDAR has seen nothing, not "free")."""
+        """Messages that delete every box, empty the table and blank the hazard map.
+
+        The map is all unknown (-1): a silent LiDAR has seen nothing, which is not "free".
+        """
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
         with self._lock:
