@@ -51,8 +51,8 @@ scafusion_node:
       queue_size: 5                 # (approximate mode)
       safe: true                    # approximate mode: safe or bug-compatible replica
     evaluation_mode: false          # true: infer even when nobody subscribes
-    lidar_timeout: 0.5              # s without a cloud -> outputs cleared
-    time_jump_tolerance: 0.5        # s backwards -> buffers reset (bag loop)
+    lidar_timeout: 0.5              # s (wall) without a usable cloud -> outputs cleared
+    time_jump_tolerance: 0.5        # s backwards on one input -> that input resets (bag loop)
     odom_buffer_size: 400
     odom_qos_depth: 50
     diagnostics:

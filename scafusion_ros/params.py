@@ -43,8 +43,8 @@ PARAMS: List[ParamDef] = [
     ParamDef('device', 'cpu', 'torch device: cpu or cuda', True),
     ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
     ParamDef('max_camera_lidar_delay', 0.12,
-             'seconds; a camera whose newest frame is older than the cloud by this much is '
-             'masked (camera_mask 0, output flagged degraded)'),
+             'seconds; a camera whose closest frame is this far from the cloud stamp (older '
+             'or newer) is masked (camera_mask 0, output flagged degraded)'),
     ParamDef('sweeps', -1, 'past LiDAR sweeps merged into each frame (-1 = the preset\'s)',
              True),
     ParamDef('max_sweep_age', 1.0, 'seconds; older past sweeps are not merged'),
@@ -64,16 +64,20 @@ PARAMS: List[ParamDef] = [
     ParamDef('hazard.min_score', 0.0, 'detections below this score are not hazards'),
     ParamDef('hazard.classes', [''], 'classes that are hazards ([""] = every class)'),
     ParamDef('sync.mode', 'lidar_triggered',
-             'lidar_triggered (newest camera within max_camera_lidar_delay, never waits) or '
-             'approximate (message_filters ApproximateTimeSynchronizer replica)', True),
+             'lidar_triggered (closest camera within max_camera_lidar_delay, waiting at most '
+             'camera_wait) or approximate (message_filters ApproximateTimeSynchronizer '
+             'replica; clouds without a set after slop + camera_wait go LiDAR-only)', True),
     ParamDef('sync.slop', 0.06, 'approximate mode: max stamp spread (s)', True),
     ParamDef('sync.queue_size', 5, 'approximate mode: per-input queue', True),
-    ParamDef('sync.safe', True, 'approximate mode: safe (True) or bug-compatible mode', True),
+    ParamDef('sync.safe', True, 'approximate mode: safe (True) or bug-compatible mode '
+             '(measured in scafusion_ros/sync.py)', True),
     ParamDef('evaluation_mode', False,
              'always run inference, even with no subscriber (otherwise skipped)'),
-    ParamDef('lidar_timeout', 0.5, 'seconds without a cloud before the outputs are cleared'),
+    ParamDef('lidar_timeout', 0.5, 'seconds of wall time without a usable cloud before the '
+             'outputs are cleared (all-unknown hazard map)'),
     ParamDef('time_jump_tolerance', 0.5,
-             'seconds; a stamp this far behind the newest resets every buffer (bag loop)'),
+             'seconds; a stamp this far behind its own input\'s newest resets what that input '
+             'owns (bag loop); smaller steps back are out of order (skipped)'),
     ParamDef('odom_buffer_size', 400, 'odometry samples kept for interpolation', True),
     ParamDef('odom_qos_depth', 50, 'odometry subscription depth', True),
     ParamDef('diagnostics.period', 1.0, 'seconds between /diagnostics messages'),
