@@ -1,14 +1,25 @@
-"""Benchmark of the node's pipeline (no DDS); prints one JSON line at the end.
+"""Benchmark of the node's pipeline (no DDS, the real model); prints one JSON line at the end.
 
-- ``overhead_over_forward``: (end-to-end latency - model forward) / forward, median of frames
-  (decode + sync + preprocessing + model + postprocessing + output messages); goal <= 0.10.
-- ``overload_latency_over_forward``: clouds submitted to the worker at twice the rate it can
-  serve; latency (trigger -> outputs built) of served frames / forward (goal <= 2), drops counted.
+Inputs are the raw CDR bytes of the simulated lunar bag, deserialised with rclpy's
+``deserialize_message`` exactly as a subscription callback would receive them.
+
+- ``overhead_over_forward``: per frame, (every input's deserialisation + handler time since
+  the previous frame, odometry / camera_info / image decoding included, + the cloud's
+  deserialisation -> outputs built - model forward) / forward; median of frames.
+  Goal <= 0.10.
+- ``overload_latency_over_forward``: clouds arrive in real time at twice the rate the worker
+  can serve (period forward / 2; the other inputs just before their cloud); latency from the
+  cloud's arrival (before deserialisation) to its outputs built, of served frames, over the
+  median forward time of that phase: max (and ``_p50``). Goal <= 2; drops counted;
+  ``overload_arrival_over_service`` says how much overload was achieved (2 when the forward
+  time stayed as measured in the first phase).
 - ``replay_over_forward``: offline replay wall time / sum of forward times (goal <= 1.10).
-- ``soak_rss_growth``: 30 min of bag time (10 Hz cloud + camera, 20 Hz odom) through the
-  pipeline with a zero-cost model, as fast as possible; RSS growth after warm-up (goal < 5%).
+- ``soak_rss_growth``: ``--soak-minutes`` of bag time (the bag looped with shifted stamps:
+  10 Hz cloud + camera, 20 Hz odometry) through deserialisation, the pipeline with the real
+  model on every frame, output and diagnostics messages, as fast as possible; RSS growth
+  after warm-up (goal < 5 %). About ``forward x 600`` s of wall time per bag minute.
 
-Usage: ``python bench/node.py [--frames 3] [--soak-minutes 30]`` (CPU by default).
+Usage: ``python bench/node.py [--frames 3] [--soak-minutes 5]`` (CPU by default).
 """
 import argparse
 import json
@@ -21,6 +32,7 @@ import time
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test'))
+NS = 1_000_000_000
 
 
 def rss_mb():
@@ -31,12 +43,13 @@ def rss_mb():
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument('--frames', type=int, default=3)
-    ap.add_argument('--soak-minutes', type=float, default=30.0)
+    ap.add_argument('--soak-minutes', type=float, default=5.0)
     ap.add_argument('--device', default='cpu')
     args = ap.parse_args(argv)
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
     from rosbags.highlevel import AnyReader
-    from rosbags.typesys import get_typestore, Stores
-    from test_node_pipeline import CFG, cloud, FakeModel, image, info, odom
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
     from test_replay_determinism import model_checkpoint, sim_bag
 
     from scafusion_ros import params as P
@@ -49,129 +62,146 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix='scafusion_bench_'))
     model = load_model(model_checkpoint(tmp), args.device)
     p = P.load(overrides={'score_threshold.default': 0.0})
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    msgs = []
-    with AnyReader([bag], default_typestore=ts) as r:
+    types = {'/odom': Odometry, '/pc_scan': PointCloud2, '/rgb_data': Image,
+             '/rgb_data/camera_info': CameraInfo}
+    raw_msgs = []
+    with AnyReader([bag]) as r:
         for c, t, raw in r.messages():
-            if c.topic in ('/odom', '/pc_scan', '/rgb_data', '/rgb_data/camera_info'):
-                msgs.append((c.topic, t, r.deserialize(raw, c.msgtype)))
+            if c.topic in types:
+                raw_msgs.append((c.topic, int(t), bytes(raw)))
     cfg = PipelineConfig.from_params(p, model.cfg)
     clock = {'now': 0}
-    pipe = DetectionPipeline(model, cfg, args.device, clock=lambda: clock['now'])
-    ob = OutputBuilder(cfg, ts)
 
-    def feed(limit_frames, on_frame):
-        n = 0
-        for topic, t, m in msgs:
-            clock['now'] = t
-            fr = None
-            if topic == '/odom':
-                pipe.on_odom(m)
-            elif topic == '/rgb_data':
-                fr = pipe.on_image(0, m)
-            elif topic == '/rgb_data/camera_info':
-                pipe.on_camera_info(0, m)
-            else:
-                t0 = time.perf_counter()
-                fr = pipe.on_cloud(m)
-                if fr is not None:
-                    fr.arrival_wall = t0
-            if fr is not None:
-                on_frame(fr)
-                n += 1
-                if n >= limit_frames:
-                    return
+    def new_pipe():
+        return DetectionPipeline(model, cfg, args.device, clock=lambda: clock['now'])
 
-    # warm-up + overhead
+    def handle(pipe, topic, m):
+        """Hand a deserialised message to the pipeline; return a ready frame or None."""
+        if topic == '/odom':
+            pipe.on_odom(m)
+            return None
+        if topic == '/rgb_data':
+            return pipe.on_image(0, m)
+        if topic == '/rgb_data/camera_info':
+            pipe.on_camera_info(0, m)
+            return None
+        return pipe.on_cloud(m)
+
+    # ------------------------------------------------------------- overhead
+    pipe = new_pipe()
+    ob = OutputBuilder(cfg)
     lat, fwd = [], []
-
-    def one(fr):
-        res = pipe.process(fr)
-        ob.build(res)
-        lat.append(time.perf_counter() - fr.arrival_wall)
-        fwd.append(res.timings_ms['inference'] / 1e3)
-    feed(1, one)
-    lat.clear()
-    fwd.clear()
-    pipe.reset()
-    feed(args.frames + 1, one)
-    lat, fwd = lat[1:], fwd[1:]
+    input_cost = 0.0
+    triggers = {}
+    for topic, t, raw in raw_msgs:
+        clock['now'] = t
+        t0 = time.perf_counter()
+        m = deserialize_message(raw, types[topic])
+        if topic == '/pc_scan':
+            triggers[int(m.header.stamp.sec) * NS + int(m.header.stamp.nanosec)] = (
+                t0, input_cost)
+            input_cost = 0.0
+        fr = handle(pipe, topic, m)
+        if topic != '/pc_scan':
+            input_cost += time.perf_counter() - t0
+        for f in ([fr] if fr is not None else []) + pipe.poll():
+            res = pipe.process(f)
+            ob.build(res)
+            t_trig, cost = triggers.pop(f.stamp_ns)
+            lat.append(time.perf_counter() - t_trig + cost)
+            fwd.append(res.timings_ms['inference'] / 1e3)
+        if len(lat) >= args.frames + 1:
+            break
+    lat, fwd = lat[1:], fwd[1:]   # the first frame warms up
     f_med = statistics.median(fwd)
     out['forward_s'] = f_med
-    out['overhead_over_forward'] = statistics.median(
-        [(a - b) / b for a, b in zip(lat, fwd)])
+    out['overhead_over_forward'] = statistics.median([(a - b) / b for a, b in zip(lat, fwd)])
 
-    # overload: submit at twice the serving rate
+    # ------------------------------------------------------------- overload
+    pipe = new_pipe()
+    ob = OutputBuilder(cfg)
     served = []
+    triggers = {}
 
     def work(fr):
         res = pipe.process(fr)
         ob.build(res)
-        return time.perf_counter() - fr.arrival_wall
+        return time.perf_counter() - triggers[fr.stamp_ns], res.timings_ms['inference'] / 1e3
     w = InferenceWorker(work, served.append)
-    pipe.reset()
     n_sub = 2 * args.frames + 2
-    frames = []
-    feed(n_sub, frames.append)
-    for fr in frames:
-        fr.arrival_wall = time.perf_counter()
-        w.submit(fr)
-        time.sleep(f_med / 2)
+    period = f_med / 2
+    start = time.perf_counter()
+    k = 0
+    for topic, t, raw in raw_msgs:
+        clock['now'] = t
+        if topic == '/pc_scan':
+            if k >= n_sub:
+                break
+            time.sleep(max(0.0, start + k * period - time.perf_counter()))
+            k += 1
+        t0 = time.perf_counter()
+        m = deserialize_message(raw, types[topic])
+        if topic == '/pc_scan':
+            triggers[int(m.header.stamp.sec) * NS + int(m.header.stamp.nanosec)] = t0
+        fr = handle(pipe, topic, m)
+        for f in ([fr] if fr is not None else []) + pipe.poll():
+            w.submit(f)
+    for f in pipe.flush():
+        w.submit(f)
     w.wait_idle(600)
     w.stop()
-    out['overload_latency_over_forward'] = max(served) / f_med
+    # the forward time of this phase (a shared machine's load changes between phases)
+    f_over = statistics.median(f for _, f in served)
+    lat_ok = [x for x, _ in served]
+    out['overload_latency_over_forward'] = max(lat_ok) / f_over
+    out['overload_latency_over_forward_p50'] = statistics.median(lat_ok) / f_over
+    out['overload_arrival_over_service'] = f_over / period   # 2 when the load held
     out['overload_submitted'] = w.submitted
     out['overload_dropped'] = w.dropped
 
-    # offline replay
+    # ------------------------------------------------------------- offline replay
     s = replay(bag, out=str(tmp / 'replay'), model=model, overrides={
         'score_threshold.default': 0.0}, max_frames=args.frames, progress=False,
         evaluate=False, verbose=False)
-    # replay wall covers reading + decoding the whole bag; scale to the inferred part
     out['replay_over_forward'] = s['wall_s'] / s['forward_s']
     out['replay_frames'] = s['frames']
 
-    # soak: zero-cost model, accelerated bag time
-    fake = FakeModel()
-    fake.batches = None
-
-    class Model:
-        cfg = CFG
-
-        def __call__(self, batch):
-            return FakeModel.__call__(fake_self, batch)
-    fake_self = type('S', (), {'batches': type('L', (), {'append': lambda *_: None})()})()
-    soak = DetectionPipeline(Model(), PipelineConfig.from_params(P.load(), CFG),
-                             clock=lambda: clock['now'])
-    sob = OutputBuilder(soak.cfg)
-    ns = 1_000_000_000
-    t_start = 1_700_000_000 * ns
-    n_odom = int(args.soak_minutes * 60 * 20)
-    ci, im = info(t_start), image(t_start, 128, 80)
+    # ------------------------------------------------------------- soak (real model)
+    pipe = new_pipe()
+    ob = OutputBuilder(cfg)
+    t_first, t_last = raw_msgs[0][1], raw_msgs[-1][1]
+    loop_ns = (t_last - t_first) + NS // 10
+    n_loops = max(1, int(args.soak_minutes * 60 * NS / loop_ns))
     wall0 = time.perf_counter()
     rss = []
-    for k in range(n_odom):
-        t = t_start + k * ns // 20
-        clock['now'] = t
-        soak.on_odom(odom(t, x=0.05 * k))
-        if k % 2 == 0:
-            ci.header.stamp.sec, ci.header.stamp.nanosec = t // ns, t % ns
-            im.header.stamp.sec, im.header.stamp.nanosec = t // ns, t % ns
-            soak.on_camera_info(0, ci)
-            soak.on_image(0, im)
-            fr = soak.on_cloud(cloud(t, n=2000, seed=k % 7))
-            res = soak.process(fr)
-            sob.build(res)
-            soak.check_timeout(t)
-        if k % (n_odom // 20) == 0:
+    frames = 0
+    next_diag = None
+    for loop in range(n_loops):
+        shift = loop * loop_ns
+        for topic, t, raw in raw_msgs:
+            m = deserialize_message(raw, types[topic])
+            st = int(m.header.stamp.sec) * NS + int(m.header.stamp.nanosec) + shift
+            m.header.stamp.sec, m.header.stamp.nanosec = st // NS, st % NS
+            clock['now'] = t + shift
+            fr = handle(pipe, topic, m)
+            for f in ([fr] if fr is not None else []) + pipe.poll():
+                res = pipe.process(f)
+                if res is not None:
+                    ob.build(res)
+                    frames += 1
+            if next_diag is None or clock['now'] >= next_diag:
+                ob.diagnostics(pipe, clock['now'], {'model': model.cfg.name})
+                next_diag = clock['now'] + NS
+        if loop % max(1, n_loops // 20) == 0:
             rss.append(rss_mb())
     rss.append(rss_mb())
-    base = rss[2]   # after warm-up (10% of the soak)
-    out['soak_bag_minutes'] = args.soak_minutes
+    base = rss[min(2, len(rss) - 1)]   # after warm-up (about 10 % of the soak)
+    out['soak_bag_minutes'] = round(n_loops * loop_ns / NS / 60, 2)
     out['soak_wall_s'] = time.perf_counter() - wall0
     out['soak_rss_mb'] = [round(x, 1) for x in (rss[0], base, rss[-1])]
     out['soak_rss_growth'] = (rss[-1] - base) / base
-    out['soak_frames'] = soak.stats['processed']
+    out['soak_frames'] = frames
+    out['soak_resets'] = pipe.stats['resets']
     print(json.dumps(out))
 
 
