@@ -156,6 +156,22 @@ def test_diagnostics_level_bytes_over_dds(ctx):
         close()
 
 
+def test_watchdog_and_diagnostics_run_without_clock(ctx):
+    """use_sim_time with /clock stopped: diagnostics keep coming and the timeout still fires."""
+    node, got, pubs, close = _setup(ctx, FakeModel(), {
+        'use_sim_time': True, 'diagnostics.period': 0.2, 'lidar_timeout': 0.3,
+        'evaluation_mode': True}, 'simtime')
+    try:
+        assert node.get_clock().now().nanoseconds == 0      # no /clock at all
+        _stream(pubs, 1_700_000_000 * NS, 0.5)
+        assert _wait(lambda: node.pipeline.stats['timeouts'] == 1, 5.0)
+        n = len(_levels(got))
+        assert _wait(lambda: len(_levels(got)) >= n + 3, 5.0)
+        assert _levels(got)[-1][0] == b'\x02'
+    finally:
+        close()
+
+
 def test_no_output_older_than_the_clear_over_dds(ctx):
     """A frame still in the (slow) worker when the LiDAR times out is never published."""
     from msg_adapters.hazards import occupancy_grid_to_numpy, read_detection_table
