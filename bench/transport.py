@@ -1,7 +1,8 @@
 """How many big best-effort clouds reach a subscriber in another process (real DDS, loopback).
 
 ``python bench/transport.py [--beams 32] [--count 200] [--rate 10] [--profile ''|shm|PATH]``
-starts a subscriber process (best-effort, depth 1, as the node's cloud input) and a publisher
+starts a subscriber process (best-effort as the node's cloud input, with a history as deep as
+the count so that a stalled subscriber does not drop samples itself) and a publisher
 process (best-effort, as a LiDAR driver), both with the same Fast DDS profile, and prints one
 JSON line: clouds published, received, bytes per cloud. ``--profile shm`` is
 ``config/fastdds_large_shm.xml``; ``''`` the middleware defaults.
@@ -28,13 +29,21 @@ def profile_path(profile: str) -> str:
 
 def _sub(args):
     import rclpy
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
     rclpy.init()
     node = rclpy.create_node('transport_sub')
     got = []
-    node.create_subscription(PointCloud2, args.topic, lambda m: got.append(len(m.data)),
-                             qos_profile_sensor_data)
+    # best-effort like the node, but a deep history: a stalled (niced, loaded) subscriber
+    # must not turn its own slowness into "transport" loss
+    qos = QoSProfile(depth=args.count, reliability=ReliabilityPolicy.BEST_EFFORT,
+                     history=HistoryPolicy.KEEP_LAST)
+    idx = []
+
+    def on_cloud(m):
+        got.append(len(m.data))
+        idx.append(int(m.header.stamp.nanosec))
+    node.create_subscription(PointCloud2, args.topic, on_cloud, qos)
     print('READY', flush=True)
     end = time.monotonic() + args.timeout
     last = None
@@ -47,7 +56,9 @@ def _sub(args):
             _sub.n = len(got)
             if time.monotonic() - last > 2.0:
                 break
-    print(json.dumps({'received': len(got), 'bytes': got[0] if got else 0}), flush=True)
+    missing = sorted(set(range(args.count)) - set(idx))
+    print(json.dumps({'received': len(got), 'bytes': got[0] if got else 0,
+                      'missing': missing[:20]}), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 
@@ -72,7 +83,7 @@ def _pub(args):
     time.sleep(0.5)
     t0 = time.monotonic()
     for k in range(args.count):
-        msg.header.stamp.sec = 1_700_000_000 + k // 10
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 1_700_000_000, k
         pub.publish(msg)
         target = t0 + (k + 1) / args.rate
         time.sleep(max(0.0, target - time.monotonic()))
@@ -105,7 +116,7 @@ def measure(beams=32, count=200, rate=10.0, profile='', topic='/transport_bench'
     p = json.loads(pub.stdout.strip().splitlines()[-1])
     s = json.loads(out.strip().splitlines()[-1])
     return {'profile': profile or 'default', 'beams': beams, 'bytes': p['bytes'],
-            'published': p['published'], 'received': s['received']}
+            'published': p['published'], 'received': s['received'], 'missing': s['missing']}
 
 
 def main(argv=None):

@@ -4,8 +4,10 @@
 
   Fast DDS defaults give every participant a 512 KB shared-memory segment: a 740 KB 32-beam
   cloud does not fit, falls back to UDP, is fragmented into ~12 datagrams and, best-effort,
-  is lost whenever one fragment is. This profile gives shared memory a 64 MB segment (a
-  3.7 MB 128-beam cloud fits many times over) and keeps UDPv4 for other hosts.
+  is lost whenever one fragment is. This profile gives shared memory a 256 MB segment and
+  keeps UDPv4 for other hosts. A writer's segment holds each sample until every reader has
+  taken it: 256 MB is about 70 clouds of 128 beams (3.7 MB), so a stalled reader loses
+  nothing for seconds (64 MB lost clouds under load, docs/transport.md).
 
   Every process of the graph that publishes or subscribes big clouds must load it (the
   segment is the receiver's, the choice of transport the sender's):
@@ -19,7 +21,7 @@
       <transport_descriptor>
         <transport_id>scafusion_shm</transport_id>
         <type>SHM</type>
-        <segment_size>67108864</segment_size>
+        <segment_size>268435456</segment_size>
         <port_queue_capacity>512</port_queue_capacity>
       </transport_descriptor>
       <transport_descriptor>
