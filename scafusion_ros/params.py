@@ -86,7 +86,10 @@ PARAMS: List[ParamDef] = [
     # robustness (issue 12)
     ParamDef('camera_wait', 0.05,
              'seconds (wall time); lidar_triggered mode holds a frame at most this long for '
-             'a camera image that may still match it (0 = never wait)'),
+             'a camera image that may still match it (0 = never wait). Set it from '
+             'camera_lag_ms_p90 of /diagnostics (image arrival after its cloud); the sim bag '
+             'played over DDS measured up to 11 ms (5 late images of 34 frames without a '
+             'wait, none with 0.05)'),
     ParamDef('lidar_min_points', 1, 'finite points inside the model range below which the '
              'LiDAR is blind (all-unknown hazard map, no boxes, diagnostics ERROR)'),
     ParamDef('max_future_stamp', 5.0, 'seconds; a stamp this far ahead of the node clock is '

@@ -236,6 +236,7 @@ class _Pending:
     n_valid: int
     deadline: int
     arrival_wall: float
+    arrival_ns: int = 0     # watchdog clock at the cloud's arrival
 
 
 class _ArrivalRate:
@@ -346,6 +347,7 @@ class DetectionPipeline:
         self.recent_masks = deque(maxlen=20)   # per frame: camera_mask
         self.recent_no_odom = deque(maxlen=20)
         self._ready: deque = deque()
+        self._cam_lags = deque(maxlen=200)   # image arrival - its cloud's arrival (ns)
         self._last_emitted: Optional[tuple] = None   # (cloud stamp, [|dt| per camera])
         self.sync = None
         self._sync_clouds: Dict[int, _Pending] = {}
@@ -570,16 +572,16 @@ class DetectionPipeline:
                 self._finish_pending()
             if self.blind:
                 self._emit(self._make_frame(stamp, frame_id, pts, [None] * self.n_cams,
-                                            blind=True, n_valid=n_valid))
+                                            blind=True, n_valid=n_valid, cloud_arrival=now))
             elif self.sync is not None:
                 self._sync_clouds[stamp] = _Pending(
                     stamp, frame_id, pts, n_valid,
-                    now + int(self.cfg.sync_slop_s * NS) + wait, time.perf_counter())
+                    now + int(self.cfg.sync_slop_s * NS) + wait, time.perf_counter(), now)
                 out = self.sync.add(0, (stamp, (frame_id, pts)))
                 if out:
                     self._frame_from_set(out)
             else:
-                p = _Pending(stamp, frame_id, pts, n_valid, now + wait, time.perf_counter())
+                p = _Pending(stamp, frame_id, pts, n_valid, now + wait, time.perf_counter(), now)
                 if wait > 0 and self._waiting_cams(stamp):
                     self.stats['camera_waits'] += 1
                     self._pending = p
@@ -659,7 +661,7 @@ class DetectionPipeline:
     def _finish_pending(self):
         p, self._pending = self._pending, None
         fr = self._make_frame(p.stamp, p.frame_id, p.pts, self._best_images(p.stamp),
-                              n_valid=p.n_valid)
+                              n_valid=p.n_valid, cloud_arrival=p.arrival_ns)
         fr.arrival_wall = p.arrival_wall
         self._emit(fr)
 
@@ -667,12 +669,14 @@ class DetectionPipeline:
         """Count an image that would have matched an already emitted frame better."""
         if self._last_emitted is None:
             return
-        c, dts = self._last_emitted
+        c, dts, arrival = self._last_emitted
         delay = int(self.cfg.max_camera_lidar_delay_s * NS)
         d = abs(stamp - c)
         if d < delay and (dts[i] is None or d < dts[i]):
             self.stats['late_images'] += 1
             dts[i] = d
+            if arrival is not None:
+                self._cam_lags.append(int(self.wall()) - arrival)
 
     def _expire(self, now: Optional[int] = None):
         now = int(self.wall()) if now is None else int(now)
@@ -690,7 +694,7 @@ class DetectionPipeline:
             return
         self.stats['approx_fallbacks'] += 1
         fr = self._make_frame(st, p.frame_id, p.pts, self._best_images(st), n_valid=p.n_valid,
-                              extra_reason='approx_fallback')
+                              extra_reason='approx_fallback', cloud_arrival=p.arrival_ns)
         fr.arrival_wall = p.arrival_wall
         self._emit(fr)
 
@@ -703,7 +707,8 @@ class DetectionPipeline:
             self.stats['out_of_order'] += 1
             return
         fr = self._make_frame(stamp, frame_id, pts, [it[1] for it in items[1:]],
-                              n_valid=p.n_valid if p else 0)
+                              n_valid=p.n_valid if p else 0,
+                              cloud_arrival=p.arrival_ns if p else None)
         if p is not None:
             fr.arrival_wall = p.arrival_wall
         self._emit(fr)
@@ -715,7 +720,7 @@ class DetectionPipeline:
             return None
 
     def _make_frame(self, stamp, frame_id, pts, images, blind: bool = False, n_valid: int = 0,
-                    extra_reason: str = '') -> FrameInput:
+                    extra_reason: str = '', cloud_arrival: Optional[int] = None) -> FrameInput:
         cfg = self.cfg
         reasons = ['lidar_blind'] if blind else []
         if extra_reason:
@@ -763,6 +768,8 @@ class DetectionPipeline:
                 c2l.append(static)
                 continue
             mask[i] = 1.0
+            if cloud_arrival is not None and fr.arrival_ns:
+                self._cam_lags.append(fr.arrival_ns - cloud_arrival)
             p_cam = self._pose(fr.stamp_ns) if pose is not None else None
             if p_cam is not None:
                 c2l.append(t_lb @ np.linalg.inv(pose) @ p_cam @ cam.T_base_camera)
@@ -771,7 +778,7 @@ class DetectionPipeline:
             imgs.append(fr.image)
             img_stamps.append(fr.stamp_ns)
             intrs.append(intr)
-        self._last_emitted = (stamp, dts)
+        self._last_emitted = (stamp, dts, cloud_arrival)
         if not blind:
             self.stats['masked_cameras'] += int((mask == 0).sum())
             self.recent_masks.append(mask.copy())
@@ -896,6 +903,19 @@ class DetectionPipeline:
         if warns:
             return WARN, '; '.join(warns)
         return OK, 'ok'
+
+    def camera_lag_ms(self) -> Optional[tuple]:
+        """``(p50, p90)`` in ms of image arrival minus its cloud's arrival (fused or late).
+
+        Positive: the camera arrives after its cloud; the p90 is what ``camera_wait`` needs
+        to be to fuse the matching image (None before any match).
+        """
+        with self._lock:
+            lags = list(self._cam_lags)
+        if not lags:
+            return None
+        p50, p90 = np.percentile(lags, [50, 90]) / 1e6
+        return float(p50), float(p90)
 
     def cloud_loss(self) -> Optional[float]:
         """Fraction of clouds missing between the last 40 received (from their stamp gaps).
@@ -1126,6 +1146,9 @@ class OutputBuilder:
             values[f'{k}_ms'] = f'{v:.1f}'
         values['last_frame_degraded'] = str(bool(pipe.last_reasons)).lower()
         values['degraded_reasons'] = ','.join(pipe.last_reasons)
+        lag = pipe.camera_lag_ms()
+        values['camera_lag_ms_p50'] = '' if lag is None else f'{lag[0]:.1f}'
+        values['camera_lag_ms_p90'] = '' if lag is None else f'{lag[1]:.1f}'
         loss = pipe.cloud_loss()
         tr = dict(transport or {})
         tr.setdefault('loss', loss)

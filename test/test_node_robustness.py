@@ -343,6 +343,10 @@ def test_camera_arriving_after_its_cloud_is_fused_within_the_wait():
     fr = pipe.on_image(0, image(t))                  # 5 ms later
     assert fr is not None and fr.stamp_ns == t and fr.image_stamps[0] == t
     assert fr.camera_mask[0] == 1.0 and not fr.degraded
+    # measured camera latency: earlier images came with their cloud (0), this one 5 ms after
+    p50, p90 = pipe.camera_lag_ms()
+    assert p50 == 0.0 and 0.0 < p90 <= 5.0
+    assert max(pipe._cam_lags) == 5 * MS
 
 
 def test_camera_wait_is_bounded_and_late_images_counted():
@@ -363,8 +367,9 @@ def test_camera_wait_is_bounded_and_late_images_counted():
     out = pipe.poll()
     assert len(out) == 1 and out[0].stamp_ns == t
     assert out[0].image_stamps[0] == t - NS // 10    # the older image (0.1 s < 0.12 s)
-    pipe.on_image(0, image(t))                       # 200 ms camera latency: too late
+    pipe.on_image(0, image(t))                       # 60 ms after its cloud: too late
     assert pipe.stats['late_images'] == 1
+    assert max(pipe._cam_lags) == 60 * MS
 
 
 def test_no_wait_for_a_slow_camera_whose_next_image_cannot_match():
