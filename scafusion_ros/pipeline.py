@@ -67,6 +67,7 @@ from scafusion_ros.sync import ApproxTimeSync
 NS = 1_000_000_000
 TOPICS = ('cloud', 'image', 'camera_info', 'odom')
 MIN_IMAGE_SIDE = 8          # px; smaller images are malformed (the resize would be empty)
+MAX_PENDING = 8             # LiDAR-triggered frames waiting for a camera at once
 CONFIRM_JUMP = 3            # consecutive agreeing "future" stamps that confirm a real jump
 OK, WARN, ERROR = 0, 1, 2
 
@@ -369,7 +370,7 @@ class DetectionPipeline:
         cfg = self.cfg
         if topic == 'cloud':
             self.sweeps = deque(maxlen=max(cfg.sweeps, 0) + 1)   # (stamp, points)
-            self._pending: Optional[_Pending] = None
+            self._pending: deque = deque()   # _Pending frames, oldest first
             self._last_emitted = None
             self._sync_clouds = {}
             self._cloud_stamp_hist = deque(maxlen=40)
@@ -382,7 +383,7 @@ class DetectionPipeline:
         elif topic == 'image':
             idx = range(self.n_cams) if index is None else [index]
             if not hasattr(self, 'images'):
-                self.images = [deque(maxlen=4) for _ in range(self.n_cams)]
+                self.images = [deque(maxlen=8) for _ in range(self.n_cams)]
             for i in idx:
                 self.images[i].clear()
                 if self.sync is not None:
@@ -537,8 +538,8 @@ class DetectionPipeline:
                 out = self.sync.add(1 + index, (frame.stamp_ns, frame))
                 if out:
                     self._frame_from_set(out)
-            elif self._pending is not None and not self._waiting_cams(self._pending.stamp):
-                self._finish_pending()
+            else:
+                self._release()
             self._expire()
             return self._pop_ready()
 
@@ -568,9 +569,8 @@ class DetectionPipeline:
             self.last_n_valid = n_valid
             self.blind = n_valid < max(int(self.cfg.lidar_min_points), 1)
             wait = int(max(self.cfg.camera_wait_s, 0.0) * NS)
-            if self._pending is not None:
-                self._finish_pending()
             if self.blind:
+                self._release(force=True)
                 self._emit(self._make_frame(stamp, frame_id, pts, [None] * self.n_cams,
                                             blind=True, n_valid=n_valid, cloud_arrival=now))
             elif self.sync is not None:
@@ -584,10 +584,8 @@ class DetectionPipeline:
                 p = _Pending(stamp, frame_id, pts, n_valid, now + wait, time.perf_counter(), now)
                 if wait > 0 and self._waiting_cams(stamp):
                     self.stats['camera_waits'] += 1
-                    self._pending = p
-                else:
-                    self._pending = p
-                    self._finish_pending()
+                self._pending.append(p)
+                self._release()
             self._expire()
             return self._pop_ready()
 
@@ -602,8 +600,7 @@ class DetectionPipeline:
     def flush(self) -> List[FrameInput]:
         """Release every waiting frame now (end of a bag)."""
         with self._lock:
-            if self._pending is not None:
-                self._finish_pending()
+            self._release(force=True)
             for st in sorted(self._sync_clouds):
                 self._fallback(st)
             out = list(self._ready)
@@ -658,8 +655,21 @@ class DetectionPipeline:
             out.append(min(q, key=lambda f: abs(f.stamp_ns - stamp)) if q else None)
         return out
 
-    def _finish_pending(self):
-        p, self._pending = self._pending, None
+    def _release(self, now: Optional[int] = None, force: bool = False):
+        """Emit waiting frames, oldest first, once complete or expired (FIFO: stamps rise).
+
+        At most ``MAX_PENDING`` frames wait (a camera slower than the LiDAR period keeps
+        several in flight); beyond that the oldest goes out as it is.
+        """
+        now = int(self.wall()) if now is None else int(now)
+        while self._pending:
+            head = self._pending[0]
+            if not (force or len(self._pending) > MAX_PENDING or now >= head.deadline
+                    or not self._waiting_cams(head.stamp)):
+                break
+            self._finish_pending(self._pending.popleft())
+
+    def _finish_pending(self, p: _Pending):
         fr = self._make_frame(p.stamp, p.frame_id, p.pts, self._best_images(p.stamp),
                               n_valid=p.n_valid, cloud_arrival=p.arrival_ns)
         fr.arrival_wall = p.arrival_wall
@@ -680,8 +690,7 @@ class DetectionPipeline:
 
     def _expire(self, now: Optional[int] = None):
         now = int(self.wall()) if now is None else int(now)
-        if self._pending is not None and now >= self._pending.deadline:
-            self._finish_pending()
+        self._release(now)
         for st in sorted(self._sync_clouds):
             if now >= self._sync_clouds[st].deadline:
                 self._fallback(st)
@@ -811,8 +820,7 @@ class DetectionPipeline:
                 self.timed_out = True
                 self.stats['timeouts'] += 1
                 self.epoch += 1
-                if self._pending is not None:
-                    self._pending = None
+                self._pending.clear()
                 self._ready.clear()
                 return True
         return False
@@ -880,8 +888,13 @@ class DetectionPipeline:
                     k = int((m[:, i] == 0).sum())
                     if k * 2 > n and self.last_image_wall[i] is not None and \
                             now - self.last_image_wall[i] <= cfg.camera_timeout_s * NS:
-                        warns.append(f'camera {cam.name} masked in {k}/{n} frames (stamps '
-                                     'not within max_camera_lidar_delay)')
+                        msg = (f'camera {cam.name} masked in {k}/{n} frames (stamps not '
+                               'within max_camera_lidar_delay')
+                        lags = [x for x in self._cam_lags if x > 0]
+                        if lags and max(lags) > cfg.camera_wait_s * NS:
+                            msg += (f'; images arrive up to {max(lags) / 1e6:.0f} ms after '
+                                    f'their cloud, camera_wait is {cfg.camera_wait_s:g} s')
+                        warns.append(msg + ')')
                 if sum(self.recent_no_odom) * 2 > len(self.recent_no_odom):
                     warns.append('no odometry at the cloud stamps')
             counts = {'malformed': sum(st['malformed'].values()),

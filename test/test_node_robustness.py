@@ -394,6 +394,34 @@ def test_no_wait_for_a_slow_camera_whose_next_image_cannot_match():
     assert waited == [1, 2, 3, 4, 9, 14, 19]
 
 
+def test_200ms_camera_latency_degrades_by_default_and_is_fused_with_a_longer_wait():
+    for wait, fused in ((0.05, False), (0.25, True)):
+        pipe, c = make(wait=wait)
+        frames = []
+        for k in range(40):                  # 10 Hz; each image arrives 200 ms after its cloud
+            t = T0 + k * NS // 10
+            c['now'] = t
+            pipe.on_odom(odom(t))
+            pipe.on_camera_info(0, info(t))
+            if k >= 2:
+                fr = pipe.on_image(0, image(t - 2 * NS // 10))
+                frames += [fr] if fr else []
+            fr = pipe.on_cloud(cloud(t))
+            frames += ([fr] if fr else []) + pipe.poll()
+            for _ in range(10):              # 100 ms of wall time in 10 ms steps
+                c['wall'] += 10 * MS
+                frames += pipe.poll()
+        late = frames[10:]
+        assert len(late) >= 25
+        if fused:
+            assert all(f.camera_mask[0] == 1.0 and f.image_stamps[0] == f.stamp_ns
+                       for f in late)
+        else:
+            assert all(f.camera_mask[0] == 0.0 for f in late)
+            lv, msg = pipe.health()
+            assert lv == WARN and 'after their cloud, camera_wait is 0.05 s' in msg, msg
+
+
 # ----------------------------------------------------------------- approximate mode
 def test_approximate_mode_falls_back_without_camera():
     pipe, c = make(wait=0.05, **{'sync.mode': 'approximate'})
