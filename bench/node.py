@@ -12,7 +12,7 @@ Inputs are the raw CDR bytes of the simulated lunar bag, deserialised with rclpy
   cloud's arrival (before deserialisation) to its outputs built, of served frames, over the
   median forward time of that phase: max (and ``_p50``). Goal <= 2; drops counted;
   ``overload_arrival_over_service`` says how much overload was achieved (2 when the forward
-  time stayed as measured in the first phase).
+  time stayed as timed just before the phase).
 - ``replay_over_forward``: offline replay wall time / sum of forward times (goal <= 1.10).
 - ``soak_rss_growth``: ``--soak-minutes`` of bag time (the bag looped with shifted stamps:
   10 Hz cloud + camera, 20 Hz odometry) through deserialisation, the pipeline with the real
@@ -107,6 +107,7 @@ def main(argv=None):
         for f in ([fr] if fr is not None else []) + pipe.poll():
             res = pipe.process(f)
             ob.build(res)
+            last_frame = f
             t_trig, cost = triggers.pop(f.stamp_ns)
             lat.append(time.perf_counter() - t_trig + cost)
             fwd.append(res.timings_ms['inference'] / 1e3)
@@ -118,6 +119,9 @@ def main(argv=None):
     out['overhead_over_forward'] = statistics.median([(a - b) / b for a, b in zip(lat, fwd)])
 
     # ------------------------------------------------------------- overload
+    # pace from a forward timed just now (on a shared machine the load drifts)
+    f_now = statistics.median(pipe.process(last_frame).timings_ms['inference'] / 1e3
+                              for _ in range(2))
     pipe = new_pipe()
     ob = OutputBuilder(cfg)
     served = []
@@ -129,7 +133,7 @@ def main(argv=None):
         return time.perf_counter() - triggers[fr.stamp_ns], res.timings_ms['inference'] / 1e3
     w = InferenceWorker(work, served.append)
     n_sub = 2 * args.frames + 2
-    period = f_med / 2
+    period = f_now / 2
     start = time.perf_counter()
     k = 0
     for topic, t, raw in raw_msgs:
