@@ -36,7 +36,7 @@ def _sub(args):
     got = []
     # best-effort like the node, but a deep history: a stalled (niced, loaded) subscriber
     # must not turn its own slowness into "transport" loss
-    qos = QoSProfile(depth=args.count, reliability=ReliabilityPolicy.BEST_EFFORT,
+    qos = QoSProfile(depth=args.depth or args.count, reliability=ReliabilityPolicy.BEST_EFFORT,
                      history=HistoryPolicy.KEEP_LAST)
     idx = []
 
@@ -94,7 +94,7 @@ def _pub(args):
 
 
 def measure(beams=32, count=200, rate=10.0, profile='', topic='/transport_bench',
-            timeout=60.0):
+            timeout=60.0, depth=0):
     """Run the two processes; return ``{'published', 'received', 'bytes', 'profile'}``."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get('PYTHONPATH', ''))
     path = profile_path(profile)
@@ -102,7 +102,7 @@ def measure(beams=32, count=200, rate=10.0, profile='', topic='/transport_bench'
     if path:
         env['FASTRTPS_DEFAULT_PROFILES_FILE'] = path
     common = ['--beams', str(beams), '--count', str(count), '--rate', str(rate),
-              '--topic', topic, '--timeout', str(timeout)]
+              '--topic', topic, '--timeout', str(timeout), '--depth', str(depth)]
     sub = subprocess.Popen([sys.executable, __file__, '--role', 'sub'] + common, env=env,
                            stdout=subprocess.PIPE, text=True)
     try:
@@ -128,13 +128,14 @@ def main(argv=None):
     ap.add_argument('--profile', default='')
     ap.add_argument('--topic', default='/transport_bench')
     ap.add_argument('--timeout', type=float, default=60.0)
+    ap.add_argument('--depth', type=int, default=0, help='subscriber depth (0: --count)')
     args = ap.parse_args(argv)
     if args.role == 'pub':
         return _pub(args)
     if args.role == 'sub':
         return _sub(args)
     print(json.dumps(measure(args.beams, args.count, args.rate, args.profile, args.topic,
-                             args.timeout)))
+                             args.timeout, args.depth)))
 
 
 if __name__ == '__main__':
