@@ -64,8 +64,8 @@ PARAMS: List[ParamDef] = [
              'a busy process; bench/model.py contended_*)', True),
     ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
     ParamDef('max_camera_lidar_delay', 0.12,
-             'seconds; a camera whose newest frame is older than the cloud by this much is '
-             'masked (camera_mask 0, output flagged degraded)'),
+             'seconds; a camera whose closest frame is this far from the cloud stamp (older '
+             'or newer) is masked (camera_mask 0, output flagged degraded)'),
     ParamDef('sweeps', -1, 'past LiDAR sweeps merged into each frame (-1 = the preset\'s)',
              True),
     ParamDef('max_sweep_age', 1.0, 'seconds; older past sweeps are not merged'),
@@ -94,21 +94,43 @@ PARAMS: List[ParamDef] = [
     ParamDef('hazard.min_score', 0.0, 'detections below this score are not hazards'),
     ParamDef('hazard.classes', [''], 'classes that are hazards ([""] = every class)'),
     ParamDef('sync.mode', 'lidar_triggered',
-             'lidar_triggered (newest camera within max_camera_lidar_delay, never waits) or '
-             'approximate (message_filters ApproximateTimeSynchronizer replica)', True),
+             'lidar_triggered (closest camera within max_camera_lidar_delay, waiting at most '
+             'camera_wait) or approximate (message_filters ApproximateTimeSynchronizer '
+             'replica; clouds without a set after slop + camera_wait go LiDAR-only)', True),
     ParamDef('sync.slop', 0.06, 'approximate mode: max stamp spread (s)', True),
     ParamDef('sync.queue_size', 5, 'approximate mode: per-input queue', True),
-    ParamDef('sync.safe', True, 'approximate mode: safe (True) or bug-compatible mode', True),
+    ParamDef('sync.safe', True, 'approximate mode: safe (True) or bug-compatible mode '
+             '(measured in scafusion_ros/sync.py)', True),
     ParamDef('evaluation_mode', False,
              'always run inference, even with no subscriber (otherwise skipped)'),
-    ParamDef('lidar_timeout', 0.5, 'seconds without a cloud before the outputs are cleared'),
+    ParamDef('lidar_timeout', 0.5, 'seconds of wall time without a usable cloud before the '
+             'outputs are cleared (all-unknown hazard map)'),
     ParamDef('time_jump_tolerance', 0.5,
-             'seconds; a stamp this far behind the newest resets every buffer (bag loop)'),
+             'seconds; a stamp this far behind its own input\'s newest resets what that input '
+             'owns (bag loop); smaller steps back are out of order (skipped)'),
     ParamDef('odom_buffer_size', 400, 'odometry samples kept for interpolation', True),
     ParamDef('odom_qos_depth', 50, 'odometry subscription depth', True),
     ParamDef('diagnostics.period', 1.0, 'seconds between /diagnostics messages'),
     ParamDef('diagnostics.max_processing_time_ms', 5000.0,
              'total processing time above which diagnostics report WARN'),
+    # robustness (issue 12)
+    ParamDef('camera_wait', 0.05,
+             'seconds (wall time); lidar_triggered mode holds a frame at most this long for '
+             'a camera image that may still match it (0 = never wait). Set it from '
+             'camera_lag_ms_p90 of /diagnostics (image arrival after its cloud); the sim bag '
+             'played over DDS measured up to 11 ms (5 late images of 34 frames without a '
+             'wait, none with 0.05)'),
+    ParamDef('lidar_min_points', 1, 'finite points inside the model range below which the '
+             'LiDAR is blind (all-unknown hazard map, no boxes, diagnostics ERROR)'),
+    ParamDef('max_future_stamp', 5.0, 'seconds; a stamp this far ahead of the node clock is '
+             'an outlier (counted as malformed, skipped)'),
+    ParamDef('max_image_pixels', 4096 * 4096, 'compressed images whose header claims more '
+             'pixels (or over twice the camera_info size) are malformed, never decoded'),
+    ParamDef('camera_timeout', 1.0, 'seconds (wall time) without an image before '
+             'diagnostics report the camera silent'),
+    ParamDef('transport.profile', '', 'Fast DDS XML profile file, "shm" (the shipped '
+             'large shared-memory profile for full 32/128-beam clouds) or "" (middleware '
+             'defaults); read before the node starts (scafusion node)', True),
 ]
 PARAM_BY_NAME = {p.name: p for p in PARAMS}
 
@@ -122,6 +144,23 @@ def camera_param_defs(name: str) -> List[ParamDef]:
         ParamDef(f'cameras.{name}.T_base_camera', list(IDENTITY16),
                  f'base_link <- {name} optical frame, 16 floats row-major', True),
     ]
+
+
+SHIPPED_PROFILES = {'shm': 'fastdds_large_shm.xml'}
+PROFILE_ENV = 'FASTRTPS_DEFAULT_PROFILES_FILE'   # Fast DDS 2.x (Jazzy)
+
+
+def transport_profile_path(value: str) -> str:
+    """File of a ``transport.profile`` value: '' (none), 'shm' (shipped) or a path."""
+    value = str(value or '').strip()
+    if not value:
+        return ''
+    if value in SHIPPED_PROFILES:
+        return default_config_path(SHIPPED_PROFILES[value])
+    import os
+    if not os.path.isfile(value):
+        raise ValueError(f'transport.profile: no such file {value!r}')
+    return os.path.abspath(value)
 
 
 def flatten(tree: dict, prefix: str = '') -> Dict[str, Any]:
@@ -202,6 +241,10 @@ def validate(p: Dict[str, Any]) -> None:
     if not np.isfinite(scale) or scale <= 0:
         raise ValueError(f'intensity_scale must be a number > 0, got {p["intensity_scale"]!r}')
     resize_mode(p['image_resize'])
+    if float(p['camera_wait']) < 0 or float(p['camera_wait']) > 1.0:
+        raise ValueError('camera_wait must be in [0, 1] s')
+    if float(p['lidar_timeout']) <= 0:
+        raise ValueError('lidar_timeout must be > 0')
 
 
 def resize_mode(value):

@@ -257,6 +257,23 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         forward_ms = []
         wall0 = time.perf_counter()
         bar = _Progress(reader.message_count, progress)
+
+        def handle(frame, t_ns):
+            if key_stamps is not None and keyframes_only and len(key_stamps):
+                if np.min(np.abs(key_stamps - frame.stamp_ns)) > 50_000_000:
+                    return
+            if max_frames and len(frames) >= max_frames:
+                return
+            res = pipe.process(frame)
+            if res is not None:
+                forward_ms.append(res.timings_ms['inference'])
+                msgs = builder.build(res)
+                for key in ('markers', 'hazard_map', 'objects'):
+                    write(key, msgs[key], t_ns)
+                write('diagnostics', builder.diagnostics(pipe, res.frame.stamp_ns, {
+                    'model': model.cfg.name}), t_ns)
+                # results JSON / evaluation: all scores (AP ranks them), not thresholded
+                frames.append((res.frame.stamp_ns, res.detections_all, res.degraded))
         for conn, t_ns, raw in reader.messages():
             clock['now'] = int(t_ns)
             topic = conn.topic
@@ -280,26 +297,16 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                     frame = pipe.on_image(i, msg)
                 else:
                     pipe.on_camera_info(i, msg)
-            if frame is not None and key_stamps is not None and keyframes_only and len(
-                    key_stamps):
-                if np.min(np.abs(key_stamps - frame.stamp_ns)) > 50_000_000:
-                    frame = None
-            if frame is not None and not (max_frames and len(frames) >= max_frames):
-                res = pipe.process(frame)
-                if res is not None:
-                    forward_ms.append(res.timings_ms['inference'])
-                    msgs = builder.build(res)
-                    for key in ('markers', 'hazard_map', 'objects'):
-                        write(key, msgs[key], t_ns)
-                    write('diagnostics', builder.diagnostics(pipe, res.frame.stamp_ns, {
-                        'model': model.cfg.name}), t_ns)
-                    # results JSON / evaluation: all scores (AP ranks them), not thresholded
-                    frames.append((res.frame.stamp_ns, res.detections_all, res.degraded))
+            # a frame may wait for its camera (camera_wait, on bag time): take every ready one
+            for ready in ([frame] if frame is not None else []) + pipe.poll():
+                handle(ready, t_ns)
             if pipe.check_timeout(t_ns):
                 msgs = builder.clear(cfg.output_frame or lidar_frame, t_ns)
                 write('markers', msgs['markers'], t_ns)
                 write('hazard_map', msgs['hazard_map'], t_ns)
             bar.update(1, f'{len(frames)} frames')
+        for ready in pipe.flush():    # frames still waiting for a camera at the end of the bag
+            handle(ready, clock['now'])
         bar.close()
         wall = time.perf_counter() - wall0
         if writer is not None:

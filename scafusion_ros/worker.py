@@ -41,6 +41,16 @@ class InferenceWorker:
             self._cv.notify()
         return not dropped
 
+    def discard_pending(self) -> bool:
+        """Drop the waiting job (not the running one); True when one was dropped."""
+        with self._cv:
+            had = self._has_pending
+            if had:
+                self.dropped += 1
+            self._pending, self._has_pending = None, False
+            self._cv.notify_all()
+            return had
+
     @property
     def busy(self) -> bool:
         """Tell whether a job runs or waits."""
@@ -72,6 +82,11 @@ class InferenceWorker:
                     self._busy = False
                     self.done += 1
                     self._cv.notify_all()
+
+    @property
+    def alive(self) -> bool:
+        """Tell whether the thread still runs (a job outlived ``stop``'s timeout)."""
+        return self._thread.is_alive()
 
     def stop(self, timeout: float = 10.0):
         """Stop the thread after the running job (a pending job is discarded)."""

@@ -123,7 +123,8 @@ def test_tf_input_extrinsics_from_tf_match_the_parameter_path():
         tf.before_image(0, 'camera')
         pipe.on_image(0, image(T0))
         tf.before_cloud('lidar')
-        fr = pipe.on_cloud(cloud(T0 + NS // 100))
+        # the frame may wait camera_wait for a newer image: take it now
+        fr = pipe.on_cloud(cloud(T0 + NS // 100)) or pipe.flush()[0]
         return pipe, tf, fr
     p0, tf0, f0 = run(False)
     p1, tf1, f1 = run(True)
