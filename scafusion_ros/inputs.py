@@ -12,6 +12,7 @@ a missing or mistyped point cloud is fatal (:class:`InputError`, one line naming
 and listing the bag's topics), a missing camera, camera_info or odometry is a warning.
 """
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
@@ -132,6 +133,21 @@ def inputs_of(p: dict, remaps: Sequence[str] = ()) -> Tuple[List[Input], List[st
             notes.append(f'remap {src}:={dst} matches no input (inputs: '
                          f'{", ".join(x.topic for x in ins)})')
     return ins, notes
+
+
+def open_bag(bag, ts):
+    """Open a rosbag2 folder / ROS 1 bag with rosbags; ValueError naming the problem."""
+    from rosbags.highlevel import AnyReader
+    bag = Path(bag)
+    if not bag.exists():
+        raise FileNotFoundError(f'{bag}: no such bag')
+    try:
+        reader = AnyReader([bag], default_typestore=ts)
+        reader.open()
+    except Exception as e:  # noqa: B902 (rosbags raises its own error classes)
+        raise ValueError(f'{bag}: not a readable rosbag2 folder or ROS 1 bag '
+                         f'({type(e).__name__}: {e})') from None
+    return reader
 
 
 def bag_topics(reader) -> Dict[str, Tuple[str, int]]:

@@ -124,21 +124,6 @@ def _stderr_log(verbose=True):
     return log
 
 
-def open_bag(bag, ts):
-    """Open a rosbag2 folder / ROS 1 bag with rosbags; ValueError naming the problem."""
-    from rosbags.highlevel import AnyReader
-    bag = Path(bag)
-    if not bag.exists():
-        raise FileNotFoundError(f'{bag}: no such bag')
-    try:
-        reader = AnyReader([bag], default_typestore=ts)
-        reader.open()
-    except Exception as e:  # noqa: B902 (rosbags raises its own error classes)
-        raise ValueError(f'{bag}: not a readable rosbag2 folder or ROS 1 bag '
-                         f'({type(e).__name__}: {e})') from None
-    return reader
-
-
 def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Optional[str] =
            None, overrides: Optional[dict] = None, model=None, keyframes_only: bool = False,
            max_frames: int = 0, progress: bool = True, evaluate: bool = True, plots: bool = True,
@@ -168,7 +153,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
     p = ins_mod.load_params(params_file, params, overrides)
     ins_mod.inputs_of(p, remaps)  # malformed remaps fail before the bag is opened
     ts = get_typestore(Stores.ROS2_JAZZY)
-    reader = open_bag(bag, ts)
+    reader = ins_mod.open_bag(bag, ts)
     try:
         ins, info_lines, in_warn = ins_mod.check_bag(reader, p, remaps, 'replay')
     except BaseException:

@@ -199,24 +199,16 @@ def read_bag(path, opts=None, warn=_warn):
     ``opts``: :func:`bag_options` (default: the shipped lunar parameter file). Raises
     ValueError naming the problem when the bag has no usable point cloud.
     """
-    from rosbags.highlevel import AnyReader
     from rosbags.typesys import get_typestore, Stores
 
     from scafusion_ros import inputs as ins_mod
     opts = opts or bag_options()
     ts = get_typestore(Stores.ROS2_JAZZY)
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f'{path}: no such bag')
     odom_topic, lidar_topic = opts['odom'], opts['lidar']
     out = {'odom': [], 'scans': [], 'tf': _TfTree(), 'base_frame': opts['base_frame'],
            'lidar_frame': None, 'cameras': []}
-    try:
-        reader = AnyReader([path], default_typestore=ts)
-        reader.open()
-    except Exception as e:  # noqa: B902 (rosbags raises its own error classes)
-        raise ValueError(f'{path}: not a readable rosbag2 folder or ROS 1 bag '
-                         f'({type(e).__name__}: {e})') from None
+    reader = ins_mod.open_bag(path, ts)
     try:
         topics = ins_mod.bag_topics(reader)
         have = ins_mod.has_topic

@@ -183,6 +183,24 @@ static void table_rows(void *p, int64_t lo, int64_t hi, int tid) {
     }
 }
 
+/* Hash every input site (key -> row) and list the kernel offsets; the caller frees both.
+ * Returns 0, or -1 when out of memory (nothing left allocated). */
+static int index_sites(const int32_t *coords, int64_t n, const int64_t *shape,
+                       const int64_t *ks, hash_t *h, int64_t **off) {
+    *off = (int64_t *)malloc(sizeof(int64_t) * 3 * ks[0] * ks[1] * ks[2]);
+    if (!*off) return -1;
+    if (hash_init(h, n, shape[2])) {
+        free(*off);
+        return -1;
+    }
+    kernel_offsets(ks, *off);
+    for (int64_t i = 0; i < n; i++) {
+        const int32_t *c = coords + 4 * i;
+        hash_put(h, col_key(c[0], c[1], c[2], shape), c[3], i);
+    }
+    return 0;
+}
+
 /* Neighbour table by lookup: table[i, k] = row of the input site read by output i at offset
  * k, or n_in. Offsets in spconv's weight order (k0 slowest). Used for submanifold
  * convolutions (outputs = inputs). Returns 0, or -1 when out of memory. */
@@ -191,17 +209,8 @@ int scaf_build_table(const int32_t *in_coords, int64_t n_in, const int64_t *in_s
                      const int64_t *stride, const int64_t *pad, int64_t *table, int threads) {
     const int64_t K = ks[0] * ks[1] * ks[2];
     hash_t h;
-    int64_t *off = (int64_t *)malloc(sizeof(int64_t) * 3 * K);
-    if (!off) return -1;
-    if (hash_init(&h, n_in, in_shape[2])) {
-        free(off);
-        return -1;
-    }
-    kernel_offsets(ks, off);
-    for (int64_t i = 0; i < n_in; i++) {
-        const int32_t *c = in_coords + 4 * i;
-        hash_put(&h, col_key(c[0], c[1], c[2], in_shape), c[3], i);
-    }
+    int64_t *off;
+    if (index_sites(in_coords, n_in, in_shape, ks, &h, &off)) return -1;
     table_ctx ctx = {out_coords, &h, in_shape, off, stride, pad, n_in, K, table};
     parallel_for(threads, n_out, 2048, table_rows, &ctx);
     hash_free(&h);
@@ -258,18 +267,9 @@ int scaf_build_table_subm(const int32_t *coords, int64_t n, const int64_t *shape
     const int64_t K = ks[0] * ks[1] * ks[2];
     const int64_t pad[3] = {ks[0] / 2, ks[1] / 2, ks[2] / 2};
     if (!(ks[0] & 1) || !(ks[1] & 1) || !(ks[2] & 1)) return -2;
-    int64_t *off = (int64_t *)malloc(sizeof(int64_t) * 3 * K);
-    if (!off) return -1;
     hash_t h;
-    if (hash_init(&h, n, shape[2])) {
-        free(off);
-        return -1;
-    }
-    kernel_offsets(ks, off);
-    for (int64_t i = 0; i < n; i++) {
-        const int32_t *c = coords + 4 * i;
-        hash_put(&h, col_key(c[0], c[1], c[2], shape), c[3], i);
-    }
+    int64_t *off;
+    if (index_sites(coords, n, shape, ks, &h, &off)) return -1;
     subm_ctx ctx = {coords, &h, shape, off, pad, n, K, table};
     parallel_for(threads, n, 2048, subm_init_rows, &ctx);   /* all rows before any mirror write */
     parallel_for(threads, n, 2048, subm_lookup_rows, &ctx);
