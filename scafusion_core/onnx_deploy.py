@@ -212,10 +212,10 @@ def example_batch(cfg, seed: int = 0) -> Dict:
 def cached_onnx_dir(checkpoint: str) -> str:
     """Per-checkpoint cache folder of exported graphs (keyed by path, size and mtime)."""
     import hashlib
-    from scafusion_core.models.sparse_native import _cache_dir
+    from scafusion_core.models.sparse_native import cache_dir
     st = os.stat(checkpoint)
     key = f'{os.path.abspath(checkpoint)}:{st.st_size}:{st.st_mtime_ns}:{torch.__version__}'
-    return os.path.join(_cache_dir(), 'onnx', hashlib.sha256(key.encode()).hexdigest()[:16])
+    return os.path.join(cache_dir(), 'onnx', hashlib.sha256(key.encode()).hexdigest()[:16])
 
 
 def ensure_onnx(model: SCAFusion, checkpoint: str, onnx_dir: str = '', log=print) -> str:

@@ -60,7 +60,7 @@ PARAMS: List[ParamDef] = [
              'DIR" (empty = exported into a cache folder on first start, about 25 s)', True),
     ParamDef('threads', 0, 'torch CPU threads for inference: 0 = torch\'s default (one per '
              'physical core; fastest on a quiet 2-core machine), 1 when the cores are shared '
-             'with busy processes (2-core lite: 0.33 -> 0.38 s quiet, 0.68 -> 0.40 s beside '
+             'with busy processes (2-core lite: 0.30 -> 0.40 s quiet, 0.63 -> 0.40 s beside '
              'a busy process; bench/model.py contended_*)', True),
     ParamDef('score_threshold.default', 0.3, 'score threshold of classes not listed'),
     ParamDef('max_camera_lidar_delay', 0.12,

@@ -47,7 +47,8 @@ _SIGNATURES = {
 }
 
 
-def _cache_dir() -> str:
+def cache_dir() -> str:
+    """Per-user cache folder of built kernels (and exported ONNX graphs)."""
     explicit = os.environ.get('SCAFUSION_NATIVE_CACHE')
     if explicit:
         return explicit
@@ -82,7 +83,7 @@ def library_path(cc: str) -> str:
     for part in (' '.join(_FLAGS), cc, _compiler_version(cc), _cpu_signature(),
                  platform.machine()):
         h.update(part.encode())
-    return os.path.join(_cache_dir(), f'sparse_conv_{h.hexdigest()[:16]}.so')
+    return os.path.join(cache_dir(), f'sparse_conv_{h.hexdigest()[:16]}.so')
 
 
 def build(cc: Optional[str] = None) -> str:
