@@ -63,6 +63,10 @@ class DataConfig:
     rot_lim: Tuple[float, float] = (-0.785398, 0.785398)
     scale_lim: Tuple[float, float] = (0.9, 1.1)
     trans_std: float = 0.5
+    # Classes whose box is symmetric under a half turn (a rock has no front, a platform is a
+    # rectangle): their GT yaw is canonicalised to [-pi/2, pi/2) by the reader, so the head
+    # never regresses a 180-degree ambiguity (the evaluation counts yaw modulo pi for them).
+    yaw_period_pi: Tuple[str, ...] = ()
 
 
 @dataclass
@@ -114,7 +118,8 @@ def lunar(**switches) -> SCAFusionConfig:
     return SCAFusionConfig(
         name='lunar', class_names=LUNAR_CLASSES,
         data=DataConfig(cameras=('CAM_FRONT',), image_size=(256, 704), resize_test=0.48,
-                        resize_lim_train=(0.38, 0.55), sweeps=4),
+                        resize_lim_train=(0.38, 0.55), sweeps=4,
+                        yaw_period_pi=LUNAR_CLASSES),
         head=TransFusionHeadConfig(num_classes=2, class_names=LUNAR_CLASSES,
                                    small_kernel_classes=()),
         catb=CATBConfig(tasks=LUNAR_TASKS, class_names=LUNAR_CLASSES),
@@ -134,7 +139,8 @@ def lunar_lite(**switches) -> SCAFusionConfig:
         name='lunar-lite', class_names=LUNAR_CLASSES,
         data=DataConfig(cameras=('CAM_FRONT',), image_size=image_size, resize_test=0.4,
                         resize_lim_train=(0.36, 0.44), sweeps=1, point_cloud_range=pcr,
-                        rot_lim=(-0.3927, 0.3927), scale_lim=(0.95, 1.05), trans_std=0.2),
+                        rot_lim=(-0.3927, 0.3927), scale_lim=(0.95, 1.05), trans_std=0.2,
+                        yaw_period_pi=LUNAR_CLASSES),
         backbone=SwinConfig(embed_dim=48, depths=(2, 2, 2, 2), num_heads=(3, 6, 12, 24),
                             drop_path_rate=0.1),
         neck=GeneralizedLSSFPNConfig(in_channels=(96, 192, 384), out_channels=neck_c),

@@ -101,3 +101,30 @@ def test_collate_pads_missing_cameras():
     assert [p.shape[0] for p in batch['points']] == [10, 4]
     assert batch['gt_labels'][0].dtype == torch.int64
     assert batch['metas'][1]['sample_token'] == 't'
+
+
+def test_canonical_yaw_wraps_half_turn_classes_only():
+    yaws = np.array([-np.pi, -2.0, -np.pi / 2, 0.3, np.pi / 2, 2.9, np.pi - 1e-9])
+    boxes = np.zeros((len(yaws), 9))
+    boxes[:, 6] = yaws
+    boxes[:, 7:] = [1.0, -0.5]
+    half = np.array([True, True, True, True, True, True, False])
+    out = augment.canonical_yaw(boxes, half)
+    y = out[half, 6]
+    assert np.all(y >= -np.pi / 2) and np.all(y < np.pi / 2)
+    # same box up to a half turn: the heading line is unchanged
+    d = np.abs(np.sin(y - yaws[half]))
+    np.testing.assert_allclose(d, 0.0, atol=1e-9)
+    np.testing.assert_allclose(out[half, 6], [0.0, np.pi - 2.0, -np.pi / 2, 0.3, -np.pi / 2,
+                                              2.9 - np.pi], atol=1e-12)
+    assert out[~half, 6] == yaws[~half]            # not configured: untouched
+    np.testing.assert_array_equal(out[:, [0, 1, 2, 3, 4, 5, 7, 8]],
+                                  boxes[:, [0, 1, 2, 3, 4, 5, 7, 8]])
+    assert boxes[0, 6] == -np.pi                   # input not modified
+
+
+def test_lunar_presets_canonicalise_both_classes():
+    from scafusion_core.config import get_preset
+    for name in ('lunar', 'lunar-lite'):
+        assert set(get_preset(name).data.yaw_period_pi) == {'meteor', 'platform'}
+    assert get_preset('nuscenes').data.yaw_period_pi == ()

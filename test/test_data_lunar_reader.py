@@ -55,3 +55,20 @@ def test_class_filter_and_split(root):
     assert item['gt_names'] == ['platform'] and item['gt_labels'].tolist() == [0]
     with pytest.raises(ValueError):
         _ds(root, split='nope')
+
+
+def test_yaw_period_pi_canonicalises_configured_classes(root):
+    plain, canon = _ds(root, train=True, seed=5), _ds(root, train=True, seed=5,
+                                                       yaw_period_pi=('platform',))
+    seen = 0
+    for i in range(len(plain)):
+        a, b = plain[i], canon[i]
+        assert a['gt_names'] == b['gt_names']
+        half = np.array([n == 'platform' for n in a['gt_names']], bool)
+        np.testing.assert_array_equal(a['gt_boxes'][~half], b['gt_boxes'][~half])
+        if half.any():
+            y0, y1 = a['gt_boxes'][half, 6].astype(np.float64), b['gt_boxes'][half, 6]
+            assert np.all((y1 >= -np.pi / 2 - 1e-6) & (y1 < np.pi / 2 + 1e-6))
+            np.testing.assert_allclose(np.sin(y1 - y0), 0.0, atol=1e-5)
+            seen += int(np.any(np.abs(y1 - y0) > 1.0))
+    assert seen > 0, 'the fixture never needed a half turn; the test proves nothing'

@@ -114,6 +114,19 @@ def _wrap(yaw):
     return (yaw + np.pi) % (2 * np.pi) - np.pi
 
 
+def canonical_yaw(boxes, half_turn):
+    """Return ``boxes`` with the yaw of the rows in ``half_turn`` wrapped to ``[-pi/2, pi/2)``.
+
+    ``boxes`` ``(M, 9)`` ``[x, y, z, l, w, h, yaw, vx, vy]``; ``half_turn`` ``(M,)`` bool: boxes
+    that look the same after a 180-degree turn (yaw modulo pi). Velocities are world vectors
+    in the LiDAR frame, so they do not change. Returns a new array.
+    """
+    out = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 9)
+    m = np.asarray(half_turn, bool).reshape(-1)
+    out[m, 6] = (out[m, 6] + np.pi / 2) % np.pi - np.pi / 2
+    return out
+
+
 def transform_boxes(boxes, matrix):
     """Apply a similarity ``matrix`` (4, 4) (rotation about z, uniform scale, flips) to boxes.
 

@@ -70,7 +70,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     def __init__(self, dataroot, version, split=None, cameras=None, sweeps=0, train=False,
                  class_names=None, image_aug=None, lidar_aug=None, point_cloud_range=None,
-                 load_images=True, seed=0, filter_empty_gt=True, remove_close=1.0):
+                 load_images=True, seed=0, filter_empty_gt=True, remove_close=1.0,
+                 yaw_period_pi=()):
         self.root = Path(dataroot)
         vdir = self.root / version
         self.version = version
@@ -84,6 +85,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         self.epoch = 0
         self.filter_empty_gt = filter_empty_gt
         self.remove_close = remove_close
+        self.yaw_period_pi = tuple(yaw_period_pi)
         tab = {n: _load_table(vdir, n) for n in (
             'sample', 'sample_data', 'ego_pose', 'calibrated_sensor', 'sensor', 'scene',
             'sample_annotation', 'instance', 'category')}
@@ -311,9 +313,13 @@ class NuScenesDataset(torch.utils.data.Dataset):
             points = points[augment.range_mask_points(points, self.pcr)]
             keep = augment.range_mask_boxes(boxes, self.pcr)
         item['points'] = np.ascontiguousarray(points, dtype=np.float32)
-        item['gt_boxes'] = np.asarray(boxes, dtype=np.float32)[keep].reshape(-1, 9)
-        item['gt_labels'] = item['gt_labels'][keep]
         item['gt_names'] = [n for n, k in zip(item['gt_names'], keep) if k]
+        boxes = np.asarray(boxes, dtype=np.float64)[keep].reshape(-1, 9)
+        if self.yaw_period_pi:
+            half_turn = np.array([n in self.yaw_period_pi for n in item['gt_names']], bool)
+            boxes = augment.canonical_yaw(boxes, half_turn)
+        item['gt_boxes'] = boxes.astype(np.float32)
+        item['gt_labels'] = item['gt_labels'][keep]
         item['lidar_aug_matrix'] = lidar_m
         item['camera_mask'] = np.ones(len(item['cameras']), dtype=np.float32)
         return item

@@ -48,7 +48,8 @@ def build_dataset(cfg, dataroot: str, version: str, split: Optional[str] = None,
     return NuScenesDataset(dataroot, version, split=split, cameras=list(d.cameras),
                            sweeps=d.sweeps, train=train, class_names=cfg.class_names,
                            image_aug=image_aug, lidar_aug=lidar_aug,
-                           point_cloud_range=d.point_cloud_range, seed=seed)
+                           point_cloud_range=d.point_cloud_range, seed=seed,
+                           yaw_period_pi=tuple(d.yaw_period_pi))
 
 
 def to_device(batch, device):
