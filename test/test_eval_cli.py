@@ -189,3 +189,37 @@ def test_overlays(tmp_path):
     p = figures.overlay_camera(img, k, lidar2cam, gt, pred, ok, str(tmp_path / 'cam.png'))
     assert os.path.getsize(p) > 1000
     assert figures.overlay_bev(np.zeros((0, 7)), [], None) is not None
+
+
+def test_cli_bands_recall_and_lidar_point_switch(tmp_path):
+    root = make_dataroot(tmp_path / 'data')
+    pred = {'meta': {}, 'results': {
+        's1': [box(110.1, 50.0, 'meteor', velocity=[2.0, 1.0], attribute_name='meteor.moving'),
+               box(100.0, 80.0, 'platform', 0.9)],
+        's2': [box(90.0, 60.0, 'platform', 0.7)]}}
+    common = ['--results', write(tmp_path / 'p.json', pred), '--dataroot', root,
+              '--version', 'v1.0-lunar', '--split', 'lunar_val',
+              '--classes', 'meteor:50,platform:40']
+    dev, every = tmp_path / 'dev', tmp_path / 'all'
+    assert cli.main(common + ['--out', str(dev), '--distance-bands', '0,20,40',
+                              '--size-bands', 'meteor:0,2,10', '--hazard-recall',
+                              '--bootstrap', '20']) == 0
+    assert cli.main(common + ['--out', str(every), '--min-lidar-points', '0']) == 0
+    s_dev = json.loads((dev / 'metrics_summary.json').read_text())
+    s_all = json.loads((every / 'metrics_summary.json').read_text())
+    # the 0-point platform GT (s1, 100/80) is dropped by the devkit rule only
+    assert s_dev['filter_stats']['gt']['num_pts'] == 1
+    assert s_all['filter_stats']['gt']['num_pts'] == 0
+    assert s_all['cfg']['min_lidar_points'] == 0
+    assert 'not the devkit semantics' in (every / 'metrics_table.md').read_text()
+    assert 'not the devkit semantics' not in (dev / 'metrics_table.md').read_text()
+    rec = json.loads((dev / 'hazard_recall.json').read_text())
+    assert rec['min_lidar_points=1']['platform']['n_gt'] + 1 == \
+        rec['min_lidar_points=0']['platform']['n_gt']
+    b = json.loads((dev / 'bands.json').read_text())
+    assert [r['band'] for r in b['distance']] == [[0, 20], [20, 40]]
+    assert sum(r['n_gt']['meteor'] for r in b['size:meteor']) == \
+        sum(r['n_gt']['meteor'] for r in b['distance'])
+    boot = json.loads((dev / 'bootstrap.json').read_text())
+    assert boot['unit'] == 'scene' and boot['units'] == 1
+    assert cli.main(common + ['--out', str(dev), '--size-bands', 'rock:0,1']) == 1

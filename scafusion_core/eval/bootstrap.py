@@ -1,11 +1,14 @@
 """Paired bootstrap confidence intervals for mAP / NDS / per-class AP.
 
 A benchmark of 80 key frames cannot separate two detectors that differ by one mAP point; this
-module says how far apart they must be. The resampling unit is the sample (key frame): each
-of ``n`` rounds draws the evaluated samples with replacement (a drawn-twice sample counts
-twice), and every method is scored on the *same* draw, so the difference between two methods
-gets a paired interval. Consecutive key frames of one scene are correlated, so these
-intervals are, if anything, too narrow: treat an interval that contains 0 as "no evidence".
+module says how far apart they must be. Each of ``n`` rounds draws resampling units with
+replacement (a drawn-twice unit counts twice), and every method is scored on the *same* draw,
+so the difference between two methods gets a paired interval.
+
+The unit is the *scene* when ``groups`` maps samples to scenes (a block bootstrap: all key
+frames of a drawn scene enter together). Consecutive key frames of one scene see the same
+rocks, terrain and sun, so they are not independent; resampling single key frames then gives
+intervals that are too narrow. Without ``groups`` the unit is the sample (key frame).
 
 Cost: one matching per method, then per round only repeats, cumulative sums and the
 101-point interpolation (about 10 ms per method and round on 80 samples).
@@ -71,9 +74,22 @@ def _interval(values: np.ndarray, level: float) -> Dict[str, float]:
     return {'mean': float(np.mean(values)), 'lo': float(lo), 'hi': float(hi)}
 
 
+def _units(tokens: Sequence[str], groups: Optional[Dict[str, str]]):
+    """Return ``(unit index per sample (N,), number of units, 'scene' | 'sample')``."""
+    if groups is None:
+        return np.arange(len(tokens)), len(tokens), 'sample'
+    missing = [t for t in tokens if t not in groups]
+    if missing:
+        raise ValueError(f'{len(missing)} samples have no scene for the block bootstrap, '
+                         f'e.g. {missing[0]!r}')
+    names = sorted({groups[t] for t in tokens})
+    index = {g: i for i, g in enumerate(names)}
+    return np.array([index[groups[t]] for t in tokens], int), len(names), 'scene'
+
+
 def paired_bootstrap(gt: Boxes, preds: Dict[str, Boxes], cfg: EvalConfig, n: int = 1000,
-                     seed: int = 0, reference: Optional[str] = None, level: float = 0.95
-                     ) -> dict:
+                     seed: int = 0, reference: Optional[str] = None, level: float = 0.95,
+                     groups: Optional[Dict[str, str]] = None) -> dict:
     """Bootstrap every method in ``preds`` on shared draws of the GT samples.
 
     Args:
@@ -85,9 +101,12 @@ def paired_bootstrap(gt: Boxes, preds: Dict[str, Boxes], cfg: EvalConfig, n: int
         seed: RNG seed of the draws (same seed, same draws).
         reference: method the others are compared with (default: the first).
         level: two-sided interval level.
+        groups: optional ``{sample_token: scene}``: resample whole scenes (block bootstrap);
+            every evaluated sample must have a group.
 
     Returns:
-        ``{'n', 'seed', 'level', 'reference', 'samples', 'point': {m: {metric: value}},
+        ``{'n', 'seed', 'level', 'reference', 'samples', 'unit', 'units', 'point': {m:
+        {metric: value}},
         'methods': {m: {metric: {mean, lo, hi}}}, 'delta': {m: {metric: {mean, lo, hi,
         p_better, point}}}}``: ``point`` is the metric on the full set, ``delta`` is ``m -
         reference`` per draw (``point``: on the full set) and ``p_better`` the share of
@@ -106,17 +125,20 @@ def paired_bootstrap(gt: Boxes, preds: Dict[str, Boxes], cfg: EvalConfig, n: int
         raise ValueError('no GT samples to resample')
     matched = {m: _Matched(gt, {t: preds[m].get(t, []) for t in tokens}, tokens, cfg)
                for m in names}
+    unit_of, n_units, unit = _units(tokens, groups)
     ones = np.ones(len(tokens), int)
     point = {m: _scores(matched[m].metrics(ones)) for m in names}
     rng = np.random.default_rng(seed)
     per: Dict[str, Dict[str, list]] = {m: {} for m in names}
     for _ in range(n):
-        counts = np.bincount(rng.integers(0, len(tokens), len(tokens)), minlength=len(tokens))
+        drawn = np.bincount(rng.integers(0, n_units, n_units), minlength=n_units)
+        counts = drawn[unit_of]
         for m in names:
             for k, v in _scores(matched[m].metrics(counts)).items():
                 per[m].setdefault(k, []).append(v)
     out = {'n': n, 'seed': seed, 'level': level, 'reference': reference,
-           'samples': len(tokens), 'point': point, 'methods': {}, 'delta': {}}
+           'samples': len(tokens), 'unit': unit, 'units': n_units, 'point': point,
+           'methods': {}, 'delta': {}}
     for m in names:
         out['methods'][m] = {k: _interval(np.asarray(v), level) for k, v in per[m].items()}
         if m == reference:

@@ -61,7 +61,7 @@ def build_config(args: argparse.Namespace) -> EvalConfig:
     for name in list(ignore) + list(args.yaw_period_pi):
         if name not in class_range:
             raise ValueError(f'class {name!r} is not evaluated (classes: {list(class_range)})')
-    return EvalConfig(class_range=class_range,
+    return EvalConfig(class_range=class_range, min_lidar_points=args.min_lidar_points,
                       dist_ths=tuple(float(d) for d in args.dist_ths.split(',')),
                       dist_th_tp=args.dist_th_tp, yaw_period_pi=tuple(args.yaw_period_pi),
                       ignore_tp={k: tuple(v) for k, v in ignore.items()},
@@ -85,11 +85,13 @@ def run(pred_results: dict, gt: dict, cfg: EvalConfig, out_dir: str, meta: Optio
 
 
 def write_bootstrap(metrics: DetectionMetrics, cfg: EvalConfig, out_dir: str, method_name: str,
-                    rounds: int, seed: int = 0, baseline=None) -> dict:
+                    rounds: int, seed: int = 0, baseline=None, groups=None) -> dict:
     """Run the paired bootstrap of ``metrics``; write ``OUT/bootstrap.{json,md}``.
 
     ``baseline``: an optional ``(name, raw predictions)`` scored on the same draws (the
-    reference of the deltas). Returns the :func:`~.bootstrap.paired_bootstrap` result.
+    reference of the deltas). ``groups``: ``{sample: scene}`` for the block bootstrap over
+    scenes (default: resample key frames). Returns the
+    :func:`~.bootstrap.paired_bootstrap` result.
     """
     import os
     from . import bootstrap
@@ -104,12 +106,14 @@ def write_bootstrap(metrics: DetectionMetrics, cfg: EvalConfig, out_dir: str, me
         preds = {name: filter_boxes(base, cfg.class_range)[0], method_name: metrics.pred_boxes}
         ref = name
     res = bootstrap.paired_bootstrap(metrics.gt_boxes, preds, cfg, n=rounds, seed=seed,
-                                     reference=ref)
+                                     reference=ref, groups=groups)
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, 'bootstrap.json'), 'w') as f:
         json.dump(res, f, indent=1)
     pct = int(round(100 * res['level']))
-    lines = [f'# Paired bootstrap: {rounds} rounds over {res["samples"]} samples, seed {seed}',
+    unit = (f'{res["units"]} scenes (block bootstrap, {res["samples"]} samples)'
+            if res['unit'] == 'scene' else f'{res["samples"]} samples')
+    lines = [f'# Paired bootstrap: {rounds} rounds over {unit}, seed {seed}',
              '', f'| Method | metric | value | {pct}% CI |', '|---|---|---|---|']
     for m, vals in res['methods'].items():
         for k, v in vals.items():
@@ -125,6 +129,57 @@ def write_bootstrap(metrics: DetectionMetrics, cfg: EvalConfig, out_dir: str, me
     return res
 
 
+def write_bands(args: argparse.Namespace, metrics: DetectionMetrics, cfg: EvalConfig,
+                gt: Dict[str, List[dict]], pred: Dict[str, List[dict]]) -> Optional[dict]:
+    """Write ``OUT/bands.*`` and ``OUT/hazard_recall.*`` as the arguments ask; return them."""
+    import dataclasses
+    from . import bands
+    from .metrics import filter_boxes
+    out, text = {}, []
+    if args.distance_bands:
+        rows = bands.band_metrics(metrics.gt_boxes, metrics.pred_boxes, cfg,
+                                  bands.parse_edges(args.distance_bands))
+        out['distance'] = rows
+        text.append(bands.bands_markdown('BEV distance to the rover', rows))
+    for item in args.size_bands:
+        cls, sep, edges = item.partition(':')
+        if not sep or cls not in cfg.class_range:
+            raise ValueError(f'--size-bands expects CLASS:EDGES with an evaluated class, got '
+                             f'{item!r}')
+        rows = bands.band_metrics(metrics.gt_boxes, metrics.pred_boxes, cfg,
+                                  bands.parse_edges(edges), key=bands.box_extent,
+                                  classes=[cls])
+        out[f'size:{cls}'] = rows
+        text.append(bands.bands_markdown(f'{cls} size (largest horizontal side)', rows))
+    if text:
+        _write_pair(args.out, 'bands', out, f'# Bands (GT filter: >= {cfg.min_lidar_points} '
+                    'LiDAR points)\n\n' + '\n'.join(text))
+    if args.hazard_recall:
+        thr = {c: args.recall_score_threshold for c in cfg.class_names}
+        rec, md = {}, ['# Hazard recall at %g m (centre distance)\n' % cfg.dist_th_tp]
+        for n_pts, title in ((1, 'Devkit semantics: GT with >= 1 LiDAR point'),
+                             (0, 'Every GT box, also those without a LiDAR point')):
+            c = dataclasses.replace(cfg, min_lidar_points=n_pts)
+            g = filter_boxes(gt, c.class_range, n_pts)[0]
+            p = filter_boxes({t: pred.get(t, []) for t in gt}, c.class_range)[0]
+            rec[f'min_lidar_points={n_pts}'] = r = bands.hazard_recall(g, p, c, thr)
+            md.append(bands.recall_markdown(title, r))
+        out['hazard_recall'] = rec
+        _write_pair(args.out, 'hazard_recall', rec, '\n'.join(md))
+    if out:
+        print('\n'.join(text))
+    return out or None
+
+
+def _write_pair(out_dir: str, stem: str, data: dict, text: str) -> None:
+    import os
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, stem + '.json'), 'w') as f:
+        json.dump(data, f, indent=1)
+    with open(os.path.join(out_dir, stem + '.md'), 'w') as f:
+        f.write(text)
+
+
 def on_split(pred: Dict[str, List[dict]], nus: 'loaders.NuScenesGT', what: str = 'prediction'
              ) -> Dict[str, List[dict]]:
     """Attach ego translations and drop bike-rack boxes; ValueError if a sample is unknown."""
@@ -138,22 +193,24 @@ def on_split(pred: Dict[str, List[dict]], nus: 'loaders.NuScenesGT', what: str =
 
 def bootstrap_results(results: Dict[str, str], dataroot: str, version: str,
                       split: Optional[str], cfg: EvalConfig, rounds: int, seed: int = 0,
-                      reference: Optional[str] = None) -> dict:
+                      reference: Optional[str] = None, unit: str = 'scene') -> dict:
     """Run the paired bootstrap of several results JSONs ``{method: path}`` on one split.
 
-    GT, range and ``num_pts`` filters are those of :func:`main`.
+    GT, range and ``num_pts`` filters are those of :func:`main`; ``unit`` ``'scene'`` resamples
+    whole scenes (block bootstrap), ``'sample'`` key frames.
     """
     from . import bootstrap
     from .metrics import filter_boxes
     nus = loaders.NuScenesGT(dataroot, version, split, cfg.class_names)
     gt = loaders.filter_bike_racks(nus.boxes, nus.bike_racks)
-    gt_f = filter_boxes(gt, cfg.class_range)[0]
+    gt_f = filter_boxes(gt, cfg.class_range, cfg.min_lidar_points)[0]
     preds = {}
     for name, path in results.items():
         pred = on_split(loaders.load_results(path)[0], nus, path)
         preds[name] = filter_boxes(pred, cfg.class_range)[0]
     return bootstrap.paired_bootstrap(gt_f, preds, cfg, n=rounds, seed=seed,
-                                      reference=reference)
+                                      reference=reference,
+                                      groups=nus.scene_of if unit == 'scene' else None)
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -200,6 +257,26 @@ def make_parser() -> argparse.ArgumentParser:
                    help='with --bootstrap: also score this results JSON on the same draws '
                    'and report (this method - baseline) with its interval')
     p.add_argument('--bootstrap-seed', type=int, default=0)
+    p.add_argument('--bootstrap-unit', choices=('auto', 'scene', 'sample'), default='auto',
+                   help='resampling unit: whole scenes (block bootstrap; needs --dataroot) or '
+                   'single key frames; auto (default): scenes with --dataroot, key frames with '
+                   '--gt-json (no scene table)')
+    p.add_argument('--min-lidar-points', type=int, default=1, metavar='N',
+                   help='drop GT boxes with fewer than N LiDAR points (default 1: the devkit '
+                   'rule); 0 keeps every GT box, e.g. rocks only the camera sees; the report '
+                   'is then marked as not devkit semantics')
+    p.add_argument('--distance-bands', default='', metavar='EDGES',
+                   help='also report AP / recall per BEV distance band, e.g. 0,10,20,25.6 '
+                   '(OUT/bands.{json,md})')
+    p.add_argument('--size-bands', action='append', default=[], metavar='CLASS:EDGES',
+                   help='also report AP / recall of CLASS per size band (largest horizontal '
+                   'side, m), e.g. meteor:0,0.4,0.8,2; repeatable')
+    p.add_argument('--hazard-recall', action='store_true',
+                   help='write OUT/hazard_recall.{json,md}: recall at --dist-th-tp with the '
+                   'LiDAR-point filter and without it (two separate tables)')
+    p.add_argument('--recall-score-threshold', type=float, default=0.3,
+                   help='score threshold of the hazard recall (the node\'s default '
+                   'score_threshold)')
     return p
 
 
@@ -283,9 +360,19 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
                 base = on_split(base, nus, 'baseline')
         metrics = run(pred, gt, cfg, args.out, meta, args.method_name, args.plots, ego_xyz)
         if args.bootstrap:
+            groups = None
+            unit = args.bootstrap_unit
+            if unit == 'auto':
+                unit = 'sample' if nus is None else 'scene'
+            if unit == 'scene':
+                if nus is None:
+                    raise ValueError('--bootstrap-unit scene needs --dataroot (scenes); use '
+                                     '--bootstrap-unit sample with --gt-json')
+                groups = nus.scene_of
             write_bootstrap(metrics, cfg, args.out, args.method_name, args.bootstrap,
                             args.bootstrap_seed,
-                            None if base is None else (base_name, base))
+                            None if base is None else (base_name, base), groups)
+        write_bands(args, metrics, cfg, gt, pred)
     except ValueError as e:
         print(f'scafusion eval: {e}', file=sys.stderr)
         return 1

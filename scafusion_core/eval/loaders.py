@@ -113,6 +113,7 @@ class NuScenesGT:
             ``num_pts`` and velocity, in the devkit's sample / annotation order.
         ego_xyz: ``{sample_token: (3,)}`` ego position of the sample's LIDAR_TOP keyframe.
         bike_racks: ``{sample_token: [(translation, size, rotation)]}``.
+        scene_of: ``{sample_token: scene name}`` (the block bootstrap's resampling unit).
     """
 
     def __init__(self, dataroot: str, version: str, split: Optional[str] = None,
@@ -155,6 +156,9 @@ class NuScenesGT:
         self._ann = by_token['sample_annotation']
         self._ts = {s['token']: s['timestamp'] for s in tables['sample']}
         self.boxes, self.ego_xyz, self.bike_racks = {}, {}, {}
+        scene_name = {sc['token']: sc['name'] for sc in tables['scene']}
+        self.scene_of = {s['token']: scene_name.get(s['scene_token'], s['scene_token'])
+                         for s in samples}
         for s in samples:
             tok = s['token']
             if tok not in lidar_sd:

@@ -59,6 +59,10 @@ class EvalConfig:
     ignore_tp: Dict[str, Tuple[str, ...]] = field(default_factory=dict)
     devkit_exceptions: bool = True
     nds_tp_metrics: Tuple[str, ...] = TP_METRICS
+    # GT boxes with fewer LiDAR (+ radar) points are dropped. 1 is the devkit's rule (drop
+    # ``num_pts == 0``); 0 keeps every GT box, e.g. rocks that only the camera sees, and is
+    # not devkit semantics (reports say so).
+    min_lidar_points: int = 1
 
     def __post_init__(self):
         """Validate the configuration."""
@@ -72,6 +76,8 @@ class EvalConfig:
             bad = set(metrics) - set(TP_METRICS)
             if bad:
                 raise ValueError(f'unknown TP metric(s) {sorted(bad)} for class {name}')
+        if self.min_lidar_points < 0:
+            raise ValueError(f'min_lidar_points must be >= 0, got {self.min_lidar_points}')
         bad = set(self.nds_tp_metrics) - set(TP_METRICS)
         if bad or not self.nds_tp_metrics:
             raise ValueError(f'nds_tp_metrics must be a non-empty subset of {TP_METRICS}')
@@ -106,6 +112,7 @@ class EvalConfig:
             'ignore_tp': {k: list(v) for k, v in self.ignore_tp.items()},
             'devkit_exceptions': self.devkit_exceptions,
             'nds_tp_metrics': list(self.nds_tp_metrics),
+            'min_lidar_points': self.min_lidar_points,
         }
 
 
@@ -209,12 +216,14 @@ def ego_dist(box: dict) -> float:
     return math.sqrt(float(t[0]) ** 2 + float(t[1]) ** 2)
 
 
-def filter_boxes(boxes: Dict[str, List[dict]], class_range: Dict[str, float]
-                 ) -> Tuple[Dict[str, List[dict]], Dict[str, int]]:
-    """Apply the devkit's range filter (strict ``<``) and drop boxes with ``num_pts == 0``.
+def filter_boxes(boxes: Dict[str, List[dict]], class_range: Dict[str, float],
+                 min_pts: int = 1) -> Tuple[Dict[str, List[dict]], Dict[str, int]]:
+    """Apply the devkit's range filter (strict ``<``) and drop boxes with ``num_pts < min_pts``.
 
-    Boxes of classes outside ``class_range`` are dropped too. Returns the filtered boxes (same
-    sample order) and counts ``{'total', 'unknown_class', 'range', 'num_pts'}`` of removals.
+    ``min_pts`` 1 is the devkit's rule (``num_pts == 0`` dropped); a box without ``num_pts``
+    (a prediction) or with a negative one (unknown, as in the devkit) is kept. Boxes of classes outside ``class_range`` are dropped too. Returns
+    the filtered boxes (same sample order) and counts ``{'total', 'unknown_class', 'range',
+    'num_pts'}`` of removals.
     """
     out = {}
     stats = {'total': 0, 'unknown_class': 0, 'range': 0, 'num_pts': 0}
@@ -227,7 +236,7 @@ def filter_boxes(boxes: Dict[str, List[dict]], class_range: Dict[str, float]
                 stats['unknown_class'] += 1
             elif not ego_dist(box) < class_range[name]:
                 stats['range'] += 1
-            elif box.get('num_pts', -1) == 0:
+            elif 0 <= box.get('num_pts', -1) < min_pts:
                 stats['num_pts'] += 1
             else:
                 kept.append(box)
@@ -510,7 +519,7 @@ def evaluate(pred_results: dict, gt: dict, config: Optional[EvalConfig] = None
     for t in gt:
         pred.setdefault(t, [])
     start = time.time()
-    gt_f, gt_stats = filter_boxes(gt, cfg.class_range)
+    gt_f, gt_stats = filter_boxes(gt, cfg.class_range, cfg.min_lidar_points)
     pred_f, pred_stats = filter_boxes(pred, cfg.class_range)
     metrics = compute_metrics(gt_f, pred_f, cfg)
     metrics.eval_time = time.time() - start
