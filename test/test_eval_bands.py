@@ -102,3 +102,21 @@ def test_block_bootstrap_resamples_whole_scenes():
     with pytest.raises(ValueError, match='no scene'):
         bootstrap.paired_bootstrap(m.gt_boxes, {'x': m.pred_boxes}, cfg, n=5,
                                    groups={'s0_0': 'a'})
+
+
+def test_size_bands_ignore_predictions_matched_to_another_band():
+    # the model predicts one typical size (0.4 m) for every rock: the 1 m rock it finds is a
+    # TP of the 0.7-2 m band, and that prediction is not an FP of the 0.3-0.7 m band
+    gt = {'a': [_box('meteor', (5, 0), size=(1.0, 1.0, 0.5)),
+                _box('meteor', (12, 0), size=(0.4, 0.4, 0.2))]}
+    pred = {'a': [_box('meteor', (5.1, 0), (0.4, 0.4, 0.2), 0.9),
+                  _box('meteor', (12.1, 0), (0.4, 0.4, 0.2), 0.8),
+                  _box('meteor', (-9, 3), (0.4, 0.4, 0.2), 0.95)]}  # an FP of the small band
+    cfg = EvalConfig(class_range=dict(CLASSES))
+    m = evaluate(pred, gt, cfg)
+    small, large = bands.band_metrics(m.gt_boxes, m.pred_boxes, cfg, [0.3, 0.7, 2.0],
+                                      key=bands.box_extent, classes=['meteor'])
+    assert large['n_gt'] == {'meteor': 1} and large['recall']['meteor'] == 1.0
+    assert large['ap']['meteor'] > 0.9                 # no FP counted in the large band
+    assert small['recall']['meteor'] == 1.0
+    assert small['ap']['meteor'] < 0.9                 # the FP at (-9, 3) costs precision

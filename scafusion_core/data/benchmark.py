@@ -7,8 +7,9 @@ Training and validation scenes come from :data:`TRAIN_SEED_RANGE` (``range`` sem
 start inclusive, stop exclusive), which does not overlap the benchmark seeds.
 """
 
-#: The held-out lunar benchmark scenes (8 seeds). Never train or tune on these.
-BENCHMARK_SEEDS = (9001, 9002, 9003, 9004, 9005, 9006, 9007, 9008)
+#: The held-out lunar benchmark scenes (24 seeds, 9001-9024). Never train or tune on these.
+#: 24 scenes of 10 s give 480 key frames; results resample whole scenes (block bootstrap).
+BENCHMARK_SEEDS = tuple(range(9001, 9025))
 
 #: Seeds for training / validation scenes: ``range(*TRAIN_SEED_RANGE)`` = 1 .. 8999.
 TRAIN_SEED_RANGE = (1, 9000)

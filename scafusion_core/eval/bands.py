@@ -1,10 +1,9 @@
 """Per-band metrics (distance to the ego, object size) and hazard recall.
 
-A band ``[lo, hi)`` keeps the GT boxes *and* the predictions whose own attribute falls in it
-(each box by its own BEV distance to the ego, or by its own largest horizontal side), the
-way the devkit's class range filter treats both sides; then the usual metrics run on what is
-left. A prediction just across a band edge from its GT is a false positive in one band and a
-miss in the other, so bands are for comparing models on the same bands, not for adding up.
+A band ``[lo, hi)`` of an attribute (BEV distance to the ego, or the largest horizontal side)
+is scored after one matching on the whole set: its positives are its own GT boxes, its TPs the
+predictions matched to them, its FPs the unmatched predictions whose own attribute lies in
+the band; a prediction matched to a GT box of another band is ignored (COCO's area ranges).
 
 Hazard recall is the share of GT boxes that some prediction matches (greedy devkit matching
 by centre distance, at ``dist_th``): over all predictions (the model's recall ceiling) and
@@ -12,12 +11,11 @@ over those at or above a score threshold (what the node publishes as hazards). I
 for both with the devkit's LiDAR-point filter and without it (a rock that only the camera
 sees is still a hazard), and the two are always reported as separate tables.
 """
-import dataclasses
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from .metrics import compute_metrics, ego_dist, EvalConfig, match_class
+from .metrics import calc_ap, curves, ego_dist, EvalConfig, match_class, TP_METRICS
 
 Boxes = Dict[str, List[dict]]
 
@@ -35,14 +33,16 @@ def parse_edges(text: str) -> List[float]:
     return edges
 
 
-def _select(boxes: Boxes, keep: Callable[[dict], bool]) -> Boxes:
-    return {t: [b for b in lst if keep(b)] for t, lst in boxes.items()}
-
-
 def band_metrics(gt: Boxes, pred: Boxes, cfg: EvalConfig, edges: Sequence[float],
                  key: Callable[[dict], float] = ego_dist,
                  classes: Optional[Sequence[str]] = None) -> List[dict]:
     """Return one row per band ``[edges[i], edges[i+1])`` of already-filtered boxes.
+
+    Matching runs once on the whole set (at every distance threshold); a band then counts its
+    own GT boxes as positives, the predictions matched to them as TPs, and the unmatched
+    predictions whose own attribute lies in the band as FPs. Predictions matched to GT of
+    another band are ignored (COCO's area ranges work the same way), so a model that predicts
+    one typical size is not punished in the size bands for its size error.
 
     Args:
         gt, pred: filtered boxes (``DetectionMetrics.gt_boxes`` / ``pred_boxes``).
@@ -52,22 +52,43 @@ def band_metrics(gt: Boxes, pred: Boxes, cfg: EvalConfig, edges: Sequence[float]
 
     Returns:
         ``[{'band': [lo, hi], 'n_gt': {class: count}, 'ap': {class: AP}, 'mAP': float,
-        'recall': {class: share of GT matched at cfg.dist_th_tp}}]``.
+        'recall': {class: share of the band's GT matched at cfg.dist_th_tp}}]``.
     """
     classes = list(classes or cfg.class_names)
-    sub = dataclasses.replace(cfg, class_range={c: cfg.class_range[c] for c in classes})
-    rows = []
-    for lo, hi in zip(edges, edges[1:]):
-        def inside(b, lo=lo, hi=hi):
-            return b['detection_name'] in classes and lo <= key(b) < hi
-        g, p = _select(gt, inside), _select(pred, inside)
-        m = compute_metrics(g, p, sub)
-        n_gt = {c: sum(b['detection_name'] == c for lst in g.values() for b in lst)
-                for c in classes}
-        rec = hazard_recall(g, p, sub)
-        rows.append({'band': [float(lo), float(hi)], 'n_gt': n_gt, 'ap': m.mean_dist_aps,
-                     'mAP': m.mean_ap,
-                     'recall': {c: rec[c]['recall_all'] for c in classes}})
+    edges = [float(e) for e in edges]
+    rows = [{'band': [lo, hi], 'n_gt': {}, 'ap': {}, 'recall': {}}
+            for lo, hi in zip(edges, edges[1:])]
+
+    def band_of(values):
+        v = np.asarray(values, float)
+        b = np.searchsorted(edges, v, side='right') - 1
+        return np.where((v >= edges[0]) & (v < edges[-1]), b, -1)
+
+    for c in classes:
+        gt_band = {t: band_of([key(b) for b in lst]) for t, lst in gt.items()}
+        aps = {i: [] for i in range(len(rows))}
+        for d in cfg.dist_ths:
+            m = match_class(gt, pred, c, d, cfg.yaw_period(c))
+            own = band_of([key(pred[t][i]) for t, i in m['pred']])
+            matched = np.array([gt_band[t][g] if g >= 0 else -1
+                                for (t, _), g in zip(m['pred'], m['gt_index'])], int)
+            where = np.where(m['is_tp'], matched, own)
+            tp_band = matched[m['is_tp']]
+            for i, row in enumerate(rows):
+                npos = int(sum(int(np.sum((gt_band[t] == i) & np.array(
+                    [b['detection_name'] == c for b in gt[t]], bool))) for t in gt))
+                sel = where == i
+                tps = tp_band == i
+                tp = {k: m[k][tps] for k in TP_METRICS + ('conf',)}
+                md = curves(m['is_tp'][sel], m['score'][sel], npos, tp)
+                aps[i].append(calc_ap(md, cfg.min_recall, cfg.min_precision))
+                row['n_gt'][c] = npos
+                if d == cfg.dist_th_tp:
+                    row['recall'][c] = int(tps.sum()) / npos if npos else float('nan')
+        for i, row in enumerate(rows):
+            row['ap'][c] = float(np.mean(aps[i]))
+    for row in rows:
+        row['mAP'] = float(np.mean([row['ap'][c] for c in classes]))
     return rows
 
 
