@@ -120,3 +120,19 @@ def test_size_bands_ignore_predictions_matched_to_another_band():
     assert large['ap']['meteor'] > 0.9                 # no FP counted in the large band
     assert small['recall']['meteor'] == 1.0
     assert small['ap']['meteor'] < 0.9                 # the FP at (-9, 3) costs precision
+
+
+def test_hazard_recall_best_f1_operating_point():
+    gt = {'a': [_box('meteor', (x, 0)) for x in (2, 4, 6, 8)]}
+    # scores: TP 0.9, TP 0.8, FP 0.7, TP 0.6, FP 0.5, FP 0.4
+    pred = {'a': [_box('meteor', (2.1, 0), score=0.9), _box('meteor', (4.1, 0), score=0.8),
+                  _box('meteor', (-5, 5), score=0.7), _box('meteor', (6.1, 0), score=0.6),
+                  _box('meteor', (-7, 5), score=0.5), _box('meteor', (-9, 5), score=0.4)]}
+    cfg = EvalConfig(class_range={'meteor': 30.0})
+    r = bands.hazard_recall(gt, pred, cfg, {'meteor': 0.65})['meteor']
+    # prefixes: (P, R) = (1, .25) (1, .5) (.67, .5) (.75, .75) (.6, .75) (.5, .75)
+    assert r['f1_threshold'] == pytest.approx(0.6)
+    assert r['precision_at_f1'] == pytest.approx(0.75) and r['recall_at_f1'] == 0.75
+    assert r['recall_at_threshold'] == 0.5
+    assert r['precision_at_threshold'] == pytest.approx(2 / 3)
+    assert 'best F1' in bands.recall_markdown('t', {'meteor': r})

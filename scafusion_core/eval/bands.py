@@ -95,22 +95,41 @@ def band_metrics(gt: Boxes, pred: Boxes, cfg: EvalConfig, edges: Sequence[float]
 def hazard_recall(gt: Boxes, pred: Boxes, cfg: EvalConfig,
                   score_threshold: Optional[Dict[str, float]] = None,
                   dist_th: Optional[float] = None) -> Dict[str, dict]:
-    """Return ``{class: {'n_gt', 'recall_all', 'recall_at_threshold', 'threshold'}}``.
+    """Return per class the recall of the GT and the operating point of best F1.
 
-    Greedy matching runs in descending score, so the matches of the predictions at or above
-    a threshold are exactly those of matching only them. ``recall_*`` is NaN without GT.
+    ``{class: {'n_gt', 'recall_all', 'recall_at_threshold', 'precision_at_threshold',
+    'threshold', 'f1_threshold', 'f1', 'precision_at_f1', 'recall_at_f1'}}``. Greedy matching
+    runs in descending score, so the matches of the predictions at or above a threshold are
+    exactly those of matching only them; the curve over all thresholds comes from one
+    matching. ``f1_threshold`` is the lowest score of the best-F1 prefix (choose thresholds on
+    validation scenes, never on the benchmark). Ratios are NaN without GT / predictions.
     """
     dist_th = cfg.dist_th_tp if dist_th is None else float(dist_th)
+    nan = float('nan')
     out = {}
     for c in cfg.class_names:
         m = match_class(gt, pred, c, dist_th, cfg.yaw_period(c))
         npos = int(m['npos'])
         thr = None if score_threshold is None else float(score_threshold.get(c, 0.0))
-        tp_all = int(np.sum(m['is_tp']))
-        tp_thr = tp_all if thr is None else int(np.sum(m['is_tp'] & (m['score'] >= thr)))
-        out[c] = {'n_gt': npos, 'threshold': thr,
-                  'recall_all': tp_all / npos if npos else float('nan'),
-                  'recall_at_threshold': tp_thr / npos if npos else float('nan')}
+        is_tp, score = m['is_tp'], m['score']
+        tp_cum = np.cumsum(is_tp)
+        n_pred = np.arange(1, len(is_tp) + 1)
+        keep = is_tp if thr is None else is_tp & (score >= thr)
+        n_thr = len(is_tp) if thr is None else int(np.sum(score >= thr))
+        r = {'n_gt': npos, 'threshold': thr,
+             'recall_all': int(is_tp.sum()) / npos if npos else nan,
+             'recall_at_threshold': int(keep.sum()) / npos if npos else nan,
+             'precision_at_threshold': int(keep.sum()) / n_thr if n_thr else nan,
+             'f1_threshold': nan, 'f1': nan, 'precision_at_f1': nan, 'recall_at_f1': nan}
+        if npos and len(is_tp):
+            # only prefixes that end before a score change are reachable by a threshold
+            last = np.append(score[1:] != score[:-1], True)
+            prec, rec = tp_cum / n_pred, tp_cum / npos
+            f1 = np.where(tp_cum > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-12), 0.0)
+            k = int(np.argmax(np.where(last, f1, -1.0)))
+            r.update(f1_threshold=float(score[k]), f1=float(f1[k]),
+                     precision_at_f1=float(prec[k]), recall_at_f1=float(rec[k]))
+        out[c] = r
     return out
 
 
@@ -140,9 +159,14 @@ def bands_markdown(title: str, rows: List[dict], unit: str = 'm') -> str:
 def recall_markdown(title: str, rec: Dict[str, dict]) -> str:
     """Markdown table of :func:`hazard_recall`."""
     lines = [f'### {title}', '', '| class | GT | recall (all predictions) | '
-             'recall (score >= threshold) | threshold |', '|---|---|---|---|---|']
+             'recall / precision at the threshold | threshold | best F1 (P / R) at score |',
+             '|---|---|---|---|---|---|']
     for c, r in rec.items():
         thr = '-' if r['threshold'] is None else f'{r["threshold"]:g}'
+        best = 'n/a' if r['f1'] != r['f1'] else \
+            f'{_pct(r["f1"])} ({_pct(r["precision_at_f1"])} / {_pct(r["recall_at_f1"])}) ' \
+            f'at {r["f1_threshold"]:.3f}'
         lines.append(f'| {c} | {r["n_gt"]} | {_pct(r["recall_all"])} | '
-                     f'{_pct(r["recall_at_threshold"])} | {thr} |')
+                     f'{_pct(r["recall_at_threshold"])} / {_pct(r["precision_at_threshold"])} | '
+                     f'{thr} | {best} |')
     return '\n'.join(lines) + '\n'

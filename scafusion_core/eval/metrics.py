@@ -221,9 +221,9 @@ def filter_boxes(boxes: Dict[str, List[dict]], class_range: Dict[str, float],
     """Apply the devkit's range filter (strict ``<``) and drop boxes with ``num_pts < min_pts``.
 
     ``min_pts`` 1 is the devkit's rule (``num_pts == 0`` dropped); a box without ``num_pts``
-    (a prediction) or with a negative one (unknown, as in the devkit) is kept. Boxes of classes outside ``class_range`` are dropped too. Returns
-    the filtered boxes (same sample order) and counts ``{'total', 'unknown_class', 'range',
-    'num_pts'}`` of removals.
+    (a prediction) or with a negative one (unknown, as in the devkit) is kept. Boxes of
+    classes outside ``class_range`` are dropped too. Returns the filtered boxes (same sample
+    order) and counts ``{'total', 'unknown_class', 'range', 'num_pts'}`` of removals.
     """
     out = {}
     stats = {'total': 0, 'unknown_class': 0, 'range': 0, 'num_pts': 0}
