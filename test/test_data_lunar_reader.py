@@ -58,8 +58,8 @@ def test_class_filter_and_split(root):
 
 
 def test_yaw_period_pi_canonicalises_configured_classes(root):
-    plain, canon = _ds(root, train=True, seed=5), _ds(root, train=True, seed=5,
-                                                       yaw_period_pi=('platform',))
+    plain = _ds(root, train=True, seed=5)
+    canon = _ds(root, train=True, seed=5, yaw_period_pi=('platform',))
     seen = 0
     for i in range(len(plain)):
         a, b = plain[i], canon[i]
