@@ -515,7 +515,7 @@ def main(argv=None):
             result['train']['train_cost_gemm_gflop_per_sample']
         result['sim_frames'] = _child(['--child', 'sim', str(3 if quick else 6)])
         result.update(_child(['--child', 'ratio', str(2 if quick else 5)]))
-        from scafusion_core.models.bev_pool import pool_memory_benchmark
+        from scafusion_core.testing.pool_memory import pool_memory_benchmark
         mem = pool_memory_benchmark()
         t = pool_timing(2 if quick else 3)
         result['lean_pool_memory_ratio'] = round(mem['ratio'], 4)

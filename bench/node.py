@@ -50,8 +50,8 @@ def main(argv=None):
     from rclpy.serialization import deserialize_message
     from rosbags.highlevel import AnyReader
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-    from test_replay_determinism import model_checkpoint, sim_bag
 
+    from scafusion_core.testing.bags import model_checkpoint, sim_bag
     from scafusion_ros import params as P
     from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
                                         PipelineConfig)

@@ -747,7 +747,7 @@ class DetectionPipeline:
 
     def image_aug(self, index: int, width: int, height: int):
         """``ImageAugConfig`` of camera ``index`` for an incoming ``width x height`` image."""
-        from scafusion_core.data import augment
+        from scafusion_core.data import transforms
         key = (index, int(width), int(height))
         aug = self._aug_cache.get(key)
         if aug is not None:
@@ -760,9 +760,9 @@ class DetectionPipeline:
             r = float(self.cfg.resize_test)
         else:
             r = float(mode)
-        aug = augment.ImageAugConfig(final_dim=final, test_resize=r)
+        aug = transforms.ImageAugConfig(final_dim=final, test_resize=r)
         self._aug_cache[key] = aug
-        _, (nw, nh), crop, _, _ = augment.image_aug_params(width, height, aug, False)
+        _, (nw, nh), crop, _, _ = transforms.image_aug_params(width, height, aug, False)
         fh, fw = final
         cx0, cy0 = max(crop[0], 0), max(crop[1], 0)
         cx1, cy1 = min(crop[2], nw), min(crop[3], nh)
@@ -1142,7 +1142,7 @@ class DetectionPipeline:
         """Build the model batch of docs/INTERFACES.md (B = 1) for a frame."""
         import torch
 
-        from scafusion_core.data import augment
+        from scafusion_core.data import transforms
         cfg = self.cfg
         chunks = [np.concatenate([fr.points, np.zeros((len(fr.points), 1), np.float32)], 1)]
         rc = cfg.remove_close
@@ -1154,7 +1154,7 @@ class DetectionPipeline:
             chunks.append(np.concatenate([xyz.astype(np.float32), p[:, 3:4],
                                           np.full((len(p), 1), lag, np.float32)], 1))
         points = np.concatenate(chunks).astype(np.float32)
-        points = points[augment.range_mask_points(points, cfg.point_cloud_range)]
+        points = points[transforms.range_mask_points(points, cfg.point_cloud_range)]
         fh, fw = cfg.image_size
         n = self.n_cams
         img = torch.zeros(1, n, 3, fh, fw)
@@ -1187,18 +1187,18 @@ class DetectionPipeline:
                     h_i, w_i = fr.images[i].shape[:2]
                     if min(h_i, w_i) < MIN_IMAGE_SIDE:
                         raise ValueError(f'{w_i}x{h_i} image, under {MIN_IMAGE_SIDE} px')
-                    out, m = augment.augment_image(fr.images[i], self.image_aug(i, w_i, h_i),
-                                                   train=False)
-                    img[0, i] = augment.normalize_image(out)
+                    out, m = transforms.augment_image(fr.images[i], self.image_aug(i, w_i, h_i),
+                                                      train=False)
+                    img[0, i] = transforms.normalize_image(out)
                     mats['img_aug_matrix'][0, i] = m
                     done = True
                 except Exception as e:  # noqa: B902 (one bad image masks its camera only)
                     mask[i] = 0.0
                     self.last_error = f'image {cfg.cameras[i].name}: {type(e).__name__}: {e}'
             if not done and intr is not None:
-                r, _, crop, flip, rot = augment.image_aug_params(
+                r, _, crop, flip, rot = transforms.image_aug_params(
                     intr.width, intr.height, self.image_aug(i, intr.width, intr.height), False)
-                mats['img_aug_matrix'][0, i] = augment.image_aug_matrix(r, crop, flip, rot)
+                mats['img_aug_matrix'][0, i] = transforms.image_aug_matrix(r, crop, flip, rot)
         dev = self.device
         batch = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in mats.items()}
         batch['img'] = img.to(dev)
@@ -1267,7 +1267,7 @@ class DetectionPipeline:
         if of != self.cfg.base_frame:
             raise ValueError(f'output_frame {of!r} is neither the cloud frame nor '
                              f'{self.cfg.base_frame!r}')
-        from scafusion_core.data.augment import transform_boxes
+        from scafusion_core.data.transforms import transform_boxes
         boxes = transform_boxes(dets.boxes, self.cfg.T_base_lidar) if len(dets) else dets.boxes
         return Detections(boxes, dets.scores, dets.labels, dets.class_names, of, dets.stamp_ns,
                           dets.degraded, dict(dets.extras))

@@ -1,8 +1,8 @@
 """bev_pool: lean (BEVPoolv2-style) vs straightforward pooling, values, gradients, memory."""
 import torch
 
-from scafusion_core.models.bev_pool import (bev_pool_lean, bev_pool_reference, compute_ranks,
-                                            pool_memory_benchmark)
+from scafusion_core.models.bev_pool import bev_pool_lean, bev_pool_reference, compute_ranks
+from scafusion_core.testing.pool_memory import pool_memory_benchmark
 
 
 def _grid():

@@ -6,7 +6,7 @@ import torch
 from scafusion_core.models.lidar_encoder import (
     convert_spconv1_weights, enable_spconv_cpu_backward, SparseEncoder, SparseEncoderConfig,
     to_spconv1_weights)
-from scafusion_core.models.sparse_reference import sparse_conv3d_reference
+from scafusion_core.testing.sparse_reference import sparse_conv3d_reference
 
 SMALL = SparseEncoderConfig(point_cloud_range=(-3.2, -3.2, -5.0, 3.2, 3.2, 3.0),
                             voxel_size=(0.2, 0.2, 0.2))

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from scafusion_core.models.sparse_conv_cpu import apply_table, build_table
-from scafusion_core.models.sparse_reference import sparse_conv3d_reference
+from scafusion_core.testing.sparse_reference import sparse_conv3d_reference
 
 CASES = [
     (True, (3, 3, 3), (1, 1, 1), (1, 1, 1)),     # SubM 3x3x3

@@ -4,7 +4,7 @@ import torch
 
 from scafusion_core.models import sparse_native
 from scafusion_core.models.sparse_conv_cpu import apply_table, build_table
-from scafusion_core.models.sparse_reference import sparse_conv3d_reference
+from scafusion_core.testing.sparse_reference import sparse_conv3d_reference
 
 pytestmark = pytest.mark.skipif(not sparse_native.available(),
                                 reason=f'C kernels unavailable: {sparse_native.load_error()}')

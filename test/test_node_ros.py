@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from test_replay_determinism import model_checkpoint, sim_bag
+from scafusion_core.testing.bags import model_checkpoint, sim_bag
 
 pytestmark = pytest.mark.ros
 

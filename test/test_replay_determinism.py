@@ -1,50 +1,15 @@
 """Offline replay: deterministic results JSON, bag2nus-consistent tokens, output bag."""
 import json
-import os
 from pathlib import Path
-import subprocess
-import sys
-import tempfile
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def sim_bag() -> Path:
-    """A 2 s 320x200 simulated lunar bag, cached per user in the temp dir (None: no sim)."""
-    path = Path(tempfile.gettempdir()) / f'scafusion_test_bag_{os.getuid()}' / 'lunar_seed0'
-    if (path / 'ground_truth.json').exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists():
-        import shutil
-        shutil.rmtree(path)
-    r = subprocess.run([sys.executable, '-m', 'scafusion_core.cli', 'sim', '--out', str(path),
-                        '--duration', '2', '--width', '320', '--height', '200', '--quiet'],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
-    if r.returncode != 0:
-        pytest.skip(f'scafusion sim unavailable: {r.stderr[-300:]}')
-    return path
-
-
-def model_checkpoint(tmp: Path) -> str:
-    """An untrained lunar-lite deploy checkpoint with a fixed seed."""
-    import torch
-
-    from scafusion_core.config import get_preset
-    from scafusion_core.deploy import export_deploy
-    from scafusion_core.model import SCAFusion
-    path = tmp / 'lunar_lite_seed0.safetensors'
-    if not path.exists():
-        torch.manual_seed(0)
-        export_deploy(SCAFusion(get_preset('lunar-lite'), build_training_branches=False),
-                      str(path))
-    return str(path)
+from scafusion_core.testing.bags import model_checkpoint, sim_bag
 
 
 @pytest.fixture(scope='module')
 def bag():
+    # no skip: a simulator crash raises SimulatorError and fails the replay tests
     return sim_bag()
 
 

@@ -35,7 +35,10 @@ def enable_spconv_cpu_backward() -> bool:
     branch; on a torch built without CUDA that raises ``Torch not compiled with CUDA enabled``.
     When CUDA is unavailable this replaces ``spconv.pytorch.ops.get_current_stream`` by a
     function returning 0 (the stream the CPU path uses anyway). With CUDA it does nothing.
-    Called by :class:`SparseEncoder` at construction; idempotent.
+    Applied where spconv's CPU kernels are about to run (the ``cpu_backend='spconv'`` /
+    ``torch_cpu=False`` branch of the conv modules' forward), never when a module is built;
+    code calling spconv's CPU kernels directly calls it first. Idempotent: the patch is set
+    once.
 
     Returns:
         True when the patch is (now) in place.
@@ -43,7 +46,8 @@ def enable_spconv_cpu_backward() -> bool:
     if torch.cuda.is_available():
         return False
     import spconv.pytorch.ops as spconv_ops
-    spconv_ops.get_current_stream = _cpu_stream
+    if spconv_ops.get_current_stream is not _cpu_stream:
+        spconv_ops.get_current_stream = _cpu_stream
     return True
 
 
@@ -51,10 +55,10 @@ class _TorchOnCPU:
     """Mixin for spconv conv modules: compute on CPU with this project's sparse conv.
 
     spconv 2.3.8's CPU kernels race with more than one torch thread (see
-    :mod:`.sparse_reference`), so CPU inputs go through :func:`.sparse_conv_cpu.apply_table`
-    (weights and state-dict layout unchanged): the C kernels over real pairs when ``native``
-    and built (:mod:`.sparse_native`), else the pure-torch table path. CUDA inputs, or
-    ``torch_cpu=False``, use spconv itself. Rulebooks are built once per indice key and frame
+    :mod:`scafusion_core.testing.sparse_reference`), so CPU inputs go through
+    :func:`.sparse_conv_cpu.apply_table` (weights and state-dict layout unchanged): the C
+    kernels over real pairs when ``native`` and built (:mod:`.sparse_native`), else the
+    pure-torch table path. CUDA inputs, or ``torch_cpu=False``, use spconv itself. Rulebooks are built once per indice key and frame
     and cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``, so every layer
     with that key reuses them.
     """
@@ -67,6 +71,8 @@ class _TorchOnCPU:
                 residual: Optional[torch.Tensor] = None) -> spconv.SparseConvTensor:
         """``relu?(conv(x) + bias + residual)``; residual ``(M, C_out)`` (SubM only)."""
         if x.features.is_cuda or not self.torch_cpu:
+            if not x.features.is_cuda:
+                enable_spconv_cpu_backward()    # spconv's own CPU kernels run (and backward)
             out = super().forward(x)
             if residual is not None or self.fused_relu:
                 out = out.replace_feature(epilogue(out.features, None, residual,
@@ -209,7 +215,6 @@ class SparseEncoder(nn.Module):
     def __init__(self, cfg: SparseEncoderConfig = None):
         super().__init__()
         self.cfg = cfg = cfg or SparseEncoderConfig()
-        enable_spconv_cpu_backward()
         self.sparse_shape = list(cfg.get_sparse_shape())
         if min(cfg.output_grid()) < 1:
             raise ValueError(f'sparse_shape {self.sparse_shape} too small: output grid '

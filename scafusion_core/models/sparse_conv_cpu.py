@@ -2,8 +2,8 @@
 
 The CPU compute path of the :class:`~scafusion_core.models.lidar_encoder.SparseEncoder`
 (spconv 2.3.8's CPU kernels race with more than one torch thread; see
-:mod:`.sparse_reference`, which holds the slow, obviously-correct oracle this module is tested
-against).
+:mod:`scafusion_core.testing.sparse_reference`, the slow, obviously-correct oracle this
+module is tested against).
 
 Rulebook: for every output site and kernel offset, the index of the input site it reads (or
 ``N``, none), an ``(M, K)`` :class:`NeighbourTable`, built once per indice key and frame and
@@ -167,7 +167,7 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
 
     Returns:
         :class:`NeighbourTable`; a regular convolution's outputs are sorted by linear key,
-        matching :func:`.sparse_reference.sparse_conv_pairs`.
+        matching :func:`scafusion_core.testing.sparse_reference.sparse_conv_pairs`.
     """
     ks = tuple(int(k) for k in kernel_size)
     in_shape = tuple(int(s) for s in spatial_shape)

@@ -6,9 +6,8 @@ the ONNX graphs of its dense parts (:mod:`scafusion_core.onnx_deploy`).
 import argparse
 import sys
 
-from scafusion_core.checkpoint import CheckpointError, load_into, read_torch
-from scafusion_core.deploy import config_from_metadata, export_deploy
-from scafusion_core.model import SCAFusion
+from scafusion_core.checkpoint import CheckpointError
+from scafusion_core.training.export import export_training_checkpoint, ExportError
 
 
 def main(argv=None) -> int:
@@ -40,34 +39,12 @@ def main(argv=None) -> int:
         print('scafusion export: --out must end in .safetensors', file=sys.stderr)
         return 2
     try:
-        ckpt = read_torch(args.checkpoint)
-        if not isinstance(ckpt, dict) or 'model' not in ckpt or 'meta' not in ckpt:
-            raise CheckpointError(f'{args.checkpoint}: not a scafusion training checkpoint')
-        cfg = config_from_metadata(ckpt['meta'], args.checkpoint)
-        model = SCAFusion(cfg, build_training_branches=True)
-        load_into(model, ckpt['model'], strict=True, source=args.checkpoint)
-    except CheckpointError as exc:
+        export_training_checkpoint(args.checkpoint, args.out, half=args.half,
+                                   precise_bn=args.precise_bn, dataroot=args.dataroot,
+                                   version=args.version, split=args.split)
+    except (CheckpointError, ExportError) as exc:
         print(f'scafusion export: {exc}', file=sys.stderr)
         return 2
-    extra = {}
-    if args.precise_bn:
-        from scafusion_core.training.inference import build_dataset
-        from scafusion_core.training.precise_bn import recalibrate_bn
-        try:
-            dataset = build_dataset(cfg, args.dataroot, args.version, args.split)
-        except (OSError, ValueError, KeyError) as exc:
-            print(f'scafusion export: --precise-bn data: {exc}', file=sys.stderr)
-            return 2
-        try:
-            n_bn = recalibrate_bn(model, dataset, args.precise_bn)
-        except ValueError as exc:
-            print(f'scafusion export: --precise-bn: {exc}', file=sys.stderr)
-            return 2
-        extra['precise_bn'] = f'{min(args.precise_bn, len(dataset))} samples of ' \
-            f'{args.dataroot} {args.version} {args.split}'
-        print(f'precise BN: {n_bn} BatchNorm layers recomputed ({extra["precise_bn"]})')
-    n = export_deploy(model, args.out, half=args.half, extra_metadata=extra)
-    print(f'wrote {args.out}: {n} tensors, preset {cfg.name}, no training-only modules')
     if args.onnx:
         return export_onnx_graphs(args.out, args.onnx)
     return 0

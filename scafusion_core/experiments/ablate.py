@@ -209,15 +209,17 @@ def markdown(rows: List[dict], class_names: Sequence[str]) -> str:
 
 def _precise_bn_export(args, latest: str, work: str) -> str:
     """``WORK/row_XX/precise_bn.safetensors`` (rebuilt when older than the checkpoint)."""
-    from scafusion_core.tools import export
+    from scafusion_core.checkpoint import CheckpointError
+    from scafusion_core.training.export import export_training_checkpoint, ExportError
     path = os.path.join(work, 'precise_bn.safetensors')
     if os.path.isfile(path) and os.path.getmtime(path) >= os.path.getmtime(latest):
         return path
-    rc = export.main([latest, '--out', path, '--precise-bn', str(args.precise_bn),
-                      '--dataroot', args.dataroot, '--version', args.version,
-                      '--split', args.train_split])
-    if rc != 0:
-        raise RuntimeError(f'precise BN export of {latest} failed (exit {rc})')
+    try:
+        export_training_checkpoint(latest, path, precise_bn=args.precise_bn,
+                                   dataroot=args.dataroot, version=args.version,
+                                   split=args.train_split)
+    except (CheckpointError, ExportError) as exc:
+        raise RuntimeError(f'precise BN export of {latest} failed: {exc}') from exc
     return path
 
 

@@ -1,11 +1,12 @@
 """Pure-torch gather-GEMM-scatter 3-D sparse convolution (spec §5).
 
 The slow, obviously-correct test oracle for spconv and for the fast CPU path in
-:mod:`.sparse_conv_cpu` (which the SparseEncoder uses on CPU): spconv 2.3.8's CPU kernels race
-when torch runs more than one intra-op thread (measured: SubM 16->16 on ~2k sites gives errors
-of ~0.3 in the forward output and the input gradient with ``torch.set_num_threads(2)``, exact
-with 1 thread), so on CPU the encoder computes its convolutions in pure torch and uses spconv
-only for the module/weight layout.
+:mod:`scafusion_core.models.sparse_conv_cpu` (which the SparseEncoder uses on CPU): spconv
+2.3.8's CPU kernels race when torch runs more than one intra-op thread (measured: SubM 16->16
+on ~2k sites gives errors of ~0.3 in the forward output and the input gradient with
+``torch.set_num_threads(2)``, exact with 1 thread), so on CPU the encoder computes its
+convolutions in pure torch and uses spconv only for the module/weight layout. Test support:
+nothing in the model imports it.
 
 Algorithm: for every kernel offset, find the (input, output) site pairs by hashing the linear
 site keys (``searchsorted`` on sorted keys), gather the input rows, multiply by that offset's

@@ -1,0 +1,1 @@
+"""Experiments on top of the engine: the Table II ablation (train, export, evaluate)."""

@@ -1,0 +1,48 @@
+"""A cached simulated bag and a seeded untrained checkpoint (shared by test/ and bench/)."""
+import os
+from pathlib import Path
+import shutil
+import subprocess
+import sys
+import tempfile
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class SimulatorError(RuntimeError):
+    """``scafusion sim`` failed: a simulator regression, never a reason to skip."""
+
+
+def sim_bag() -> Path:
+    """Return a 2 s 320x200 simulated lunar bag, cached per user in the temp dir.
+
+    Raises:
+        SimulatorError: ``scafusion sim`` exited non-zero (its stderr tail is in the message).
+    """
+    path = Path(tempfile.gettempdir()) / f'scafusion_test_bag_{os.getuid()}' / 'lunar_seed0'
+    if (path / 'ground_truth.json').exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        shutil.rmtree(path)
+    r = subprocess.run([sys.executable, '-m', 'scafusion_core.cli', 'sim', '--out', str(path),
+                        '--duration', '2', '--width', '320', '--height', '200', '--quiet'],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        raise SimulatorError(f'scafusion sim failed (exit {r.returncode}): {r.stderr[-2000:]}')
+    return path
+
+
+def model_checkpoint(tmp: Path) -> str:
+    """Return an untrained lunar-lite deploy checkpoint with a fixed seed, written in ``tmp``."""
+    import torch
+
+    from scafusion_core.config import get_preset
+    from scafusion_core.deploy import export_deploy
+    from scafusion_core.model import SCAFusion
+    path = Path(tmp) / 'lunar_lite_seed0.safetensors'
+    if not path.exists():
+        torch.manual_seed(0)
+        export_deploy(SCAFusion(get_preset('lunar-lite'), build_training_branches=False),
+                      str(path))
+    return str(path)
