@@ -20,7 +20,7 @@ Deviations from the paper, with reasons:
 """
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Tuple
+from typing import Callable, Dict, List, Tuple
 
 from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from scafusion_core.models.attention import SCAConfig
@@ -34,6 +34,64 @@ from scafusion_core.models.voxelize import VoxelizationConfig
 from scafusion_core.models.vtransform import DepthLSSConfig
 from scafusion_core.training_only.cam import CAMConfig
 from scafusion_core.training_only.catb import CATBConfig, LUNAR_TASKS
+
+
+@dataclass(frozen=True)
+class BEVGeometry:
+    """The one source of the detector's spatial grids (range, voxels, BEV map).
+
+    Every stage's grid follows from it: the data range filter, the voxeliser and the sparse
+    encoder (``point_cloud_range`` / ``voxel_size``), the camera LSS grid
+    (``xbound`` / ``ybound`` = the range at ``bev_cell / vtransform.downsample``), the
+    TransFusion head, its assigner and the CATB targets (range, voxel size and
+    ``out_size_factor``). :class:`SCAFusionConfig` fills those fields from here and checks
+    once that the camera BEV, the LiDAR BEV and the head / CATB maps have one size.
+
+    Args:
+        point_cloud_range: ``(x0, y0, z0, x1, y1, z1)`` metres, LiDAR frame.
+        voxel_size: ``(vx, vy, vz)`` metres.
+        out_size_factor: voxel grid -> BEV map stride (the SparseEncoder's x/y stride).
+    """
+
+    point_cloud_range: Tuple[float, float, float, float, float, float] = (
+        -54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    voxel_size: Tuple[float, float, float] = (0.075, 0.075, 0.2)
+    out_size_factor: int = 8
+
+    def __post_init__(self):
+        pcr, vs = self.point_cloud_range, self.voxel_size
+        if len(pcr) != 6 or len(vs) != 3:
+            raise ValueError(f'BEVGeometry: point_cloud_range needs 6 values and voxel_size 3, '
+                             f'got {pcr} and {vs}')
+        if any(pcr[i + 3] <= pcr[i] for i in range(3)) or min(vs) <= 0:
+            raise ValueError(f'BEVGeometry: empty range {pcr} or voxel size {vs}')
+
+    @property
+    def grid_size(self) -> Tuple[int, int, int]:
+        """Voxel grid ``(nx, ny, nz)`` = round(extent / voxel_size) (1440 x 1440 x 40)."""
+        r, v = self.point_cloud_range, self.voxel_size
+        return tuple(int(round((r[i + 3] - r[i]) / v[i])) for i in range(3))
+
+    @property
+    def bev_size(self) -> Tuple[int, int]:
+        """BEV feature map ``(X, Y)`` = voxel grid // ``out_size_factor`` (180 x 180)."""
+        nx, ny, _ = self.grid_size
+        return nx // self.out_size_factor, ny // self.out_size_factor
+
+    def lss_bounds(self, downsample: int) -> Tuple[Tuple[float, float, float], ...]:
+        """Return the LSS ``(xbound, ybound)``, each ``(min, max, step)``.
+
+        The camera grid spans the range at ``voxel_size * out_size_factor / downsample`` and
+        the view transform's stride-``downsample`` conv reduces it to the BEV map.
+        """
+        r, v, osf = self.point_cloud_range, self.voxel_size, self.out_size_factor
+        return tuple((r[i], r[i + 3], v[i] * osf / downsample) for i in range(2))
+
+
+def lss_bev_size(vtransform: DepthLSSConfig) -> Tuple[int, int]:
+    """Camera BEV ``(X, Y)`` of a view transform: LSS grid cells // its ``downsample``."""
+    return tuple(int((b[1] - b[0]) / b[2]) // vtransform.downsample
+                 for b in (vtransform.xbound, vtransform.ybound))
 
 
 @dataclass
@@ -59,7 +117,7 @@ class DataConfig:
     resize_lim_train: Tuple[float, float] = (0.38, 0.55)
     resize_test: float = 0.48
     sweeps: int = 9
-    point_cloud_range: Tuple[float, ...] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    point_cloud_range: Tuple[float, ...] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)  # = geometry
     rot_lim: Tuple[float, float] = (-0.785398, 0.785398)
     scale_lim: Tuple[float, float] = (0.9, 1.1)
     trans_std: float = 0.5
@@ -67,10 +125,18 @@ class DataConfig:
 
 @dataclass
 class SCAFusionConfig:
-    """Everything that defines one SCAFusion model."""
+    """Everything that defines one SCAFusion model.
+
+    ``geometry`` is the only place the range, voxel size and BEV stride are set: the
+    corresponding fields of ``data``, ``voxelize``, ``lidar_encoder``, ``vtransform``
+    (``xbound`` / ``ybound``), ``head`` (and its assigner) and ``catb`` are filled from it on
+    construction (values passed there are replaced), and the grids are checked to agree
+    (:meth:`check_grids`). Change the geometry with ``dataclasses.replace(cfg, geometry=...)``.
+    """
 
     name: str
     class_names: Tuple[str, ...]
+    geometry: BEVGeometry = field(default_factory=BEVGeometry)
     use_mona: bool = True
     use_cam: bool = True
     use_catb: bool = True
@@ -92,6 +158,41 @@ class SCAFusionConfig:
 
     def __post_init__(self):
         self.backbone = dataclasses.replace(self.backbone, mona=self.use_mona)
+        g = self.geometry
+        pcr, vs, osf = tuple(g.point_cloud_range), tuple(g.voxel_size), g.out_size_factor
+        rep = dataclasses.replace
+        self.data = rep(self.data, point_cloud_range=pcr)
+        self.voxelize = rep(self.voxelize, point_cloud_range=pcr, voxel_size=vs)
+        self.lidar_encoder = rep(self.lidar_encoder, point_cloud_range=pcr, voxel_size=vs,
+                                 sparse_shape=None)
+        xb, yb = g.lss_bounds(self.vtransform.downsample)
+        self.vtransform = rep(self.vtransform, xbound=xb, ybound=yb)
+        self.head = rep(self.head, point_cloud_range=pcr, voxel_size=vs[:2],
+                        out_size_factor=osf,
+                        assigner=rep(self.head.assigner, point_cloud_range=list(pcr)))
+        self.catb = rep(self.catb, point_cloud_range=pcr, voxel_size=vs[:2],
+                        out_size_factor=osf)
+        self.check_grids()
+
+    def grid_mismatches(self) -> List[str]:
+        """Return how the stage grids disagree with ``geometry.bev_size`` (empty: they agree)."""
+        want = tuple(self.geometry.bev_size)
+        sizes = {'camera BEV (vtransform xbound / ybound / downsample)':
+                 lss_bev_size(self.vtransform),
+                 'LiDAR BEV (lidar_encoder output grid)':
+                 tuple(self.lidar_encoder.output_grid()[:2]),
+                 'head map (head.feature_map_size)': tuple(self.head.feature_map_size),
+                 'CATB map (catb.feature_map_size)': tuple(self.catb.feature_map_size)}
+        return [f'{name} is {size[0]}x{size[1]}' for name, size in sizes.items()
+                if tuple(size) != want]
+
+    def check_grids(self) -> None:
+        """Raise ``ValueError`` naming every stage grid that differs from the geometry's BEV."""
+        bad = self.grid_mismatches()
+        if bad:
+            x, y = self.geometry.bev_size
+            raise ValueError(f'{self.name}: BEV grids disagree: geometry {self.geometry} gives '
+                             f'{x}x{y}, but ' + '; '.join(bad))
 
     def to_dict(self) -> dict:
         """Plain-JSON form (stored in checkpoints)."""
@@ -124,16 +225,16 @@ def lunar(**switches) -> SCAFusionConfig:
 
 def lunar_lite(**switches) -> SCAFusionConfig:
     """Small lunar model for 2 CPU cores (see the module docstring for every deviation)."""
-    pcr = (-25.6, -25.6, -5.0, 25.6, 25.6, 3.0)
-    voxel = (0.1, 0.1, 0.2)
+    geometry = BEVGeometry(point_cloud_range=(-25.6, -25.6, -5.0, 25.6, 25.6, 3.0),
+                           voxel_size=(0.1, 0.1, 0.2), out_size_factor=8)
     image_size = (160, 256)
     cam_c, depth_c, neck_c = 32, 32, 64
     lidar_out = 64            # encoder output channels; x 2 z-slices -> 128 BEV channels
     fused_c = 128
     return SCAFusionConfig(
-        name='lunar-lite', class_names=LUNAR_CLASSES,
+        name='lunar-lite', class_names=LUNAR_CLASSES, geometry=geometry,
         data=DataConfig(cameras=('CAM_FRONT',), image_size=image_size, resize_test=0.4,
-                        resize_lim_train=(0.36, 0.44), sweeps=1, point_cloud_range=pcr,
+                        resize_lim_train=(0.36, 0.44), sweeps=1,
                         rot_lim=(-0.3927, 0.3927), scale_lim=(0.95, 1.05), trans_std=0.2),
         backbone=SwinConfig(embed_dim=48, depths=(2, 2, 2, 2), num_heads=(3, 6, 12, 24),
                             drop_path_rate=0.1),
@@ -141,13 +242,11 @@ def lunar_lite(**switches) -> SCAFusionConfig:
         vtransform=DepthLSSConfig(in_channels=neck_c, out_channels=cam_c,
                                   image_size=image_size,
                                   feature_size=(image_size[0] // 8, image_size[1] // 8),
-                                  xbound=(-25.6, 25.6, 0.4), ybound=(-25.6, 25.6, 0.4),
                                   zbound=(-10.0, 10.0, 20.0), dbound=(1.0, 37.0, 1.0),
                                   downsample=2, depth_channels=depth_c),
-        voxelize=VoxelizationConfig(voxel_size=voxel, point_cloud_range=pcr, max_num_points=10,
-                                    max_voxels=(60000, 80000)),
+        voxelize=VoxelizationConfig(max_num_points=10, max_voxels=(60000, 80000)),
         lidar_encoder=SparseEncoderConfig(
-            in_channels=5, voxel_size=voxel, point_cloud_range=pcr, base_channels=8,
+            in_channels=5, base_channels=8,
             output_channels=lidar_out,
             encoder_channels=((8, 16), (16, 32), (32, 64), (64,)),
             encoder_paddings=((0, 1), (0, 1), (0, (1, 1, 0)), (0,))),
@@ -160,16 +259,13 @@ def lunar_lite(**switches) -> SCAFusionConfig:
         head=TransFusionHeadConfig(in_channels=128, hidden_channel=64, num_classes=2,
                                    class_names=LUNAR_CLASSES, num_proposals=64, num_heads=4,
                                    ffn_channel=128, head_conv=32, small_kernel_classes=(),
-                                   point_cloud_range=pcr, voxel_size=voxel[:2],
-                                   out_size_factor=8,
                                    post_center_range=(-28.0, -28.0, -10.0, 28.0, 28.0, 10.0),
                                    min_radius=1),
         cam=CAMConfig(depth_channels=depth_c, mid_channels=64, img_channels=neck_c),
         catb=CATBConfig(in_channels=cam_c, resnet_blocks=((1, 32, 2), (1, 64, 2), (1, 128, 1)),
                         fpn_in_channels=(128, 32), fpn_out_channels=64,
                         share_conv_channel=32, head_conv=32, tasks=LUNAR_TASKS,
-                        class_names=LUNAR_CLASSES, point_cloud_range=pcr,
-                        voxel_size=voxel[:2], out_size_factor=8, max_objs=200, min_radius=1),
+                        class_names=LUNAR_CLASSES, max_objs=200, min_radius=1),
         train=TrainConfig(lr=1e-3, weight_decay=0.01, warmup_iters=50, epochs=8, batch_size=2),
         **switches)
 

@@ -21,17 +21,13 @@ def shrink(cfg, half=8.0, image=(32, 64)):
     pcr = (-half, -half, -5.0, half, half, 3.0)
     post = (-half - 2, -half - 2, -10.0, half + 2, half + 2, 10.0)
     return dataclasses.replace(
-        cfg,
-        data=dataclasses.replace(cfg.data, image_size=image, point_cloud_range=pcr),
+        cfg, geometry=dataclasses.replace(cfg.geometry, point_cloud_range=pcr),
+        data=dataclasses.replace(cfg.data, image_size=image),
         vtransform=dataclasses.replace(
             cfg.vtransform, image_size=image, feature_size=(image[0] // 8, image[1] // 8),
-            xbound=(-half, half, 0.4), ybound=(-half, half, 0.4), dbound=(1.0, 9.0, 1.0)),
-        voxelize=dataclasses.replace(cfg.voxelize, point_cloud_range=pcr,
-                                     max_voxels=(4000, 4000)),
-        lidar_encoder=dataclasses.replace(cfg.lidar_encoder, point_cloud_range=pcr),
-        head=dataclasses.replace(cfg.head, point_cloud_range=pcr, num_proposals=16,
-                                 post_center_range=post),
-        catb=dataclasses.replace(cfg.catb, point_cloud_range=pcr))
+            dbound=(1.0, 9.0, 1.0)),
+        voxelize=dataclasses.replace(cfg.voxelize, max_voxels=(4000, 4000)),
+        head=dataclasses.replace(cfg.head, num_proposals=16, post_center_range=post))
 
 
 def small_row(row):

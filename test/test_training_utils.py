@@ -23,17 +23,14 @@ def tiny_config(**switches):
     cfg = config.lunar_lite(**switches)
     rep = dataclasses.replace
     im, r = (32, 64), 12.8
-    pcr = (-r, -r, -5.0, r, r, 3.0)
+    cfg = rep(cfg, geometry=rep(cfg.geometry, point_cloud_range=(-r, -r, -5.0, r, r, 3.0)))
     cfg.name = TINY
-    cfg.data = rep(cfg.data, image_size=im, point_cloud_range=pcr, resize_lim_train=(0.9, 1.1),
-                   resize_test=1.0, sweeps=1)
+    cfg.data = rep(cfg.data, image_size=im, resize_lim_train=(0.9, 1.1), resize_test=1.0,
+                   sweeps=1)
     cfg.vtransform = rep(cfg.vtransform, image_size=im, feature_size=(4, 8),
-                         dbound=(1.0, 17.0, 4.0), xbound=(-r, r, 0.4), ybound=(-r, r, 0.4))
-    cfg.voxelize = rep(cfg.voxelize, point_cloud_range=pcr)
-    cfg.lidar_encoder = rep(cfg.lidar_encoder, point_cloud_range=pcr)
-    cfg.head = rep(cfg.head, point_cloud_range=pcr, num_proposals=16,
+                         dbound=(1.0, 17.0, 4.0))
+    cfg.head = rep(cfg.head, num_proposals=16,
                    post_center_range=(-r - 2, -r - 2, -10.0, r + 2, r + 2, 10.0))
-    cfg.catb = rep(cfg.catb, point_cloud_range=pcr)
     cfg.train = rep(cfg.train, warmup_iters=2, batch_size=1)
     return cfg
 
