@@ -110,7 +110,8 @@ class SCAFusion(nn.Module):
                 ``camera_mask (B, N)``; in training also ``gt_boxes`` / ``gt_labels``.
 
         Returns:
-            training: dict of named, weighted losses (plus ``stat_*`` entries, not losses);
+            training: :class:`~scafusion_core.models.losses.TrainingOutput` (weighted losses
+            ``loss/<branch>/<name>`` and, apart, the statistics);
             eval: list of B :class:`Detections` in the LiDAR frame (gravity-centre z).
         """
         need_intermediates = self.training and self.training_branches is not None

@@ -131,24 +131,24 @@ def _overfit():
     assert out['center'].shape == (1, 2, 20) and out['heatmap'].shape == (1, 2, 20)
     assert out['dense_heatmap'].shape == (1, 2, 32, 32)
     zero = head.loss(out, [torch.zeros(0, 9)], [torch.zeros(0, dtype=torch.long)])
-    assert set(zero) == {'loss_heatmap', 'layer_-1_loss_cls', 'layer_-1_loss_bbox',
-                         'stat_matched_ious'}
-    assert all(torch.isfinite(v) for v in zero.values())
-    assert float(zero['layer_-1_loss_bbox'].detach()) == 0.0
-    sum(v for k, v in zero.items() if not k.startswith('stat_')).backward()
+    assert set(zero.losses) == {'loss/object/heatmap', 'loss/object/cls', 'loss/object/bbox'}
+    assert set(zero.stats) == {'object/matched_ious'}
+    assert all(torch.isfinite(v) for v in list(zero.losses.values()) + list(zero.stats.values()))
+    assert float(zero.losses['loss/object/bbox'].detach()) == 0.0
+    zero.total().backward()
 
     boxes, labels = _gt()
     opt = torch.optim.Adam(head.parameters(), lr=3e-3)
     history = []
     for _ in range(80):
         losses = head.loss(head(x), boxes, labels)
-        total = sum(v for k, v in losses.items() if not k.startswith('stat_'))
+        total = losses.total()
         opt.zero_grad()
         total.backward()
         opt.step()
         history.append(float(total.detach()))
     assert history[-1] < 0.2 * history[0]
-    assert float(losses['stat_matched_ious']) > 0.5
+    assert float(losses.stats['object/matched_ious']) > 0.5
 
     head.eval()
     b, s, lab = head.get_bboxes(head(x))[0]

@@ -56,6 +56,6 @@ def test_cuda_training_step():
     cfg = get_preset('lunar-lite')
     model = SCAFusion(cfg).cuda().train()
     losses = model(_to(synthetic_batch(cfg, batch_size=2, n_points=6000), 'cuda'))
-    total = sum(v for k, v in losses.items() if not k.startswith('stat_'))
+    total = losses.total()
     total.backward()
     assert torch.isfinite(total)

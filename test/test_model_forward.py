@@ -13,7 +13,7 @@ from scafusion_core.cli import main as cli_main
 from scafusion_core.config import lunar_lite, TABLE2_ROWS, table2_row
 from scafusion_core.model import SCAFusion
 
-HEAD_LOSSES = {'loss_heatmap', 'layer_-1_loss_cls', 'layer_-1_loss_bbox'}
+HEAD_LOSSES = {'loss/object/heatmap', 'loss/object/cls', 'loss/object/bbox'}
 
 
 def shrink(cfg, half=8.0, image=(32, 64)):
@@ -40,22 +40,25 @@ def test_train_mode_returns_named_losses_per_table2_row(row):
     cfg = small_row(row)
     model = SCAFusion(cfg).train()
     batch = synthetic_batch(cfg, batch_size=2, n_points=1500, n_boxes=2)
-    losses = model(batch)
+    out = model(batch)
     expect = set(HEAD_LOSSES)
     if cfg.use_cam:
-        expect.add('loss/align_loss')
+        expect.add('loss/cam/align')
     if cfg.use_catb:
-        expect |= {f'aux/{kind}/task{t}' for kind in ('heatmap', 'bbox')
+        expect |= {f'loss/catb/{kind}_task{t}' for kind in ('heatmap', 'bbox')
                    for t in range(len(cfg.catb.tasks))}
-    names = {k for k in losses if not k.startswith('stat')}
-    assert names == expect, row
-    for k in names:
+    assert set(out.losses) == expect, row
+    assert set(out.stats) == {'object/matched_ious'}
+    assert not out.stats['object/matched_ious'].requires_grad
+    losses = out.losses
+    for k in expect:
         assert losses[k].dim() == 0 and math.isfinite(float(losses[k])), k
         assert losses[k].requires_grad, k
+    torch.testing.assert_close(out.total(), sum(losses.values()))
     assert (model.attention is not None) == cfg.use_sca
     assert any('mona' in n for n, _ in model.backbone.named_parameters()) == cfg.use_mona
     if cfg.use_cam:
-        assert float(losses['loss/align_loss']) > 0  # 2 images: a real contrastive term
+        assert float(losses['loss/cam/align']) > 0  # 2 images: a real contrastive term
 
 
 def test_eval_returns_gravity_centre_detections():
@@ -97,8 +100,7 @@ def test_one_step_with_mona_trains_mona_only():
                if n in frozen)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3,
                             weight_decay=0.01)
-    losses = model(synthetic_batch(cfg, batch_size=2, n_points=1500, n_boxes=2))
-    total = sum(v for k, v in losses.items() if not k.startswith('stat'))
+    total = model(synthetic_batch(cfg, batch_size=2, n_points=1500, n_boxes=2)).total()
     total.backward()
     opt.step()
     after = dict(model.backbone.named_parameters())

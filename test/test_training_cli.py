@@ -32,9 +32,13 @@ def test_train_cli_and_eval_checkpoint(root, tmp_path, tiny_preset):  # noqa: F8
     assert (work / 'epoch_1.pt').exists() and (work / 'epoch_2.pt').exists()
     lines = [json.loads(s) for s in (work / 'log.jsonl').read_text().splitlines()]
     assert [r['iter'] for r in lines] == [1, 2]
-    for key in ('loss', 'loss_heatmap', 'layer_-1_loss_cls', 'layer_-1_loss_bbox',
-                'loss/align_loss', 'aux/heatmap/task0', 'lr', 'time', 'grad_norm'):
+    for key in ('loss', 'loss/object/heatmap', 'loss/object/cls', 'loss/object/bbox',
+                'loss/cam/align', 'loss/catb/heatmap_task0', 'stat/object/matched_ious', 'lr',
+                'time', 'grad_norm'):
         assert key in lines[0], key
+    # the logged total is the sum of the logged losses, never of the statistics
+    assert lines[0]['loss'] == pytest.approx(
+        sum(v for k, v in lines[0].items() if k.startswith('loss/')), rel=1e-5)
     assert lines[0]['lr'] == pytest.approx(1e-3 / 3)      # warm-up starts at lr / 3
     out = tmp_path / 'eval'
     rc = eval_cli.main(['--checkpoint', str(work / 'latest.pt'), '--dataroot', str(root),

@@ -58,9 +58,9 @@ class _TorchOnCPU:
     :mod:`scafusion_core.testing.sparse_reference`), so CPU inputs go through
     :func:`.sparse_conv_cpu.apply_table` (weights and state-dict layout unchanged): the C
     kernels over real pairs when ``native`` and built (:mod:`.sparse_native`), else the
-    pure-torch table path. CUDA inputs, or ``torch_cpu=False``, use spconv itself. Rulebooks are built once per indice key and frame
-    and cached in the tensor's ``indice_dict`` under ``'torch:' + indice_key``, so every layer
-    with that key reuses them.
+    pure-torch table path. CUDA inputs, or ``torch_cpu=False``, use spconv itself. Rulebooks
+    are built once per indice key and frame and cached in the tensor's ``indice_dict`` under
+    ``'torch:' + indice_key``, so every layer with that key reuses them.
     """
 
     torch_cpu: bool = True

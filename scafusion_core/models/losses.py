@@ -5,13 +5,53 @@ loss shape) and reduced like mmdet's ``weight_reduce_loss``:
 
 - ``avg_factor`` given: ``loss.sum() / avg_factor`` (reduction ``'mean'``);
 - otherwise ``reduction`` ``'mean'`` (default), ``'sum'`` or ``'none'``.
+
+A training forward returns a :class:`TrainingOutput`: the weighted losses, named
+``loss/<branch>/<name>`` and summed for backward, and the statistics (logged, never summed) in
+their own dict.
 """
-from typing import Optional
+from dataclasses import dataclass, field
+from typing import Dict, Optional
 
 import torch
 import torch.nn.functional as F
 
 _EPS = 1e-12
+
+
+@dataclass
+class TrainingOutput:
+    """What a training forward returns: losses to optimise and statistics to log, apart.
+
+    Attributes:
+        losses: ``loss/<branch>/<name>`` -> scalar tensor, already weighted; ``branch`` is
+            ``object`` (TransFusion head), ``cam`` (contrastive alignment) or ``catb``
+            (camera auxiliary branch). Their sum is the training loss.
+        stats: ``<branch>/<name>`` -> detached scalar tensor (e.g. ``object/matched_ious``);
+            logged as ``stat/<branch>/<name>``, never part of the loss.
+    """
+
+    losses: Dict[str, torch.Tensor] = field(default_factory=dict)
+    stats: Dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def update(self, other: 'TrainingOutput') -> 'TrainingOutput':
+        """Add ``other``'s losses and statistics (names must not repeat); return ``self``."""
+        for mine, theirs in ((self.losses, other.losses), (self.stats, other.stats)):
+            clash = set(mine) & set(theirs)
+            if clash:
+                raise ValueError(f'duplicate training output names {sorted(clash)}')
+            mine.update(theirs)
+        return self
+
+    def total(self) -> torch.Tensor:
+        """Return the sum of the losses as a float32 scalar tensor."""
+        return torch.stack([v.float() for v in self.losses.values()]).sum()
+
+    def log_values(self) -> Dict[str, float]:
+        """Return every loss by name and every statistic as ``stat/<branch>/<name>`` (floats)."""
+        out = {k: float(v.detach()) for k, v in self.losses.items()}
+        out.update({f'stat/{k}': float(v.detach()) for k, v in self.stats.items()})
+        return out
 
 
 def _weight_reduce(loss: torch.Tensor, weight: Optional[torch.Tensor],

@@ -10,8 +10,9 @@ iterations and at the end) and ``epoch_N.pt``, each ``{'model', 'optimizer', 'sc
 'scaler', 'epoch', 'iter', 'rng', 'meta', 'train_cfg'}`` (``meta`` =
 :func:`scafusion_core.deploy.config_metadata`, so ``scafusion export`` / ``scafusion eval
 --checkpoint`` rebuild the model); ``log.jsonl`` (one line per iteration: every loss by name,
-``loss`` = their sum, ``stat_*`` statistics, ``lr``, ``grad_norm``, ``time`` and ``data_time``
-in seconds); ``config.json``. A progress bar with loss and speed goes to stderr.
+``loss/<branch>/<name>``, ``loss`` = their sum, the statistics as ``stat/<branch>/<name>``,
+``lr``, ``grad_norm``, ``time`` and ``data_time`` in seconds); ``config.json``. A progress
+bar with loss and speed goes to stderr.
 
 Recipe (spec 3.11): AdamW (``--lr``, weight decay from the preset) over the parameters with
 ``requires_grad`` only, gradient clipping at 35, linear warm-up (ratio 1/3) then cosine to
@@ -60,6 +61,7 @@ from scafusion_core.data.benchmark import BENCHMARK_SPLIT
 from scafusion_core.data.collate import collate
 from scafusion_core.deploy import config_metadata, SWITCHES
 from scafusion_core.model import SCAFusion
+from scafusion_core.models.losses import TrainingOutput
 from scafusion_core.models.mona import LINEAR_INITS
 from scafusion_core.training import distributed as dist_mod
 from scafusion_core.training.inference import build_dataset, to_device
@@ -275,20 +277,19 @@ class Progress:
 
 
 # ---------------------------------------------------------------------------- step
-def loss_terms(losses: Dict[str, torch.Tensor]) -> torch.Tensor:
-    """Sum of the named losses (``stat_*`` entries are statistics, not losses)."""
-    terms = [v for k, v in losses.items() if not k.startswith('stat_')]
-    return torch.stack([t.float() for t in terms]).sum()
+def loss_terms(out: TrainingOutput) -> torch.Tensor:
+    """Return the training loss: the sum of ``out.losses`` (statistics are not part of it)."""
+    return out.total()
 
 
 def forward_backward(model, batch, scaler, amp: bool, device_type: str):
     """One forward + backward; return ``(total loss tensor, dict of floats)``."""
     with torch.autocast(device_type, dtype=torch.float16, enabled=amp):
-        losses = model(batch)
-    total = loss_terms(losses)
+        out = model(batch)
+    total = loss_terms(out)
     if torch.isfinite(total):
         scaler.scale(total).backward()
-    values = {k: float(v.detach()) for k, v in losses.items()}
+    values = out.log_values()
     values['loss'] = float(total.detach())
     return total, values
 

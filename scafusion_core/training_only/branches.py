@@ -4,6 +4,7 @@ from typing import Dict, List, Optional
 import torch
 from torch import nn
 
+from scafusion_core.models.losses import TrainingOutput
 from scafusion_core.training_only.cam import ContrastiveAlignment
 from scafusion_core.training_only.catb import CameraAuxBranch
 
@@ -12,8 +13,9 @@ class TrainingBranches(nn.Module):
     """Contrastive Alignment Module and Camera Auxiliary Training Branch.
 
     Built only when training (never part of a deploy checkpoint). ``forward`` returns the
-    weighted losses: ``loss/align_loss`` (CAM x ``cfg.cam.weight`` = 0.2) and
-    ``aux/heatmap/task{i}``, ``aux/bbox/task{i}`` (CATB x ``cfg.catb.weight`` = 0.05).
+    weighted losses: ``loss/cam/align`` (CAM x ``cfg.cam.weight`` = 0.2) and
+    ``loss/catb/heatmap_task{i}``, ``loss/catb/bbox_task{i}`` (CATB x ``cfg.catb.weight`` =
+    0.05).
     """
 
     def __init__(self, cfg):
@@ -28,7 +30,7 @@ class TrainingBranches(nn.Module):
 
     def forward(self, intermediates: Dict[str, torch.Tensor], cam_bev: torch.Tensor,
                 gt_boxes: List[torch.Tensor], gt_labels: List[torch.Tensor]
-                ) -> Dict[str, torch.Tensor]:
+                ) -> TrainingOutput:
         """Losses of the training-only branches.
 
         Args:
@@ -41,10 +43,11 @@ class TrainingBranches(nn.Module):
         losses = {}
         if self.cam is not None:
             raw = self.cam(intermediates['img_feat'], intermediates['depth_feat'])
-            losses['loss/align_loss'] = raw * self.cam_weight
+            losses['loss/cam/align'] = raw * self.cam_weight
         if self.catb is not None:
             preds = self.catb(cam_bev)
             for name, value in self.catb.loss(preds, gt_boxes, gt_labels,
                                               self.class_names).items():
-                losses['aux/' + name] = value * self.catb_weight
-        return losses
+                # CameraAuxBranch.loss names 'heatmap/task0' -> 'loss/catb/heatmap_task0'
+                losses['loss/catb/' + name.replace('/', '_')] = value * self.catb_weight
+        return TrainingOutput(losses)

@@ -12,7 +12,7 @@ both are flattened whole per image, L2-normalised, and compared with a symmetric
     L = 0.5 * (CE(logits, arange(BN)) + CE(logits^T, arange(BN)))
 
 The module returns the **raw** loss; ``cfg.weight`` (0.2) is applied by the caller
-(``scafusion_core/model.py``), which logs it as ``loss/align_loss``.
+(``scafusion_core/model.py``), which logs it as ``loss/cam/align``.
 
 With ``BN == 1`` the logits are a single ``(1, 1)`` entry, so both cross-entropies are exactly
 0: there are no negatives and the CAM gives no gradient. Training with one sample and one

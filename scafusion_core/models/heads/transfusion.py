@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CLASSES
 
 from ..assigner import HungarianAssigner3D, HungarianAssignerConfig
-from ..losses import gaussian_focal_loss, l1_loss, sigmoid_focal_loss
+from ..losses import gaussian_focal_loss, l1_loss, sigmoid_focal_loss, TrainingOutput
 from ..target_utils import clip_sigmoid, draw_heatmap_gaussian, gaussian_radius
 from .bbox_coder import TransFusionBBoxCoder
 
@@ -412,7 +412,7 @@ class TransFusionHead(nn.Module):
     # ------------------------------------------------------------ loss
 
     def loss(self, preds: Dict[str, torch.Tensor], gt_boxes: List[torch.Tensor],
-             gt_labels: List[torch.Tensor]) -> Dict[str, torch.Tensor]:
+             gt_labels: List[torch.Tensor]) -> TrainingOutput:
         """Compute the weighted losses.
 
         Args:
@@ -421,15 +421,17 @@ class TransFusionHead(nn.Module):
             gt_labels: B tensors ``(M_b,)`` int64.
 
         Returns:
-            ``loss_heatmap``, ``layer_{i|-1}_loss_cls``, ``layer_{i|-1}_loss_bbox`` (already
-            weighted) and ``stat_matched_ious`` (a detached statistic, not a loss).
+            :class:`TrainingOutput` with the losses ``loss/object/heatmap``,
+            ``loss/object/cls`` and ``loss/object/bbox`` (last decoder layer; earlier layers
+            ``loss/object/cls_layer{i}`` / ``bbox_layer{i}``), already weighted, and the
+            statistic ``object/matched_ious``.
         """
         cfg = self.cfg
         t = self.get_targets(preds, gt_boxes, gt_labels)
         heatmap_t = t['heatmap']
         losses = {}
         avg_hm = heatmap_t.eq(1).sum().clamp(min=1).to(heatmap_t.dtype)
-        losses['loss_heatmap'] = cfg.loss_heatmap_weight * gaussian_focal_loss(
+        losses['loss/object/heatmap'] = cfg.loss_heatmap_weight * gaussian_focal_loss(
             clip_sigmoid(preds['dense_heatmap']), heatmap_t, cfg.heatmap_focal_alpha,
             cfg.heatmap_focal_gamma, avg_factor=avg_hm)
 
@@ -440,19 +442,18 @@ class TransFusionHead(nn.Module):
         box_pred = torch.cat([preds[name] for name, _ in cfg.common_heads], dim=1)
         for layer in range(n_layers):
             last = layer == n_layers - 1
-            prefix = 'layer_-1' if last else f'layer_{layer}'
+            suffix = '' if last else f'_layer{layer}'
             sl = slice(layer * p, (layer + 1) * p)
             cls_score = preds['heatmap'][..., sl].permute(0, 2, 1).reshape(-1, self.num_classes)
-            losses[f'{prefix}_loss_cls'] = cfg.loss_cls_weight * sigmoid_focal_loss(
+            losses[f'loss/object/cls{suffix}'] = cfg.loss_cls_weight * sigmoid_focal_loss(
                 cls_score, t['labels'][:, sl].reshape(-1), cfg.cls_focal_gamma,
                 cfg.cls_focal_alpha, weight=t['label_weights'][:, sl].reshape(-1),
                 avg_factor=avg)
             pred_l = box_pred[..., sl].permute(0, 2, 1)
             weights = t['bbox_weights'][:, sl] * code_w
-            losses[f'{prefix}_loss_bbox'] = cfg.loss_bbox_weight * l1_loss(
+            losses[f'loss/object/bbox{suffix}'] = cfg.loss_bbox_weight * l1_loss(
                 pred_l, t['bbox_targets'][:, sl], weight=weights, avg_factor=avg)
-        losses['stat_matched_ious'] = t['matched_ious'].detach()
-        return losses
+        return TrainingOutput(losses, {'object/matched_ious': t['matched_ious'].detach()})
 
     # ------------------------------------------------------------ inference
 
