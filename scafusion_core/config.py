@@ -204,7 +204,7 @@ def nuscenes(**switches) -> SCAFusionConfig:
     """Return the spec's nuScenes config exactly (6 cameras 256x704, 10 classes)."""
     return SCAFusionConfig(
         name='nuscenes', class_names=NUSCENES_CLASSES,
-        head=TransFusionHeadConfig(num_classes=10, class_names=NUSCENES_CLASSES),
+        head=TransFusionHeadConfig(num_classes=10),
         catb=CATBConfig(class_names=NUSCENES_CLASSES),
         train=TrainConfig(lr=1e-4, epochs=6, batch_size=1),
         **switches)
@@ -216,8 +216,7 @@ def lunar(**switches) -> SCAFusionConfig:
         name='lunar', class_names=LUNAR_CLASSES,
         data=DataConfig(cameras=('CAM_FRONT',), image_size=(256, 704), resize_test=0.48,
                         resize_lim_train=(0.38, 0.55), sweeps=4),
-        head=TransFusionHeadConfig(num_classes=2, class_names=LUNAR_CLASSES,
-                                   small_kernel_classes=()),
+        head=TransFusionHeadConfig(num_classes=2, small_kernel_classes=()),
         catb=CATBConfig(tasks=LUNAR_TASKS, class_names=LUNAR_CLASSES),
         train=TrainConfig(lr=1e-4, epochs=20, batch_size=6),
         **switches)
@@ -257,7 +256,7 @@ def lunar_lite(**switches) -> SCAFusionConfig:
         second_fpn=SECONDFPNConfig(in_channels=(64, 128), out_channels=(64, 64),
                                    upsample_strides=(1, 2)),
         head=TransFusionHeadConfig(in_channels=128, hidden_channel=64, num_classes=2,
-                                   class_names=LUNAR_CLASSES, num_proposals=64, num_heads=4,
+                                   num_proposals=64, num_heads=4,
                                    ffn_channel=128, head_conv=32, small_kernel_classes=(),
                                    post_center_range=(-28.0, -28.0, -10.0, 28.0, 28.0, 10.0),
                                    min_radius=1),

@@ -21,8 +21,6 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CLASSES
-
 from ..assigner import HungarianAssigner3D, HungarianAssignerConfig
 from ..losses import gaussian_focal_loss, l1_loss, sigmoid_focal_loss, TrainingOutput
 from ..target_utils import clip_sigmoid, draw_heatmap_gaussian, gaussian_radius
@@ -36,7 +34,6 @@ class TransFusionHeadConfig:
     in_channels: int = 512
     hidden_channel: int = 128
     num_classes: int = 10
-    class_names: Tuple[str, ...] = NUSCENES_CLASSES
     num_proposals: int = 200
     num_decoder_layers: int = 1
     auxiliary: bool = True
@@ -90,7 +87,7 @@ class TransFusionHeadConfig:
     @classmethod
     def lunar(cls, **overrides) -> 'TransFusionHeadConfig':
         """Return the full-width 2-class head ([SCA] lunar configs; 1,024,142 params)."""
-        kw = dict(num_classes=2, class_names=LUNAR_CLASSES, small_kernel_classes=())
+        kw = dict(num_classes=2, small_kernel_classes=())
         kw.update(overrides)
         return cls(**kw)
 
