@@ -168,8 +168,7 @@ def test_interrupted_conversion_leaves_nothing(bags, tmp_path, monkeypatch):
 
 def test_cli_verb(bags, tmp_path):
     from scafusion_core import cli
-    if 'bag2nus' not in cli.VERBS:
-        pytest.skip('bag2nus verb not registered')
+    assert 'bag2nus' in cli.VERBS, 'the bag2nus verb is not registered in scafusion_core.cli'
     assert cli.main(['bag2nus', str(bags[0]), '--out', str(tmp_path / 'd')]) == 0
 
 

@@ -206,20 +206,35 @@ def _close(a, b, what):
     assert np.allclose(a[ok], b[ok], rtol=0, atol=1e-9), f'{what}: {a} vs {b}'
 
 
-@pytest.fixture(scope='module')
-def devkit_results(tmp_path_factory):
+def devkit_python() -> str:
+    """Return the devkit env's python; skip only when that optional env or its devkit is absent.
+
+    The comparison needs an external env (``.venv-devkit``: nuscenes-devkit and numpy<2; it
+    cannot share ours). Absent env, or an env where ``import nuscenes`` itself fails: skip,
+    saying so. Anything else (the devkit script crashing, a module missing from our side)
+    fails the test.
+    """
     if not os.path.exists(DEVKIT_PY):
         pytest.skip(f'devkit env absent ({DEVKIT_PY}): create .venv-devkit with '
                     'nuscenes-devkit and numpy<2 to run the comparison')
+    probe = subprocess.run([DEVKIT_PY, '-c', 'import nuscenes.eval.detection.algo'],
+                           capture_output=True, text=True, timeout=120)
+    if probe.returncode != 0 and "No module named 'nuscenes'" in probe.stderr:
+        pytest.skip(f'nuscenes-devkit is not installed in {DEVKIT_PY}')
+    assert probe.returncode == 0, f'devkit env broken: {probe.stderr}'
+    return DEVKIT_PY
+
+
+@pytest.fixture(scope='module')
+def devkit_results(tmp_path_factory):
+    python = devkit_python()
     tmp = tmp_path_factory.mktemp('devkit')
     cases = _cases()
     (tmp / 'cases.json').write_text(json.dumps(cases))
     (tmp / 'run.py').write_text(DEVKIT_SCRIPT)
-    proc = subprocess.run([DEVKIT_PY, str(tmp / 'run.py'), str(tmp / 'cases.json'),
+    proc = subprocess.run([python, str(tmp / 'run.py'), str(tmp / 'cases.json'),
                            str(tmp / 'out.json')], capture_output=True, text=True, timeout=120,
                           env=dict(os.environ, MPLBACKEND='Agg', MPLCONFIGDIR=str(tmp)))
-    if proc.returncode != 0 and 'No module named' in proc.stderr:
-        pytest.skip(f'devkit env unusable: {proc.stderr.strip().splitlines()[-1]}')
     assert proc.returncode == 0, proc.stderr
     return cases, json.loads((tmp / 'out.json').read_text())
 
