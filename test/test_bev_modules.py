@@ -51,6 +51,38 @@ def test_sca_shapes_gates_grad(mode):
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sca.parameters())
 
 
+@pytest.mark.parametrize('mode', ['parallel', 'sequential'])
+def test_sca_output_is_x_times_the_three_gates(mode):
+    """Paper eq. 6, ``y = x * a_x * a_y * a_s``, with every gate recomputed from its definition."""
+    torch.manual_seed(1)
+    sca = SectionAwareCoordAttention(SCAConfig(channels=32, mode=mode)).eval()
+    for p in sca.parameters():
+        p.data.normal_(0.0, 0.3)
+    sca.ca.bn1.running_mean.normal_()
+    sca.ca.bn1.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 32, 10, 7)
+    with torch.no_grad():
+        y, g = sca(x, return_gates=True)
+        ca = sca.ca
+
+        def squeeze(pooled):   # shared 1x1 conv + BN (eval: per position) + h_swish
+            z = ca.bn1(ca.conv1(pooled))
+            return z * torch.nn.functional.relu6(z + 3) / 6
+
+        a_x = torch.sigmoid(ca.conv2(squeeze(x.mean(3, keepdim=True))))        # (B, C, X, 1)
+        a_y = torch.sigmoid(ca.conv3(squeeze(x.mean(2, keepdim=True))))        # (B, C, 1, Y)
+        gated = x * a_x * a_y
+        src = x if mode == 'parallel' else gated
+        pre = sca.conv(torch.cat([src.mean(1, keepdim=True), src.amax(1, keepdim=True)], 1))
+        a_s = torch.sigmoid(pre) if mode == 'parallel' else pre * torch.nn.functional.relu6(
+            pre + 3) / 6
+    torch.testing.assert_close(g['a_x'], a_x, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(g['a_y'], a_y, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(g['a_s'], a_s, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(y, x * g['a_x'] * g['a_y'] * g['a_s'], rtol=1e-6, atol=1e-7)
+    assert not torch.allclose(y, x * g['a_x'] * g['a_y'], atol=1e-3)   # a_s is applied
+
+
 def test_sca_parallel_vs_sequential_and_axes():
     torch.manual_seed(0)
     par = SectionAwareCoordAttention(SCAConfig(channels=32))
