@@ -1,6 +1,11 @@
 """BEVFusion / SCAFusion-fork checkpoint loading: every reference tensor lands, by value.
 
-The reference names are derived here from our module names with the renaming documented by
+The BEVFusion layout is fixed by ``test/data/bevfusion_nuscenes_det_keys.txt``: the key names
+and shapes of mit-han-lab/bevfusion's released nuScenes detector (sources cited in the file),
+written without this project's model; :func:`test_released_bevfusion_layout_loads` loads a
+checkpoint of exactly those keys into the nuScenes BEVFusion baseline and checks that
+:func:`reference_name` reproduces them. The fork's extras (Mona, SCA, CAM, CATB) have no
+released checkpoint; their reference names are derived here from our module names with the renaming documented by
 the public code (mit-han-lab/bevfusion ``fusion_models/bevfusion.py``: ``encoders.camera.*``,
 ``encoders.lidar.backbone``, ``fuser``, ``decoder.*``, ``heads.object``; mmdet Swin
 ``stages`` / ``attn.w_msa`` / ``ffn.layers`` and its unfold-order PatchMerging; mmcv
@@ -8,13 +13,14 @@ the public code (mit-han-lab/bevfusion ``fusion_models/bevfusion.py``: ``encoder
 fork: ``attention.ca.*``, ``aux_decoder``, ``aux_heads``, ``vtransform.dtransform1``).
 This mapping is written independently of ``scafusion_core.convert.bevfusion``.
 """
+from pathlib import Path
 import re
 
 import pytest
 import torch
 
 from scafusion_core.checkpoint import CheckpointError
-from scafusion_core.config import lunar_lite
+from scafusion_core.config import baseline, lunar_lite
 from scafusion_core.convert.bevfusion import load_bevfusion_checkpoint, spconv_layout
 from scafusion_core.model import SCAFusion
 
@@ -191,3 +197,48 @@ def test_plain_bevfusion_and_corrupt_files_report_keys_by_name(full_model, tmp_p
     junk.write_bytes(b'not a checkpoint')
     with pytest.raises(CheckpointError, match='could not be loaded safely'):
         load_bevfusion_checkpoint(full_model, junk)
+
+
+RELEASED_LAYOUT = Path(__file__).resolve().parent / 'data' / 'bevfusion_nuscenes_det_keys.txt'
+_INTEGER = ('num_batches_tracked', 'relative_position_index', 'vtransform.nx')
+
+
+def released_layout():
+    """``{key: shape}`` of the released BEVFusion nuScenes checkpoint (the fixture file)."""
+    out = {}
+    for line in RELEASED_LAYOUT.read_text().splitlines():
+        if line.strip() and not line.startswith('#'):
+            key, shape = line.split()
+            out[key] = () if shape == '-' else tuple(int(v) for v in shape.split('x'))
+    return out
+
+
+def test_released_bevfusion_layout_loads():
+    layout = released_layout()
+    assert len(layout) == 582
+    torch.manual_seed(0)
+    model = SCAFusion(baseline('nuscenes'), build_training_branches=False)
+    own = model.state_dict()
+    # our independent renaming gives exactly the released names (plus mmdet's Swin index buffers)
+    names = {reference_name(k) for k in own}
+    assert names == {k for k in layout if not k.endswith('relative_position_index')}
+    g = torch.Generator().manual_seed(4)
+    ckpt = {k: (torch.randint(1, 50, shape, generator=g) if k.endswith(_INTEGER) else
+                torch.randn(shape, generator=g)) for k, shape in layout.items()}
+    rep = load_bevfusion_checkpoint(model, {'state_dict': ckpt, 'meta': {}}, strict=True)
+    assert rep['missing'] == [] and rep['unexpected'] == [] and rep['shape_mismatch'] == []
+    assert rep['loaded'] == len(own)
+    assert sorted(rep['ignored']) == sorted(k for k in layout
+                                            if k.endswith('relative_position_index'))
+    spconv = [k for k, s in layout.items() if k.startswith('encoders.lidar.') and len(s) == 5]
+    assert sorted(rep['spconv_permuted']) == sorted(spconv) and len(spconv) == 21
+    own = model.state_dict()
+    for k, v in own.items():
+        src = ckpt[reference_name(k)]
+        if k.startswith('lidar_encoder.') and v.dim() == 5:
+            src = src.permute(4, 0, 1, 2, 3)          # spconv 1.x -> 2.x
+        elif k.endswith('.downsample.reduction.weight'):
+            v = to_unfold_reduction(v)
+        elif re.search(r'\.downsample\.norm\.(weight|bias)$', k):
+            v = to_unfold_norm(v)
+        assert torch.equal(v, src.to(v.dtype)), k
