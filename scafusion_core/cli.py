@@ -19,7 +19,8 @@ VERBS = {
     'replay': ('scafusion_ros.replay', 'offline deterministic replay of a bag through the node'),
     'demo': ('scafusion_ros.demo', 'the lunar demo: simulate, replay, evaluate'),
     'train': ('scafusion_core.training.train', 'train a preset on a nuScenes-format dataroot'),
-    'ablate': ('scafusion_core.experiments.ablate', "train and evaluate the paper's Table II rows"),
+    'ablate': ('scafusion_core.experiments.ablate',
+               "train and evaluate the paper's Table II rows"),
 }
 
 

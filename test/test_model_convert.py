@@ -5,8 +5,8 @@ and shapes of mit-han-lab/bevfusion's released nuScenes detector (sources cited 
 written without this project's model; :func:`test_released_bevfusion_layout_loads` loads a
 checkpoint of exactly those keys into the nuScenes BEVFusion baseline and checks that
 :func:`reference_name` reproduces them. The fork's extras (Mona, SCA, CAM, CATB) have no
-released checkpoint; their reference names are derived here from our module names with the renaming documented by
-the public code (mit-han-lab/bevfusion ``fusion_models/bevfusion.py``: ``encoders.camera.*``,
+released checkpoint; their reference names are derived here from our module names with the
+renaming documented by the public code (mit-han-lab/bevfusion ``fusion_models/bevfusion.py``: ``encoders.camera.*``,
 ``encoders.lidar.backbone``, ``fuser``, ``decoder.*``, ``heads.object``; mmdet Swin
 ``stages`` / ``attn.w_msa`` / ``ffn.layers`` and its unfold-order PatchMerging; mmcv
 ``ConvModule`` ``conv`` / ``bn``; spconv 1.x ``(k0, k1, k2, in, out)`` weights; the authors'
