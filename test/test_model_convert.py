@@ -6,9 +6,9 @@ written without this project's model; :func:`test_released_bevfusion_layout_load
 checkpoint of exactly those keys into the nuScenes BEVFusion baseline and checks that
 :func:`reference_name` reproduces them. The fork's extras (Mona, SCA, CAM, CATB) have no
 released checkpoint; their reference names are derived here from our module names with the
-renaming documented by the public code (mit-han-lab/bevfusion ``fusion_models/bevfusion.py``: ``encoders.camera.*``,
-``encoders.lidar.backbone``, ``fuser``, ``decoder.*``, ``heads.object``; mmdet Swin
-``stages`` / ``attn.w_msa`` / ``ffn.layers`` and its unfold-order PatchMerging; mmcv
+renaming documented by the public code (mit-han-lab/bevfusion ``fusion_models/bevfusion.py``:
+``encoders.camera.*``, ``encoders.lidar.backbone``, ``fuser``, ``decoder.*``, ``heads.object``;
+mmdet Swin ``stages`` / ``attn.w_msa`` / ``ffn.layers`` and its unfold-order PatchMerging; mmcv
 ``ConvModule`` ``conv`` / ``bn``; spconv 1.x ``(k0, k1, k2, in, out)`` weights; the authors'
 fork: ``attention.ca.*``, ``aux_decoder``, ``aux_heads``, ``vtransform.dtransform1``).
 This mapping is written independently of ``scafusion_core.convert.bevfusion``.
