@@ -13,7 +13,7 @@ from scafusion_core.cli import main as cli_main
 from scafusion_core.config import lunar_lite, TABLE2_ROWS, table2_row
 from scafusion_core.model import SCAFusion
 
-HEAD_LOSSES = {'loss_heatmap', 'layer_-1_loss_cls', 'layer_-1_loss_bbox'}
+HEAD_LOSSES = {'loss/object/heatmap', 'loss/object/cls', 'loss/object/bbox'}
 
 
 def shrink(cfg, half=8.0, image=(32, 64)):
@@ -21,17 +21,13 @@ def shrink(cfg, half=8.0, image=(32, 64)):
     pcr = (-half, -half, -5.0, half, half, 3.0)
     post = (-half - 2, -half - 2, -10.0, half + 2, half + 2, 10.0)
     return dataclasses.replace(
-        cfg,
-        data=dataclasses.replace(cfg.data, image_size=image, point_cloud_range=pcr),
+        cfg, geometry=dataclasses.replace(cfg.geometry, point_cloud_range=pcr),
+        data=dataclasses.replace(cfg.data, image_size=image),
         vtransform=dataclasses.replace(
             cfg.vtransform, image_size=image, feature_size=(image[0] // 8, image[1] // 8),
-            xbound=(-half, half, 0.4), ybound=(-half, half, 0.4), dbound=(1.0, 9.0, 1.0)),
-        voxelize=dataclasses.replace(cfg.voxelize, point_cloud_range=pcr,
-                                     max_voxels=(4000, 4000)),
-        lidar_encoder=dataclasses.replace(cfg.lidar_encoder, point_cloud_range=pcr),
-        head=dataclasses.replace(cfg.head, point_cloud_range=pcr, num_proposals=16,
-                                 post_center_range=post),
-        catb=dataclasses.replace(cfg.catb, point_cloud_range=pcr))
+            dbound=(1.0, 9.0, 1.0)),
+        voxelize=dataclasses.replace(cfg.voxelize, max_voxels=(4000, 4000)),
+        head=dataclasses.replace(cfg.head, num_proposals=16, post_center_range=post))
 
 
 def small_row(row):
@@ -44,22 +40,25 @@ def test_train_mode_returns_named_losses_per_table2_row(row):
     cfg = small_row(row)
     model = SCAFusion(cfg).train()
     batch = synthetic_batch(cfg, batch_size=2, n_points=1500, n_boxes=2)
-    losses = model(batch)
+    out = model(batch)
     expect = set(HEAD_LOSSES)
     if cfg.use_cam:
-        expect.add('loss/align_loss')
+        expect.add('loss/cam/align')
     if cfg.use_catb:
-        expect |= {f'aux/{kind}/task{t}' for kind in ('heatmap', 'bbox')
+        expect |= {f'loss/catb/{kind}_task{t}' for kind in ('heatmap', 'bbox')
                    for t in range(len(cfg.catb.tasks))}
-    names = {k for k in losses if not k.startswith('stat')}
-    assert names == expect, row
-    for k in names:
+    assert set(out.losses) == expect, row
+    assert set(out.stats) == {'object/matched_ious'}
+    assert not out.stats['object/matched_ious'].requires_grad
+    losses = out.losses
+    for k in expect:
         assert losses[k].dim() == 0 and math.isfinite(float(losses[k])), k
         assert losses[k].requires_grad, k
+    torch.testing.assert_close(out.total(), sum(losses.values()))
     assert (model.attention is not None) == cfg.use_sca
     assert any('mona' in n for n, _ in model.backbone.named_parameters()) == cfg.use_mona
     if cfg.use_cam:
-        assert float(losses['loss/align_loss']) > 0  # 2 images: a real contrastive term
+        assert float(losses['loss/cam/align']) > 0  # 2 images: a real contrastive term
 
 
 def test_eval_returns_gravity_centre_detections():
@@ -101,8 +100,7 @@ def test_one_step_with_mona_trains_mona_only():
                if n in frozen)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3,
                             weight_decay=0.01)
-    losses = model(synthetic_batch(cfg, batch_size=2, n_points=1500, n_boxes=2))
-    total = sum(v for k, v in losses.items() if not k.startswith('stat'))
+    total = model(synthetic_batch(cfg, batch_size=2, n_points=1500, n_boxes=2)).total()
     total.backward()
     opt.step()
     after = dict(model.backbone.named_parameters())
