@@ -19,13 +19,24 @@ from msg_adapters.pointcloud2 import read_points, to_pointcloud2
 
 def best(fn, reps):
     """Median of ``reps`` timings of ``fn`` (seconds), after one warm-up call."""
-    fn()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
+    return interleaved({'fn': fn}, reps)['fn']
+
+
+def interleaved(fns, reps):
+    """Median timing (seconds) of each function, the functions timed in turn ``reps`` times.
+
+    Interleaving makes the ratios between them comparable on a shared machine: a slow phase
+    of a neighbouring job hits every function alike, instead of one block of repetitions.
+    """
+    for fn in fns.values():
         fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    ts = {name: [] for name in fns}
+    for _ in range(reps):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[name].append(time.perf_counter() - t)
+    return {name: float(np.median(v)) for name, v in ts.items()}
 
 
 def main():
@@ -38,23 +49,26 @@ def main():
     assert cloud.point_step == 24
     buf = np.frombuffer(cloud.data, np.uint8)
     fields = ('x', 'y', 'z', 'intensity', 'ring', 'time')
-    t_pc = best(lambda: read_points(cloud, fields), 300)
-    t_pc_copy = best(lambda: np.copy(buf), 300)
-    t_pc_raw = best(lambda: read_points(cloud, fields, remove_nans=False), 300)
     # the same cloud with 10 % of the points NaN (x): NaN removal in the loop
     nan_arrays = dict(arrays, x=np.where(rng.random(n) < 0.1, np.float32(np.nan),
                                          arrays['x']).astype(np.float32))
     cloud_nan = to_pointcloud2(nan_arrays, 'lidar', 1)
     assert len(read_points(cloud_nan, fields)) < n
-    t_pc_nan = best(lambda: read_points(cloud_nan, fields), 300)
-    # what the node reads: x, y, z, intensity of the padded 24-byte layout
-    t_pc_xyzi = best(lambda: read_points(cloud, ('x', 'y', 'z', 'intensity')), 300)
+    nan_buf = np.frombuffer(cloud_nan.data, np.uint8)
+    pc = interleaved({
+        'copy': lambda: np.copy(buf),
+        'dense': lambda: read_points(cloud, fields),
+        'raw': lambda: read_points(cloud, fields, remove_nans=False),
+        'nan_copy': lambda: np.copy(nan_buf),
+        'nan': lambda: read_points(cloud_nan, fields),
+        # what the node reads: x, y, z, intensity of the padded 24-byte layout
+        'xyzi': lambda: read_points(cloud, ('x', 'y', 'z', 'intensity')),
+    }, 300)
 
     bgr = rng.integers(0, 256, (1200, 1900, 3), dtype=np.uint8)
     img = numpy_to_image(bgr, encoding='bgr8')
     ibuf = np.frombuffer(img.data, np.uint8)
-    t_im = best(lambda: image_to_numpy(img), 50)
-    t_im_copy = best(lambda: np.copy(ibuf), 50)
+    im = interleaved({'decode': lambda: image_to_numpy(img), 'copy': lambda: np.copy(ibuf)}, 50)
 
     m = 200
     boxes = np.c_[rng.uniform(-45, 45, (m, 2)), rng.uniform(-1, 1, m),
@@ -64,13 +78,13 @@ def main():
     state = MarkerPublisherState()
     t_out = best(lambda: (state.build(dets), hazard_grid_msg(dets)), 10)
     result = {
-        'pointcloud_decode_over_memcpy': round(t_pc / t_pc_copy, 2),
-        'pointcloud_decode_ms': round(t_pc * 1e3, 3),
-        'pointcloud_decode_no_nan_filter_over_memcpy': round(t_pc_raw / t_pc_copy, 2),
-        'pointcloud_decode_nan_over_memcpy': round(t_pc_nan / t_pc_copy, 2),
-        'pointcloud_decode_xyzi_over_memcpy': round(t_pc_xyzi / t_pc_copy, 2),
-        'image_decode_over_memcpy': round(t_im / t_im_copy, 2),
-        'image_decode_ms': round(t_im * 1e3, 3),
+        'pointcloud_decode_over_memcpy': round(pc['dense'] / pc['copy'], 2),
+        'pointcloud_decode_ms': round(pc['dense'] * 1e3, 3),
+        'pointcloud_decode_no_nan_filter_over_memcpy': round(pc['raw'] / pc['copy'], 2),
+        'pointcloud_decode_nan_over_memcpy': round(pc['nan'] / pc['nan_copy'], 2),
+        'pointcloud_decode_xyzi_over_memcpy': round(pc['xyzi'] / pc['copy'], 2),
+        'image_decode_over_memcpy': round(im['decode'] / im['copy'], 2),
+        'image_decode_ms': round(im['decode'] * 1e3, 3),
         'outputs_200_boxes_ms': round(t_out * 1e3, 1),
     }
     print(json.dumps(result))

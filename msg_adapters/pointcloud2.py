@@ -216,53 +216,86 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
         raise ValueError('read_points: organized=True requires remove_nans=False')
     n = height * width
     k = len(cols)
+    check = []
+    if remove_nans:
+        check = [c for c in cols if c in ('x', 'y', 'z')] or \
+            [c for c in cols if dtype.fields[c][0].kind == 'f']
+    if row_step == width * point_step or n == 0:
+        flat = buf[:n * point_step]
+    else:
+        flat = np.ascontiguousarray(
+            buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
+        flat = flat.reshape(-1)
+    # A cloud that says it has non-finite points (is_dense false) is masked from its own
+    # bytes first, so only the kept points are copied (one compacting pass); one that claims
+    # to be dense is copied first and proven finite afterwards. The flag only picks the
+    # order: the result is the same either way (a lying is_dense is still filtered).
+    keep = None
+    if check and n and not bool(getattr(msg, 'is_dense', True)):
+        keep = _finite_rows(flat, n, point_step, dtype, check, out_dt)
     if n == 0:
         out = np.empty((0, k), out_dt)
     else:
-        if row_step == width * point_step:
-            flat = buf[:n * point_step]
-        else:
-            flat = np.ascontiguousarray(
-                buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
-            flat = flat.reshape(-1)
-        raw = flat.reshape(n, point_step)
-        out = _word_copy(flat, raw, dtype, cols, point_step, big) \
+        out = _word_copy(flat, n, dtype, cols, point_step, big, keep) \
             if out_dt == np.float32 else None
         if out is None:
-            out = _column_copy(raw, dtype, cols, out_dt)
-    dropped = 0
-    # Fast pre-check: NaN / inf propagate through a dot product, so a finite sum of squares
-    # proves every value finite; a non-finite one (or an overflow of values beyond 1e19,
-    # silenced here) takes the exact per-point path below. One BLAS pass, about half the
-    # cost of np.isfinite(out).all() (bench/adapters.py).
-    if remove_nans and n:
+            raw = flat.reshape(n, point_step)
+            out = _column_copy(raw if keep is None or keep is True else raw[keep], dtype,
+                               cols, out_dt)
+    dropped = n - len(out)
+    # Pre-check of the copied points: NaN / inf propagate through a dot product, so a finite
+    # sum of squares proves every value finite; a non-finite one (or an overflow of values
+    # beyond 1e19, silenced here) takes the exact per-point path below. One BLAS pass over
+    # the (still cached) output.
+    if check and n and keep is None:
         flat_out = out.reshape(-1)
         with np.errstate(over='ignore', invalid='ignore'):
             all_finite = np.isfinite(np.dot(flat_out, flat_out))
         if not all_finite:
-            check = [i for i, c in enumerate(cols) if c in ('x', 'y', 'z')]
-            if not check:
-                check = [i for i, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']
-            if check:
-                ok = np.isfinite(out[:, check[0]])
-                for j in check[1:]:
-                    ok &= np.isfinite(out[:, j])
-                if not ok.all():
-                    # boolean selection of whole rows through a void view: one item copy
-                    rows = np.ascontiguousarray(out).view(
-                        np.dtype((np.void, out.dtype.itemsize * k))).reshape(n)
-                    out = rows[ok].view(out.dtype).reshape(-1, k)
-                    dropped = n - len(out)
+            idx = [cols.index(c) for c in check]
+            ok = np.isfinite(out[:, idx[0]])
+            for j in idx[1:]:
+                ok &= np.isfinite(out[:, j])
+            if not ok.all():
+                # boolean selection of whole rows through a void view: one item copy
+                rows = np.ascontiguousarray(out).view(
+                    np.dtype((np.void, out.dtype.itemsize * k))).reshape(n)
+                out = rows[ok].view(out.dtype).reshape(-1, k)
+                dropped = n - len(out)
     if organized:
         out = out.reshape(height, width, len(cols))
     return (out, dropped) if return_num_dropped else out
 
 
-def _word_copy(flat, raw, dtype, cols, point_step, big):
+def _finite_rows(flat, n, point_step, dtype, check, out_dt):
+    """``(n,)`` bool: the points whose ``check`` fields are finite, read from the bytes.
+
+    Returns ``True`` when every point is kept, ``None`` when a field could overflow in the
+    cast to ``out_dt`` (a float64 beyond float32's range): the caller then checks the output.
+    """
+    ok = None
+    for c in check:
+        fmt, off = dtype.fields[c][:2]
+        if fmt.kind != 'f':
+            continue                    # integers are always finite
+        if fmt.itemsize > out_dt.itemsize:
+            return None
+        col = np.ndarray((n,), fmt, buffer=flat, offset=off, strides=(point_step,))
+        if ok is None:
+            ok = np.isfinite(col)
+        else:
+            ok &= np.isfinite(col)
+    if ok is None or ok.all():
+        return True
+    return ok
+
+
+def _word_copy(flat, n, dtype, cols, point_step, big, keep=None):
     """Fast path: fields sit in consecutive 4-byte words; copy the words, fix non-f4 ones.
 
     The words are copied as whole items of a void dtype (one ``k * 4``-byte item per point,
     strided by ``point_step``): about memcpy speed whatever the padding, no alignment needed.
+    ``keep`` (``(n,)`` bool) copies only the kept points, in the same pass.
     """
     if big or point_step % 4:
         return None
@@ -274,17 +307,18 @@ def _word_copy(flat, raw, dtype, cols, point_step, big):
             return None
         if fmt != np.dtype('<f4'):
             fix.append((j, fmt, off - 4 * lo))
-    n, k = raw.shape[0], len(cols)
+    k = len(cols)
     items = np.ndarray((n,), np.dtype((np.void, 4 * k)), buffer=flat, offset=4 * lo,
                        strides=(point_step,))
-    packed = items.copy()
-    out = packed.view('<f4').reshape(n, k)
+    packed = items.copy() if keep is None or keep is True else items[keep]
+    m = len(packed)
+    out = packed.view('<f4').reshape(m, k)
     for j, fmt, off in fix:   # in place: each value only overlaps its own word
         size = fmt.itemsize
         if off % size == 0:
-            out[:, j] = packed.view(fmt).reshape(n, 4 * k // size)[:, off // size]
+            out[:, j] = packed.view(fmt).reshape(m, 4 * k // size)[:, off // size]
         else:
-            out[:, j] = packed.view(np.uint8).reshape(n, 4 * k)[:, off:off + size].view(
+            out[:, j] = packed.view(np.uint8).reshape(m, 4 * k)[:, off:off + size].view(
                 fmt)[:, 0]
     return out
 

@@ -325,3 +325,34 @@ def test_nan_removal_matches_isfinite_rows():
     keep = np.isfinite(full[:, :3]).all(1)
     assert dropped == n - keep.sum()
     assert np.array_equal(out, full[keep], equal_nan=True)
+
+
+@pytest.mark.parametrize('point_step', [None, 32])
+@pytest.mark.parametrize('out_dtype', [np.float32, np.float64])
+def test_is_dense_only_orders_the_work(point_step, out_dtype):
+    """The flag picks mask-first (not dense) or copy-first (dense): the same points either way,
+    a lying flag included; a float64 beyond float32's range is dropped (inf) only in float32."""
+    rng = np.random.default_rng(5)
+    n = 500
+    a = {k: rng.normal(size=n).astype(np.float32) for k in ('x', 'y', 'z', 'intensity')}
+    a['ring'] = (np.arange(n) % 32).astype(np.uint16)
+    a['t'] = rng.random(n)
+    a['x'][rng.random(n) < 0.1] = np.nan
+    a['z'][rng.random(n) < 0.05] = -np.inf
+    a['y'][7] = 3e38
+    a['intensity'][3] = np.nan
+    names = ('x', 'y', 'z', 'intensity', 'ring', 't')
+    full = np.stack([a[k].astype(out_dtype) for k in names], 1)
+    keep = np.isfinite(full[:, :3]).all(1)
+    for flag in (False, True):
+        m = to_pointcloud2(a, point_step=point_step, is_dense=flag)
+        out, dropped = read_points(m, names, return_num_dropped=True, dtype=out_dtype)
+        assert out.dtype == out_dtype and dropped == n - keep.sum()
+        assert np.array_equal(out, full[keep], equal_nan=True)
+    big = dict(a, x=a['x'].astype(np.float64))
+    big['x'][11] = 1e300
+    for flag in (False, True):
+        m = to_pointcloud2(big, point_step=point_step, is_dense=flag)
+        out = read_points(m, names, dtype=out_dtype)
+        assert (len(out) == keep.sum() - 1) == (out_dtype == np.float32)
+        assert np.isfinite(out[:, :3]).all()
