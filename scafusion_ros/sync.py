@@ -1,7 +1,8 @@
 """A faithful, rclpy-free replica of Jazzy's ``message_filters.ApproximateTimeSynchronizer``.
 
-``ApproxTimeSync(n_inputs, queue_size, slop_s)`` reproduces ros2/message_filters 4.11.2
-(``src/message_filters/__init__.py``) step for step (``docs``: research ros.md §2.3):
+``ApproxTimeSync(n_inputs, queue_size, slop_s)`` reproduces the Python
+``ApproximateTimeSynchronizer`` of ros2/message_filters 4.11.2 (the Jazzy release) step for
+step:
 
 1. the stamp is ``header.stamp`` in integer nanoseconds (``slop`` too, as ``Duration`` does);
    headerless messages are dropped unless ``allow_headerless`` (then the clock gives the stamp);
@@ -29,8 +30,8 @@ message_filters (18,915 vs 19,243), and 0.2 % fewer of the sets a node can publi
 newer than every earlier set: 18,915 vs 18,951); a sweep over 10-30 Hz cameras, 1/2/6
 cameras and three latency patterns gave at most 3.4 % and 1.2 %. The sets safe mode loses
 are almost all ones message_filters emits out of order (older than an emitted set), which
-the pipeline would have to drop anyway; it also never deadlocks on a raising callback. We
-could not reproduce a 19-25 % loss on these streams.
+the pipeline would have to drop anyway; it also never deadlocks on a raising callback. No
+loss of 19-25 % appeared on these streams.
 """
 import itertools
 import threading
@@ -164,7 +165,7 @@ class ApproxTimeSync:
         return msgs
 
     def _add_compat(self, index, t, msg):
-        self.lock.acquire()  # no try/finally: faithful to Jazzy (ros.md §2.4)
+        self.lock.acquire()  # no try/finally, as message_filters 4.11.2 (Jazzy)
         self._insert(index, t, msg)
         stamps = self._search(index, t)
         if stamps is None:
