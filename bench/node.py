@@ -1,12 +1,13 @@
 """Benchmark of the node's pipeline (no DDS, the real model); prints one JSON line at the end.
 
 Inputs are the raw CDR bytes of the simulated lunar bag, deserialised with rclpy's
-``deserialize_message`` exactly as a subscription callback would receive them.
+``deserialize_message`` exactly as a subscription callback would receive them; the model is
+the shipped lunar-lite checkpoint (``scafusion_core/weights/lunar_lite.safetensors``).
 
-- ``overhead_over_forward``: per frame, (every input's deserialisation + handler time since
-  the previous frame, odometry / camera_info / image decoding included, + the cloud's
-  deserialisation -> outputs built - model forward) / forward; median of frames.
-  Goal <= 0.10.
+- ``overhead_over_forward``: per frame, (busy time since the previous frame's outputs were
+  built: every input's deserialisation and handler, odometry / camera_info / image decoding
+  included, the cloud's decoding, preprocessing, postprocessing and the output messages -
+  model forward) / forward; median of frames. Goal <= 0.10.
 - ``overload_latency_over_forward``: clouds arrive in real time at twice the rate the worker
   can serve (period forward / 2; the other inputs just before their cloud); latency from the
   cloud's arrival (before deserialisation) to its outputs built, of served frames, over the
@@ -50,18 +51,19 @@ def main(argv=None):
     from rclpy.serialization import deserialize_message
     from rosbags.highlevel import AnyReader
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-    from test_replay_determinism import model_checkpoint, sim_bag
+    from test_replay_determinism import sim_bag
 
     from scafusion_ros import params as P
-    from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
-                                        PipelineConfig)
+    from scafusion_ros.pipeline import (default_checkpoint, DetectionPipeline, load_model,
+                                        OutputBuilder, PipelineConfig)
     from scafusion_ros.replay import replay
     from scafusion_ros.worker import InferenceWorker
     out = {'device': args.device}
     bag = sim_bag()
     tmp = Path(tempfile.mkdtemp(prefix='scafusion_bench_'))
-    model = load_model(model_checkpoint(tmp), args.device)
-    p = P.load(overrides={'score_threshold.default': 0.0})
+    model = load_model('', args.device)   # the shipped checkpoint
+    out['checkpoint'] = default_checkpoint()
+    p = P.load()   # the node's defaults (score thresholds included)
     types = {'/odom': Odometry, '/pc_scan': PointCloud2, '/rgb_data': Image,
              '/rgb_data/camera_info': CameraInfo}
     raw_msgs = []
@@ -88,36 +90,35 @@ def main(argv=None):
         return pipe.on_cloud(m)
 
     # ------------------------------------------------------------- overhead
+    # Every step is timed (deserialise, handler, poll, process, outputs built); a frame's
+    # cost is the busy time since the previous frame was built, so each input's decoding is
+    # counted once, in the frame it precedes (an image that completes a waiting frame too).
     pipe = new_pipe()
     ob = OutputBuilder(cfg)
-    lat, fwd = [], []
-    input_cost = 0.0
-    triggers = {}
+    busy, fwd = [], []
+    acc = 0.0
     for topic, t, raw in raw_msgs:
         clock['now'] = t
         t0 = time.perf_counter()
         m = deserialize_message(raw, types[topic])
-        if topic == '/pc_scan':
-            triggers[int(m.header.stamp.sec) * NS + int(m.header.stamp.nanosec)] = (
-                t0, input_cost)
-            input_cost = 0.0
         fr = handle(pipe, topic, m)
-        if topic != '/pc_scan':
-            input_cost += time.perf_counter() - t0
         for f in ([fr] if fr is not None else []) + pipe.poll():
             res = pipe.process(f)
             ob.build(res)
             last_frame = f
-            t_trig, cost = triggers.pop(f.stamp_ns)
-            lat.append(time.perf_counter() - t_trig + cost)
+            t1 = time.perf_counter()
+            busy.append(acc + t1 - t0)
             fwd.append(res.timings_ms['inference'] / 1e3)
-        if len(lat) >= args.frames + 1:
+            acc, t0 = 0.0, t1
+        acc += time.perf_counter() - t0
+        if len(busy) >= args.frames + 1:
             break
-    lat, fwd = lat[1:], fwd[1:]   # the first frame warms up
+    busy, fwd = busy[1:], fwd[1:]   # the first frame warms up
     f_med = statistics.median(fwd)
     out['forward_s'] = f_med
-    out['overhead_over_forward'] = statistics.median([(a - b) / b for a, b in zip(lat, fwd)])
+    out['overhead_over_forward'] = statistics.median([(a - b) / b for a, b in zip(busy, fwd)])
 
+    print(f'overhead: {out}', file=sys.stderr, flush=True)
     # ------------------------------------------------------------- overload
     # pace from a forward timed just now (on a shared machine the load drifts)
     f_now = statistics.median(pipe.process(last_frame).timings_ms['inference'] / 1e3
@@ -163,10 +164,10 @@ def main(argv=None):
     out['overload_submitted'] = w.submitted
     out['overload_dropped'] = w.dropped
 
+    print(f'overload: {out}', file=sys.stderr, flush=True)
     # ------------------------------------------------------------- offline replay
-    s = replay(bag, out=str(tmp / 'replay'), model=model, overrides={
-        'score_threshold.default': 0.0}, max_frames=args.frames, progress=False,
-        evaluate=False, verbose=False)
+    s = replay(bag, out=str(tmp / 'replay'), model=model, max_frames=args.frames,
+               progress=False, evaluate=False, verbose=False)
     out['replay_over_forward'] = s['wall_s'] / s['forward_s']
     out['replay_frames'] = s['frames']
 
