@@ -1,11 +1,15 @@
 """How many big best-effort clouds reach a subscriber in another process (real DDS, loopback).
 
-``python bench/transport.py [--beams 32] [--count 200] [--rate 10] [--profile ''|shm|PATH]``
-starts a subscriber process (best-effort as the node's cloud input, with a history as deep as
-the count so that a stalled subscriber does not drop samples itself) and a publisher
-process (best-effort, as a LiDAR driver), both with the same Fast DDS profile, and prints one
-JSON line: clouds published, received, bytes per cloud. ``--profile shm`` is
-``config/fastdds_large_shm.xml``; ``''`` the middleware defaults.
+``python bench/transport.py [--beams 32] [--count 200] [--rate 10] [--profile ''|shm|PATH]
+[--depth N] [--work-ms MS]`` starts a subscriber process (best-effort as the node's cloud
+input, with a history as deep as the count so that a stalled subscriber does not drop
+samples itself) and a publisher process (best-effort, as a LiDAR driver), both with the same
+Fast DDS profile, and prints one JSON line: clouds published, received, bytes per cloud, and
+the subscription's ``message_lost`` count (samples the middleware saw go missing on the way:
+transport loss, as opposed to samples overwritten in a full KEEP_LAST history before the
+callback took them). ``--depth 1 --work-ms 150`` is the node's cloud input behind a busy
+executor. ``--profile shm`` is ``config/fastdds_large_shm.xml``; ``''`` the middleware
+defaults.
 """
 import argparse
 import json
@@ -29,6 +33,7 @@ def profile_path(profile: str) -> str:
 
 def _sub(args):
     import rclpy
+    from rclpy.event_handler import SubscriptionEventCallbacks
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
     rclpy.init()
@@ -39,11 +44,18 @@ def _sub(args):
     qos = QoSProfile(depth=args.depth or args.count, reliability=ReliabilityPolicy.BEST_EFFORT,
                      history=HistoryPolicy.KEEP_LAST)
     idx = []
+    lost = [0]
 
     def on_cloud(m):
         got.append(len(m.data))
         idx.append(int(m.header.stamp.nanosec))
-    node.create_subscription(PointCloud2, args.topic, on_cloud, qos)
+        if args.work_ms:   # a callback as slow as a busy node's (sleeping: no CPU taken)
+            time.sleep(args.work_ms / 1e3)
+
+    def on_lost(ev):
+        lost[0] = int(ev.total_count)
+    node.create_subscription(PointCloud2, args.topic, on_cloud, qos,
+                             event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost))
     print('READY', flush=True)
     end = time.monotonic() + args.timeout
     last = None
@@ -58,7 +70,7 @@ def _sub(args):
                 break
     missing = sorted(set(range(args.count)) - set(idx))
     print(json.dumps({'received': len(got), 'bytes': got[0] if got else 0,
-                      'missing': missing[:20]}), flush=True)
+                      'missing': missing[:20], 'lost_in_transport': lost[0]}), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 
@@ -94,7 +106,7 @@ def _pub(args):
 
 
 def measure(beams=32, count=200, rate=10.0, profile='', topic='/transport_bench',
-            timeout=60.0, depth=0):
+            timeout=60.0, depth=0, work_ms=0.0):
     """Run the two processes; return ``{'published', 'received', 'bytes', 'profile'}``."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get('PYTHONPATH', ''))
     path = profile_path(profile)
@@ -102,7 +114,8 @@ def measure(beams=32, count=200, rate=10.0, profile='', topic='/transport_bench'
     if path:
         env['FASTRTPS_DEFAULT_PROFILES_FILE'] = path
     common = ['--beams', str(beams), '--count', str(count), '--rate', str(rate),
-              '--topic', topic, '--timeout', str(timeout), '--depth', str(depth)]
+              '--topic', topic, '--timeout', str(timeout), '--depth', str(depth),
+              '--work-ms', str(work_ms)]
     sub = subprocess.Popen([sys.executable, __file__, '--role', 'sub'] + common, env=env,
                            stdout=subprocess.PIPE, text=True)
     try:
@@ -116,7 +129,8 @@ def measure(beams=32, count=200, rate=10.0, profile='', topic='/transport_bench'
     p = json.loads(pub.stdout.strip().splitlines()[-1])
     s = json.loads(out.strip().splitlines()[-1])
     return {'profile': profile or 'default', 'beams': beams, 'bytes': p['bytes'],
-            'published': p['published'], 'received': s['received'], 'missing': s['missing']}
+            'published': p['published'], 'received': s['received'], 'missing': s['missing'],
+            'lost_in_transport': s['lost_in_transport'], 'depth': depth, 'work_ms': work_ms}
 
 
 def main(argv=None):
@@ -129,13 +143,15 @@ def main(argv=None):
     ap.add_argument('--topic', default='/transport_bench')
     ap.add_argument('--timeout', type=float, default=60.0)
     ap.add_argument('--depth', type=int, default=0, help='subscriber depth (0: --count)')
+    ap.add_argument('--work-ms', type=float, default=0.0,
+                    help='time the subscriber callback takes per cloud (a busy node)')
     args = ap.parse_args(argv)
     if args.role == 'pub':
         return _pub(args)
     if args.role == 'sub':
         return _sub(args)
     print(json.dumps(measure(args.beams, args.count, args.rate, args.profile, args.topic,
-                             args.timeout, args.depth)))
+                             args.timeout, args.depth, args.work_ms)))
 
 
 if __name__ == '__main__':

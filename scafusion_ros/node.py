@@ -73,7 +73,8 @@ def make_node_class():
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import OccupancyGrid, Odometry
     from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+    from rclpy.event_handler import (PublisherEventCallbacks, SubscriptionEventCallbacks,
+                                     UnsupportedEventTypeError)
     from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
@@ -159,9 +160,21 @@ def make_node_class():
             p = self.p
             sub_ev = SubscriptionEventCallbacks(incompatible_qos=self._sub_incompatible)
             pub_ev = PublisherEventCallbacks(incompatible_qos=self._pub_incompatible)
-            self.subs = [
-                self.create_subscription(PointCloud2, p['input.pointcloud'], self._on_cloud,
-                                         sensor(1), event_callbacks=sub_ev)]
+            # message_lost counts what the middleware lost on the way (docs/transport.md),
+            # unlike clouds overwritten in the depth-1 history while the executor was busy
+            self.cloud_lost_in_transport = 0
+            try:
+                cloud_ev = SubscriptionEventCallbacks(incompatible_qos=self._sub_incompatible,
+                                                      message_lost=self._cloud_lost)
+                cloud_sub = self.create_subscription(PointCloud2, p['input.pointcloud'],
+                                                     self._on_cloud, sensor(1),
+                                                     event_callbacks=cloud_ev)
+            except UnsupportedEventTypeError:   # an RMW without the event
+                self.cloud_lost_in_transport = -1
+                cloud_sub = self.create_subscription(PointCloud2, p['input.pointcloud'],
+                                                     self._on_cloud, sensor(1),
+                                                     event_callbacks=sub_ev)
+            self.subs = [cloud_sub]
             if p['odometry_source'] == 'odom':
                 self.subs.append(self.create_subscription(
                     Odometry, p['input.odometry'], self._on_odom,
@@ -239,6 +252,9 @@ def make_node_class():
         def _log_tf(self):
             for level, text in self.tf.take_warnings():
                 (self.get_logger().info if level == 'info' else self.get_logger().warning)(text)
+
+        def _cloud_lost(self, event):
+            self.cloud_lost_in_transport = int(event.total_count)
 
         def _sub_incompatible(self, event):
             self.get_logger().error(
@@ -345,6 +361,7 @@ def make_node_class():
                     'image_decode_dropped': sum(d.dropped for d in self.decoders),
                     'transport_profile': os.environ.get(P.PROFILE_ENV, ''),
                     'cloud_publishers': self.subs[0].get_publisher_count(),
+                    'cloud_lost_in_transport': self.cloud_lost_in_transport,
                     **self.tf.diagnostics()}
 
         def _publish_diagnostics(self):
