@@ -200,6 +200,71 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     if not fields:
         raise ValueError('read_points: no fields requested')
     height, width, point_step, row_step, big, dtype, buf = _validated(msg)
+    if organized and remove_nans:
+        raise ValueError('read_points: organized=True requires remove_nans=False')
+    plan = _read_plan(dtype, fields, point_step, big, out_dt, bool(remove_nans))
+    n = height * width
+    k = len(plan.cols)
+    if row_step == width * point_step or n == 0:
+        flat = buf[:n * point_step]
+    else:
+        flat = np.ascontiguousarray(
+            buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
+        flat = flat.reshape(-1)
+    # A cloud that says it has non-finite points (is_dense false) is masked from its own
+    # bytes first, so only the kept points are copied (one compacting pass); one that claims
+    # to be dense is copied first and proven finite afterwards. The flag only picks the
+    # order: the result is the same either way (a lying is_dense is still filtered).
+    keep = None
+    if plan.check and n and plan.source_check is not None and \
+            not bool(getattr(msg, 'is_dense', True)):
+        keep = _finite_rows(flat, n, point_step, plan.source_check)
+    if n == 0:
+        out = np.empty((0, k), out_dt)
+    elif plan.word is not None:
+        out = _word_copy(flat, n, point_step, plan.word, keep)
+    else:
+        raw = flat.reshape(n, point_step)
+        out = _column_copy(raw if keep is None or keep is True else raw[keep], dtype,
+                           plan.cols, out_dt)
+    dropped = n - len(out)
+    # Pre-check of the copied points: NaN / inf propagate through a dot product, so a finite
+    # sum of squares proves every value finite; a non-finite one (or an overflow of values
+    # beyond 1e19, silenced here) takes the exact per-point path below. One BLAS pass over
+    # the (still cached) output.
+    if plan.check and n and keep is None:
+        flat_out = out.reshape(-1)
+        with np.errstate(over='ignore', invalid='ignore'):
+            all_finite = np.isfinite(np.dot(flat_out, flat_out))
+        if not all_finite:
+            idx = plan.check
+            ok = np.isfinite(out[:, idx[0]])
+            for j in idx[1:]:
+                ok &= np.isfinite(out[:, j])
+            if not ok.all():
+                # boolean selection of whole rows through a void view: one item copy
+                rows = np.ascontiguousarray(out).view(
+                    np.dtype((np.void, out.dtype.itemsize * k))).reshape(n)
+                out = rows[ok].view(out.dtype).reshape(-1, k)
+                dropped = n - len(out)
+    if organized:
+        out = out.reshape(height, width, k)
+    return (out, dropped) if return_num_dropped else out
+
+
+@dataclass(frozen=True)
+class _ReadPlan:
+    """How :func:`read_points` reads one layout (cached per dtype and request)."""
+
+    cols: Tuple[str, ...]                 # expanded field names, in output order
+    check: Tuple[int, ...]                # output columns that must be finite (empty: none)
+    source_check: Optional[Tuple[Tuple[np.dtype, int], ...]]   # (fmt, offset) to mask from
+    word: Optional[tuple]                 # (first word, k, fixes) of the word-copy path
+
+
+@functools.lru_cache(maxsize=256)
+def _read_plan(dtype, fields, point_step, big, out_dt, remove_nans) -> _ReadPlan:
+    """Resolve the requested fields and pick the copy path (ValueError: a missing field)."""
     names = dtype.names or ()
     cols = []
     for f in fields:
@@ -212,74 +277,32 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
                 k += 1
         else:
             raise ValueError(f'PointCloud2: missing field {f!r} (available: {list(names)})')
-    if organized and remove_nans:
-        raise ValueError('read_points: organized=True requires remove_nans=False')
-    n = height * width
-    k = len(cols)
     check = []
     if remove_nans:
-        check = [c for c in cols if c in ('x', 'y', 'z')] or \
-            [c for c in cols if dtype.fields[c][0].kind == 'f']
-    if row_step == width * point_step or n == 0:
-        flat = buf[:n * point_step]
-    else:
-        flat = np.ascontiguousarray(
-            buf[:row_step * height].reshape(height, row_step)[:, :width * point_step])
-        flat = flat.reshape(-1)
-    # A cloud that says it has non-finite points (is_dense false) is masked from its own
-    # bytes first, so only the kept points are copied (one compacting pass); one that claims
-    # to be dense is copied first and proven finite afterwards. The flag only picks the
-    # order: the result is the same either way (a lying is_dense is still filtered).
-    keep = None
-    if check and n and not bool(getattr(msg, 'is_dense', True)):
-        keep = _finite_rows(flat, n, point_step, dtype, check, out_dt)
-    if n == 0:
-        out = np.empty((0, k), out_dt)
-    else:
-        out = _word_copy(flat, n, dtype, cols, point_step, big, keep) \
-            if out_dt == np.float32 else None
-        if out is None:
-            raw = flat.reshape(n, point_step)
-            out = _column_copy(raw if keep is None or keep is True else raw[keep], dtype,
-                               cols, out_dt)
-    dropped = n - len(out)
-    # Pre-check of the copied points: NaN / inf propagate through a dot product, so a finite
-    # sum of squares proves every value finite; a non-finite one (or an overflow of values
-    # beyond 1e19, silenced here) takes the exact per-point path below. One BLAS pass over
-    # the (still cached) output.
-    if check and n and keep is None:
-        flat_out = out.reshape(-1)
-        with np.errstate(over='ignore', invalid='ignore'):
-            all_finite = np.isfinite(np.dot(flat_out, flat_out))
-        if not all_finite:
-            idx = [cols.index(c) for c in check]
-            ok = np.isfinite(out[:, idx[0]])
-            for j in idx[1:]:
-                ok &= np.isfinite(out[:, j])
-            if not ok.all():
-                # boolean selection of whole rows through a void view: one item copy
-                rows = np.ascontiguousarray(out).view(
-                    np.dtype((np.void, out.dtype.itemsize * k))).reshape(n)
-                out = rows[ok].view(out.dtype).reshape(-1, k)
-                dropped = n - len(out)
-    if organized:
-        out = out.reshape(height, width, len(cols))
-    return (out, dropped) if return_num_dropped else out
+        check = [j for j, c in enumerate(cols) if c in ('x', 'y', 'z')] or \
+            [j for j, c in enumerate(cols) if dtype.fields[c][0].kind == 'f']
+    # masking from the bytes is exact for float fields no wider than the output (a float64
+    # beyond float32's range would only become inf in the cast: checked on the output)
+    source = []
+    for j in check:
+        fmt, off = dtype.fields[cols[j]][:2]
+        if fmt.kind == 'f':
+            if fmt.itemsize > out_dt.itemsize:
+                source = None
+                break
+            source.append((fmt, off))
+    word = _word_layout(dtype, cols, point_step, big) if out_dt == np.float32 else None
+    return _ReadPlan(tuple(cols), tuple(check), None if source is None else tuple(source),
+                     word)
 
 
-def _finite_rows(flat, n, point_step, dtype, check, out_dt):
-    """``(n,)`` bool: the points whose ``check`` fields are finite, read from the bytes.
+def _finite_rows(flat, n, point_step, source_check):
+    """``(n,)`` bool: the points whose checked float fields are finite, read from the bytes.
 
-    Returns ``True`` when every point is kept, ``None`` when a field could overflow in the
-    cast to ``out_dt`` (a float64 beyond float32's range): the caller then checks the output.
+    ``True`` when every point is kept (integer fields are always finite).
     """
     ok = None
-    for c in check:
-        fmt, off = dtype.fields[c][:2]
-        if fmt.kind != 'f':
-            continue                    # integers are always finite
-        if fmt.itemsize > out_dt.itemsize:
-            return None
+    for fmt, off in source_check:
         col = np.ndarray((n,), fmt, buffer=flat, offset=off, strides=(point_step,))
         if ok is None:
             ok = np.isfinite(col)
@@ -290,13 +313,8 @@ def _finite_rows(flat, n, point_step, dtype, check, out_dt):
     return ok
 
 
-def _word_copy(flat, n, dtype, cols, point_step, big, keep=None):
-    """Fast path: fields sit in consecutive 4-byte words; copy the words, fix non-f4 ones.
-
-    The words are copied as whole items of a void dtype (one ``k * 4``-byte item per point,
-    strided by ``point_step``): about memcpy speed whatever the padding, no alignment needed.
-    ``keep`` (``(n,)`` bool) copies only the kept points, in the same pass.
-    """
+def _word_layout(dtype, cols, point_step, big):
+    """``(first word, k, fixes)`` when the fields sit in consecutive 4-byte words, else None."""
     if big or point_step % 4:
         return None
     lo = dtype.fields[cols[0]][1] // 4
@@ -307,7 +325,17 @@ def _word_copy(flat, n, dtype, cols, point_step, big, keep=None):
             return None
         if fmt != np.dtype('<f4'):
             fix.append((j, fmt, off - 4 * lo))
-    k = len(cols)
+    return lo, len(cols), tuple(fix)
+
+
+def _word_copy(flat, n, point_step, word, keep=None):
+    """Fast path: fields sit in consecutive 4-byte words; copy the words, fix non-f4 ones.
+
+    The words are copied as whole items of a void dtype (one ``k * 4``-byte item per point,
+    strided by ``point_step``): about memcpy speed whatever the padding, no alignment needed.
+    ``keep`` (``(n,)`` bool) copies only the kept points, in the same pass.
+    """
+    lo, k, fix = word
     items = np.ndarray((n,), np.dtype((np.void, 4 * k)), buffer=flat, offset=4 * lo,
                        strides=(point_step,))
     packed = items.copy() if keep is None or keep is True else items[keep]
