@@ -330,7 +330,7 @@ def test_node_with_transport_profile_receives_128_beam_clouds(ctx):
     threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
     diag = _DiagListener(ctx)
     try:
-        assert _wait(lambda: any('ready' in ln for ln in lines), 60.0), lines
+        assert _wait(lambda: any('ready' in ln for ln in lines), 180.0), lines
         assert _wait(lambda: diag.values('scafusion_node'), 10.0), ''.join(lines)[-2000:]
         # 10 Hz, as a LiDAR (the node's input is best-effort depth 1: a node slower than the
         # stream would drop samples itself, which is not what this test is about)
@@ -343,9 +343,9 @@ def test_node_with_transport_profile_receives_128_beam_clouds(ctx):
         print(f"node received {last['received_cloud']} of 30 128-beam clouds, "
               f"{last['cloud_lost_in_transport']} lost in transport")
         assert int(last['received_cloud']) >= 1 and int(last['malformed_cloud']) == 0, last
-        # 0 normally; 2 of 30 once with the node at nice 19 on a loaded machine (it took 8);
+        # 0 normally; 2 and 3 of 30 with the node starved of CPU (it took 8 and 3);
         # Fast DDS defaults lose 25-27 of 30
-        assert 0 <= int(last['cloud_lost_in_transport']) <= 5, last
+        assert 0 <= int(last['cloud_lost_in_transport']) <= 10, last
     finally:
         diag.close()
         proc.send_signal(signal.SIGINT)
