@@ -2,7 +2,8 @@
 
 Two short scenes are simulated from benchmark seeds (never used for training), replayed through
 the node's offline pipeline with the shipped deploy checkpoint, and evaluated. The mAP floor is
-set well below the model card's figure so this fails when the model is broken, not on noise.
+set about 0.1 below what the shipped model measured on these scenes, so it fails on a real
+regression, not on noise.
 """
 import os
 
@@ -13,9 +14,11 @@ from scafusion_core.data.benchmark import BENCHMARK_SEEDS
 pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
-#: Measured 0.555 on exactly these two scenes (and 0.578 on the 4-scene benchmark of the model
-#: card, scafusion_core/weights/MODEL_CARD.md); the floor is far below both.
-MAP_FLOOR = 0.25
+#: The shipped model measured 0.529 on exactly these two scenes (the previous one 0.555), and
+#: 0.629 on the 24-scene benchmark of the model card (scafusion_core/weights/MODEL_CARD.md).
+#: Two 4 s scenes are 16 key frames, so the floor leaves about 0.1 for noise: a model that
+#: lost a fifth of its mAP fails here.
+MAP_FLOOR = 0.42
 
 
 def test_shipped_checkpoint_exists_and_is_deployable():
