@@ -37,8 +37,33 @@ def split_stamp(stamp_ns):
 
 
 def stamp_to_ns(stamp):
-    """Nanoseconds of a ``builtin_interfaces/Time`` (rclpy or rosbags)."""
+    """Nanoseconds of a ``builtin_interfaces/Time`` (rclpy or rosbags), unchecked."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def check_stamp_fields(sec: int, nsec: int) -> int:
+    """Nanoseconds of ``(sec, nanosec)``; ValueError for 0, negative or nanosec >= 1e9."""
+    if not 0 <= nsec < 1_000_000_000:
+        raise ValueError(f'stamp nanosec {nsec} outside [0, 1e9)')
+    t = sec * 1_000_000_000 + nsec
+    if t < 0:
+        raise ValueError(f'negative stamp {t}')
+    if t == 0:
+        raise ValueError('zero stamp (unset header)')
+    return t
+
+
+def header_stamp_ns(msg) -> int:
+    """Checked header stamp of ``msg`` in nanoseconds (the one stamp conversion of inputs).
+
+    ValueError when the header is missing or its stamp is zero, negative or unnormalised.
+    """
+    try:
+        s = msg.header.stamp
+        sec, nsec = int(s.sec), int(s.nanosec)
+    except (AttributeError, TypeError, ValueError) as e:
+        raise ValueError(f'message without a valid header stamp ({e})') from None
+    return check_stamp_fields(sec, nsec)
 
 
 class RclpyBackend:

@@ -8,7 +8,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from msg_adapters.backend import get_backend
-from msg_adapters.detections import Detections
+from scafusion_core.structures import Detections
 from msg_adapters.pointcloud2 import encode_cloud, read_points
 
 LETHAL, FREE, UNKNOWN = 100, 0, -1

@@ -14,7 +14,7 @@ from typing import Optional, Tuple
 import cv2
 import numpy as np
 
-from msg_adapters.backend import get_backend
+from msg_adapters.backend import get_backend, header_stamp_ns
 
 # encoding -> (dtype, channels)
 _RAW = {
@@ -267,3 +267,49 @@ def numpy_to_compressed(rgb, frame_id: str = '', stamp_ns: int = 0, backend=None
     be = get_backend(backend)
     return be.new('sensor_msgs/msg/CompressedImage', header=be.header(frame_id, stamp_ns),
                   format=f'{enc}; {codec} compressed {fmt}', data=out.tobytes())
+
+
+def to_rgb8(img: np.ndarray, min_side: int = 1) -> np.ndarray:
+    """RGB uint8 ``(H, W, 3)`` (contiguous) of a decoded camera image; ValueError otherwise.
+
+    The one conversion of camera images into model input colours (node, replay, bag2nus):
+    RGB uint8 as is, mono replicated to three channels, 16-bit scaled by ``>> 8``. Float and
+    signed images are refused: their value range is not known from the data (a depth or
+    disparity image is not a camera image). Images with a side under ``min_side`` px are
+    refused (the resize to the model input would be empty).
+    """
+    img = np.asarray(img)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f'image of shape {img.shape} is not RGB or mono')
+    if img.shape[0] < min_side or img.shape[1] < min_side:
+        raise ValueError(f'image of {img.shape[1]}x{img.shape[0]} px is smaller than '
+                         f'{min_side}x{min_side}')
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ValueError(f'image of dtype {img.dtype}: a camera image must be 8- or 16-bit '
+                         'unsigned (float / signed encodings have no known range)')
+    return np.ascontiguousarray(img)
+
+
+def decode_camera_image(msg, max_pixels: Optional[int] = None,
+                        max_size: Optional[Tuple[int, int]] = None, min_side: int = 1):
+    """``(stamp_ns, RGB uint8 (H, W, 3))`` of an Image or CompressedImage (ValueError if bad).
+
+    The size is checked against ``max_pixels`` (and, for a compressed image, ``max_size =
+    (width, height)``) before decoding; then :func:`to_rgb8`.
+    """
+    stamp = header_stamp_ns(msg)
+    if hasattr(msg, 'format'):
+        img = compressed_to_numpy(msg, max_pixels=max_pixels, max_size=max_size)
+    else:
+        try:
+            h, w = int(msg.height), int(msg.width)
+        except (AttributeError, TypeError, ValueError) as e:
+            raise ValueError(f'Image: not an Image message ({e})') from None
+        if max_pixels is not None and h * w > max_pixels:
+            raise ValueError(f'Image: {w}x{h} exceeds max_image_pixels {max_pixels}')
+        img = image_to_numpy(msg)
+    return stamp, to_rgb8(img, min_side)

@@ -16,7 +16,7 @@ import zlib
 import numpy as np
 
 from msg_adapters.backend import get_backend
-from msg_adapters.detections import Detections
+from scafusion_core.structures import Detections
 
 ARROW, LINE_LIST, TEXT_VIEW_FACING = 0, 5, 9
 ADD, DELETE, DELETEALL = 0, 2, 3

@@ -109,6 +109,19 @@ def odometry_to_pose(msg) -> OdomSample:
                       tc.reshape(6, 6).copy())
 
 
+def odometry_to_tq(msg):
+    """``(stamp_ns, translation (3,), quaternion [w, x, y, z] (4,))`` of an Odometry.
+
+    The pose as the message carries it (the quaternion is not renormalised), for the core's
+    pose tracks (:class:`scafusion_core.data.frames.PoseTrack`, the ``ego_pose`` table of
+    bag2nus). ValueError as :func:`odometry_to_pose`.
+    """
+    odometry_to_pose(msg)   # validates every field
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, p.z], np.float64),
+            np.array([o.w, o.x, o.y, o.z], np.float64))
+
+
 class PoseBuffer:
     """Time-sorted, bounded buffer of poses with SE(3) interpolation.
 

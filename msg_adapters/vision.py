@@ -11,7 +11,7 @@ tracking). Velocities are not part of Detection3D: ``~/output/objects`` carries 
 import numpy as np
 
 from msg_adapters.backend import get_backend, stamp_to_ns
-from msg_adapters.detections import Detections
+from scafusion_core.structures import Detections
 from msg_adapters.markers import _clean
 
 TYPE = 'vision_msgs/msg/Detection3DArray'

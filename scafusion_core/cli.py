@@ -12,7 +12,7 @@ VERBS = {
     'sim': ('scafusion_core.sim.cli', 'record a procedural lunar scene as a rosbag2'),
     'params': ('scafusion_core.tools.params', 'per-module parameter table of a preset'),
     'export': ('scafusion_core.tools.export', 'write a deploy checkpoint (safetensors)'),
-    'bag2nus': ('scafusion_core.data.bag2nus', 'convert bags to a nuScenes-format dataset'),
+    'bag2nus': ('scafusion_ros.bag2nus', 'convert bags to a nuScenes-format dataset'),
     'eval': ('scafusion_core.eval.cli', 'nuScenes-style evaluation of detections'),
     'node': ('scafusion_ros.node', 'run the ROS 2 detector node'),
     'play': ('scafusion_ros.player', 'publish a bag into the live ROS graph with /clock'),

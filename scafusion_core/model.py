@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from msg_adapters.detections import Detections
+from scafusion_core.structures import Detections
 from scafusion_core.config import SCAFusionConfig
 from scafusion_core.models.attention import SectionAwareCoordAttention
 from scafusion_core.models.backbone import SwinTransformer

@@ -40,7 +40,8 @@ clear is ever published. A cloud with fewer than ``lidar_min_points`` finite poi
 an all-unknown hazard map, no boxes, diagnostics ERROR.
 
 Geometry: odometry (``odom <- base``) is interpolated at every sensor stamp with a
-:class:`~msg_adapters.PoseBuffer`. Past sweeps (``sweeps`` of them, at most ``max_sweep_age``
+:class:`~scafusion_core.data.frames.PoseTrack` (the interpolation bag2nus writes into the
+dataset's ``ego_pose`` table). Past sweeps (``sweeps`` of them, at most ``max_sweep_age``
 old) are moved into the current LiDAR frame (``inv(T_bl) inv(P(t)) P(t_k) T_bl``) and get the
 time-lag channel ``t - t_k`` in seconds, the current sweep lag 0 (the 5-channel layout of
 the dataset reader). ``camera2lidar`` includes the ego motion between the image and cloud
@@ -55,13 +56,16 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from msg_adapters.backend import check_stamp_fields, header_stamp_ns
 from msg_adapters.camera_info import camera_info_to_intrinsics, CameraIntrinsics
-from msg_adapters.detections import Detections
 from msg_adapters.hazards import HazardGridConfig, UNKNOWN
-from msg_adapters.image import compressed_to_numpy, image_to_numpy
+from msg_adapters.image import decode_camera_image
+from msg_adapters.lidar import decode_cloud
 from msg_adapters.markers import MarkerConfig
-from msg_adapters.odometry import odometry_to_pose, PoseBuffer, PoseLookupError
-from msg_adapters.pointcloud2 import field_names, read_points
+from msg_adapters.odometry import odometry_to_tq
+from scafusion_core.data import frames
+from scafusion_core.data.frames import fit_resize, PoseLookupError, PoseTrack  # noqa: F401
+from scafusion_core.structures import Detections
 from scafusion_ros.sync import ApproxTimeSync
 
 NS = 1_000_000_000
@@ -75,20 +79,6 @@ OK, WARN, ERROR = 0, 1, 2
 MODEL_INTENSITY_MAX = 255.0
 
 
-def fit_resize(width: int, height: int, final_dim) -> float:
-    """Smallest resize of a ``width x height`` image that covers ``final_dim = (H, W)``.
-
-    BEVFusion's test pipeline resizes by a fixed factor, then crops the bottom centre; this is
-    the factor that keeps the most of the image for the incoming size (the crop then removes
-    only the excess of one side). ``int(width * r)`` is guaranteed ``>= W`` (and likewise H).
-    """
-    fh, fw = final_dim
-    r = max(fh / float(height), fw / float(width))
-    while int(width * r) < fw or int(height * r) < fh:
-        r = float(np.nextafter(r, np.inf))
-    return r
-
-
 def camera_projection(intr: CameraIntrinsics):
     """``(K (3, 3), T_rect_cam (4, 4), uses_p)`` of one camera.
 
@@ -97,36 +87,10 @@ def camera_projection(intr: CameraIntrinsics):
     ``P2``), a point ``X`` of the camera frame projects as ``P [R X; 1]`` (ROS CameraInfo):
     ``P = K' [I | t']`` gives ``K = K'`` and ``T_rect_cam = [R | t']``.
     """
-    p = np.asarray(intr.P, np.float64).reshape(3, 4)
-    kp = p[:, :3]
-    if not np.any(p[:, 3]) or abs(np.linalg.det(kp)) < 1e-12:
-        return intr.K, np.eye(4), False
-    t = np.eye(4)
-    t[:3, :3] = intr.R
-    t[:3, 3] = np.linalg.solve(kp, p[:, 3])
-    return kp.copy(), t, True
+    return frames.camera_projection(intr.K, intr.P, intr.R)
 
 
-def stamp_ns_of(msg) -> int:
-    """Header stamp in nanoseconds; ValueError when missing, zero, negative or unnormalised."""
-    try:
-        s = msg.header.stamp
-        sec, nsec = int(s.sec), int(s.nanosec)
-    except (AttributeError, TypeError, ValueError) as e:
-        raise ValueError(f'message without a valid header stamp ({e})') from None
-    return check_stamp_fields(sec, nsec)
-
-
-def check_stamp_fields(sec: int, nsec: int) -> int:
-    """Nanoseconds of ``(sec, nanosec)``; ValueError for 0, negative or nanosec >= 1e9."""
-    if not 0 <= nsec < NS:
-        raise ValueError(f'stamp nanosec {nsec} outside [0, 1e9)')
-    t = sec * NS + nsec
-    if t < 0:
-        raise ValueError(f'negative stamp {t}')
-    if t == 0:
-        raise ValueError('zero stamp (unset header)')
-    return t
+stamp_ns_of = header_stamp_ns   # the one checked header-stamp conversion (msg_adapters)
 
 
 @dataclass
@@ -320,36 +284,6 @@ def valid_points_in_range(pts: np.ndarray, pcr) -> int:
     return int(np.count_nonzero(m))
 
 
-def decode_cloud(msg, intensity_field: str = 'intensity', intensity_scale: float = 1.0):
-    """Decode a cloud to ``(stamp, frame_id, points (P, 4) float32, field names)``.
-
-    ValueError when unusable. ``x``, ``y`` and ``z`` must be single (``count`` 1) fields; the
-    intensity column is ``intensity_field`` times ``intensity_scale`` when that field exists,
-    else 0.
-    Non-finite rows are dropped (non-finite intensities become 0).
-    """
-    stamp = stamp_ns_of(msg)
-    names = field_names(msg)
-    for c in ('x', 'y', 'z'):
-        if c not in names:
-            multi = f'{c}_0' in names
-            raise ValueError(f'PointCloud2: field {c!r} ' + (
-                'has count > 1 (expected a single value per point)' if multi else 'missing'))
-    fld = intensity_field
-    cols = ('x', 'y', 'z', fld) if fld and fld in names else ('x', 'y', 'z')
-    pts = read_points(msg, cols, remove_nans=True)
-    if pts.shape[1] == 3:
-        pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
-    elif intensity_scale != 1.0:
-        pts = pts.copy() if not pts.flags.writeable else pts
-        pts[:, 3] *= np.float32(intensity_scale)
-    if len(pts) and not np.isfinite(pts[:, 3]).all():
-        pts = pts.copy()
-        pts[~np.isfinite(pts[:, 3]), 3] = 0.0
-    frame_id = str(msg.header.frame_id) or 'lidar'
-    return stamp, frame_id, pts, names
-
-
 class DetectionPipeline:
     """Sensor handlers + batch building + model call (see the module docstring).
 
@@ -394,6 +328,10 @@ class DetectionPipeline:
         if n_model and self.n_cams < n_model:
             self.say('warning', f'{self.n_cams} camera(s) configured, the model was trained '
                      f'with {n_model}: it sees only the configured ones')
+        # extrinsics as the dataset holds them (through (t, q)): see frames.canonical_pose
+        cfg.T_base_lidar = frames.canonical_pose(cfg.T_base_lidar)
+        for cam in cfg.cameras:
+            cam.T_base_camera = frames.canonical_pose(cam.T_base_camera)
         self._lock = threading.RLock()
         self.stats = {'received': {t: 0 for t in TOPICS}, 'malformed': {t: 0 for t in TOPICS},
                       'frames': 0, 'processed': 0, 'degraded': 0, 'masked_cameras': 0,
@@ -477,8 +415,8 @@ class DetectionPipeline:
                 if self.sync is not None:
                     self.sync.reset(1 + i)
         elif topic == 'odom':
-            self.poses = PoseBuffer(max_size=max(2, cfg.odom_buffer_size),
-                                    max_extrapolation_ns=int(cfg.pose_extrapolation_s * NS))
+            self.poses = PoseTrack(max_size=max(2, cfg.odom_buffer_size),
+                                   max_extrapolation_ns=int(cfg.pose_extrapolation_s * NS))
         if count:
             self.stats['resets'] += 1
             self.stats['resets_by_topic'][topic] += 1
@@ -536,11 +474,11 @@ class DetectionPipeline:
     def on_odom(self, msg) -> None:
         """Odometry (``odom <- base``) into the pose buffer."""
         try:
-            sample = odometry_to_pose(msg)
+            stamp, tr, q = odometry_to_tq(msg)
             s = msg.header.stamp
             check_stamp_fields(int(s.sec), int(s.nanosec))
             with self._lock:
-                verdict = self._check_stamp('odom', 'odom', sample.stamp_ns)
+                verdict = self._check_stamp('odom', 'odom', stamp)
         except Exception as e:  # noqa: B902 (anything malformed is counted, never raised)
             self._bad('odom', e)
             return None
@@ -548,7 +486,7 @@ class DetectionPipeline:
             self._count('odom')
             if verdict == 'reset':
                 self._reset_topic('odom')
-            self.poses.add(sample)
+            self.poses.add(stamp, tr, q)
             self._expire()
         return None
 
@@ -584,14 +522,16 @@ class DetectionPipeline:
         """
         changed = False
         with self._lock:
-            if T_base_lidar is not None and not np.array_equal(T_base_lidar,
-                                                               self.cfg.T_base_lidar):
-                self.cfg.T_base_lidar = np.array(T_base_lidar, np.float64)
-                changed = True
+            if T_base_lidar is not None:
+                T = frames.canonical_pose(T_base_lidar)
+                if not np.array_equal(T, self.cfg.T_base_lidar):
+                    self.cfg.T_base_lidar = T
+                    changed = True
             for i, T in (cameras or {}).items():
                 cam = self.cfg.cameras[i]
+                T = None if T is None else frames.canonical_pose(T)
                 if T is not None and not np.array_equal(T, cam.T_base_camera):
-                    cam.T_base_camera = np.array(T, np.float64)
+                    cam.T_base_camera = T
                     changed = True
         return changed
 
@@ -622,19 +562,10 @@ class DetectionPipeline:
         """
         if not 0 <= index < self.n_cams:
             raise IndexError(f'camera index {index} out of range')
-        stamp = stamp_ns_of(msg)
-        if hasattr(msg, 'format'):
-            intr = self.intrinsics[index]
-            limit = (2 * intr.width, 2 * intr.height) if intr is not None else None
-            img = compressed_to_numpy(msg, max_pixels=self.cfg.max_image_pixels,
-                                      max_size=limit)
-        else:
-            h, w = int(msg.height), int(msg.width)
-            if h * w > self.cfg.max_image_pixels:
-                raise ValueError(f'Image: {w}x{h} exceeds max_image_pixels '
-                                 f'{self.cfg.max_image_pixels}')
-            img = image_to_numpy(msg)
-        return CameraFrame(stamp, _as_rgb8(img))
+        intr = self.intrinsics[index] if hasattr(msg, 'format') else None
+        limit = (2 * intr.width, 2 * intr.height) if intr is not None else None
+        stamp, img = decode_camera_image(msg, self.cfg.max_image_pixels, limit, MIN_IMAGE_SIDE)
+        return CameraFrame(stamp, img)
 
     def on_image(self, index: int, msg) -> Optional[FrameInput]:
         """Image or CompressedImage of camera ``index`` (decoded now; see ``ingest_image``)."""
@@ -754,13 +685,8 @@ class DetectionPipeline:
             return aug
         mode = self.cfg.image_resize
         final = tuple(self.cfg.image_size)
-        if mode == 'fit':
-            r = fit_resize(width, height, final)
-        elif mode == 'preset':
-            r = float(self.cfg.resize_test)
-        else:
-            r = float(mode)
-        aug = augment.ImageAugConfig(final_dim=final, test_resize=r)
+        aug = frames.inference_image_aug(width, height, final, mode, self.cfg.resize_test)
+        r = aug.test_resize
         self._aug_cache[key] = aug
         _, (nw, nh), crop, _, _ = augment.image_aug_params(width, height, aug, False)
         fh, fw = final
@@ -929,11 +855,10 @@ class DetectionPipeline:
             self.stats['pose_failures'] += 1
             reasons.append('no_odometry')
         t_bl = cfg.T_base_lidar
-        t_lb = np.linalg.inv(t_bl)
+        eye = np.eye(4)
         past = []
         max_age = int(cfg.max_sweep_age_s * NS)
         if pose is not None and cfg.sweeps > 0 and not blind:
-            inv_cur = t_lb @ np.linalg.inv(pose)
             for s_stamp, s_pts in reversed(self.sweeps):
                 if len(past) >= cfg.sweeps:
                     break
@@ -942,7 +867,8 @@ class DetectionPipeline:
                 p_past = self._pose(s_stamp)
                 if p_past is None:
                     continue
-                past.append(((stamp - s_stamp) / NS, s_pts, inv_cur @ p_past @ t_bl))
+                past.append((frames.lag_seconds(stamp, s_stamp), s_pts,
+                             frames.sensor_to_sensor(pose, t_bl, p_past, t_bl)))
         if not blind:
             self.sweeps.append((stamp, pts))
         imgs, img_stamps, intrs, c2l, dts = [], [], [], [], []
@@ -954,7 +880,7 @@ class DetectionPipeline:
             dt = None if fr is None else abs(stamp - fr.stamp_ns)
             dts.append(dt)
             ok = fr is not None and intr is not None and dt < delay and not blind
-            static = t_lb @ cam.T_base_camera
+            static = frames.sensor_to_sensor(eye, t_bl, eye, cam.T_base_camera)
             if not ok:
                 if not blind:
                     why = 'no_camera_info' if intr is None else (
@@ -971,7 +897,7 @@ class DetectionPipeline:
                 self._cam_lags.append(fr.arrival_ns - cloud_arrival)
             p_cam = self._pose(fr.stamp_ns) if pose is not None else None
             if p_cam is not None:
-                c2l.append(t_lb @ np.linalg.inv(pose) @ p_cam @ cam.T_base_camera)
+                c2l.append(frames.sensor_to_sensor(pose, t_bl, p_cam, cam.T_base_camera))
             else:
                 c2l.append(static)
             imgs.append(fr.image)
@@ -1139,36 +1065,29 @@ class DetectionPipeline:
 
     # ----------------------------------------------------------------- batch
     def build_batch(self, fr: FrameInput) -> dict:
-        """Build the model batch of docs/INTERFACES.md (B = 1) for a frame."""
+        """Build the model batch of docs/INTERFACES.md (B = 1) for a frame.
+
+        Points, camera matrices and images go through :mod:`scafusion_core.data.frames`, the
+        code the dataset reader runs.
+        """
         import torch
 
         from scafusion_core.data import augment
         cfg = self.cfg
-        chunks = [np.concatenate([fr.points, np.zeros((len(fr.points), 1), np.float32)], 1)]
-        rc = cfg.remove_close
-        for lag, pts, t in fr.past:
-            p = pts
-            if rc:
-                p = p[~((np.abs(p[:, 0]) < rc) & (np.abs(p[:, 1]) < rc))]
-            xyz = p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
-            chunks.append(np.concatenate([xyz.astype(np.float32), p[:, 3:4],
-                                          np.full((len(p), 1), lag, np.float32)], 1))
-        points = np.concatenate(chunks).astype(np.float32)
+        points = frames.merge_sweeps(fr.points, fr.past, cfg.remove_close)
         points = points[augment.range_mask_points(points, cfg.point_cloud_range)]
         fh, fw = cfg.image_size
         n = self.n_cams
         img = torch.zeros(1, n, 3, fh, fw)
         mask = np.array(fr.camera_mask, np.float32)
-        mats = {k: np.tile(np.eye(4), (1, n, 1, 1)) for k in (
-            'camera_intrinsics', 'camera2lidar', 'lidar2camera', 'lidar2image',
-            'img_aug_matrix')}
+        mats = {k: np.tile(np.eye(4), (1, n, 1, 1))
+                for k in frames.CAMERA_MATRIX_KEYS + ('img_aug_matrix',)}
         for i in range(n):
             intr = fr.intrinsics[i]
-            k4 = np.eye(4)
+            k3 = np.eye(3)
             c2l = fr.camera2lidar[i]
             if intr is not None:
                 k3, t_rect_cam, uses_p = camera_projection(intr)
-                k4[:3, :3] = k3
                 if uses_p:
                     c2l = c2l @ np.linalg.inv(t_rect_cam)
                     self.say('info', f'camera {cfg.cameras[i].name}: CameraInfo P carries a '
@@ -1176,29 +1095,23 @@ class DetectionPipeline:
                              'with P and R (rectified stereo image; T_base_camera / the tf '
                              'frame is the pair\'s reference camera, as in ROS CameraInfo)',
                              f'use_p:{i}')
-            l2c = np.linalg.inv(c2l)
-            mats['camera_intrinsics'][0, i] = k4
-            mats['camera2lidar'][0, i] = c2l
-            mats['lidar2camera'][0, i] = l2c
-            mats['lidar2image'][0, i] = k4 @ l2c
+            for k, v in frames.camera_matrices(k3, c2l).items():
+                mats[k][0, i] = v
             done = False
             if fr.images[i] is not None:
                 try:
                     h_i, w_i = fr.images[i].shape[:2]
                     if min(h_i, w_i) < MIN_IMAGE_SIDE:
                         raise ValueError(f'{w_i}x{h_i} image, under {MIN_IMAGE_SIDE} px')
-                    out, m = augment.augment_image(fr.images[i], self.image_aug(i, w_i, h_i),
-                                                   train=False)
-                    img[0, i] = augment.normalize_image(out)
-                    mats['img_aug_matrix'][0, i] = m
+                    img[0, i], mats['img_aug_matrix'][0, i] = frames.camera_image(
+                        fr.images[i], self.image_aug(i, w_i, h_i))
                     done = True
                 except Exception as e:  # noqa: B902 (one bad image masks its camera only)
                     mask[i] = 0.0
                     self.last_error = f'image {cfg.cameras[i].name}: {type(e).__name__}: {e}'
             if not done and intr is not None:
-                r, _, crop, flip, rot = augment.image_aug_params(
-                    intr.width, intr.height, self.image_aug(i, intr.width, intr.height), False)
-                mats['img_aug_matrix'][0, i] = augment.image_aug_matrix(r, crop, flip, rot)
+                mats['img_aug_matrix'][0, i] = frames.image_aug_matrix_only(
+                    intr.width, intr.height, self.image_aug(i, intr.width, intr.height))
         dev = self.device
         batch = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in mats.items()}
         batch['img'] = img.to(dev)
@@ -1271,23 +1184,6 @@ class DetectionPipeline:
         boxes = transform_boxes(dets.boxes, self.cfg.T_base_lidar) if len(dets) else dets.boxes
         return Detections(boxes, dets.scores, dets.labels, dets.class_names, of, dets.stamp_ns,
                           dets.degraded, dict(dets.extras))
-
-
-def _as_rgb8(img: np.ndarray) -> np.ndarray:
-    """Convert a decoded image to RGB uint8 (H, W, 3) (mono replicated, 16-bit scaled)."""
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    if img.ndim != 3 or img.shape[2] != 3:
-        raise ValueError(f'image of shape {img.shape} is not RGB or mono')
-    if img.shape[0] < MIN_IMAGE_SIDE or img.shape[1] < MIN_IMAGE_SIDE:
-        raise ValueError(f'image of {img.shape[1]}x{img.shape[0]} px is smaller than '
-                         f'{MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}')
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        f = np.nan_to_num(img.astype(np.float32))
-        img = np.clip(f * (255.0 if f.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(img)
 
 
 class OutputBuilder:

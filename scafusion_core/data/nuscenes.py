@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from scafusion_core.data import augment
+from scafusion_core.data import frames
 from scafusion_core.data import geometry as geo
 from scafusion_core.data.categories import (CATEGORY_TO_DETECTION, NUSCENES_CAMERAS,
                                             NUSCENES_CLASSES)
@@ -46,12 +47,6 @@ def _load_table(vdir, name, required=True):
             raise FileNotFoundError(p)
         return []
     return json.loads(p.read_text())
-
-
-def _k4(k):
-    m = np.eye(4)
-    m[:3, :3] = np.asarray(k, dtype=np.float64)
-    return m
 
 
 class NuScenesDataset(torch.utils.data.Dataset):
@@ -166,11 +161,13 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return pts
 
     def load_points(self, lidar_sd):
-        """Key sweep + ``self.sweeps`` previous sweeps in the key LiDAR frame ``(P, 5)``."""
-        key = self._load_points(lidar_sd).copy()
-        key[:, 4] = 0.0
-        out = [key]
-        glob2key = geo.inv_transform(self._sensor2global(lidar_sd))
+        """Key sweep + ``self.sweeps`` previous sweeps in the key LiDAR frame ``(P, 5)``.
+
+        Merged by :func:`~scafusion_core.data.frames.merge_sweeps` (the node's code).
+        """
+        key = self._load_points(lidar_sd)
+        ego_key, t_key = self._ego2global(lidar_sd), self._sensor2ego(lidar_sd)
+        past = []
         sd = lidar_sd
         for _ in range(self.sweeps):
             prev = sd.get('prev', '')
@@ -179,15 +176,11 @@ class NuScenesDataset(torch.utils.data.Dataset):
             sd = self.sample_data[prev]
             if not (self.root / sd['filename']).exists():
                 break
-            p = self._load_points(sd).copy()
-            if self.remove_close:
-                p = p[~((np.abs(p[:, 0]) < self.remove_close)
-                        & (np.abs(p[:, 1]) < self.remove_close))]
-            t = glob2key @ self._sensor2global(sd)
-            p[:, :3] = (p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
-            p[:, 4] = (lidar_sd['timestamp'] - sd['timestamp']) * 1e-6
-            out.append(p)
-        return np.concatenate(out)
+            t = frames.sensor_to_sensor(ego_key, t_key, self._ego2global(sd),
+                                        self._sensor2ego(sd))
+            past.append((frames.lag_seconds(lidar_sd['timestamp'] * 1000, sd['timestamp'] * 1000),
+                         self._load_points(sd), t))
+        return frames.merge_sweeps(key, past, self.remove_close)
 
     # ----------------------------------------------------------------- annotations
     def _category_name(self, ann):
@@ -247,8 +240,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         if lidar_sd is None:
             raise KeyError(f'sample {tok} has no LiDAR key frame')
         lidar2ego = self._sensor2ego(lidar_sd)
-        lidar2global = self._sensor2global(lidar_sd)
-        global2lidar = geo.inv_transform(lidar2global)
+        ego2global = self._ego2global(lidar_sd)
         cams, mats = [], {k: [] for k in ('camera_intrinsics', 'camera2ego', 'camera2lidar',
                                           'lidar2camera', 'lidar2image')}
         cam_sds = []
@@ -257,23 +249,22 @@ class NuScenesDataset(torch.utils.data.Dataset):
             if sd is None or not (self.root / sd['filename']).exists():
                 warnings.warn(f'sample {tok}: camera {cam} missing; skipped', stacklevel=2)
                 continue
-            k4 = _k4(self.calib[sd['calibrated_sensor_token']]['camera_intrinsic'])
-            c2l = global2lidar @ self._sensor2global(sd)
-            l2c = geo.inv_transform(c2l)
+            c2l = frames.sensor_to_sensor(ego2global, lidar2ego, self._ego2global(sd),
+                                          self._sensor2ego(sd))
+            m = frames.camera_matrices(
+                self.calib[sd['calibrated_sensor_token']]['camera_intrinsic'], c2l)
             cams.append(cam)
             cam_sds.append(sd)
-            mats['camera_intrinsics'].append(k4)
             mats['camera2ego'].append(self._sensor2ego(sd))
-            mats['camera2lidar'].append(c2l)
-            mats['lidar2camera'].append(l2c)
-            mats['lidar2image'].append(k4 @ l2c)
+            for k in frames.CAMERA_MATRIX_KEYS:
+                mats[k].append(m[k])
         boxes, names, labels = self.load_boxes(tok, lidar_sd)
         scene = self.scene.get(sample['scene_token'], {})
         item = {'sample_token': tok, 'timestamp': sample['timestamp'],
                 'scene_name': scene.get('name', ''), 'lidar_path': str(
                     self.root / lidar_sd['filename']),
                 'image_paths': [str(self.root / sd['filename']) for sd in cam_sds],
-                'cameras': cams, 'lidar2ego': lidar2ego, 'ego2global': self._ego2global(lidar_sd),
+                'cameras': cams, 'lidar2ego': lidar2ego, 'ego2global': ego2global,
                 'gt_boxes': boxes, 'gt_names': names, 'gt_labels': labels,
                 '_lidar_sd': lidar_sd}
         for k, v in mats.items():
@@ -291,13 +282,12 @@ class NuScenesDataset(torch.utils.data.Dataset):
             if bgr is None:
                 raise OSError(f'cannot read {path}')
             if self.load_images:
-                img, m = augment.augment_image(bgr[..., ::-1], self.image_aug, self.train, rng)
-                imgs.append(augment.normalize_image(img))
+                img, m = frames.camera_image(np.ascontiguousarray(bgr[..., ::-1]),
+                                             self.image_aug, self.train, rng)
+                imgs.append(img)
             else:
                 h, w = bgr.shape[:2]
-                r, _, crop, flip, rot = augment.image_aug_params(w, h, self.image_aug,
-                                                                 self.train, rng)
-                m = augment.image_aug_matrix(r, crop, flip, rot)
+                m = frames.image_aug_matrix_only(w, h, self.image_aug, self.train, rng)
             aug_m.append(m)
         item['img_aug_matrix'] = np.asarray(aug_m, dtype=np.float64).reshape(-1, 4, 4)
         fh, fw = self.image_aug.final_dim
