@@ -31,8 +31,13 @@ from typing import Optional
 
 import numpy as np
 
-from scafusion_core.data.categories import default_attribute, YAW_PERIOD_PI_CLASSES
+from msg_adapters.odometry import odometry_to_tq
+from scafusion_core.data import results as res_fmt
+from scafusion_core.data.categories import YAW_PERIOD_PI_CLASSES
+from scafusion_core.data.frames import PoseTrack
+from scafusion_core.progress import Progress
 from scafusion_ros import params as P
+from scafusion_ros.bag2nus import extrinsic, static_tf
 from scafusion_ros.pipeline import (CheckpointMissing, DetectionPipeline, load_model,
                                     OutputBuilder, PipelineConfig, set_threads)
 
@@ -48,44 +53,6 @@ def scene_name_of(bag) -> str:
     return re.sub(r'[^A-Za-z0-9_.-]', '_', Path(bag).name.removesuffix('.mcap'))
 
 
-class _Progress:
-    def __init__(self, total, enabled=True):
-        self.total, self.n, self.enabled = max(int(total), 1), 0, enabled
-        self.t0 = time.monotonic()
-        self._last = 0.0
-
-    def update(self, n=1, extra=''):
-        self.n += n
-        now = time.monotonic()
-        if self.enabled and (now - self._last > 0.5 or self.n >= self.total):
-            self._last = now
-            frac = min(self.n / self.total, 1.0)
-            bar = '#' * int(30 * frac)
-            sys.stderr.write(f'\rreplay [{bar:<30}] {100 * frac:5.1f}% {extra} '
-                             f'{now - self.t0:6.1f}s')
-            sys.stderr.flush()
-
-    def close(self):
-        if self.enabled:
-            sys.stderr.write('\n')
-
-
-def _tf_tree(reader, ts):
-    from scafusion_core.data import bag2nus
-    from scafusion_core.data import geometry as geo
-    tree = bag2nus._TfTree()
-    conns = [c for c in reader.connections if c.topic == '/tf_static']
-    if not conns:  # rosbags reads every topic for connections=[]
-        return None
-    for conn, _, raw in reader.messages(connections=conns):
-        msg = reader.deserialize(raw, conn.msgtype)
-        for tr in msg.transforms:
-            q, v = tr.transform.rotation, tr.transform.translation
-            tree.add(tr.header.frame_id, tr.child_frame_id, geo.transform_matrix(
-                [v.x, v.y, v.z], geo.xyzw_to_wxyz([q.x, q.y, q.z, q.w])))
-    return tree if tree.edges else None
-
-
 def _first(reader, topic):
     conns = [c for c in reader.connections if c.topic == topic]
     if not conns:  # rosbags reads every topic for connections=[]
@@ -93,26 +60,6 @@ def _first(reader, topic):
     for conn, _, raw in reader.messages(connections=conns):
         return reader.deserialize(raw, conn.msgtype)
     return None
-
-
-def _box_global(b, t_glob_lidar):
-    """Lidar box (9,) -> results-format translation / rotation / velocity."""
-    from scafusion_core.data import geometry as geo
-    m = geo.transform_matrix(b[:3], geo.yaw_to_quat(float(b[6])))
-    tr, q = geo.matrix_to_tq(t_glob_lidar @ m)
-    v = t_glob_lidar[:3, :3] @ np.array([b[7], b[8], 0.0])
-    return tr, q, v
-
-
-def _result_box(token, tr, q, v, lwh, name, score, ego, attr=True):
-    speed = float(np.hypot(v[0], v[1]))
-    return {'sample_token': token, 'translation': [round(float(x), 6) for x in tr],
-            'size': [round(float(lwh[1]), 6), round(float(lwh[0]), 6), round(float(lwh[2]), 6)],
-            'rotation': [round(float(x), 8) for x in q],
-            'velocity': [round(float(v[0]), 6), round(float(v[1]), 6)],
-            'ego_translation': [round(float(tr[i] - ego[i]), 6) for i in range(3)],
-            'detection_name': name, 'detection_score': round(float(score), 6),
-            'attribute_name': default_attribute(name, speed) if attr else ''}
 
 
 def _stderr_log(verbose=True):
@@ -139,8 +86,6 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import get_typestore, Stores
 
-    from scafusion_core.data import bag2nus
-    from scafusion_core.data import geometry as geo
     from scafusion_ros import inputs as ins_mod
     from scafusion_ros.pipeline import resolve_device
     log = log or _stderr_log(verbose)
@@ -183,8 +128,9 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
     with contextlib.closing(reader):
         lidar_topic = by_role[('pointcloud', -1)]
         odom_topic = by_role[('odometry', -1)]
-        tree = _tf_tree(reader, ts)
-        if tree is None:
+        tree = static_tf(reader)
+        if not tree.edges:
+            tree = None
             log('info', 'no /tf_static in the bag: extrinsics from the parameters '
                 '(T_base_lidar, cameras.*.T_base_camera)')
         cloud0 = _first(reader, lidar_topic)
@@ -196,17 +142,13 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
             cam_topics[info_t] = ('info', i)
             if tree is not None:
                 info = _first(reader, info_t)
-                if info is not None:
-                    try:
-                        m = tree.lookup(p['base_frame'], str(info.header.frame_id))
-                        p[f'cameras.{cam}.T_base_camera'] = m.reshape(-1).tolist()
-                    except KeyError:
-                        pass
-        if tree is not None:
-            try:
-                p['T_base_lidar'] = tree.lookup(p['base_frame'], lidar_frame).reshape(-1).tolist()
-            except KeyError:
-                pass
+                m = None if info is None else extrinsic(tree, p['base_frame'],
+                                                        str(info.header.frame_id))
+                if m is not None:
+                    p[f'cameras.{cam}.T_base_camera'] = m.reshape(-1).tolist()
+        m = None if tree is None else extrinsic(tree, p['base_frame'], lidar_frame)
+        if m is not None:
+            p['T_base_lidar'] = m.reshape(-1).tolist()
         cfg = PipelineConfig.from_params(p, model.cfg)
 
         def plog(level, text):
@@ -241,7 +183,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         frames = []   # (stamp_ns, Detections lidar frame, degraded)
         forward_ms = []
         wall0 = time.perf_counter()
-        bar = _Progress(reader.message_count, progress)
+        bar = Progress(reader.message_count, 'replay', progress)
 
         def handle(frame, t_ns):
             if key_stamps is not None and keyframes_only and len(key_stamps):
@@ -267,11 +209,8 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
                 msg = reader.deserialize(raw, conn.msgtype)
                 pipe.on_odom(msg)
                 try:
-                    pp, o = msg.pose.pose.position, msg.pose.pose.orientation
-                    odom.append((bag2nus.stamp_ns(msg.header),
-                                 [float(pp.x), float(pp.y), float(pp.z)],
-                                 geo.xyzw_to_wxyz([o.x, o.y, o.z, o.w])))
-                except (AttributeError, TypeError, ValueError):
+                    odom.append(odometry_to_tq(msg))
+                except ValueError:
                     pass
             elif topic == lidar_topic and conn.msgtype == ins_mod.POINTCLOUD2:
                 frame = pipe.on_cloud(reader.deserialize(raw, conn.msgtype))
@@ -301,8 +240,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         warn(f'no odometry on {odom_topic}: results_nusc.json uses the identity ego pose '
              f'(global = {p["base_frame"]} at every frame)')
     results, gt_res = _nusc(frames, odom, gt, scene, t_bl, key_stamps)
-    meta = {'use_camera': True, 'use_lidar': True, 'use_radar': False, 'use_map': False,
-            'use_external': False}
+    meta = dict(res_fmt.META)
     with open(out / 'results_nusc.json', 'w') as f:
         json.dump({'meta': meta, 'results': results}, f, sort_keys=True)
     if gt_res is not None:
@@ -341,17 +279,14 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
 def _nusc(frames, odom, gt, scene, t_bl, key_stamps):
     """Results-format predictions (and GT) in the odometry frame, bag2nus tokens."""
     from scafusion_core.data import bag2nus
-    from scafusion_core.data import geometry as geo
     if not odom:  # identity ego pose (the caller warns)
         odom = [(0, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])]
-    odom.sort(key=lambda r: r[0])
-    st = np.array([r[0] for r in odom], np.int64)
-    tr = np.array([r[1] for r in odom], float)
-    qs = np.array([r[2] for r in odom], float)
+    track = PoseTrack(max_size=max(len(odom), 2), max_extrapolation_ns=2 ** 62)
+    for st, tr, q in odom:   # the ego poses bag2nus writes (PoseTrack over the whole bag)
+        track.add(st, tr, q)
 
     def glob_lidar(ns):
-        t, q = geo.interpolate_pose(st, tr, qs, ns)
-        return geo.transform_matrix(t, q) @ t_bl
+        return track.lookup(ns) @ t_bl
 
     def tok(ns):
         return bag2nus.token(scene, 'sample', int(ns) // 1000)
@@ -368,14 +303,9 @@ def _nusc(frames, odom, gt, scene, t_bl, key_stamps):
                 continue
         m = glob_lidar(stamp)
         ego = (m @ np.linalg.inv(t_bl))[:3, 3]
-        boxes = []
-        order = np.argsort(-dets.scores, kind='stable')[:500]
-        for k in order:
-            b = dets.boxes[k]
-            t, q, v = _box_global(b, m)
-            boxes.append(_result_box(tok(stamp), t, q, v, b[3:6], dets.class_names[
-                dets.labels[k]], dets.scores[k], ego))
-        results[tok(stamp)] = boxes
+        results[tok(stamp)] = res_fmt.detections_to_results(
+            dets, m, ego, score_threshold=-np.inf, sample_token=tok(stamp), max_boxes=500,
+            decimals=6)
     if gt is None:
         return results, None
     gt_res = {}
@@ -386,15 +316,14 @@ def _nusc(frames, odom, gt, scene, t_bl, key_stamps):
         scan_ns = int(frame_stamps[j])
         m = glob_lidar(scan_ns)
         ego = (m @ np.linalg.inv(t_bl))[:3, 3]
-        lst = []
-        for b in kf.get('boxes', []):
-            arr = np.array([*b['center'], *b['size'], b['yaw'], *list(b.get(
-                'velocity', [0.0, 0.0]))[:2]], float)
-            t, q, v = _box_global(arr, m)
-            box = _result_box(tok(scan_ns), t, q, v, arr[3:6], b['class'], -1.0, ego)
+        boxes = kf.get('boxes', [])
+        arr = np.array([[*b['center'], *b['size'], b['yaw'], *list(b.get(
+            'velocity', [0.0, 0.0]))[:2]] for b in boxes], float).reshape(-1, 9)
+        lst = res_fmt.boxes_to_results(arr, [b['class'] for b in boxes], [-1.0] * len(boxes),
+                                       m, ego, tok(scan_ns), decimals=6)
+        for box, b in zip(lst, boxes):
             if b.get('num_lidar_pts') is not None:
                 box['num_pts'] = int(b['num_lidar_pts'])
-            lst.append(box)
         gt_res[tok(scan_ns)] = lst
     results = {k: v for k, v in results.items() if k in gt_res}
     return results, gt_res

@@ -6,7 +6,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from scafusion_core.data import bag2nus
+from scafusion_core.data import bag2nus as nus
+from scafusion_ros import bag2nus
 from test_bag2nus_fixture import boxes_lidar, CAM_XYZ, K, LIDAR_XYZ, make_bag, T0_NS
 
 TABLES = ('attribute', 'calibrated_sensor', 'category', 'ego_pose', 'instance', 'log', 'map',
@@ -157,8 +158,8 @@ def test_interrupted_conversion_leaves_nothing(bags, tmp_path, monkeypatch):
         if len(calls) == 4:
             raise KeyboardInterrupt
         real(path, obj)
-    real = bag2nus._write_json
-    monkeypatch.setattr(bag2nus, '_write_json', boom)
+    real = nus._write_json
+    monkeypatch.setattr(nus, '_write_json', boom)
     with pytest.raises(KeyboardInterrupt):
         bag2nus.convert(bags, tmp_path / 'ds')
     assert list(tmp_path.iterdir()) == []

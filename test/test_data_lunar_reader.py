@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from scafusion_core.data import augment, bag2nus
+from scafusion_core.data import augment
+from scafusion_ros import bag2nus
 from scafusion_core.data.collate import collate
 from scafusion_core.data.nuscenes import NuScenesDataset
 from test_bag2nus_fixture import make_bag

@@ -61,7 +61,7 @@ def _replay(bag, out, model, **kw):
 def test_packet_only_bags_stop_with_one_line(bag, tmp_path, capsys):
     if not bag.exists():
         pytest.skip(f'{bag} absent')
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_ros.replay import main
     assert main([str(bag), '--out', str(tmp_path / 'r'), '--quiet']) == 1
     err = capsys.readouterr().err.strip().splitlines()
@@ -193,7 +193,7 @@ def test_replay_without_tf_static_and_odometry(tmp_path):
 @need_nus
 @pytest.mark.parametrize('style', ['foxglove', 'nuscenes2bag'])
 def test_bag2nus_six_cameras_gives_back_the_tables(nus_bags, style, tmp_path):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_core.data import geometry as geo
     compressed = style == 'foxglove'
     out = tmp_path / 'ds'
@@ -319,7 +319,7 @@ def test_kitti_shipped_model_i_field_scaled_matches_0_255(kitti_bags, tmp_path):
 
 @need_kitti
 def test_bag2nus_kitti_i_field_and_p2(kitti_bags, tmp_path):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_core.data import geometry as geo
     bag = kitti_bags['i']
     (bag / 'ground_truth.json').write_text(json.dumps({'version': 1, 'classes': ['car'],
@@ -393,7 +393,7 @@ def test_cuda_request_falls_back_to_cpu_with_one_warning(monkeypatch):
     (['-p', 'image_resize:=huge'], 'image_resize must be fit, preset or a number'),
 ])
 def test_bad_options_give_one_line_and_exit_1(argv, expect, tmp_path, capsys):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_ros.replay import main
     bag = tmp_path / 'bag'
     bag.mkdir()
@@ -406,8 +406,8 @@ def test_bad_options_give_one_line_and_exit_1(argv, expect, tmp_path, capsys):
 
 
 def test_progress_bar_ends_with_every_frame(capsys):
-    from scafusion_ros.replay import _Progress
-    bar = _Progress(4)
+    from scafusion_core.progress import Progress
+    bar = Progress(4, 'replay')
     for k in range(4):  # replay updates after the message is processed
         bar.update(1, f'{k + 1} frames')
     bar.close()
@@ -455,7 +455,7 @@ def test_live_node_warns_about_inputs_nobody_publishes():
 
 @need_nus
 def test_bag2nus_bad_inputs_one_line(nus_bags, tmp_path, capsys):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     bag = str(nus_bags['foxglove'])
     base = [bag, '--out', str(tmp_path / 'ds'), '-r', '/pc_scan:=/LIDAR_TOP']
     # images found, CameraInfo not (default /rgb_data/camera_info)

@@ -51,7 +51,7 @@ def bag():
 def test_replay_twice_identical_and_tokens_match_bag2nus(bag, tmp_path):
     from rosbags.highlevel import AnyReader
 
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_ros.pipeline import load_model
     from scafusion_ros.replay import replay
     ckpt = model_checkpoint(tmp_path)

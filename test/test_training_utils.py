@@ -47,7 +47,7 @@ def tiny_preset(monkeypatch):
 
 def make_dataroot(root, n_scans=11):
     """Convert one fixture bag (``n_scans // 5 + 1`` samples) into ``root/ds``, split 'train'."""
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from test_bag2nus_fixture import make_bag
     make_bag(root / 'bag', n_scans=n_scans)
     return bag2nus.convert([root / 'bag'], root / 'ds', split='train')

@@ -1,11 +1,10 @@
 """Drive the sensors over one scene and record everything into a rosbag2 + ground truth."""
 import json
 import os
-import sys
-import time
 
 import numpy as np
 
+from scafusion_core.progress import Progress
 from scafusion_core.sim import bag_writer as bw
 from scafusion_core.sim.camera import Camera, CameraConfig
 from scafusion_core.sim.geom import inv_tf, make_tf, quat_from_matrix, rot_zyx, wrap_angle
@@ -16,30 +15,6 @@ T0_NS = 1_700_000_000 * 1_000_000_000       # sim time 0 as a ROS stamp
 ODOM_HZ = 20.0
 KEYFRAME_EVERY = 5                          # 2 Hz ground truth on a 10 Hz LiDAR
 LAT_NS = {'/odom': 2_000_000, '/pc_scan': 100_000_000, '/rgb_data': 30_000_000}
-
-
-class Progress:
-    """A tiny stderr progress bar."""
-
-    def __init__(self, total, label='', enabled=True, stream=None):
-        self.total, self.label, self.enabled = max(int(total), 1), label, enabled
-        self.stream = stream or sys.stderr
-        self.t0 = time.time()
-        self.n = 0
-
-    def update(self, n=1):
-        """Advance by ``n`` and redraw."""
-        self.n += n
-        if not self.enabled:
-            return
-        frac = min(self.n / self.total, 1.0)
-        bar = '#' * int(30 * frac) + '.' * (30 - int(30 * frac))
-        el = time.time() - self.t0
-        eta = el / frac - el if frac > 0 else 0.0
-        self.stream.write(f'\r{self.label} [{bar}] {100 * frac:5.1f}% {el:6.1f}s eta {eta:6.1f}s')
-        if self.n >= self.total:
-            self.stream.write('\n')
-        self.stream.flush()
 
 
 def points_in_box(xyz, center, size, yaw):
@@ -136,6 +111,7 @@ def record(out, seed, duration, width=1900, height=1200, storage='mcap', compres
                 bag.write('/rgb_data', bag_t, msg)
                 bag.write('/rgb_data/camera_info', bag_t, bw.camera_info(stamp, 'camera', cam))
                 bar.update()
+    bar.close()
     k, d, r, p = cam.camera_info_arrays()
     gt = {
         'version': 1, 'classes': ['meteor', 'platform'], 'seed': int(seed),
