@@ -49,239 +49,44 @@ stamps, as BEVFusion's ``sensor2lidar``. Without odometry at the cloud stamp the
 runs, with the current sweep only and static extrinsics, flagged degraded (``no_odometry``).
 """
 from collections import deque
-from dataclasses import dataclass, field
 import threading
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
 from msg_adapters.backend import check_stamp_fields, header_stamp_ns
 from msg_adapters.camera_info import camera_info_to_intrinsics, CameraIntrinsics
-from msg_adapters.hazards import HazardGridConfig, UNKNOWN
 from msg_adapters.image import decode_camera_image
 from msg_adapters.lidar import decode_cloud
-from msg_adapters.markers import MarkerConfig
 from msg_adapters.odometry import odometry_to_tq
 from scafusion_core.data import frames
-from scafusion_core.data.frames import fit_resize, PoseLookupError, PoseTrack  # noqa: F401
+from scafusion_core.data.frames import fit_resize, PoseLookupError, PoseTrack
 from scafusion_core.structures import Detections
+from scafusion_ros import batch as _batch
+from scafusion_ros.batch import camera_projection
+from scafusion_ros import health as _health
+from scafusion_ros.outputs import OutputBuilder
+from scafusion_ros.pipeline_config import CameraSpec, PipelineConfig
+from scafusion_ros.records import (ArrivalRate, CameraFrame, CONFIRM_JUMP, ERROR, FrameInput,
+                                   MAX_PENDING, MIN_IMAGE_SIDE, MODEL_INTENSITY_MAX, NS, OK,
+                                   Pending, Result, TOPICS, valid_points_in_range, WARN)
+from scafusion_ros.runtime import (CheckpointMissing, DEFAULT_WEIGHTS, default_checkpoint,
+                                   load_model, resolve_device, RUNTIMES, set_threads,
+                                   torch_threads)
 from scafusion_ros.sync import ApproxTimeSync
 
-NS = 1_000_000_000
-TOPICS = ('cloud', 'image', 'camera_info', 'odom')
-MIN_IMAGE_SIDE = 8          # px; smaller images are malformed (the resize would be empty)
-MAX_PENDING = 8             # LiDAR-triggered frames waiting for a camera at once
-CONFIRM_JUMP = 3            # consecutive agreeing "future" stamps that confirm a real jump
-OK, WARN, ERROR = 0, 1, 2
-
-# intensity range the shipped presets were trained on (nuScenes LIDAR_TOP, the lunar sim)
-MODEL_INTENSITY_MAX = 255.0
-
-
-def camera_projection(intr: CameraIntrinsics):
-    """``(K (3, 3), T_rect_cam (4, 4), uses_p)`` of one camera.
-
-    With a plain monocular CameraInfo (``P``'s last column zero) this is ``K`` and identity.
-    When ``P`` carries a translation (the second camera of a rectified stereo rig, KITTI's
-    ``P2``), a point ``X`` of the camera frame projects as ``P [R X; 1]`` (ROS CameraInfo):
-    ``P = K' [I | t']`` gives ``K = K'`` and ``T_rect_cam = [R | t']``.
-    """
-    return frames.camera_projection(intr.K, intr.P, intr.R)
-
+# the names this module has always offered (node, replay, tests, bench)
+__all__ = [
+    'ArrivalRate', 'CameraFrame', 'CameraSpec', 'CheckpointMissing', 'CONFIRM_JUMP',
+    'DEFAULT_WEIGHTS', 'default_checkpoint', 'DetectionPipeline', 'ERROR', 'FrameInput',
+    'camera_projection', 'check_stamp_fields', 'fit_resize', 'load_model', 'MAX_PENDING',
+    'MIN_IMAGE_SIDE', 'MODEL_INTENSITY_MAX', 'NS', 'OK', 'OutputBuilder', 'Pending',
+    'PipelineConfig', 'PoseLookupError', 'PoseTrack', 'resolve_device', 'Result', 'RUNTIMES',
+    'set_threads', 'stamp_ns_of', 'TOPICS', 'torch_threads', 'valid_points_in_range', 'WARN',
+]
 
 stamp_ns_of = header_stamp_ns   # the one checked header-stamp conversion (msg_adapters)
-
-
-@dataclass
-class CameraSpec:
-    """One camera of the rig: name and ``T_base_camera`` (4, 4) (optical frame)."""
-
-    name: str
-    T_base_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
-
-
-@dataclass
-class PipelineConfig:
-    """Everything the pipeline needs besides the model (see :mod:`scafusion_ros.params`)."""
-
-    class_names: Sequence[str]
-    cameras: List[CameraSpec] = field(default_factory=lambda: [CameraSpec('front')])
-    image_size: Sequence[int] = (160, 256)
-    resize_test: float = 0.4
-    point_cloud_range: Sequence[float] = (-32.0, -32.0, -5.0, 32.0, 32.0, 3.0)
-    sweeps: int = 0
-    max_sweep_age_s: float = 1.0
-    remove_close: float = 1.0
-    max_camera_lidar_delay_s: float = 0.12
-    score_thresholds: Dict[str, float] = field(default_factory=dict)
-    default_score_threshold: float = 0.3
-    T_base_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
-    base_frame: str = 'base_link'
-    output_frame: str = ''
-    time_jump_tolerance_s: float = 0.5
-    odom_buffer_size: int = 400
-    pose_extrapolation_s: float = 0.15
-    lidar_timeout_s: float = 0.5
-    sync_mode: str = 'lidar_triggered'
-    sync_slop_s: float = 0.06
-    sync_queue_size: int = 5
-    sync_safe: bool = True
-    marker: MarkerConfig = field(default_factory=MarkerConfig)
-    hazard: HazardGridConfig = field(default_factory=HazardGridConfig)
-    intensity_field: str = 'intensity'
-    intensity_scale: float = 1.0
-    image_resize: object = 'fit'     # 'fit', 'preset' or a float (params.resize_mode)
-    n_model_cameras: int = 0         # cameras the model was trained with (0 = unknown)
-    camera_wait_s: float = 0.05
-    lidar_min_points: int = 1
-    max_future_stamp_s: float = 5.0
-    max_image_pixels: int = 4096 * 4096
-    camera_timeout_s: float = 1.0
-
-    @classmethod
-    def from_params(cls, p: dict, model_cfg) -> 'PipelineConfig':
-        """Build from resolved node parameters (:func:`scafusion_ros.params.load`)."""
-        from scafusion_ros import params as P
-        names = tuple(model_cfg.class_names)
-        sweeps = int(p['sweeps'])
-        cams = [CameraSpec(c, P.matrix(p[f'cameras.{c}.T_base_camera'], c))
-                for c in p['cameras.names']]
-        pcr = tuple(float(v) for v in model_cfg.data.point_cloud_range)
-        half = max(abs(v) for v in (pcr[0], pcr[1], pcr[3], pcr[4]))
-        # 0 = from the preset's point-cloud range (a params file inherits the preset's map)
-        size = float(p['hazard.size']) or 2.0 * half
-        sensor_range = float(p['hazard.sensor_range']) or half
-        classes = [c for c in p['hazard.classes'] if c] or None
-        return cls(
-            class_names=names, cameras=cams, image_size=tuple(model_cfg.data.image_size),
-            resize_test=float(model_cfg.data.resize_test),
-            point_cloud_range=tuple(model_cfg.data.point_cloud_range),
-            sweeps=int(model_cfg.data.sweeps) if sweeps < 0 else sweeps,
-            max_sweep_age_s=float(p['max_sweep_age']), remove_close=float(p['remove_close']),
-            max_camera_lidar_delay_s=float(p['max_camera_lidar_delay']),
-            score_thresholds=P.score_thresholds(p, names),
-            default_score_threshold=float(p['score_threshold.default']),
-            T_base_lidar=P.matrix(p['T_base_lidar'], 'T_base_lidar'),
-            base_frame=str(p['base_frame']), output_frame=str(p['output_frame']),
-            time_jump_tolerance_s=float(p['time_jump_tolerance']),
-            odom_buffer_size=int(p['odom_buffer_size']),
-            lidar_timeout_s=float(p['lidar_timeout']), sync_mode=str(p['sync.mode']),
-            sync_slop_s=float(p['sync.slop']), sync_queue_size=int(p['sync.queue_size']),
-            sync_safe=bool(p['sync.safe']),
-            marker=MarkerConfig(lifetime_s=float(p['marker.lifetime']),
-                                mode=str(p['marker.mode'])),
-            hazard=HazardGridConfig(resolution=float(p['hazard.resolution']), size_x=size,
-                                    size_y=size, x_min=-size / 2, y_min=-size / 2,
-                                    inflation_radius=float(p['hazard.inflation_radius']),
-                                    sensor_range=sensor_range,
-                                    min_score=float(p['hazard.min_score']), classes=classes),
-            intensity_field=str(p.get('intensity_field', 'intensity') or ''),
-            intensity_scale=float(p.get('intensity_scale', 1.0)),
-            image_resize=P.resize_mode(p.get('image_resize', 'fit')),
-            n_model_cameras=len(getattr(model_cfg.data, 'cameras', ()) or ()),
-
-            camera_wait_s=float(p['camera_wait']), lidar_min_points=int(p['lidar_min_points']),
-            max_future_stamp_s=float(p['max_future_stamp']),
-            max_image_pixels=int(p['max_image_pixels']),
-            camera_timeout_s=float(p['camera_timeout']))
-
-
-@dataclass
-class CameraFrame:
-    """A decoded camera image (RGB uint8 (H, W, 3)), its stamp and wall arrival time."""
-
-    stamp_ns: int
-    image: np.ndarray
-    arrival_ns: int = 0
-
-
-@dataclass
-class FrameInput:
-    """Everything one inference needs (immutable snapshot taken when the frame triggered)."""
-
-    seq: int
-    stamp_ns: int
-    frame_id: str
-    points: np.ndarray                       # (P, 4) current sweep, lidar frame
-    past: List[tuple]                        # [(lag_s, points (P, 4), T_cur_past (4, 4))]
-    images: List[Optional[np.ndarray]]       # per camera RGB or None (masked)
-    image_stamps: List[Optional[int]]
-    intrinsics: List[Optional[CameraIntrinsics]]
-    camera2lidar: List[np.ndarray]           # (4, 4) per camera
-    camera_mask: np.ndarray                  # (N,)
-    reasons: List[str]                       # why degraded (empty: healthy)
-    arrival_ns: int = 0                      # pipeline clock at trigger
-    arrival_wall: float = 0.0                # time.perf_counter() at trigger
-    epoch: int = 0                           # clear epoch at trigger (see admit)
-    blind: bool = False                      # too few valid points: no model call
-    n_valid: int = 0                         # finite points inside point_cloud_range
-
-    @property
-    def degraded(self) -> bool:
-        """Tell whether a camera was masked, odometry was missing or the LiDAR is blind."""
-        return bool(self.reasons)
-
-
-@dataclass
-class Result:
-    """Output of :meth:`DetectionPipeline.process`."""
-
-    frame: FrameInput
-    detections: Detections           # in the output frame
-    detections_lidar: Detections     # in the cloud frame
-    timings_ms: Dict[str, float]
-    degraded: bool
-    reasons: List[str]
-    # every finite detection in the cloud frame, before the score thresholds: what an
-    # evaluation needs (AP ranks all scores); the published outputs use ``detections``
-    detections_all: Optional[Detections] = None
-    blind: bool = False
-
-
-@dataclass
-class _Pending:
-    """A LiDAR-triggered frame waiting (bounded) for a camera."""
-
-    stamp: int
-    frame_id: str
-    pts: np.ndarray
-    n_valid: int
-    deadline: int
-    arrival_wall: float
-    arrival_ns: int = 0     # watchdog clock at the cloud's arrival
-
-
-class _ArrivalRate:
-    """Arrival rate over a sliding wall-time window: decays to 0 when a topic stops."""
-
-    def __init__(self, window_ns: int = 3 * NS):
-        self.window = int(window_ns)
-        self.t = deque(maxlen=512)
-
-    def add(self, now: int):
-        self.t.append(int(now))
-
-    def rate(self, now: int) -> float:
-        while self.t and self.t[0] < now - self.window:
-            self.t.popleft()
-        if len(self.t) < 2 or now <= self.t[0]:
-            return 0.0
-        return (len(self.t) - 1) * NS / (now - self.t[0])
-
-    def clear(self):
-        self.t.clear()
-
-
-def valid_points_in_range(pts: np.ndarray, pcr) -> int:
-    """Count the finite points inside ``point_cloud_range`` (x, y, z)."""
-    if not len(pts):
-        return 0
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    with np.errstate(invalid='ignore'):
-        m = ((x >= pcr[0]) & (x < pcr[3]) & (y >= pcr[1]) & (y < pcr[4]) & (z >= pcr[2])
-             & (z < pcr[5]))
-    return int(np.count_nonzero(m))
 
 
 class DetectionPipeline:
@@ -342,8 +147,8 @@ class DetectionPipeline:
         self.last_error = ''
         self.last_reasons: List[str] = []
         self.intrinsics: List[Optional[CameraIntrinsics]] = [None] * self.n_cams
-        self.rates = {t: _ArrivalRate() for t in TOPICS}
-        self.cam_rates = [_ArrivalRate() for _ in range(self.n_cams)]
+        self.rates = {t: ArrivalRate() for t in TOPICS}
+        self.cam_rates = [ArrivalRate() for _ in range(self.n_cams)]
         self.newest: Dict[object, int] = {}
         self._future: Dict[object, List[int]] = {}
         self.seq = 0
@@ -363,7 +168,9 @@ class DetectionPipeline:
         self._cam_lags = deque(maxlen=200)   # image arrival - its cloud's arrival (ns)
         self._last_emitted: Optional[tuple] = None   # (cloud stamp, [|dt| per camera])
         self.sync = None
-        self._sync_clouds: Dict[int, _Pending] = {}
+        self._sync_clouds: Dict[int, Pending] = {}
+        self._prev_counts: Optional[dict] = None       # counts at the previous health()
+        self.images = [deque(maxlen=8) for _ in range(self.n_cams)]   # CameraFrame per camera
         self.reset(count=False)
 
     # ----------------------------------------------------------------- state
@@ -408,8 +215,6 @@ class DetectionPipeline:
                 self.sync.reset(0)
         elif topic == 'image':
             idx = range(self.n_cams) if index is None else [index]
-            if not hasattr(self, 'images'):
-                self.images = [deque(maxlen=8) for _ in range(self.n_cams)]
             for i in idx:
                 self.images[i].clear()
                 if self.sync is not None:
@@ -643,14 +448,14 @@ class DetectionPipeline:
                 self._emit(self._make_frame(stamp, frame_id, pts, [None] * self.n_cams,
                                             blind=True, n_valid=n_valid, cloud_arrival=now))
             elif self.sync is not None:
-                self._sync_clouds[stamp] = _Pending(
+                self._sync_clouds[stamp] = Pending(
                     stamp, frame_id, pts, n_valid,
                     now + int(self.cfg.sync_slop_s * NS) + wait, time.perf_counter(), now)
                 out = self.sync.add(0, (stamp, (frame_id, pts)))
                 if out:
                     self._frame_from_set(out)
             else:
-                p = _Pending(stamp, frame_id, pts, n_valid, now + wait, time.perf_counter(), now)
+                p = Pending(stamp, frame_id, pts, n_valid, now + wait, time.perf_counter(), now)
                 if wait > 0 and self._waiting_cams(stamp):
                     self.stats['camera_waits'] += 1
                 self._pending.append(p)
@@ -677,33 +482,8 @@ class DetectionPipeline:
             self.say('info', rng + f' (model: 0-{MODEL_INTENSITY_MAX:.0f})', 'intensity_range')
 
     def image_aug(self, index: int, width: int, height: int):
-        """``ImageAugConfig`` of camera ``index`` for an incoming ``width x height`` image."""
-        from scafusion_core.data import augment
-        key = (index, int(width), int(height))
-        aug = self._aug_cache.get(key)
-        if aug is not None:
-            return aug
-        mode = self.cfg.image_resize
-        final = tuple(self.cfg.image_size)
-        aug = frames.inference_image_aug(width, height, final, mode, self.cfg.resize_test)
-        r = aug.test_resize
-        self._aug_cache[key] = aug
-        _, (nw, nh), crop, _, _ = augment.image_aug_params(width, height, aug, False)
-        fh, fw = final
-        cx0, cy0 = max(crop[0], 0), max(crop[1], 0)
-        cx1, cy1 = min(crop[2], nw), min(crop[3], nh)
-        kept = max(cx1 - cx0, 0) * max(cy1 - cy0, 0) / float(nw * nh)
-        name = self.cfg.cameras[index].name if index < len(self.cfg.cameras) else index
-        text = (f'camera {name}: {width}x{height} image, resize {r:.4g} '
-                f'({mode if isinstance(mode, str) else "fixed"}) to {nw}x{nh}, crop '
-                f'x {crop[0]}..{crop[2]} y {crop[1]}..{crop[3]} -> model input {fw}x{fh} '
-                f'({100 * kept:.0f}% of the image kept)')
-        pad = crop[0] < 0 or crop[1] < 0 or crop[2] > nw or crop[3] > nh
-        self.say('warning' if kept < 0.5 or pad else 'info',
-                 text + ('; padded' if pad else '') + (
-                     '; set image_resize: fit to see the whole image'
-                     if kept < 0.5 and mode != 'fit' else ''), f'resize:{key}')
-        return aug
+        """``ImageAugConfig`` of camera ``index`` for a ``width x height`` image (logged once)."""
+        return _batch.image_aug(self, index, width, height)
 
     def poll(self, now: Optional[int] = None) -> List[FrameInput]:
         """Release every frame whose camera wait (or approximate-mode fallback) expired."""
@@ -785,7 +565,7 @@ class DetectionPipeline:
                 break
             self._finish_pending(self._pending.popleft())
 
-    def _finish_pending(self, p: _Pending):
+    def _finish_pending(self, p: Pending):
         fr = self._make_frame(p.stamp, p.frame_id, p.pts, self._best_images(p.stamp),
                               n_valid=p.n_valid, cloud_arrival=p.arrival_ns)
         fr.arrival_wall = p.arrival_wall
@@ -962,165 +742,21 @@ class DetectionPipeline:
 
     # ----------------------------------------------------------------- health
     def health(self, now: Optional[int] = None, transport: Optional[dict] = None):
-        """``(level, message)`` of the operator's view (OK / WARN / ERROR).
-
-        ERROR: no usable cloud for ``lidar_timeout`` (or never), or the LiDAR is blind. WARN:
-        a camera silent for ``camera_timeout`` or masked in most recent frames, odometry
-        missing, counts (malformed, stamp outliers, resets, process errors, out-of-order
-        stamps, approximate-sync fallbacks) rising since the previous call (late images are
-        only counted: a camera slower than ``camera_wait`` shows as masked frames), clouds
-        lost in transport (``transport``: ``{'cloud_publishers': n, 'loss': fraction}`` from
-        the node). Each call advances the "previous" counts.
-        """
-        now = int(self.wall()) if now is None else int(now)
-        cfg, st = self.cfg, self.stats
-        errors, warns = [], []
-        transport = transport or {}
-        with self._lock:
-            since = self.last_cloud_wall
-            if since is None:
-                msg = 'no point cloud received'
-                if transport.get('cloud_publishers'):
-                    msg += (f' ({transport["cloud_publishers"]} publisher(s) matched: the '
-                            'transport drops the clouds, see docs/transport.md)')
-                errors.append(msg)
-            elif now - since > cfg.lidar_timeout_s * NS:
-                errors.append(f'no point cloud for {(now - since) / NS:.1f} s (lidar timeout)')
-            elif self.blind:
-                errors.append(f'lidar blind: {self.last_n_valid} valid points in range; no '
-                              'hazards seen')
-            for i, cam in enumerate(cfg.cameras):
-                last = self.last_image_wall[i]
-                if last is None:
-                    warns.append(f'camera {cam.name}: no image received')
-                elif now - last > cfg.camera_timeout_s * NS:
-                    warns.append(f'camera {cam.name} silent for {(now - last) / NS:.1f} s')
-                elif self.intrinsics[i] is None:
-                    warns.append(f'camera {cam.name}: no camera_info')
-            if self.recent_masks:
-                m = np.stack(list(self.recent_masks))
-                n = len(m)
-                for i, cam in enumerate(cfg.cameras):
-                    k = int((m[:, i] == 0).sum())
-                    if k * 2 > n and self.last_image_wall[i] is not None and \
-                            now - self.last_image_wall[i] <= cfg.camera_timeout_s * NS:
-                        msg = (f'camera {cam.name} masked in {k}/{n} frames (stamps not '
-                               'within max_camera_lidar_delay')
-                        lags = [x for x in self._cam_lags if x > 0]
-                        if lags and max(lags) > cfg.camera_wait_s * NS:
-                            msg += (f'; images arrive up to {max(lags) / 1e6:.0f} ms after '
-                                    f'their cloud, camera_wait is {cfg.camera_wait_s:g} s')
-                        warns.append(msg + ')')
-                if sum(self.recent_no_odom) * 2 > len(self.recent_no_odom):
-                    warns.append('no odometry at the cloud stamps')
-            counts = {'malformed': sum(st['malformed'].values()),
-                      'stamp outliers': st['stamp_outliers'], 'resets': st['resets'],
-                      'process errors': st['process_errors'],
-                      'out-of-order stamps': st['out_of_order'],
-                      'approximate-sync fallbacks': st['approx_fallbacks']}
-            prev = getattr(self, '_prev_counts', None) or {k: 0 for k in counts}
-            for k, v in counts.items():
-                if v > prev.get(k, 0):
-                    warns.append(f'{k} +{v - prev.get(k, 0)}')
-            self._prev_counts = counts
-            loss = transport.get('loss')
-            if loss is not None and loss > 0.2:
-                warns.append(f'~{100 * loss:.0f}% of the clouds lost in transport (stamp gaps; '
-                             'see docs/transport.md)')
-        if errors:
-            return ERROR, '; '.join(errors + warns)
-        if warns:
-            return WARN, '; '.join(warns)
-        return OK, 'ok'
+        """``(level, message)`` of the operator's view (:func:`scafusion_ros.health.health`)."""
+        return _health.health(self, now, transport)
 
     def camera_lag_ms(self) -> Optional[tuple]:
-        """``(p50, p90)`` in ms of image arrival minus its cloud's arrival (fused or late).
-
-        Positive: the camera arrives after its cloud; the p90 is what ``camera_wait`` needs
-        to be to fuse the matching image (None before any match).
-        """
-        with self._lock:
-            lags = list(self._cam_lags)
-        if not lags:
-            return None
-        p50, p90 = np.percentile(lags, [50, 90]) / 1e6
-        return float(p50), float(p90)
+        """``(p50, p90)`` ms of image arrival minus its cloud's (:mod:`scafusion_ros.health`)."""
+        return _health.camera_lag_ms(self)
 
     def cloud_loss(self) -> Optional[float]:
-        """Fraction of clouds missing between the last 40 received (from their stamp gaps).
-
-        The nominal period is the 10th percentile of the gaps; None with fewer than 6 clouds.
-        """
-        with self._lock:
-            q = list(self._cloud_stamp_hist)
-        if len(q) < 6:
-            return None
-        d = np.diff(q)
-        d = d[d > 0]
-        if len(d) < 5:
-            return None
-        period = float(np.percentile(d, 10))
-        expected = (q[-1] - q[0]) / period
-        return max(0.0, 1.0 - (len(q) - 1) / expected) if expected > 0 else None
+        """Fraction of clouds lost in transport (:func:`scafusion_ros.health.cloud_loss`)."""
+        return _health.cloud_loss(self)
 
     # ----------------------------------------------------------------- batch
     def build_batch(self, fr: FrameInput) -> dict:
-        """Build the model batch of docs/INTERFACES.md (B = 1) for a frame.
-
-        Points, camera matrices and images go through :mod:`scafusion_core.data.frames`, the
-        code the dataset reader runs.
-        """
-        import torch
-
-        from scafusion_core.data import augment
-        cfg = self.cfg
-        points = frames.merge_sweeps(fr.points, fr.past, cfg.remove_close)
-        points = points[augment.range_mask_points(points, cfg.point_cloud_range)]
-        fh, fw = cfg.image_size
-        n = self.n_cams
-        img = torch.zeros(1, n, 3, fh, fw)
-        mask = np.array(fr.camera_mask, np.float32)
-        mats = {k: np.tile(np.eye(4), (1, n, 1, 1))
-                for k in frames.CAMERA_MATRIX_KEYS + ('img_aug_matrix',)}
-        for i in range(n):
-            intr = fr.intrinsics[i]
-            k3 = np.eye(3)
-            c2l = fr.camera2lidar[i]
-            if intr is not None:
-                k3, t_rect_cam, uses_p = camera_projection(intr)
-                if uses_p:
-                    c2l = c2l @ np.linalg.inv(t_rect_cam)
-                    self.say('info', f'camera {cfg.cameras[i].name}: CameraInfo P carries a '
-                             f'translation {np.round(intr.P[:, 3], 4).tolist()}: projecting '
-                             'with P and R (rectified stereo image; T_base_camera / the tf '
-                             'frame is the pair\'s reference camera, as in ROS CameraInfo)',
-                             f'use_p:{i}')
-            for k, v in frames.camera_matrices(k3, c2l).items():
-                mats[k][0, i] = v
-            done = False
-            if fr.images[i] is not None:
-                try:
-                    h_i, w_i = fr.images[i].shape[:2]
-                    if min(h_i, w_i) < MIN_IMAGE_SIDE:
-                        raise ValueError(f'{w_i}x{h_i} image, under {MIN_IMAGE_SIDE} px')
-                    img[0, i], mats['img_aug_matrix'][0, i] = frames.camera_image(
-                        fr.images[i], self.image_aug(i, w_i, h_i))
-                    done = True
-                except Exception as e:  # noqa: B902 (one bad image masks its camera only)
-                    mask[i] = 0.0
-                    self.last_error = f'image {cfg.cameras[i].name}: {type(e).__name__}: {e}'
-            if not done and intr is not None:
-                mats['img_aug_matrix'][0, i] = frames.image_aug_matrix_only(
-                    intr.width, intr.height, self.image_aug(i, intr.width, intr.height))
-        dev = self.device
-        batch = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in mats.items()}
-        batch['img'] = img.to(dev)
-        batch['points'] = [torch.from_numpy(points).to(dev)]
-        batch['lidar_aug_matrix'] = torch.eye(4, device=dev).unsqueeze(0)
-        batch['camera_mask'] = torch.as_tensor(mask, device=dev).view(1, n)
-        batch['metas'] = [{'frame_id': fr.frame_id, 'stamp_ns': fr.stamp_ns,
-                           'timestamp': fr.stamp_ns // 1000}]
-        return batch
+        """Build the model batch of docs/INTERFACES.md (B = 1) (:mod:`scafusion_ros.batch`)."""
+        return _batch.build_batch(self, fr)
 
     # ----------------------------------------------------------------- run
     def process(self, fr: FrameInput) -> Optional[Result]:
@@ -1184,190 +820,3 @@ class DetectionPipeline:
         boxes = transform_boxes(dets.boxes, self.cfg.T_base_lidar) if len(dets) else dets.boxes
         return Detections(boxes, dets.scores, dets.labels, dets.class_names, of, dets.stamp_ns,
                           dets.degraded, dict(dets.extras))
-
-
-class OutputBuilder:
-    """Messages of one :class:`Result` for a backend (rclpy classes or a rosbags typestore).
-
-    ``build`` returns ``{'markers', 'hazard_map', 'objects'}`` (+ ``'detections'``, a
-    ``vision_msgs/Detection3DArray``, when ``detections3d``: the backend must know vision_msgs);
-    ``clear`` the messages that remove every box and empty the table (LiDAR timeout);
-    ``diagnostics`` a ``DiagnosticArray``. The marker state is locked (the worker builds, the
-    timer clears).
-    """
-
-    def __init__(self, cfg: PipelineConfig, backend=None, label_map=None,
-                 detections3d: bool = False):
-        from msg_adapters.backend import get_backend
-        from msg_adapters.markers import MarkerPublisherState
-        self.cfg = cfg
-        self.backend = get_backend(backend)
-        self.markers = MarkerPublisherState(cfg.marker, self.backend)
-        self.label_map = label_map
-        self.detections3d = bool(detections3d)
-        self._lock = threading.Lock()
-
-    def build(self, res: Result) -> dict:
-        """Markers, hazard map and detection table, stamped with the cloud stamp.
-
-        A blind result deletes every box and publishes an all-unknown hazard map.
-        """
-        from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
-        d = res.detections
-        with self._lock:
-            markers = self.markers.clear(d.frame_id, d.stamp_ns) if res.blind else \
-                self.markers.build(d)
-        out = {'markers': markers,
-               'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend,
-                                             fill=UNKNOWN if res.blind else None),
-               'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
-        if self.detections3d:
-            from msg_adapters.vision import detection3d_array_msg
-            out['detections'] = detection3d_array_msg(d, self.backend)
-        return out
-
-    def clear(self, frame_id: str, stamp_ns: int) -> dict:
-        """Messages that delete every box, empty the table and blank the hazard map.
-
-        The map is all unknown (-1): a silent LiDAR has seen nothing, which is not "free".
-        """
-        from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
-        empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
-        with self._lock:
-            markers = self.markers.clear(frame_id, stamp_ns)
-        out = {'markers': markers,
-               'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend,
-                                             fill=UNKNOWN),
-               'objects': detection_table_msg(empty, self.backend, label_map=self.label_map)}
-        if self.detections3d:
-            from msg_adapters.vision import detection3d_array_msg
-            out['detections'] = detection3d_array_msg(empty, self.backend)
-        return out
-
-    def diagnostics(self, pipe: DetectionPipeline, stamp_ns: int, extra: Optional[dict] = None,
-                    timings: Optional[dict] = None, max_ms: float = 5000.0, name: str =
-                    'scafusion_node: detector', transport: Optional[dict] = None):
-        """``diagnostic_msgs/DiagnosticArray`` of the pipeline state (see ``health``)."""
-        be = self.backend
-        st = pipe.stats
-        values = {'model': str(extra.get('model', '')) if extra else '',
-                  'device': str(pipe.device)}
-        for t, hz in pipe.input_rates().items():
-            values[f'rate_{t}_hz'] = f'{hz:.2f}'
-        for t in TOPICS:
-            values[f'malformed_{t}'] = str(st['malformed'][t])
-            values[f'received_{t}'] = str(st['received'][t])
-        for k in ('frames', 'processed', 'degraded', 'masked_cameras', 'pose_failures',
-                  'resets', 'process_errors', 'timeouts', 'stamp_outliers', 'out_of_order',
-                  'blind_frames', 'late_images', 'camera_waits', 'approx_fallbacks',
-                  'stale_results'):
-            values[k] = str(st[k])
-        for k, v in (extra or {}).items():
-            if k != 'model':
-                values[k] = str(v)
-        for k, v in (timings or {}).items():
-            values[f'{k}_ms'] = f'{v:.1f}'
-        values['last_frame_degraded'] = str(bool(pipe.last_reasons)).lower()
-        values['degraded_reasons'] = ','.join(pipe.last_reasons)
-        lag = pipe.camera_lag_ms()
-        values['camera_lag_ms_p50'] = '' if lag is None else f'{lag[0]:.1f}'
-        values['camera_lag_ms_p90'] = '' if lag is None else f'{lag[1]:.1f}'
-        loss = pipe.cloud_loss()
-        tr = dict(transport or {})
-        tr.setdefault('loss', loss)
-        values['cloud_loss_estimate'] = '' if loss is None else f'{loss:.2f}'
-        level, msg = pipe.health(transport=tr)
-        if level < ERROR and timings and timings.get('total', 0.0) > max_ms:
-            slow = f'slow: total {timings["total"]:.0f} ms > {max_ms:.0f} ms'
-            level, msg = WARN, slow if level == OK else f'{msg}; {slow}'
-        kvs = [be.new('diagnostic_msgs/msg/KeyValue', key=k, value=v) for k, v in values.items()]
-        status = be.new('diagnostic_msgs/msg/DiagnosticStatus', name=name, message=msg,
-                        hardware_id='scafusion', values=kvs)
-        # the level is a single byte: set it after construction (a backend would turn
-        # ``bytes`` into an array)
-        status.level = bytes([level]) if be.name == 'rclpy' else level
-        return be.new('diagnostic_msgs/msg/DiagnosticArray', header=be.header('', stamp_ns),
-                      status=[status])
-
-
-DEFAULT_WEIGHTS = 'lunar_lite.safetensors'
-
-
-class CheckpointMissing(FileNotFoundError):
-    """The shipped default checkpoint is absent (and none was given)."""
-
-
-def default_checkpoint() -> str:
-    """Path of the shipped lunar-lite model (``scafusion_core/weights``); error if absent."""
-    from importlib import resources
-    try:
-        path = resources.files('scafusion_core').joinpath('weights', DEFAULT_WEIGHTS)
-    except ModuleNotFoundError:  # pragma: no cover
-        path = None
-    if path is None or not path.is_file():
-        raise CheckpointMissing(
-            f'the default checkpoint scafusion_core/weights/{DEFAULT_WEIGHTS} is not installed; '
-            'pass a deploy checkpoint (--checkpoint / the "checkpoint" parameter), e.g. one '
-            'written by "scafusion export"')
-    return str(path)
-
-
-def resolve_device(device: str, log: Optional[Callable[[str, str], None]] = None) -> str:
-    """``device``, or ``cpu`` (with a warning) when CUDA is asked for but unavailable."""
-    device = str(device or 'cpu')
-    if device.startswith('cuda'):
-        import torch
-        if not torch.cuda.is_available():
-            why = ('this torch is a CPU-only build' if torch.version.cuda is None else
-                   'no CUDA device is visible')
-            if log is not None:
-                log('warning', f'device: {device} requested but {why} (torch '
-                    f'{torch.__version__}): running on cpu; set device: cpu to silence this')
-            return 'cpu'
-    return device
-
-
-def torch_threads() -> int:
-    """Return torch's intra-op thread count (onnxruntime is given the same)."""
-    import torch
-    return torch.get_num_threads()
-
-
-def set_threads(threads: int) -> int:
-    """Use ``threads`` torch CPU threads and return the count in force.
-
-    0 leaves torch's default (one per physical core).
-    """
-    import torch
-    if threads < 0:
-        raise ValueError(f'threads must be >= 0, got {threads}')
-    if threads:
-        torch.set_num_threads(threads)
-    return torch.get_num_threads()
-
-
-RUNTIMES = ('torch', 'onnxruntime')
-
-
-def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = '',
-               runtime: str = 'torch', onnx_dir: str = '', log=print):
-    """Load a deploy checkpoint (default: the shipped one); check its preset if given.
-
-    ``runtime='onnxruntime'`` runs the dense parts on onnxruntime (CPU) from the graphs in
-    ``onnx_dir`` (exported there, or into a cache folder when empty, on first use).
-    """
-    from scafusion_core.deploy import load_deploy
-    if runtime not in RUNTIMES:
-        raise ValueError(f'runtime must be one of {RUNTIMES}, got {runtime!r}')
-    path = checkpoint or default_checkpoint()
-    if runtime == 'onnxruntime':
-        if str(device) != 'cpu':
-            raise ValueError('runtime onnxruntime runs on the CPU; use device cpu')
-        from scafusion_core.onnx_deploy import load_onnx_detector
-        model = load_onnx_detector(path, onnx_dir, torch_threads(), log)
-    else:
-        model = load_deploy(path, device)
-    if preset and model.cfg.name != preset:
-        raise ValueError(f'{path} holds preset {model.cfg.name!r}, parameter preset is '
-                         f'{preset!r}')
-    return model

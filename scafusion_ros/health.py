@@ -1,0 +1,115 @@
+"""Health of the pipeline: the operator's view (OK / WARN / ERROR) and its statistics.
+
+Functions of a :class:`~scafusion_ros.pipeline.DetectionPipeline` (they read its state under
+its lock); the diagnostics message is built by :class:`~scafusion_ros.outputs.OutputBuilder`.
+"""
+from typing import Optional
+
+import numpy as np
+
+from scafusion_ros.records import ERROR, NS, OK, WARN
+
+
+def health(pipe, now: Optional[int] = None, transport: Optional[dict] = None):
+    """``(level, message)`` of the operator's view (OK / WARN / ERROR).
+
+    ERROR: no usable cloud for ``lidar_timeout`` (or never), or the LiDAR is blind. WARN:
+    a camera silent for ``camera_timeout`` or masked in most recent frames, odometry
+    missing, counts (malformed, stamp outliers, resets, process errors, out-of-order
+    stamps, approximate-sync fallbacks) rising since the previous call (late images are
+    only counted: a camera slower than ``camera_wait`` shows as masked frames), clouds
+    lost in transport (``transport``: ``{'cloud_publishers': n, 'loss': fraction}`` from
+    the node). Each call advances the "previous" counts.
+    """
+    now = int(pipe.wall()) if now is None else int(now)
+    cfg, st = pipe.cfg, pipe.stats
+    errors, warns = [], []
+    transport = transport or {}
+    with pipe._lock:
+        since = pipe.last_cloud_wall
+        if since is None:
+            msg = 'no point cloud received'
+            if transport.get('cloud_publishers'):
+                msg += (f' ({transport["cloud_publishers"]} publisher(s) matched: the '
+                        'transport drops the clouds, see docs/transport.md)')
+            errors.append(msg)
+        elif now - since > cfg.lidar_timeout_s * NS:
+            errors.append(f'no point cloud for {(now - since) / NS:.1f} s (lidar timeout)')
+        elif pipe.blind:
+            errors.append(f'lidar blind: {pipe.last_n_valid} valid points in range; no '
+                          'hazards seen')
+        for i, cam in enumerate(cfg.cameras):
+            last = pipe.last_image_wall[i]
+            if last is None:
+                warns.append(f'camera {cam.name}: no image received')
+            elif now - last > cfg.camera_timeout_s * NS:
+                warns.append(f'camera {cam.name} silent for {(now - last) / NS:.1f} s')
+            elif pipe.intrinsics[i] is None:
+                warns.append(f'camera {cam.name}: no camera_info')
+        if pipe.recent_masks:
+            m = np.stack(list(pipe.recent_masks))
+            n = len(m)
+            for i, cam in enumerate(cfg.cameras):
+                k = int((m[:, i] == 0).sum())
+                if k * 2 > n and pipe.last_image_wall[i] is not None and \
+                        now - pipe.last_image_wall[i] <= cfg.camera_timeout_s * NS:
+                    msg = (f'camera {cam.name} masked in {k}/{n} frames (stamps not '
+                           'within max_camera_lidar_delay')
+                    lags = [x for x in pipe._cam_lags if x > 0]
+                    if lags and max(lags) > cfg.camera_wait_s * NS:
+                        msg += (f'; images arrive up to {max(lags) / 1e6:.0f} ms after '
+                                f'their cloud, camera_wait is {cfg.camera_wait_s:g} s')
+                    warns.append(msg + ')')
+            if sum(pipe.recent_no_odom) * 2 > len(pipe.recent_no_odom):
+                warns.append('no odometry at the cloud stamps')
+        counts = {'malformed': sum(st['malformed'].values()),
+                  'stamp outliers': st['stamp_outliers'], 'resets': st['resets'],
+                  'process errors': st['process_errors'],
+                  'out-of-order stamps': st['out_of_order'],
+                  'approximate-sync fallbacks': st['approx_fallbacks']}
+        prev = pipe._prev_counts or {k: 0 for k in counts}
+        for k, v in counts.items():
+            if v > prev.get(k, 0):
+                warns.append(f'{k} +{v - prev.get(k, 0)}')
+        pipe._prev_counts = counts
+        loss = transport.get('loss')
+        if loss is not None and loss > 0.2:
+            warns.append(f'~{100 * loss:.0f}% of the clouds lost in transport (stamp gaps; '
+                         'see docs/transport.md)')
+    if errors:
+        return ERROR, '; '.join(errors + warns)
+    if warns:
+        return WARN, '; '.join(warns)
+    return OK, 'ok'
+
+
+def camera_lag_ms(pipe) -> Optional[tuple]:
+    """``(p50, p90)`` in ms of image arrival minus its cloud's arrival (fused or late).
+
+    Positive: the camera arrives after its cloud; the p90 is what ``camera_wait`` needs
+    to be to fuse the matching image (None before any match).
+    """
+    with pipe._lock:
+        lags = list(pipe._cam_lags)
+    if not lags:
+        return None
+    p50, p90 = np.percentile(lags, [50, 90]) / 1e6
+    return float(p50), float(p90)
+
+
+def cloud_loss(pipe) -> Optional[float]:
+    """Fraction of clouds missing between the last 40 received (from their stamp gaps).
+
+    The nominal period is the 10th percentile of the gaps; None with fewer than 6 clouds.
+    """
+    with pipe._lock:
+        q = list(pipe._cloud_stamp_hist)
+    if len(q) < 6:
+        return None
+    d = np.diff(q)
+    d = d[d > 0]
+    if len(d) < 5:
+        return None
+    period = float(np.percentile(d, 10))
+    expected = (q[-1] - q[0]) / period
+    return max(0.0, 1.0 - (len(q) - 1) / expected) if expected > 0 else None

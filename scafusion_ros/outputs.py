@@ -1,0 +1,117 @@
+"""Output building and diagnostics: a :class:`~scafusion_ros.records.Result` -> messages.
+
+The marker state (:class:`~msg_adapters.markers.MarkerPublisherState`) is shared by the
+worker thread (``build``) and the timer thread (``clear`` on a LiDAR timeout): every access
+holds :attr:`OutputBuilder.marker_lock`.
+"""
+import threading
+from typing import Optional
+
+from msg_adapters.hazards import UNKNOWN
+from scafusion_core.structures import Detections
+from scafusion_ros.pipeline_config import PipelineConfig
+from scafusion_ros.records import ERROR, OK, Result, TOPICS, WARN
+
+
+class OutputBuilder:
+    """Messages of one :class:`Result` for a backend (rclpy classes or a rosbags typestore).
+
+    ``build`` returns ``{'markers', 'hazard_map', 'objects'}`` (+ ``'detections'``, a
+    ``vision_msgs/Detection3DArray``, when ``detections3d``: the backend must know vision_msgs);
+    ``clear`` the messages that remove every box and empty the table (LiDAR timeout);
+    ``diagnostics`` a ``DiagnosticArray``. The marker state is locked (the worker builds, the
+    timer clears).
+    """
+
+    def __init__(self, cfg: PipelineConfig, backend=None, label_map=None,
+                 detections3d: bool = False):
+        from msg_adapters.backend import get_backend
+        from msg_adapters.markers import MarkerPublisherState
+        self.cfg = cfg
+        self.backend = get_backend(backend)
+        self.markers = MarkerPublisherState(cfg.marker, self.backend)
+        self.label_map = label_map
+        self.detections3d = bool(detections3d)
+        self._lock = threading.Lock()
+
+    def build(self, res: Result) -> dict:
+        """Markers, hazard map and detection table, stamped with the cloud stamp.
+
+        A blind result deletes every box and publishes an all-unknown hazard map.
+        """
+        from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
+        d = res.detections
+        with self._lock:
+            markers = self.markers.clear(d.frame_id, d.stamp_ns) if res.blind else \
+                self.markers.build(d)
+        out = {'markers': markers,
+               'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend,
+                                             fill=UNKNOWN if res.blind else None),
+               'objects': detection_table_msg(d, self.backend, label_map=self.label_map)}
+        if self.detections3d:
+            from msg_adapters.vision import detection3d_array_msg
+            out['detections'] = detection3d_array_msg(d, self.backend)
+        return out
+
+    def clear(self, frame_id: str, stamp_ns: int) -> dict:
+        """Messages that delete every box, empty the table and blank the hazard map.
+
+        The map is all unknown (-1): a silent LiDAR has seen nothing, which is not "free".
+        """
+        from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
+        empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
+        with self._lock:
+            markers = self.markers.clear(frame_id, stamp_ns)
+        out = {'markers': markers,
+               'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend,
+                                             fill=UNKNOWN),
+               'objects': detection_table_msg(empty, self.backend, label_map=self.label_map)}
+        if self.detections3d:
+            from msg_adapters.vision import detection3d_array_msg
+            out['detections'] = detection3d_array_msg(empty, self.backend)
+        return out
+
+    def diagnostics(self, pipe, stamp_ns: int, extra: Optional[dict] = None,
+                    timings: Optional[dict] = None, max_ms: float = 5000.0, name: str =
+                    'scafusion_node: detector', transport: Optional[dict] = None):
+        """``diagnostic_msgs/DiagnosticArray`` of the pipeline state (see ``health``)."""
+        be = self.backend
+        st = pipe.stats
+        values = {'model': str(extra.get('model', '')) if extra else '',
+                  'device': str(pipe.device)}
+        for t, hz in pipe.input_rates().items():
+            values[f'rate_{t}_hz'] = f'{hz:.2f}'
+        for t in TOPICS:
+            values[f'malformed_{t}'] = str(st['malformed'][t])
+            values[f'received_{t}'] = str(st['received'][t])
+        for k in ('frames', 'processed', 'degraded', 'masked_cameras', 'pose_failures',
+                  'resets', 'process_errors', 'timeouts', 'stamp_outliers', 'out_of_order',
+                  'blind_frames', 'late_images', 'camera_waits', 'approx_fallbacks',
+                  'stale_results'):
+            values[k] = str(st[k])
+        for k, v in (extra or {}).items():
+            if k != 'model':
+                values[k] = str(v)
+        for k, v in (timings or {}).items():
+            values[f'{k}_ms'] = f'{v:.1f}'
+        values['last_frame_degraded'] = str(bool(pipe.last_reasons)).lower()
+        values['degraded_reasons'] = ','.join(pipe.last_reasons)
+        lag = pipe.camera_lag_ms()
+        values['camera_lag_ms_p50'] = '' if lag is None else f'{lag[0]:.1f}'
+        values['camera_lag_ms_p90'] = '' if lag is None else f'{lag[1]:.1f}'
+        loss = pipe.cloud_loss()
+        tr = dict(transport or {})
+        tr.setdefault('loss', loss)
+        values['cloud_loss_estimate'] = '' if loss is None else f'{loss:.2f}'
+        level, msg = pipe.health(transport=tr)
+        if level < ERROR and timings and timings.get('total', 0.0) > max_ms:
+            slow = f'slow: total {timings["total"]:.0f} ms > {max_ms:.0f} ms'
+            level, msg = WARN, slow if level == OK else f'{msg}; {slow}'
+        kvs = [be.new('diagnostic_msgs/msg/KeyValue', key=k, value=v) for k, v in values.items()]
+        status = be.new('diagnostic_msgs/msg/DiagnosticStatus', name=name, message=msg,
+                        hardware_id='scafusion', values=kvs)
+        # the level is a single byte: set it after construction (a backend would turn
+        # ``bytes`` into an array)
+        status.level = bytes([level]) if be.name == 'rclpy' else level
+        return be.new('diagnostic_msgs/msg/DiagnosticArray', header=be.header('', stamp_ns),
+                      status=[status])

@@ -1,0 +1,102 @@
+"""Parameter mapping: resolved node parameters -> :class:`PipelineConfig` (and the rig)."""
+from dataclasses import dataclass, field
+from typing import Dict, List, Sequence
+
+import numpy as np
+
+from msg_adapters.hazards import HazardGridConfig
+from msg_adapters.markers import MarkerConfig
+
+
+@dataclass
+class CameraSpec:
+    """One camera of the rig: name and ``T_base_camera`` (4, 4) (optical frame)."""
+
+    name: str
+    T_base_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass
+class PipelineConfig:
+    """Everything the pipeline needs besides the model (see :mod:`scafusion_ros.params`)."""
+
+    class_names: Sequence[str]
+    cameras: List[CameraSpec] = field(default_factory=lambda: [CameraSpec('front')])
+    image_size: Sequence[int] = (160, 256)
+    resize_test: float = 0.4
+    point_cloud_range: Sequence[float] = (-32.0, -32.0, -5.0, 32.0, 32.0, 3.0)
+    sweeps: int = 0
+    max_sweep_age_s: float = 1.0
+    remove_close: float = 1.0
+    max_camera_lidar_delay_s: float = 0.12
+    score_thresholds: Dict[str, float] = field(default_factory=dict)
+    default_score_threshold: float = 0.3
+    T_base_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
+    base_frame: str = 'base_link'
+    output_frame: str = ''
+    time_jump_tolerance_s: float = 0.5
+    odom_buffer_size: int = 400
+    pose_extrapolation_s: float = 0.15
+    lidar_timeout_s: float = 0.5
+    sync_mode: str = 'lidar_triggered'
+    sync_slop_s: float = 0.06
+    sync_queue_size: int = 5
+    sync_safe: bool = True
+    marker: MarkerConfig = field(default_factory=MarkerConfig)
+    hazard: HazardGridConfig = field(default_factory=HazardGridConfig)
+    intensity_field: str = 'intensity'
+    intensity_scale: float = 1.0
+    image_resize: object = 'fit'     # 'fit', 'preset' or a float (params.resize_mode)
+    n_model_cameras: int = 0         # cameras the model was trained with (0 = unknown)
+    camera_wait_s: float = 0.05
+    lidar_min_points: int = 1
+    max_future_stamp_s: float = 5.0
+    max_image_pixels: int = 4096 * 4096
+    camera_timeout_s: float = 1.0
+
+    @classmethod
+    def from_params(cls, p: dict, model_cfg) -> 'PipelineConfig':
+        """Build from resolved node parameters (:func:`scafusion_ros.params.load`)."""
+        from scafusion_ros import params as P
+        names = tuple(model_cfg.class_names)
+        sweeps = int(p['sweeps'])
+        cams = [CameraSpec(c, P.matrix(p[f'cameras.{c}.T_base_camera'], c))
+                for c in p['cameras.names']]
+        pcr = tuple(float(v) for v in model_cfg.data.point_cloud_range)
+        half = max(abs(v) for v in (pcr[0], pcr[1], pcr[3], pcr[4]))
+        # 0 = from the preset's point-cloud range (a params file inherits the preset's map)
+        size = float(p['hazard.size']) or 2.0 * half
+        sensor_range = float(p['hazard.sensor_range']) or half
+        classes = [c for c in p['hazard.classes'] if c] or None
+        return cls(
+            class_names=names, cameras=cams, image_size=tuple(model_cfg.data.image_size),
+            resize_test=float(model_cfg.data.resize_test),
+            point_cloud_range=tuple(model_cfg.data.point_cloud_range),
+            sweeps=int(model_cfg.data.sweeps) if sweeps < 0 else sweeps,
+            max_sweep_age_s=float(p['max_sweep_age']), remove_close=float(p['remove_close']),
+            max_camera_lidar_delay_s=float(p['max_camera_lidar_delay']),
+            score_thresholds=P.score_thresholds(p, names),
+            default_score_threshold=float(p['score_threshold.default']),
+            T_base_lidar=P.matrix(p['T_base_lidar'], 'T_base_lidar'),
+            base_frame=str(p['base_frame']), output_frame=str(p['output_frame']),
+            time_jump_tolerance_s=float(p['time_jump_tolerance']),
+            odom_buffer_size=int(p['odom_buffer_size']),
+            lidar_timeout_s=float(p['lidar_timeout']), sync_mode=str(p['sync.mode']),
+            sync_slop_s=float(p['sync.slop']), sync_queue_size=int(p['sync.queue_size']),
+            sync_safe=bool(p['sync.safe']),
+            marker=MarkerConfig(lifetime_s=float(p['marker.lifetime']),
+                                mode=str(p['marker.mode'])),
+            hazard=HazardGridConfig(resolution=float(p['hazard.resolution']), size_x=size,
+                                    size_y=size, x_min=-size / 2, y_min=-size / 2,
+                                    inflation_radius=float(p['hazard.inflation_radius']),
+                                    sensor_range=sensor_range,
+                                    min_score=float(p['hazard.min_score']), classes=classes),
+            intensity_field=str(p.get('intensity_field', 'intensity') or ''),
+            intensity_scale=float(p.get('intensity_scale', 1.0)),
+            image_resize=P.resize_mode(p.get('image_resize', 'fit')),
+            n_model_cameras=len(getattr(model_cfg.data, 'cameras', ()) or ()),
+
+            camera_wait_s=float(p['camera_wait']), lidar_min_points=int(p['lidar_min_points']),
+            max_future_stamp_s=float(p['max_future_stamp']),
+            max_image_pixels=int(p['max_image_pixels']),
+            camera_timeout_s=float(p['camera_timeout']))

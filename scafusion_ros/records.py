@@ -1,0 +1,121 @@
+"""The pipeline's records: decoded camera frames, frame snapshots, results, pending clouds.
+
+:class:`FrameInput` is the immutable snapshot a trigger takes (what one inference needs);
+:class:`Result` what :meth:`~scafusion_ros.pipeline.DetectionPipeline.process` returns. Also
+the constants shared by the node's modules (stamps in ns, topic names, health levels).
+"""
+from collections import deque
+from dataclasses import dataclass
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from msg_adapters.camera_info import CameraIntrinsics
+from scafusion_core.structures import Detections
+
+NS = 1_000_000_000
+TOPICS = ('cloud', 'image', 'camera_info', 'odom')
+MIN_IMAGE_SIDE = 8          # px; smaller images are malformed (the resize would be empty)
+MAX_PENDING = 8             # LiDAR-triggered frames waiting for a camera at once
+CONFIRM_JUMP = 3            # consecutive agreeing "future" stamps that confirm a real jump
+OK, WARN, ERROR = 0, 1, 2
+
+# intensity range the shipped presets were trained on (nuScenes LIDAR_TOP, the lunar sim)
+MODEL_INTENSITY_MAX = 255.0
+
+
+@dataclass
+class CameraFrame:
+    """A decoded camera image (RGB uint8 (H, W, 3)), its stamp and wall arrival time."""
+
+    stamp_ns: int
+    image: np.ndarray
+    arrival_ns: int = 0
+
+
+@dataclass
+class FrameInput:
+    """Everything one inference needs (immutable snapshot taken when the frame triggered)."""
+
+    seq: int
+    stamp_ns: int
+    frame_id: str
+    points: np.ndarray                       # (P, 4) current sweep, lidar frame
+    past: List[tuple]                        # [(lag_s, points (P, 4), T_cur_past (4, 4))]
+    images: List[Optional[np.ndarray]]       # per camera RGB or None (masked)
+    image_stamps: List[Optional[int]]
+    intrinsics: List[Optional[CameraIntrinsics]]
+    camera2lidar: List[np.ndarray]           # (4, 4) per camera
+    camera_mask: np.ndarray                  # (N,)
+    reasons: List[str]                       # why degraded (empty: healthy)
+    arrival_ns: int = 0                      # pipeline clock at trigger
+    arrival_wall: float = 0.0                # time.perf_counter() at trigger
+    epoch: int = 0                           # clear epoch at trigger (see admit)
+    blind: bool = False                      # too few valid points: no model call
+    n_valid: int = 0                         # finite points inside point_cloud_range
+
+    @property
+    def degraded(self) -> bool:
+        """Tell whether a camera was masked, odometry was missing or the LiDAR is blind."""
+        return bool(self.reasons)
+
+
+@dataclass
+class Result:
+    """Output of :meth:`DetectionPipeline.process`."""
+
+    frame: FrameInput
+    detections: Detections           # in the output frame
+    detections_lidar: Detections     # in the cloud frame
+    timings_ms: Dict[str, float]
+    degraded: bool
+    reasons: List[str]
+    # every finite detection in the cloud frame, before the score thresholds: what an
+    # evaluation needs (AP ranks all scores); the published outputs use ``detections``
+    detections_all: Optional[Detections] = None
+    blind: bool = False
+
+
+@dataclass
+class Pending:
+    """A LiDAR-triggered frame waiting (bounded) for a camera."""
+
+    stamp: int
+    frame_id: str
+    pts: np.ndarray
+    n_valid: int
+    deadline: int
+    arrival_wall: float
+    arrival_ns: int = 0     # watchdog clock at the cloud's arrival
+
+
+class ArrivalRate:
+    """Arrival rate over a sliding wall-time window: decays to 0 when a topic stops."""
+
+    def __init__(self, window_ns: int = 3 * NS):
+        self.window = int(window_ns)
+        self.t = deque(maxlen=512)
+
+    def add(self, now: int):
+        self.t.append(int(now))
+
+    def rate(self, now: int) -> float:
+        while self.t and self.t[0] < now - self.window:
+            self.t.popleft()
+        if len(self.t) < 2 or now <= self.t[0]:
+            return 0.0
+        return (len(self.t) - 1) * NS / (now - self.t[0])
+
+    def clear(self):
+        self.t.clear()
+
+
+def valid_points_in_range(pts: np.ndarray, pcr) -> int:
+    """Count the finite points inside ``point_cloud_range`` (x, y, z)."""
+    if not len(pts):
+        return 0
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    with np.errstate(invalid='ignore'):
+        m = ((x >= pcr[0]) & (x < pcr[3]) & (y >= pcr[1]) & (y < pcr[4]) & (z >= pcr[2])
+             & (z < pcr[5]))
+    return int(np.count_nonzero(m))
