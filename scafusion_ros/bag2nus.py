@@ -218,7 +218,7 @@ def read_bag(path, opts=None, warn=_warn) -> nus.BagRecording:
     if 0.0 < hi <= 1.0:
         warn(f'{path.name}: intensity ({fld!r} x {scale:g}) spans 0..{hi:.3g}: a 0-1 '
              'reflectance, but the models are trained on 0-255; set intensity_scale: '
-             f'{255 * scale:g}')
+             f'{float(255 * scale)!r}')
 
     def ext(frame, fallback, what):
         t = extrinsic(tree, base_frame, frame)

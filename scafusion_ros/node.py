@@ -33,6 +33,16 @@ import threading
 import time
 from typing import List, Optional
 
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import OccupancyGrid, Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_msgs.msg import Float64
+from visualization_msgs.msg import MarkerArray
+
 from scafusion_ros import params as P
 from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
                                     PipelineConfig, resolve_device, set_threads)
@@ -68,316 +78,315 @@ def _optional_msg(module: str, name: str):
         return None
 
 
-def make_node_class():
-    """Build the Node subclass lazily so that importing this module needs no rclpy."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    from nav_msgs.msg import OccupancyGrid, Odometry
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-    from rclpy.clock import Clock, ClockType
-    from rclpy.node import Node
-    from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
-    from std_msgs.msg import Float64
-    from visualization_msgs.msg import MarkerArray
+# no wheels on PyPI: built by `make` (interfaces/), system packages on a ROS install
+TFMessage = _optional_msg('tf2_msgs.msg', 'TFMessage')
+Detection3DArray = _optional_msg('vision_msgs.msg', 'Detection3DArray')
 
-    # no wheels on PyPI: built by `make` (interfaces/), system packages on a ROS install
-    TFMessage = _optional_msg('tf2_msgs.msg', 'TFMessage')
-    Detection3DArray = _optional_msg('vision_msgs.msg', 'Detection3DArray')
 
-    class ScafusionNode(Node):
-        """The detector node; ``model`` may be injected (tests), else loaded from params."""
+class ScafusionNode(Node):
+    """The detector node; ``model`` may be injected (tests), else loaded from params.
 
-        def __init__(self, model=None, **kwargs):
-            super().__init__(NODE_NAME, **kwargs)
-            self.p = self._declare_all()
-            P.validate(self.p)
-            self.p['device'] = resolve_device(self.p['device'], self._log)
-            set_threads(int(self.p['threads']))
-            self.model = model if model is not None else load_model(
-                self.p['checkpoint'], self.p['device'], self.p['preset'], self.p['runtime'],
-                self.p['onnx_dir'], log=self.get_logger().info)
-            names = tuple(self.model.cfg.class_names) if hasattr(self.model, 'cfg') else \
-                tuple(getattr(self.model, 'class_names', ()))
-            for c in names:
-                self._declare(P.ParamDef(f'score_threshold.{c}',
-                                         self.p['score_threshold.default'],
-                                         f'score threshold of {c}'))
-            self.cfg = PipelineConfig.from_params(self.p, self.model.cfg)
-            # stamps are checked against the node clock; the watchdog, camera wait and rates
-            # run on the monotonic wall clock (they must work when /clock stops)
-            self.pipeline = DetectionPipeline(
-                self.model, self.cfg, self.p['device'],
-                clock=lambda: self.get_clock().now().nanoseconds, log=self._log,
-                watchdog_clock=time.monotonic_ns)
-            self.outputs = OutputBuilder(self.cfg, detections3d=Detection3DArray is not None)
-            self.tf = TfInput(TfInputConfig.from_params(self.p), self.pipeline)
-            self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
-            self.skipped_no_subscriber = 0
-            self.published = 0
-            self.last_timings = {}
-            self._pub_lock = threading.Lock()
-            self._last_malformed = 0
-            self._setup_io()
-            self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
-            # image decoding runs off the executor thread (newest image per camera wins)
-            self.decoders = [InferenceWorker(lambda m, i=i: self._decode(i, m), None,
-                                             name=f'scafusion-decode-{i}')
-                             for i in range(len(self.cfg.cameras))]
-            steady = Clock(clock_type=ClockType.STEADY_TIME)
-            self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics,
-                              clock=steady)
-            self.create_timer(0.1, self._check_timeout, clock=steady)
-            self.create_timer(0.02, self._poll, clock=steady)
-            self._input_timer = self.create_timer(INPUT_CHECK_S, self._check_inputs_once,
-                                                  clock=steady)
-            self.get_logger().info(
-                f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
-                f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
-                f'{self.cfg.sync_mode}')
+    Callbacks hand messages to :class:`~scafusion_ros.pipeline.DetectionPipeline`; frames go
+    to an :class:`~scafusion_ros.worker.InferenceWorker`; results are published from it.
+    """
 
-        def _log(self, level: str, text: str):
-            """Pipeline / setup messages (intensity range, image resize, device)."""
-            (self.get_logger().warning if level == 'warning' else self.get_logger().info)(text)
+    def __init__(self, model=None, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self.p = self._declare_all()
+        P.validate(self.p)
+        self.p['device'] = resolve_device(self.p['device'], self._log)
+        set_threads(int(self.p['threads']))
+        self.model = model if model is not None else load_model(
+            self.p['checkpoint'], self.p['device'], self.p['preset'], self.p['runtime'],
+            self.p['onnx_dir'], log=self.get_logger().info)
+        names = tuple(self.model.cfg.class_names)
+        for c in names:
+            self.p[f'score_threshold.{c}'] = self._declare(
+                P.score_param_def(c, self.p['score_threshold.default']))
+        self.cfg = PipelineConfig.from_params(self.p, self.model.cfg)
+        # stamps are checked against the node clock; the watchdog, camera wait and rates
+        # run on the monotonic wall clock (they must work when /clock stops)
+        self.pipeline = DetectionPipeline(
+            self.model, self.cfg, self.p['device'],
+            clock=lambda: self.get_clock().now().nanoseconds, log=self._log,
+            watchdog_clock=time.monotonic_ns)
+        self.outputs = OutputBuilder(self.cfg, detections3d=Detection3DArray is not None)
+        self.tf = TfInput(TfInputConfig.from_params(self.p), self.pipeline)
+        self.model_name = f'{self.model.cfg.name} ({self.p["checkpoint"] or "shipped"})'
+        self.skipped_no_subscriber = 0
+        self.published = 0
+        self.last_timings = {}
+        self._pub_lock = threading.Lock()
+        self._last_malformed = 0
+        self._setup_io()
+        self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
+        # image decoding runs off the executor thread (newest image per camera wins)
+        self.decoders = [InferenceWorker(lambda m, i=i: self._decode(i, m), None,
+                                         name=f'scafusion-decode-{i}')
+                         for i in range(len(self.cfg.cameras))]
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(float(self.p['diagnostics.period']), self._publish_diagnostics,
+                          clock=steady)
+        self.create_timer(0.1, self._check_timeout, clock=steady)
+        self.create_timer(0.02, self._poll, clock=steady)
+        self._input_timer = self.create_timer(INPUT_CHECK_S, self._check_inputs_once,
+                                              clock=steady)
+        self.get_logger().info(
+            f'scafusion_node ready: model {self.model_name} on {self.p["device"]}, '
+            f'{len(self.cfg.cameras)} camera(s), sweeps {self.cfg.sweeps}, sync '
+            f'{self.cfg.sync_mode}')
 
-        # ----------------------------------------------------------- parameters
-        def _declare(self, d: P.ParamDef):
-            if not self.has_parameter(d.name):
-                self.declare_parameter(d.name, d.default, ParameterDescriptor(
-                    description=d.description, read_only=d.read_only, dynamic_typing=True))
-            return self.get_parameter(d.name).value
+    def _log(self, level: str, text: str):
+        """Pipeline / setup messages (intensity range, image resize, device)."""
+        (self.get_logger().warning if level == 'warning' else self.get_logger().info)(text)
 
-        def _declare_all(self) -> dict:
-            vals = {d.name: self._declare(d) for d in P.PARAMS}
-            for cam in vals['cameras.names']:
-                for d in P.camera_param_defs(cam):
-                    vals[d.name] = self._declare(d)
-            return P.resolve(vals)
-
-        # ----------------------------------------------------------- I/O
-        def _setup_io(self):
-            sensor, output = _qos()
-            p = self.p
-            sub_ev = SubscriptionEventCallbacks(incompatible_qos=self._sub_incompatible)
-            pub_ev = PublisherEventCallbacks(incompatible_qos=self._pub_incompatible)
-            self.subs = [
-                self.create_subscription(PointCloud2, p['input.pointcloud'], self._on_cloud,
-                                         sensor(1), event_callbacks=sub_ev)]
-            if p['odometry_source'] == 'odom':
-                self.subs.append(self.create_subscription(
-                    Odometry, p['input.odometry'], self._on_odom,
-                    sensor(int(p['odom_qos_depth'])), event_callbacks=sub_ev))
-            compressed = bool(p['use_compressed_images'])
-            for i, cam in enumerate(self.cfg.cameras):
-                topic = p[f'cameras.{cam.name}.image_topic']
-                if compressed:
-                    self.subs.append(self.create_subscription(
-                        CompressedImage, topic + '/compressed',
-                        lambda m, i=i: self._on_image(i, m), sensor(1), event_callbacks=sub_ev))
-                else:
-                    self.subs.append(self.create_subscription(
-                        Image, topic, lambda m, i=i: self._on_image(i, m), sensor(1),
-                        event_callbacks=sub_ev))
-                self.subs.append(self.create_subscription(
-                    CameraInfo, p[f'cameras.{cam.name}.camera_info_topic'],
-                    lambda m, i=i: self._on_info(i, m), sensor(1), event_callbacks=sub_ev))
-            self._setup_tf(sub_ev)      # after the inputs check_inputs() names, in this order
-            self.pub_markers = self.create_publisher(MarkerArray, '~/output/markers', output(5),
-                                                     event_callbacks=pub_ev)
-            self.pub_hazard = self.create_publisher(OccupancyGrid, '~/output/hazard_map',
-                                                    output(1), event_callbacks=pub_ev)
-            self.pub_objects = self.create_publisher(PointCloud2, '~/output/objects', output(1),
-                                                     event_callbacks=pub_ev)
-            self.pub_detections = None
-            if Detection3DArray is not None:
-                self.pub_detections = self.create_publisher(
-                    Detection3DArray, '~/output/detections', output(1), event_callbacks=pub_ev)
-            else:
-                self.get_logger().warning(
-                    'vision_msgs is not importable: ~/output/detections is not published '
-                    '(make builds it into .venv; on ROS 2: ros-jazzy-vision-msgs)')
-            self.pub_debug = {s: self.create_publisher(Float64, f'~/debug/{s}_ms', output(1))
-                              for s in DEBUG_STAGES}
-            self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', output(10))
-
-        def check_inputs(self) -> List[str]:
-            """Warnings for subscribed inputs that nobody publishes (topic, type, a fix)."""
-            from scafusion_ros import inputs as ins_mod
-            odom = [('odometry', -1)] if self.p['odometry_source'] == 'odom' else []
-            roles = [('pointcloud', -1)] + odom + [
-                (r, i) for i in range(len(self.cfg.cameras)) for r in ('image', 'camera_info')]
-            subscribed = [(r, sub.topic_name, i) for (r, i), sub in zip(roles, self.subs)]
-            graph = {t: list(ty) for t, ty in self.get_topic_names_and_types()}
-            return ins_mod.graph_check(self.p, subscribed, graph, self.count_publishers)
-
-        def _check_inputs_once(self):
-            self._input_timer.cancel()
-            for line in self.check_inputs():
-                self.get_logger().warning(line)
-
-        def _setup_tf(self, sub_ev):
-            from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
-                                   ReliabilityPolicy)
-            if not self.p['tf.enabled']:
-                return
-            if TFMessage is None:
-                self.get_logger().error(
-                    'tf.enabled but tf2_msgs is not importable: extrinsics from the parameters'
-                    + (', and no odometry (odometry_source tf)'
-                       if self.p['odometry_source'] == 'tf' else ''))
-                return
-
-            def qos(depth, durability):
-                return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                                  reliability=ReliabilityPolicy.RELIABLE, durability=durability)
-            self.subs.append(self.create_subscription(
-                TFMessage, '/tf_static', lambda m: self._on_tf(m, True),
-                qos(1, DurabilityPolicy.TRANSIENT_LOCAL), event_callbacks=sub_ev))
-            self.subs.append(self.create_subscription(
-                TFMessage, '/tf', lambda m: self._on_tf(m, False),
-                qos(100, DurabilityPolicy.VOLATILE), event_callbacks=sub_ev))
-
-        def _log_tf(self):
-            for level, text in self.tf.take_warnings():
-                (self.get_logger().info if level == 'info' else self.get_logger().warning)(text)
-
-        def _sub_incompatible(self, event):
-            self.get_logger().error(
-                f'incompatible QoS on a subscription (policy {event.last_policy_kind}); '
-                'sensors must be published best-effort or reliable, volatile')
-
-        def _pub_incompatible(self, event):
-            self.get_logger().error(
-                f'incompatible QoS requested by a subscriber of an output (policy '
-                f'{event.last_policy_kind})')
-
-        def _has_subscribers(self) -> bool:
-            return any(pub is not None and pub.get_subscription_count() > 0 for pub in (
-                self.pub_markers, self.pub_hazard, self.pub_objects, self.pub_detections))
-
-        def _after_input(self):
-            n = sum(self.pipeline.stats['malformed'].values())
-            if n != self._last_malformed:
-                self._last_malformed = n
-                self.get_logger().warning(
-                    f'malformed input skipped ({n} so far): {self.pipeline.last_error}',
-                    throttle_duration_sec=5.0)
-
-        def _submit(self, frame):
-            frames = ([frame] if frame is not None else []) + self.pipeline.poll()
-            for fr in frames:
-                if not (self.p['evaluation_mode'] or self._has_subscribers()):
-                    self.skipped_no_subscriber += 1
-                    continue
-                self.worker.submit(fr)
-
-        def _poll(self):
-            self._submit(None)
-
-        # ----------------------------------------------------------- callbacks
-        def _on_cloud(self, msg):
-            self.tf.before_cloud(_frame_id(msg))
-            self._log_tf()
-            self._submit(self.pipeline.on_cloud(msg))
-            self._after_input()
-
-        def _on_image(self, i, msg):
-            self.tf.before_image(i, _frame_id(msg))
-            self._log_tf()
-            self.decoders[i].submit(msg)
-
-        def _decode(self, i, msg):
+    # ----------------------------------------------------------- parameters
+    def _declare(self, d: P.ParamDef):
+        """Declare ``d`` statically typed (type, range, choices from the table in params)."""
+        if not self.has_parameter(d.name):
             try:
-                frame = self.pipeline.decode_image(i, msg)
-            except Exception as e:  # noqa: B902 (malformed: counted, logged, skipped)
-                self.pipeline._bad('image', e)
-                self._after_input()
+                self.declare_parameter(d.name, d.default, P.descriptor(d))
+            except (InvalidParameterTypeException, InvalidParameterValueException) as e:
+                want = f'{d.type} in [{d.range[0]}, {d.range[1]}]' if d.range else d.type
+                raise ValueError(f'parameter {d.name}: {e} (the parameter is {want}; '
+                                 'integers are not doubles: write 255.0, not 255)') from None
+        return self.get_parameter(d.name).value
+
+    def _declare_all(self) -> dict:
+        vals = {d.name: self._declare(d) for d in P.PARAMS}
+        for cam in vals['cameras.names']:
+            for d in P.camera_param_defs(cam):
+                vals[d.name] = self._declare(d)
+        return P.resolve(vals)
+
+    # ----------------------------------------------------------- I/O
+    def _setup_io(self):
+        sensor, output = _qos()
+        p = self.p
+        sub_ev = SubscriptionEventCallbacks(incompatible_qos=self._sub_incompatible)
+        pub_ev = PublisherEventCallbacks(incompatible_qos=self._pub_incompatible)
+        self.subs = [
+            self.create_subscription(PointCloud2, p['input.pointcloud'], self._on_cloud,
+                                     sensor(1), event_callbacks=sub_ev)]
+        if p['odometry_source'] == 'odom':
+            self.subs.append(self.create_subscription(
+                Odometry, p['input.odometry'], self._on_odom,
+                sensor(int(p['odom_qos_depth'])), event_callbacks=sub_ev))
+        compressed = bool(p['use_compressed_images'])
+        for i, cam in enumerate(self.cfg.cameras):
+            topic = p[f'cameras.{cam.name}.image_topic']
+            if compressed:
+                self.subs.append(self.create_subscription(
+                    CompressedImage, topic + '/compressed',
+                    lambda m, i=i: self._on_image(i, m), sensor(1), event_callbacks=sub_ev))
+            else:
+                self.subs.append(self.create_subscription(
+                    Image, topic, lambda m, i=i: self._on_image(i, m), sensor(1),
+                    event_callbacks=sub_ev))
+            self.subs.append(self.create_subscription(
+                CameraInfo, p[f'cameras.{cam.name}.camera_info_topic'],
+                lambda m, i=i: self._on_info(i, m), sensor(1), event_callbacks=sub_ev))
+        self._setup_tf(sub_ev)      # after the inputs check_inputs() names, in this order
+        self.pub_markers = self.create_publisher(MarkerArray, '~/output/markers', output(5),
+                                                 event_callbacks=pub_ev)
+        self.pub_hazard = self.create_publisher(OccupancyGrid, '~/output/hazard_map',
+                                                output(1), event_callbacks=pub_ev)
+        self.pub_objects = self.create_publisher(PointCloud2, '~/output/objects', output(1),
+                                                 event_callbacks=pub_ev)
+        self.pub_detections = None
+        if Detection3DArray is not None:
+            self.pub_detections = self.create_publisher(
+                Detection3DArray, '~/output/detections', output(1), event_callbacks=pub_ev)
+        else:
+            self.get_logger().warning(
+                'vision_msgs is not importable: ~/output/detections is not published '
+                '(make builds it into .venv; on ROS 2: ros-jazzy-vision-msgs)')
+        self.pub_debug = {s: self.create_publisher(Float64, f'~/debug/{s}_ms', output(1))
+                          for s in DEBUG_STAGES}
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', output(10))
+
+    def check_inputs(self) -> List[str]:
+        """Warnings for subscribed inputs that nobody publishes (topic, type, a fix)."""
+        from scafusion_ros import inputs as ins_mod
+        odom = [('odometry', -1)] if self.p['odometry_source'] == 'odom' else []
+        roles = [('pointcloud', -1)] + odom + [
+            (r, i) for i in range(len(self.cfg.cameras)) for r in ('image', 'camera_info')]
+        subscribed = [(r, sub.topic_name, i) for (r, i), sub in zip(roles, self.subs)]
+        graph = {t: list(ty) for t, ty in self.get_topic_names_and_types()}
+        return ins_mod.graph_check(self.p, subscribed, graph, self.count_publishers)
+
+    def _check_inputs_once(self):
+        self._input_timer.cancel()
+        for line in self.check_inputs():
+            self.get_logger().warning(line)
+
+    def _setup_tf(self, sub_ev):
+        from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
+                               ReliabilityPolicy)
+        if not self.p['tf.enabled']:
+            return
+        if TFMessage is None:
+            self.get_logger().error(
+                'tf.enabled but tf2_msgs is not importable: extrinsics from the parameters'
+                + (', and no odometry (odometry_source tf)'
+                   if self.p['odometry_source'] == 'tf' else ''))
+            return
+
+        def qos(depth, durability):
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                              reliability=ReliabilityPolicy.RELIABLE, durability=durability)
+        self.subs.append(self.create_subscription(
+            TFMessage, '/tf_static', lambda m: self._on_tf(m, True),
+            qos(1, DurabilityPolicy.TRANSIENT_LOCAL), event_callbacks=sub_ev))
+        self.subs.append(self.create_subscription(
+            TFMessage, '/tf', lambda m: self._on_tf(m, False),
+            qos(100, DurabilityPolicy.VOLATILE), event_callbacks=sub_ev))
+
+    def _log_tf(self):
+        for level, text in self.tf.take_warnings():
+            (self.get_logger().info if level == 'info' else self.get_logger().warning)(text)
+
+    def _sub_incompatible(self, event):
+        self.get_logger().error(
+            f'incompatible QoS on a subscription (policy {event.last_policy_kind}); '
+            'sensors must be published best-effort or reliable, volatile')
+
+    def _pub_incompatible(self, event):
+        self.get_logger().error(
+            f'incompatible QoS requested by a subscriber of an output (policy '
+            f'{event.last_policy_kind})')
+
+    def _has_subscribers(self) -> bool:
+        return any(pub is not None and pub.get_subscription_count() > 0 for pub in (
+            self.pub_markers, self.pub_hazard, self.pub_objects, self.pub_detections))
+
+    def _after_input(self):
+        n = sum(self.pipeline.stats['malformed'].values())
+        if n != self._last_malformed:
+            self._last_malformed = n
+            self.get_logger().warning(
+                f'malformed input skipped ({n} so far): {self.pipeline.last_error}',
+                throttle_duration_sec=5.0)
+
+    def _submit(self, frame):
+        frames = ([frame] if frame is not None else []) + self.pipeline.poll()
+        for fr in frames:
+            if not (self.p['evaluation_mode'] or self._has_subscribers()):
+                self.skipped_no_subscriber += 1
+                continue
+            self.worker.submit(fr)
+
+    def _poll(self):
+        self._submit(None)
+
+    # ----------------------------------------------------------- callbacks
+    def _on_cloud(self, msg):
+        self.tf.before_cloud(_frame_id(msg))
+        self._log_tf()
+        self._submit(self.pipeline.on_cloud(msg))
+        self._after_input()
+
+    def _on_image(self, i, msg):
+        self.tf.before_image(i, _frame_id(msg))
+        self._log_tf()
+        self.decoders[i].submit(msg)
+
+    def _decode(self, i, msg):
+        try:
+            frame = self.pipeline.decode_image(i, msg)
+        except Exception as e:  # noqa: B902 (malformed: counted, logged, skipped)
+            self.pipeline._bad('image', e)
+            self._after_input()
+            return
+        self._submit(self.pipeline.ingest_image(i, frame))
+        self._after_input()
+
+    def _on_tf(self, msg, static):
+        self.tf.on_tf(msg, static)
+        self._log_tf()
+        self._after_input()
+
+    def _on_info(self, i, msg):
+        self.pipeline.on_camera_info(i, msg)
+        self._after_input()
+
+    def _on_odom(self, msg):
+        self.pipeline.on_odom(msg)
+        self._after_input()
+
+    # ----------------------------------------------------------- outputs
+    def _publish_result(self, res):
+        if res is None:
+            self.get_logger().error(f'frame failed: {self.pipeline.last_error}',
+                                    throttle_duration_sec=1.0)
+            return
+        msgs = self.outputs.build(res)
+        now = self.get_clock().now().nanoseconds
+        timings = dict(res.timings_ms)
+        if now > 0 and now >= res.frame.stamp_ns:
+            timings['pipeline_latency'] = (now - res.frame.stamp_ns) / 1e6
+        self.last_timings = timings
+        with self._pub_lock:
+            # never publish anything older than the last clear or than what went out
+            if not self.pipeline.admit(res.frame):
                 return
-            self._submit(self.pipeline.ingest_image(i, frame))
-            self._after_input()
+            self.pub_markers.publish(msgs['markers'])
+            self.pub_hazard.publish(msgs['hazard_map'])
+            self.pub_objects.publish(msgs['objects'])
+            if self.pub_detections is not None:
+                self.pub_detections.publish(msgs['detections'])
+            for s in DEBUG_STAGES:
+                self.pub_debug[s].publish(Float64(data=float(timings.get(s, 0.0))))
+            self.published += 1
+        if res.degraded:
+            self.get_logger().warning(f'degraded frame: {",".join(res.reasons)}',
+                                      throttle_duration_sec=5.0)
 
-        def _on_tf(self, msg, static):
-            self.tf.on_tf(msg, static)
-            self._log_tf()
-            self._after_input()
+    def diagnostics_extra(self) -> dict:
+        """Node-level values added to /diagnostics."""
+        return {'model': self.model_name, 'dropped': self.worker.dropped,
+                'skipped_no_subscriber': self.skipped_no_subscriber,
+                'published': self.published, 'sync_mode': self.cfg.sync_mode,
+                'worker_errors': self.worker.errors,
+                'image_decode_dropped': sum(d.dropped for d in self.decoders),
+                'transport_profile': os.environ.get(P.PROFILE_ENV, ''),
+                'cloud_publishers': self.subs[0].get_publisher_count(),
+                **self.tf.diagnostics()}
 
-        def _on_info(self, i, msg):
-            self.pipeline.on_camera_info(i, msg)
-            self._after_input()
+    def _publish_diagnostics(self):
+        msg = self.outputs.diagnostics(
+            self.pipeline, max(self.get_clock().now().nanoseconds, 0),
+            self.diagnostics_extra(), self.last_timings,
+            float(self.p['diagnostics.max_processing_time_ms']),
+            transport={'cloud_publishers': self.subs[0].get_publisher_count()})
+        with self._pub_lock:
+            self.pub_diag.publish(msg)
 
-        def _on_odom(self, msg):
-            self.pipeline.on_odom(msg)
-            self._after_input()
-
-        # ----------------------------------------------------------- outputs
-        def _publish_result(self, res):
-            if res is None:
-                self.get_logger().error(f'frame failed: {self.pipeline.last_error}',
-                                        throttle_duration_sec=1.0)
+    def _check_timeout(self):
+        with self._pub_lock:
+            if not self.pipeline.check_timeout():
                 return
-            msgs = self.outputs.build(res)
-            now = self.get_clock().now().nanoseconds
-            timings = dict(res.timings_ms)
-            if now > 0 and now >= res.frame.stamp_ns:
-                timings['pipeline_latency'] = (now - res.frame.stamp_ns) / 1e6
-            self.last_timings = timings
-            with self._pub_lock:
-                # never publish anything older than the last clear or than what went out
-                if not self.pipeline.admit(res.frame):
-                    return
-                self.pub_markers.publish(msgs['markers'])
-                self.pub_hazard.publish(msgs['hazard_map'])
-                self.pub_objects.publish(msgs['objects'])
-                if self.pub_detections is not None:
-                    self.pub_detections.publish(msgs['detections'])
-                for s in DEBUG_STAGES:
-                    self.pub_debug[s].publish(Float64(data=float(timings.get(s, 0.0))))
-                self.published += 1
-            if res.degraded:
-                self.get_logger().warning(f'degraded frame: {",".join(res.reasons)}',
-                                          throttle_duration_sec=5.0)
+            # the epoch moved on: queued and in-flight frames will not be published
+            self.worker.discard_pending()
+            msgs = self.outputs.clear(self.pipeline.clear_frame_id(),
+                                      max(self.get_clock().now().nanoseconds, 0))
+            self.pub_markers.publish(msgs['markers'])
+            self.pub_hazard.publish(msgs['hazard_map'])
+            self.pub_objects.publish(msgs['objects'])
+            if self.pub_detections is not None:
+                self.pub_detections.publish(msgs['detections'])
+        self.get_logger().warning('no point cloud for '
+                                  f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
 
-        def diagnostics_extra(self) -> dict:
-            """Node-level values added to /diagnostics."""
-            return {'model': self.model_name, 'dropped': self.worker.dropped,
-                    'skipped_no_subscriber': self.skipped_no_subscriber,
-                    'published': self.published, 'sync_mode': self.cfg.sync_mode,
-                    'worker_errors': self.worker.errors,
-                    'image_decode_dropped': sum(d.dropped for d in self.decoders),
-                    'transport_profile': os.environ.get(P.PROFILE_ENV, ''),
-                    'cloud_publishers': self.subs[0].get_publisher_count(),
-                    **self.tf.diagnostics()}
+    def shutdown(self, timeout: float = 10.0):
+        """Stop the decoders and the worker (the running frame finishes first)."""
+        for d in self.decoders:
+            d.stop(timeout)
+        self.worker.stop(timeout)
 
-        def _publish_diagnostics(self):
-            msg = self.outputs.diagnostics(
-                self.pipeline, max(self.get_clock().now().nanoseconds, 0),
-                self.diagnostics_extra(), self.last_timings,
-                float(self.p['diagnostics.max_processing_time_ms']),
-                transport={'cloud_publishers': self.subs[0].get_publisher_count()})
-            with self._pub_lock:
-                self.pub_diag.publish(msg)
 
-        def _check_timeout(self):
-            with self._pub_lock:
-                if not self.pipeline.check_timeout():
-                    return
-                # the epoch moved on: queued and in-flight frames will not be published
-                self.worker.discard_pending()
-                msgs = self.outputs.clear(self.pipeline.clear_frame_id(),
-                                          max(self.get_clock().now().nanoseconds, 0))
-                self.pub_markers.publish(msgs['markers'])
-                self.pub_hazard.publish(msgs['hazard_map'])
-                self.pub_objects.publish(msgs['objects'])
-                if self.pub_detections is not None:
-                    self.pub_detections.publish(msgs['detections'])
-            self.get_logger().warning('no point cloud for '
-                                      f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
-
-        def shutdown(self, timeout: float = 10.0):
-            """Stop the decoders and the worker (the running frame finishes first)."""
-            for d in self.decoders:
-                d.stop(timeout)
-            self.worker.stop(timeout)
-
+def make_node_class():
+    """Return :class:`ScafusionNode` (kept for callers of the former class factory)."""
     return ScafusionNode
 
 
@@ -474,7 +483,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     executor = None
     rc = 0
     try:
-        node = make_node_class()()
+        node = ScafusionNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():

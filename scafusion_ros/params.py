@@ -12,9 +12,9 @@ Per-class score thresholds are ``score_threshold.<class>`` with ``score_threshol
 for the other classes. ``use_sim_time`` is rclpy's own parameter (set it in the YAML or on the
 command line); it is not declared here.
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -23,14 +23,49 @@ SYNC_MODES = ('lidar_triggered', 'approximate')
 DEVICES = ('cpu', 'cuda')
 
 
+TYPES = ('bool', 'integer', 'double', 'string', 'string_array', 'double_array')
+
+
 @dataclass(frozen=True)
 class ParamDef:
-    """One parameter: dotted name, default, description, read-only (geometry / model)."""
+    """One parameter: name, default, description, read-only, type, range, choices.
+
+    ``type`` (one of :data:`TYPES`) is inferred from the default when empty; ``range``
+    ``(lo, hi)`` (inclusive) bounds a number, ``choices`` a string. The node declares each
+    parameter statically typed with these (:func:`descriptor`), the offline tools check
+    values with :func:`check_types`, the README's parameter reference is :func:`reference`.
+    """
 
     name: str
     default: Any
     description: str
     read_only: bool = False
+    type: str = ''
+    range: Optional[Tuple[float, float]] = None
+    choices: Tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not self.type:
+            object.__setattr__(self, 'type', _infer_type(self.default))
+        if self.type not in TYPES:
+            raise ValueError(f'{self.name}: unknown parameter type {self.type!r}')
+
+
+def _infer_type(value) -> str:
+    if isinstance(value, bool):
+        return 'bool'
+    if isinstance(value, int):
+        return 'integer'
+    if isinstance(value, float):
+        return 'double'
+    if isinstance(value, str):
+        return 'string'
+    if isinstance(value, (list, tuple)) and value and all(isinstance(v, str) for v in value):
+        return 'string_array'
+    if isinstance(value, (list, tuple)) and value and all(
+            isinstance(v, float) for v in value):
+        return 'double_array'
+    raise ValueError(f'cannot infer a parameter type from {value!r}')
 
 
 PARAMS: List[ParamDef] = [
@@ -132,7 +167,32 @@ PARAMS: List[ParamDef] = [
              'large shared-memory profile for full 32/128-beam clouds) or "" (middleware '
              'defaults); read before the node starts (scafusion node)', True),
 ]
+# types other than the default's, ranges (inclusive) and choices of the table above
+CONSTRAINTS: Dict[str, Dict[str, Any]] = {
+    'image_resize': {'choices': ('fit', 'preset', '<number>')},
+    'runtime': {'choices': ('torch', 'onnxruntime')},
+    'threads': {'range': (0, 1024)},
+    'score_threshold.default': {'range': (0.0, 1.0)},
+    'max_camera_lidar_delay': {'range': (0.0, 10.0)},
+    'sweeps': {'range': (-1, 100)},
+    'max_sweep_age': {'range': (0.0, 60.0)},
+    'remove_close': {'range': (0.0, 100.0)},
+    'odometry_source': {'choices': ('odom', 'tf')},
+    'marker.mode': {'choices': ('replace', 'deleteall')},
+    'hazard.min_score': {'range': (0.0, 1.0)},
+    'sync.mode': {'choices': SYNC_MODES},
+    'camera_wait': {'range': (0.0, 1.0)},
+    'lidar_min_points': {'range': (0, 2 ** 31 - 1)},
+    'odom_buffer_size': {'range': (2, 1_000_000)},
+}
+PARAMS = [replace(d, **CONSTRAINTS.get(d.name, {})) for d in PARAMS]
 PARAM_BY_NAME = {p.name: p for p in PARAMS}
+
+
+def score_param_def(class_name: str, default: float) -> ParamDef:
+    """``score_threshold.<class>`` (declared once the model's classes are known)."""
+    return ParamDef(f'score_threshold.{class_name}', float(default),
+                    f'score threshold of {class_name}', range=(0.0, 1.0))
 
 
 def camera_param_defs(name: str) -> List[ParamDef]:
@@ -195,15 +255,118 @@ def read_yaml(path: str, node_name: str = 'scafusion_node') -> Dict[str, Any]:
     return out
 
 
+_PY_TYPES = {'bool': 'a boolean', 'integer': 'an integer', 'double': 'a double (write 1.0, '
+             'not 1)', 'string': 'a string', 'string_array': 'a list of strings',
+             'double_array': 'a list of doubles (write 1.0, not 1)'}
+
+
+def _has_type(value, kind: str) -> bool:
+    if kind == 'bool':
+        return isinstance(value, bool)
+    if kind == 'integer':
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == 'double':
+        return isinstance(value, float)
+    if kind == 'string':
+        return isinstance(value, str)
+    item = {'string_array': 'string', 'double_array': 'double'}[kind]
+    return isinstance(value, (list, tuple)) and all(_has_type(v, item) for v in value)
+
+
+def check_value(d: ParamDef, value) -> None:
+    """Raise ValueError unless ``value`` has ``d``'s type and lies in its range.
+
+    The node's declarations are statically typed (:func:`descriptor`), so rclpy refuses the
+    same values; the offline tools (replay, bag2nus) check with this function.
+    """
+    if not _has_type(value, d.type):
+        raise ValueError(f'parameter {d.name} must be {_PY_TYPES[d.type]}, got '
+                         f'{type(value).__name__} {value!r}')
+    if d.range is not None and not d.range[0] <= value <= d.range[1]:
+        raise ValueError(f'parameter {d.name} must lie in [{d.range[0]}, {d.range[1]}], got '
+                         f'{value!r}')
+
+
+def definitions(values: Dict[str, Any]) -> Dict[str, ParamDef]:
+    """Every definition that applies to ``values`` (global, per camera, per class)."""
+    defs = dict(PARAM_BY_NAME)
+    for cam in values.get('cameras.names', PARAM_BY_NAME['cameras.names'].default):
+        defs.update({d.name: d for d in camera_param_defs(cam)})
+    default = values.get('score_threshold.default', 0.3)
+    for name in values:
+        if name.startswith('score_threshold.') and name not in defs:
+            defs[name] = score_param_def(name.split('.', 1)[1], default)
+    return defs
+
+
 def resolve(values: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    """Defaults + ``values`` (dotted names) with the per-camera defaults filled in."""
+    """Defaults + ``values`` (dotted names) with the per-camera defaults filled in.
+
+    Known names are type- and range-checked (:func:`check_value`; ValueError).
+    """
     values = dict(values or {})
+    defs = definitions(values)
+    for name, v in values.items():
+        if name in defs:
+            check_value(defs[name], v)
     out = {p.name: p.default for p in PARAMS}
     out.update(values)
     for cam in out['cameras.names']:
         for p in camera_param_defs(cam):
             out.setdefault(p.name, p.default)
     return out
+
+
+def descriptor(d: ParamDef):
+    """``rcl_interfaces/ParameterDescriptor`` of ``d``: type, range, choices, read-only."""
+    from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                    ParameterType)
+    kind = {'bool': ParameterType.PARAMETER_BOOL, 'integer': ParameterType.PARAMETER_INTEGER,
+            'double': ParameterType.PARAMETER_DOUBLE, 'string': ParameterType.PARAMETER_STRING,
+            'string_array': ParameterType.PARAMETER_STRING_ARRAY,
+            'double_array': ParameterType.PARAMETER_DOUBLE_ARRAY}[d.type]
+    desc = ParameterDescriptor(name=d.name, type=kind, description=d.description,
+                               read_only=d.read_only)
+    if d.choices:
+        desc.additional_constraints = 'one of: ' + ', '.join(d.choices)
+    if d.range is not None and d.type == 'double':
+        desc.floating_point_range = [FloatingPointRange(
+            from_value=float(d.range[0]), to_value=float(d.range[1]), step=0.0)]
+    elif d.range is not None and d.type == 'integer':
+        desc.integer_range = [IntegerRange(from_value=int(d.range[0]),
+                                           to_value=int(d.range[1]), step=1)]
+    return desc
+
+
+README_BEGIN = '<!-- parameter reference: generated by python -m scafusion_ros.params -->'
+README_END = '<!-- end of the parameter reference -->'
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (list, tuple)):
+        if len(v) == 16 and all(isinstance(x, float) for x in v):
+            return 'identity' if list(v) == IDENTITY16 else '16 floats'
+        return '[' + ', '.join(repr(x) for x in v) + ']'
+    return repr(v) if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else str(v)
+
+
+def reference() -> str:
+    """The README's parameter reference (markdown), generated from the table."""
+    rows = ['| parameter | type | default | range / choices | description |',
+            '|---|---|---|---|---|']
+    defs = list(PARAMS) + [score_param_def('<class>', 0.3)] + camera_param_defs('<c>')
+    for d in defs:
+        lim = (f'[{d.range[0]}, {d.range[1]}]' if d.range is not None else
+               ', '.join(d.choices))
+        text = d.description.replace('|', '/') + (' (read-only)' if d.read_only else '')
+        rows.append(f'| `{d.name}` | {d.type} | `{_fmt(d.default)}` | {lim} | {text} |')
+    return '\n'.join([README_BEGIN, ''] + rows + ['', README_END])
+
+
+def readme_with_reference(text: str) -> str:
+    """``text`` (the README) with its generated parameter reference replaced."""
+    a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+    return text[:a] + reference() + text[b:]
 
 
 def load(path: Optional[str] = None, overrides: Optional[Dict[str, Any]] = None
@@ -276,3 +439,24 @@ def score_thresholds(p: Dict[str, Any], class_names) -> Dict[str, float]:
     """Per-class thresholds ``{class: score}`` from ``score_threshold.*``."""
     default = float(p.get('score_threshold.default', 0.3))
     return {c: float(p.get(f'score_threshold.{c}', default)) for c in class_names}
+
+
+def main(argv=None) -> int:
+    """Rewrite the README's parameter reference (``--check``: exit 1 when it is stale)."""
+    import argparse
+    from pathlib import Path
+    ap = argparse.ArgumentParser(description='the README parameter reference of the node')
+    ap.add_argument('--readme', default=str(Path(__file__).resolve().parents[1] / 'README.md'))
+    ap.add_argument('--check', action='store_true', help='only check, write nothing')
+    args = ap.parse_args(argv)
+    path = Path(args.readme)
+    old = path.read_text()
+    new = readme_with_reference(old)
+    if args.check:
+        return int(new != old)
+    path.write_text(new)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -473,11 +473,11 @@ class DetectionPipeline:
         if 0.0 < hi <= 1.0:
             self.say('warning', f'{rng}: this looks like a 0-1 reflectance but the model '
                      f'expects 0-{MODEL_INTENSITY_MAX:.0f}; set intensity_scale: '
-                     f'{MODEL_INTENSITY_MAX * scale:g}', 'intensity_range')
+                     f'{float(MODEL_INTENSITY_MAX * scale)!r}', 'intensity_range')
         elif p99 > 1.5 * MODEL_INTENSITY_MAX:
             self.say('warning', f'{rng} (99th percentile {p99:.4g}): the model expects '
                      f'0-{MODEL_INTENSITY_MAX:.0f}; set intensity_scale: '
-                     f'{MODEL_INTENSITY_MAX * scale / hi:.3g}', 'intensity_range')
+                     f'{float(f"{MODEL_INTENSITY_MAX * scale / hi:.3g}")!r}', 'intensity_range')
         else:
             self.say('info', rng + f' (model: 0-{MODEL_INTENSITY_MAX:.0f})', 'intensity_range')
 
@@ -774,8 +774,7 @@ class DetectionPipeline:
             self.stats['degraded'] += 1
             zero = {k: 0.0 for k in ('preprocess', 'inference', 'postprocess', 'total')}
             zero['pipeline_latency'] = (time.perf_counter() - fr.arrival_wall) * 1e3
-            return Result(fr, self.to_output_frame(empty), empty, zero, True,
-                          list(fr.reasons), empty, blind=True)
+            return Result(fr, self.to_output_frame(empty), empty, zero, empty, blind=True)
         try:
             batch = self.build_batch(fr)
             t1 = time.perf_counter()
@@ -784,11 +783,9 @@ class DetectionPipeline:
             if str(self.device).startswith('cuda'):
                 torch.cuda.synchronize()
             t2 = time.perf_counter()
-            reasons = list(fr.reasons)
             masked = [c.name for i, c in enumerate(self.cfg.cameras)
                       if fr.camera_mask[i] and not float(batch['camera_mask'][0, i])]
-            reasons += [f'bad_image:{n}' for n in masked]
-            degraded = bool(reasons)
+            degraded = bool(fr.reasons or masked)
             dets = Detections(dets.boxes, dets.scores, dets.labels, dets.class_names,
                               fr.frame_id, fr.stamp_ns, degraded).finite()
             thr = {c: self.cfg.score_thresholds.get(c, self.cfg.default_score_threshold)
@@ -806,7 +803,7 @@ class DetectionPipeline:
         timings = {'preprocess': (t1 - t0) * 1e3, 'inference': (t2 - t1) * 1e3,
                    'postprocess': (t3 - t2) * 1e3, 'total': (t3 - t0) * 1e3,
                    'pipeline_latency': (t3 - fr.arrival_wall) * 1e3}
-        return Result(fr, out, dets, timings, degraded, reasons, dets_all)
+        return Result(fr, out, dets, timings, dets_all, bad_images=masked)
 
     def to_output_frame(self, dets: Detections) -> Detections:
         """Move lidar-frame detections into ``output_frame`` (the cloud frame or the base)."""

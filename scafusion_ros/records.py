@@ -5,7 +5,7 @@
 the constants shared by the node's modules (stamps in ns, topic names, health levels).
 """
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
 import numpy as np
@@ -68,12 +68,21 @@ class Result:
     detections: Detections           # in the output frame
     detections_lidar: Detections     # in the cloud frame
     timings_ms: Dict[str, float]
-    degraded: bool
-    reasons: List[str]
     # every finite detection in the cloud frame, before the score thresholds: what an
     # evaluation needs (AP ranks all scores); the published outputs use ``detections``
     detections_all: Optional[Detections] = None
     blind: bool = False
+    bad_images: List[str] = field(default_factory=list)   # cameras masked by a bad image
+
+    @property
+    def reasons(self) -> List[str]:
+        """Why degraded: the frame's reasons plus ``bad_image:<camera>`` (empty: healthy)."""
+        return list(self.frame.reasons) + [f'bad_image:{n}' for n in self.bad_images]
+
+    @property
+    def degraded(self) -> bool:
+        """Tell whether :attr:`reasons` is not empty."""
+        return bool(self.frame.reasons or self.bad_images)
 
 
 @dataclass

@@ -264,7 +264,7 @@ def test_kitti_p2_projection_and_intensity_field(kitti_bags, tmp_path):
     import torch
     model = CaptureModel('lunar-lite')
     s, msgs = _replay(kitti_bags['i'], tmp_path / 'r', model, remaps=R.KITTI_REMAPS,
-                      params=['intensity_field:=i', 'intensity_scale:=255'])
+                      params=['intensity_field:=i', 'intensity_scale:=255.0'])
     b = model.batches[0]
     assert b['camera_mask'].tolist() == [[1.0]]
     assert any('CameraInfo P carries a translation' in t for _, t in msgs)
@@ -289,7 +289,7 @@ def test_kitti_p2_projection_and_intensity_field(kitti_bags, tmp_path):
     s2, _ = _replay(kitti_bags['i'], tmp_path / 'r2', CaptureModel('lunar-lite'),
                     remaps=R.KITTI_REMAPS, params=['intensity_field:=i'])
     w = [x for x in s2['warnings'] if 'intensity' in x]
-    assert len(w) == 1 and 'set intensity_scale: 255' in w[0]
+    assert len(w) == 1 and 'set intensity_scale: 255.0' in w[0]
     # the default field name: kitti2bag's i is not found
     s3, _ = _replay(kitti_bags['i'], tmp_path / 'r3', CaptureModel('lunar-lite'),
                     remaps=R.KITTI_REMAPS)
@@ -304,7 +304,8 @@ def test_kitti_shipped_model_i_field_scaled_matches_0_255(kitti_bags, tmp_path):
     from scafusion_ros.pipeline import load_model
     model = load_model()
     a, _ = _replay(kitti_bags['i'], tmp_path / 'a', model, remaps=R.KITTI_REMAPS,
-                   params=['intensity_field:=i', 'intensity_scale:=255'], write_bag=False)
+                   params=['intensity_field:=i', 'intensity_scale:=255.0'],
+                   write_bag=False)
     b, _ = _replay(kitti_bags['255'], tmp_path / 'b', model, remaps=R.KITTI_REMAPS,
                    write_bag=False)
 
@@ -326,7 +327,7 @@ def test_bag2nus_kitti_i_field_and_p2(kitti_bags, tmp_path):
                                                        'keyframes': [{'stamp_ns': R.KITTI_T0,
                                                                       'boxes': []}]}))
     argv = [str(bag), '--out', str(tmp_path / 'ds'), '--version', 'v1.0-kitti',
-            '-p', 'intensity_field:=i', '-p', 'intensity_scale:=255']
+            '-p', 'intensity_field:=i', '-p', 'intensity_scale:=255.0']
     for r in R.KITTI_REMAPS:
         argv += ['-r', r]
     assert bag2nus.main(argv) == 0
@@ -389,7 +390,7 @@ def test_cuda_request_falls_back_to_cpu_with_one_warning(monkeypatch):
 @pytest.mark.parametrize('argv, expect', [
     (['-r', '/pc_scan'], "remap '/pc_scan': expected FROM:=TO"),
     (['-p', 'intensity_scal:=255'], 'unknown parameter(s) intensity_scal'),
-    (['-p', 'intensity_scale:=0'], 'intensity_scale must be a number > 0'),
+    (['-p', 'intensity_scale:=0.0'], 'intensity_scale must be a number > 0'),
     (['-p', 'image_resize:=huge'], 'image_resize must be fit, preset or a number'),
 ])
 def test_bad_options_give_one_line_and_exit_1(argv, expect, tmp_path, capsys):
