@@ -29,7 +29,7 @@ scafusion_node:
       meteor: 0.3
       platform: 0.3
     max_camera_lidar_delay: 0.12    # s; older camera frames are masked (output degraded)
-    sweeps: -1                      # past sweeps merged; -1 = the preset's (lunar-lite: 2)
+    sweeps: -1                      # past sweeps merged; -1 = the preset's (lunar-lite: 1)
     max_sweep_age: 1.0              # s
     remove_close: 1.0               # m
     T_base_lidar: [1.0, 0.0, 0.0, 0.0,

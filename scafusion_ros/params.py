@@ -76,11 +76,12 @@ PARAMS: List[ParamDef] = [
              'empty = none (zeros)', True),
     ParamDef('intensity_scale', 1.0,
              'factor applied to the intensity field: the models were trained on 0-255 '
-             '(255 for a 0-1 reflectance such as KITTI\'s)', True),
+             '(255.0 for a 0-1 reflectance such as KITTI\'s)', True),
     ParamDef('image_resize', 'fit',
              'camera input resize: fit (from the incoming image size: the smallest scale '
              'that covers the model input, then a bottom-centre crop, as BEVFusion\'s test '
-             'pipeline), preset (the preset\'s fixed factor) or a number', True),
+             'pipeline), preset (the preset\'s fixed factor) or a number as a string (\'0.45\')',
+             True),
     ParamDef('cameras.names', ['front'], 'camera names, in model order', True),
     ParamDef('use_compressed_images', False,
              'subscribe to <image_topic>/compressed (sensor_msgs/CompressedImage)', True),

@@ -6,6 +6,7 @@ import numpy as np
 
 from msg_adapters.hazards import HazardGridConfig
 from msg_adapters.markers import MarkerConfig
+from scafusion_ros import params as P
 
 
 @dataclass
@@ -16,9 +17,18 @@ class CameraSpec:
     T_base_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
+def _default(name: str):
+    """Return the default of node parameter ``name`` (the table in :mod:`scafusion_ros.params`)."""
+    return P.PARAM_BY_NAME[name].default
+
+
 @dataclass
 class PipelineConfig:
-    """Everything the pipeline needs besides the model (see :mod:`scafusion_ros.params`)."""
+    """Everything the pipeline needs besides the model (see :mod:`scafusion_ros.params`).
+
+    Fields that are node parameters take their defaults from the parameter table; the
+    model's geometry (image size, range, sweeps) comes from the checkpoint's preset.
+    """
 
     class_names: Sequence[str]
     cameras: List[CameraSpec] = field(default_factory=lambda: [CameraSpec('front')])
@@ -26,38 +36,37 @@ class PipelineConfig:
     resize_test: float = 0.4
     point_cloud_range: Sequence[float] = (-32.0, -32.0, -5.0, 32.0, 32.0, 3.0)
     sweeps: int = 0
-    max_sweep_age_s: float = 1.0
-    remove_close: float = 1.0
-    max_camera_lidar_delay_s: float = 0.12
+    max_sweep_age_s: float = _default('max_sweep_age')
+    remove_close: float = _default('remove_close')
+    max_camera_lidar_delay_s: float = _default('max_camera_lidar_delay')
     score_thresholds: Dict[str, float] = field(default_factory=dict)
-    default_score_threshold: float = 0.3
+    default_score_threshold: float = _default('score_threshold.default')
     T_base_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
-    base_frame: str = 'base_link'
-    output_frame: str = ''
-    time_jump_tolerance_s: float = 0.5
-    odom_buffer_size: int = 400
+    base_frame: str = _default('base_frame')
+    output_frame: str = _default('output_frame')
+    time_jump_tolerance_s: float = _default('time_jump_tolerance')
+    odom_buffer_size: int = _default('odom_buffer_size')
     pose_extrapolation_s: float = 0.15
-    lidar_timeout_s: float = 0.5
-    sync_mode: str = 'lidar_triggered'
-    sync_slop_s: float = 0.06
-    sync_queue_size: int = 5
-    sync_safe: bool = True
+    lidar_timeout_s: float = _default('lidar_timeout')
+    sync_mode: str = _default('sync.mode')
+    sync_slop_s: float = _default('sync.slop')
+    sync_queue_size: int = _default('sync.queue_size')
+    sync_safe: bool = _default('sync.safe')
     marker: MarkerConfig = field(default_factory=MarkerConfig)
     hazard: HazardGridConfig = field(default_factory=HazardGridConfig)
-    intensity_field: str = 'intensity'
-    intensity_scale: float = 1.0
-    image_resize: object = 'fit'     # 'fit', 'preset' or a float (params.resize_mode)
+    intensity_field: str = _default('intensity_field')
+    intensity_scale: float = _default('intensity_scale')
+    image_resize: object = _default('image_resize')   # fit, preset or a float (resize_mode)
     n_model_cameras: int = 0         # cameras the model was trained with (0 = unknown)
-    camera_wait_s: float = 0.05
-    lidar_min_points: int = 1
-    max_future_stamp_s: float = 5.0
-    max_image_pixels: int = 4096 * 4096
-    camera_timeout_s: float = 1.0
+    camera_wait_s: float = _default('camera_wait')
+    lidar_min_points: int = _default('lidar_min_points')
+    max_future_stamp_s: float = _default('max_future_stamp')
+    max_image_pixels: int = _default('max_image_pixels')
+    camera_timeout_s: float = _default('camera_timeout')
 
     @classmethod
     def from_params(cls, p: dict, model_cfg) -> 'PipelineConfig':
         """Build from resolved node parameters (:func:`scafusion_ros.params.load`)."""
-        from scafusion_ros import params as P
         names = tuple(model_cfg.class_names)
         sweeps = int(p['sweeps'])
         cams = [CameraSpec(c, P.matrix(p[f'cameras.{c}.T_base_camera'], c))

@@ -60,7 +60,8 @@ def test_bag2nus_dataset_and_replay_give_identical_batches_and_detections(tmp_pa
     # 'fit' adapts to an image size the model was not trained on)
     replay(bag, out=str(tmp_path / 'replay'), model=rec, keyframes_only=True, evaluate=False,
            plots=False, write_bag=False, progress=False, verbose=False,
-           remaps=['/rgb_data/compressed:=/rgb_data'], overrides={'image_resize': 'preset', 'use_compressed_images': True,
+           remaps=['/rgb_data/compressed:=/rgb_data'],
+           overrides={'image_resize': 'preset', 'use_compressed_images': True,
                       'score_threshold.default': 0.0})
     root = bag2nus.convert([str(bag)], tmp_path / 'nus', warn=lambda text: None)
     ds = build_dataset(model.cfg, str(root), 'v1.0-lunar')
