@@ -10,6 +10,7 @@ DELETEALL (id -1) per class namespace. Non-finite boxes are dropped, dimensions 
 >= 1e-3.
 """
 from dataclasses import dataclass, field
+import threading
 from typing import Dict, Optional, Set, Tuple
 import zlib
 
@@ -79,7 +80,12 @@ def _clean(dets: Detections) -> Detections:
 
 
 class MarkerPublisherState:
-    """Builds MarkerArrays and remembers published ids (create one per output topic)."""
+    """Builds MarkerArrays and remembers published ids (create one per output topic).
+
+    Thread-safe: :meth:`build` and :meth:`clear` run under one lock (the node builds from
+    its inference worker and clears from a timer on a LiDAR timeout), so each sees and
+    leaves a consistent set of published ids.
+    """
 
     def __init__(self, cfg: Optional[MarkerConfig] = None, backend=None):
         self.cfg = cfg or MarkerConfig()
@@ -88,6 +94,7 @@ class MarkerPublisherState:
                              f'{self.cfg.mode!r}')
         self.backend = get_backend(backend)
         self.published: Set[Tuple[str, int]] = set()
+        self._lock = threading.Lock()
 
     def _marker(self, header, ns, mid, mtype, action, **kw):
         be = self.backend
@@ -97,6 +104,10 @@ class MarkerPublisherState:
     def build(self, dets: Detections, frame_id: Optional[str] = None,
               stamp_ns: Optional[int] = None):
         """Build the MarkerArray for ``dets`` (header from the detections unless overridden)."""
+        with self._lock:
+            return self._build(dets, frame_id, stamp_ns)
+
+    def _build(self, dets: Detections, frame_id: Optional[str], stamp_ns: Optional[int]):
         be, cfg = self.backend, self.cfg
         dets = _clean(dets)
         header = be.header(dets.frame_id if frame_id is None else frame_id,
@@ -161,8 +172,9 @@ class MarkerPublisherState:
 
     def clear(self, frame_id: str = '', stamp_ns: int = 0):
         """Build a MarkerArray deleting every marker this state published (e.g. at shutdown)."""
-        header = self.backend.header(frame_id, stamp_ns)
-        markers = [self._marker(header, ns, mid, LINE_LIST, DELETE)
-                   for ns, mid in sorted(self.published)]
-        self.published = set()
+        with self._lock:
+            header = self.backend.header(frame_id, stamp_ns)
+            markers = [self._marker(header, ns, mid, LINE_LIST, DELETE)
+                       for ns, mid in sorted(self.published)]
+            self.published = set()
         return self.backend.new('visualization_msgs/msg/MarkerArray', markers=markers)

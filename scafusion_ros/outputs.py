@@ -1,10 +1,9 @@
 """Output building and diagnostics: a :class:`~scafusion_ros.records.Result` -> messages.
 
 The marker state (:class:`~msg_adapters.markers.MarkerPublisherState`) is shared by the
-worker thread (``build``) and the timer thread (``clear`` on a LiDAR timeout): every access
-holds :attr:`OutputBuilder.marker_lock`.
+worker thread (``build``) and the timer thread (``clear`` on a LiDAR timeout); it locks
+itself, so each call sees and leaves a consistent set of published marker ids.
 """
-import threading
 from typing import Optional
 
 from msg_adapters.hazards import UNKNOWN
@@ -19,8 +18,8 @@ class OutputBuilder:
     ``build`` returns ``{'markers', 'hazard_map', 'objects'}`` (+ ``'detections'``, a
     ``vision_msgs/Detection3DArray``, when ``detections3d``: the backend must know vision_msgs);
     ``clear`` the messages that remove every box and empty the table (LiDAR timeout);
-    ``diagnostics`` a ``DiagnosticArray``. The marker state is locked (the worker builds, the
-    timer clears).
+    ``diagnostics`` a ``DiagnosticArray``. The marker state locks itself (the worker builds,
+    the timer clears).
     """
 
     def __init__(self, cfg: PipelineConfig, backend=None, label_map=None,
@@ -32,7 +31,6 @@ class OutputBuilder:
         self.markers = MarkerPublisherState(cfg.marker, self.backend)
         self.label_map = label_map
         self.detections3d = bool(detections3d)
-        self._lock = threading.Lock()
 
     def build(self, res: Result) -> dict:
         """Markers, hazard map and detection table, stamped with the cloud stamp.
@@ -41,9 +39,8 @@ class OutputBuilder:
         """
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         d = res.detections
-        with self._lock:
-            markers = self.markers.clear(d.frame_id, d.stamp_ns) if res.blind else \
-                self.markers.build(d)
+        markers = self.markers.clear(d.frame_id, d.stamp_ns) if res.blind else \
+            self.markers.build(d)
         out = {'markers': markers,
                'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend,
                                              fill=UNKNOWN if res.blind else None),
@@ -60,8 +57,7 @@ class OutputBuilder:
         """
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         empty = Detections.empty(self.cfg.class_names, frame_id, stamp_ns)
-        with self._lock:
-            markers = self.markers.clear(frame_id, stamp_ns)
+        markers = self.markers.clear(frame_id, stamp_ns)
         out = {'markers': markers,
                'hazard_map': hazard_grid_msg(empty, self.cfg.hazard, self.backend,
                                              fill=UNKNOWN),
