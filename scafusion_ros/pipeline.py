@@ -279,9 +279,8 @@ class DetectionPipeline:
     def on_odom(self, msg) -> None:
         """Odometry (``odom <- base``) into the pose buffer."""
         try:
+            header_stamp_ns(msg)   # zero / negative / unnormalised stamps are malformed
             stamp, tr, q = odometry_to_tq(msg)
-            s = msg.header.stamp
-            check_stamp_fields(int(s.sec), int(s.nanosec))
             with self._lock:
                 verdict = self._check_stamp('odom', 'odom', stamp)
         except Exception as e:  # noqa: B902 (anything malformed is counted, never raised)

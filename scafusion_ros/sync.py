@@ -36,6 +36,8 @@ import itertools
 import threading
 from typing import Callable, Dict, List, Optional
 
+from msg_adapters.backend import stamp_to_ns
+
 
 def header_stamp_ns(msg) -> Optional[int]:
     """Return ``msg.header.stamp`` in nanoseconds, or None for a headerless message.
@@ -50,7 +52,7 @@ def header_stamp_ns(msg) -> Optional[int]:
     stamp = header.stamp
     if hasattr(stamp, 'nanoseconds'):
         return int(stamp.nanoseconds)
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return stamp_to_ns(stamp)
 
 
 class ApproxTimeSync:

@@ -21,6 +21,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from msg_adapters.backend import stamp_to_ns
 from msg_adapters.tf import TfBuffer, TfBufferConfig, TransformLookupError
 
 ODOMETRY_SOURCES = ('odom', 'tf')
@@ -207,6 +208,6 @@ class TfInput:
 
 def _stamp(tr) -> Optional[int]:
     try:
-        return int(tr.header.stamp.sec) * 1_000_000_000 + int(tr.header.stamp.nanosec)
+        return stamp_to_ns(tr.header.stamp)
     except (AttributeError, TypeError, ValueError):
         return None

@@ -125,3 +125,19 @@ def test_merge_sweeps_layout():
     assert out.dtype == np.float32 and out.shape == (2, 5)
     np.testing.assert_array_equal(out[0], [5, 0, 0, 9, 0])
     np.testing.assert_allclose(out[1], [4, 0, 0, 2, 0.1], rtol=1e-6)   # close point dropped
+
+
+def test_layers_of_the_data_path():
+    """Core never imports the ROS side; msg_adapters imports no torch (subprocess check)."""
+    import ast
+    bad = []
+    for path in sorted((ROOT / 'scafusion_core').rglob('*.py')):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ''] if isinstance(node, ast.ImportFrom) else []
+            bad += [f'{path.relative_to(ROOT)}: {n}' for n in names
+                    if n.split('.')[0] in ('msg_adapters', 'scafusion_ros', 'rclpy')]
+    assert not bad, bad
+    code = ('import sys, msg_adapters, msg_adapters.lidar, msg_adapters.markers; '
+            'sys.exit(int("torch" in sys.modules))')
+    assert subprocess.run([sys.executable, '-c', code], cwd=ROOT).returncode == 0
