@@ -54,7 +54,7 @@ def check_stamp_fields(sec: int, nsec: int) -> int:
 
 
 def header_stamp_ns(msg) -> int:
-    """Checked header stamp of ``msg`` in nanoseconds (the one stamp conversion of inputs).
+    """Return the checked header stamp of ``msg`` in ns (the one stamp conversion of inputs).
 
     ValueError when the header is missing or its stamp is zero, negative or unnormalised.
     """

@@ -100,7 +100,7 @@ def encode_image(msg):
 
 
 def static_tf(reader) -> TfBuffer:
-    """The bag's ``/tf_static`` as a :class:`~msg_adapters.tf.TfBuffer` (maybe empty)."""
+    """Read the bag's ``/tf_static`` into a :class:`~msg_adapters.tf.TfBuffer` (maybe empty)."""
     tree = TfBuffer()
     conns = [c for c in reader.connections if c.topic == '/tf_static']
     if not conns:  # rosbags reads every topic for connections=[]

@@ -352,7 +352,7 @@ def _fmt(v) -> str:
 
 
 def reference() -> str:
-    """The README's parameter reference (markdown), generated from the table."""
+    """Generate the README's markdown table of every parameter from the definitions."""
     rows = ['| parameter | type | default | range / choices | description |',
             '|---|---|---|---|---|']
     defs = list(PARAMS) + [score_param_def('<class>', 0.3)] + camera_param_defs('<c>')

@@ -1,5 +1,13 @@
 """The ROS-free core of ``scafusion_node``: decoded sensor data in, detections out.
 
+This module holds the sensor handlers, the sync and the inference call; the other jobs have
+their own modules, re-exported here: records (:mod:`scafusion_ros.records`), parameter
+mapping (:mod:`scafusion_ros.pipeline_config`), batch building (:mod:`scafusion_ros.batch`,
+on :mod:`scafusion_core.data.frames`), health (:mod:`scafusion_ros.health`), outputs and
+diagnostics (:mod:`scafusion_ros.outputs`), checkpoint discovery and model loading
+(:mod:`scafusion_ros.runtime`). Messages are decoded by :mod:`msg_adapters` (one decoder per
+input, shared with bag2nus).
+
 :class:`DetectionPipeline` is fed by the node's callbacks (or by offline replay) through
 ``on_cloud``, ``on_image``, ``on_camera_info`` and ``on_odom``; each accepts rclpy or rosbags
 messages and never raises (malformed input is counted in ``stats['malformed']`` and skipped).

@@ -111,7 +111,7 @@ class PoseTrack:
             del self._t[:k], self._tr[:k], self._q[:k]
 
     def pose_tq(self, stamp_ns: int) -> Tuple[np.ndarray, np.ndarray]:
-        """``(translation (3,), quat [w, x, y, z])`` at ``stamp_ns``; PoseLookupError outside."""
+        """Return ``(translation (3,), quat [w, x, y, z])`` at ``stamp_ns`` (PoseLookupError)."""
         t0, t1 = self.window
         stamp = int(stamp_ns)
         tol = self.max_extrapolation_ns
@@ -170,7 +170,7 @@ def merge_sweeps(key_points: np.ndarray, past: Sequence[tuple] = (),
 
 
 def camera_matrices(K, camera2lidar) -> Dict[str, np.ndarray]:
-    """The four (4, 4) float64 matrices of one camera (BEVFusion's names).
+    """Return the four (4, 4) float64 matrices of one camera (BEVFusion's names).
 
     ``camera_intrinsics`` (``K`` (3, 3) padded), ``camera2lidar``, ``lidar2camera`` (its
     inverse) and ``lidar2image = camera_intrinsics @ lidar2camera``.
