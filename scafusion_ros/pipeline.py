@@ -1,9 +1,9 @@
 """The ROS-free core of ``scafusion_node``: decoded sensor data in, detections out.
 
 This module holds the sensor handlers, the sync and the inference call; the other jobs have
-their own modules, re-exported here: records (:mod:`scafusion_ros.records`), parameter
-mapping (:mod:`scafusion_ros.pipeline_config`), batch building (:mod:`scafusion_ros.batch`,
-on :mod:`scafusion_core.data.frames`), health (:mod:`scafusion_ros.health`), outputs and
+their own modules, re-exported here: stamp checks (:mod:`scafusion_ros.stamps`), records
+(:mod:`scafusion_ros.records`), parameter mapping (:mod:`scafusion_ros.pipeline_config`),
+batch building (:mod:`scafusion_ros.batch`, on :mod:`scafusion_core.data.frames`), health (:mod:`scafusion_ros.health`), outputs and
 diagnostics (:mod:`scafusion_ros.outputs`), checkpoint discovery and model loading
 (:mod:`scafusion_ros.runtime`). Messages are decoded by :mod:`msg_adapters` (one decoder per
 input, shared with bag2nus).
@@ -82,6 +82,7 @@ from scafusion_ros.records import (ArrivalRate, CameraFrame, CONFIRM_JUMP, ERROR
 from scafusion_ros.runtime import (CheckpointMissing, DEFAULT_WEIGHTS, default_checkpoint,
                                    load_model, resolve_device, RUNTIMES, set_threads,
                                    torch_threads)
+from scafusion_ros.stamps import StampChecks, StampOutlier
 from scafusion_ros.sync import ApproxTimeSync
 
 # the names this module has always offered (node, replay, tests, bench)
@@ -157,8 +158,8 @@ class DetectionPipeline:
         self.intrinsics: List[Optional[CameraIntrinsics]] = [None] * self.n_cams
         self.rates = {t: ArrivalRate() for t in TOPICS}
         self.cam_rates = [ArrivalRate() for _ in range(self.n_cams)]
-        self.newest: Dict[object, int] = {}
-        self._future: Dict[object, List[int]] = {}
+        self.stamps = StampChecks(int(cfg.time_jump_tolerance_s * NS),
+                                  int(cfg.max_future_stamp_s * NS))
         self.seq = 0
         # watchdog / safety state: never touched by reset()
         self.epoch = 0
@@ -187,8 +188,7 @@ class DetectionPipeline:
         with self._lock:
             for t in ('cloud', 'image', 'odom'):
                 self._reset_topic(t, count=False)
-            self.newest.clear()
-            self._future.clear()
+            self.stamps.clear()
         if count:
             self.stats['resets'] += 1
 
@@ -244,39 +244,12 @@ class DetectionPipeline:
         self.last_error = f'{topic}: {type(err).__name__}: {err}'
 
     def _check_stamp(self, topic: str, key, stamp: int) -> str:
-        """Per-input stamp checks: 'ok', 'old' (not newer) or 'reset'; ValueError: outlier."""
-        tol = int(self.cfg.time_jump_tolerance_s * NS)
-        fut = int(self.cfg.max_future_stamp_s * NS)
-        now = int(self.clock())
-        newest = self.newest.get(key)
-        if now > 0:
-            ahead = stamp > now + fut
-            confirmable = False
-        else:
-            ref = max(self.newest.values()) if self.newest else None
-            ahead = ref is not None and stamp > ref + fut
-            confirmable = True
-        if ahead:
-            cand = self._future.setdefault(key, [])
-            if cand and abs(stamp - cand[-1]) > max(tol, fut):
-                cand.clear()
-            cand.append(stamp)
-            if not (confirmable and len(cand) >= CONFIRM_JUMP):
-                self.stats['stamp_outliers'] += 1
-                raise ValueError(f'stamp {stamp / NS:.3f} s is more than '
-                                 f'{self.cfg.max_future_stamp_s:g} s in the future '
-                                 f'(reference {(now if now > 0 else ref) / NS:.3f} s)')
-            self._future.pop(key, None)
-            self.newest[key] = stamp
-            return 'ok'
-        self._future.pop(key, None)
-        if newest is not None and stamp < newest - tol:
-            self.newest[key] = stamp
-            return 'reset'
-        if newest is not None and stamp <= newest:
-            return 'old'
-        self.newest[key] = stamp
-        return 'ok'
+        """Per-input stamp checks (:class:`scafusion_ros.stamps.StampChecks`)."""
+        try:
+            return self.stamps.check(key, stamp, int(self.clock()))
+        except StampOutlier:
+            self.stats['stamp_outliers'] += 1
+            raise
 
     def input_rates(self, now: Optional[int] = None) -> Dict[str, float]:
         """Arrival rates in Hz over the last 3 s of ``watchdog_clock`` (0 during an outage)."""

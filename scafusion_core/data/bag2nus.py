@@ -51,7 +51,6 @@ from scafusion_core.data.categories import MOVING_SPEED  # GT attribute threshol
 LIDAR_CHANNEL = 'LIDAR_TOP'
 CAMERA_CHANNEL = 'CAM_FRONT'
 _NS = uuid.UUID('6f1c3b52-5d0e-4c1e-9a57-2f7f1e0a5c11')
-NS = 1_000_000_000
 
 
 def token(*parts) -> str:
