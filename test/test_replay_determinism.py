@@ -81,7 +81,7 @@ def test_replay_twice_identical_and_tokens_match_bag2nus(bag, tmp_path):
 
 
 def test_replay_cli_reports_missing_default_checkpoint(bag, tmp_path, monkeypatch):
-    from scafusion_ros import pipeline
-    monkeypatch.setattr(pipeline, 'DEFAULT_WEIGHTS', 'does_not_exist.safetensors')
+    from scafusion_ros import runtime   # checkpoint discovery (re-exported by pipeline)
+    monkeypatch.setattr(runtime, 'DEFAULT_WEIGHTS', 'does_not_exist.safetensors')
     from scafusion_ros.replay import main
     assert main([str(bag), '--out', str(tmp_path / 'x'), '--quiet']) == 1
