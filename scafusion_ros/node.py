@@ -138,7 +138,11 @@ class ScafusionNode(Node):
 
     def _log(self, level: str, text: str):
         """Pipeline / setup messages (intensity range, image resize, device)."""
-        (self.get_logger().warning if level == 'warning' else self.get_logger().info)(text)
+        # one call site per severity: rclpy refuses a call site whose severity changes
+        if level == 'warning':
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().info(text)
 
     # ----------------------------------------------------------- parameters
     def _declare(self, d: P.ParamDef):
@@ -244,7 +248,10 @@ class ScafusionNode(Node):
 
     def _log_tf(self):
         for level, text in self.tf.take_warnings():
-            (self.get_logger().info if level == 'info' else self.get_logger().warning)(text)
+            if level == 'info':
+                self.get_logger().info(text)
+            else:
+                self.get_logger().warning(text)
 
     def _sub_incompatible(self, event):
         self.get_logger().error(

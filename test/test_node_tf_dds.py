@@ -215,8 +215,10 @@ def test_detection3d_array_subscriber_receives_what_the_markers_show(ctx):
     from visualization_msgs.msg import MarkerArray
     from msg_adapters.markers import box_corners, LINE_LIST, TEXT_VIEW_FACING
     from msg_adapters.vision import read_detection3d_array
+    # the shipped parameter file sets every class to 0.3: raise them all to 0.5
     node = make_node(ctx, 'scafusion_node', {
-        'input.pointcloud': '/det3d/cloud', 'score_threshold.default': 0.5})
+        'input.pointcloud': '/det3d/cloud', 'score_threshold.default': 0.5,
+        **{f'score_threshold.{c}': 0.5 for c in CFG.class_names}})
     rec = Node('rec', context=ctx)
     got = {'markers': {}, 'dets': {}}
     q = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE)
