@@ -3,10 +3,10 @@
 This module holds the sensor handlers, the sync and the inference call; the other jobs have
 their own modules, re-exported here: stamp checks (:mod:`scafusion_ros.stamps`), records
 (:mod:`scafusion_ros.records`), parameter mapping (:mod:`scafusion_ros.pipeline_config`),
-batch building (:mod:`scafusion_ros.batch`, on :mod:`scafusion_core.data.frames`), health (:mod:`scafusion_ros.health`), outputs and
-diagnostics (:mod:`scafusion_ros.outputs`), checkpoint discovery and model loading
-(:mod:`scafusion_ros.runtime`). Messages are decoded by :mod:`msg_adapters` (one decoder per
-input, shared with bag2nus).
+batch building (:mod:`scafusion_ros.batch`, on :mod:`scafusion_core.data.frames`), health
+(:mod:`scafusion_ros.health`), outputs and diagnostics (:mod:`scafusion_ros.outputs`),
+checkpoint discovery and model loading (:mod:`scafusion_ros.runtime`). Messages are decoded
+by :mod:`msg_adapters` (one decoder per input, shared with bag2nus).
 
 :class:`DetectionPipeline` is fed by the node's callbacks (or by offline replay) through
 ``on_cloud``, ``on_image``, ``on_camera_info`` and ``on_odom``; each accepts rclpy or rosbags
@@ -50,7 +50,7 @@ an all-unknown hazard map, no boxes, diagnostics ERROR.
 Geometry: odometry (``odom <- base``) is interpolated at every sensor stamp with a
 :class:`~scafusion_core.data.frames.PoseTrack` (the interpolation bag2nus writes into the
 dataset's ``ego_pose`` table). Past sweeps (``sweeps`` of them, at most ``max_sweep_age``
-old) are moved into the current LiDAR frame (``inv(T_bl) inv(P(t)) P(t_k) T_bl``) and get the
+old) are moved into the current LiDAR frame (``inv(P(t) T_bl) P(t_k) T_bl``) and get the
 time-lag channel ``t - t_k`` in seconds, the current sweep lag 0 (the 5-channel layout of
 the dataset reader). ``camera2lidar`` includes the ego motion between the image and cloud
 stamps, as BEVFusion's ``sensor2lidar``. Without odometry at the cloud stamp the frame still
