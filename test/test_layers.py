@@ -5,7 +5,8 @@ Direction (bottom first)::
     structures <- data <- models <- training_only <- assembly (config, model) <- testing
         <- engine (checkpoint, convert, deploy, onnx_deploy, training) <- eval / experiments
         <- tools (cli, tools, sim, bag2nus)
-    msg_adapters: a torch-free leaf (numpy / cv2 / ROS messages), imports no project package
+    msg_adapters: torch-free (numpy / cv2 / ROS messages); of the project it imports only
+        scafusion_core.structures (the numpy Detections it converts to messages)
     scafusion_ros: on top of both; never the training side
 
 Every ``import`` / ``from ... import`` counts, also the lazy ones inside functions. To move a
@@ -21,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # scafusion_core, bottom (0) first. A module may import modules of its own layer and of lower
 # layers; never a higher one. The longest matching prefix gives a module's layer.
 CORE_LAYERS: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
-    ('structures', ('scafusion_core.structures',        # detection output (issue 11 part A)
+    ('structures', ('scafusion_core.structures',        # detection output (numpy only)
+                    'scafusion_core.progress',          # the one stderr progress bar
                     'scafusion_core.data.categories')),  # class / camera vocabulary
     ('data', ('scafusion_core.data',)),                 # readers, transforms, collate
     ('models', ('scafusion_core.models',)),             # one module per stage
@@ -191,9 +193,14 @@ def test_core_does_not_import_the_ros_side():
     assert not bad, 'core -> ROS side:\n' + '\n'.join(bad)
 
 
+# The one core module msg_adapters may import: the model's output structure (numpy only).
+MSG_ADAPTERS_MAY_IMPORT = ('scafusion_core.structures',)
+
+
 def test_msg_adapters_is_a_torch_free_leaf():
     bad = [f'{where}: {src} imports {mod}' for src, mod, where in _edges('msg_adapters')
-           if mod.split('.')[0] in ('torch', 'scafusion_core', 'scafusion_ros')]
+           if mod.split('.')[0] in ('torch', 'scafusion_core', 'scafusion_ros')
+           and not _prefix_of(mod, MSG_ADAPTERS_MAY_IMPORT)]
     assert not bad, '\n'.join(bad)
 
 

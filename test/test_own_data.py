@@ -61,7 +61,7 @@ def _replay(bag, out, model, **kw):
 def test_packet_only_bags_stop_with_one_line(bag, tmp_path, capsys):
     if not bag.exists():
         pytest.skip(f'{bag} absent')
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_ros.replay import main
     assert main([str(bag), '--out', str(tmp_path / 'r'), '--quiet']) == 1
     err = capsys.readouterr().err.strip().splitlines()
@@ -193,7 +193,7 @@ def test_replay_without_tf_static_and_odometry(tmp_path):
 @need_nus
 @pytest.mark.parametrize('style', ['foxglove', 'nuscenes2bag'])
 def test_bag2nus_six_cameras_gives_back_the_tables(nus_bags, style, tmp_path):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_core.data import geometry as geo
     compressed = style == 'foxglove'
     out = tmp_path / 'ds'
@@ -264,7 +264,7 @@ def test_kitti_p2_projection_and_intensity_field(kitti_bags, tmp_path):
     import torch
     model = CaptureModel('lunar-lite')
     s, msgs = _replay(kitti_bags['i'], tmp_path / 'r', model, remaps=R.KITTI_REMAPS,
-                      params=['intensity_field:=i', 'intensity_scale:=255'])
+                      params=['intensity_field:=i', 'intensity_scale:=255.0'])
     b = model.batches[0]
     assert b['camera_mask'].tolist() == [[1.0]]
     assert any('CameraInfo P carries a translation' in t for _, t in msgs)
@@ -289,7 +289,7 @@ def test_kitti_p2_projection_and_intensity_field(kitti_bags, tmp_path):
     s2, _ = _replay(kitti_bags['i'], tmp_path / 'r2', CaptureModel('lunar-lite'),
                     remaps=R.KITTI_REMAPS, params=['intensity_field:=i'])
     w = [x for x in s2['warnings'] if 'intensity' in x]
-    assert len(w) == 1 and 'set intensity_scale: 255' in w[0]
+    assert len(w) == 1 and 'set intensity_scale: 255.0' in w[0]
     # the default field name: kitti2bag's i is not found
     s3, _ = _replay(kitti_bags['i'], tmp_path / 'r3', CaptureModel('lunar-lite'),
                     remaps=R.KITTI_REMAPS)
@@ -304,7 +304,8 @@ def test_kitti_shipped_model_i_field_scaled_matches_0_255(kitti_bags, tmp_path):
     from scafusion_ros.pipeline import load_model
     model = load_model()
     a, _ = _replay(kitti_bags['i'], tmp_path / 'a', model, remaps=R.KITTI_REMAPS,
-                   params=['intensity_field:=i', 'intensity_scale:=255'], write_bag=False)
+                   params=['intensity_field:=i', 'intensity_scale:=255.0'],
+                   write_bag=False)
     b, _ = _replay(kitti_bags['255'], tmp_path / 'b', model, remaps=R.KITTI_REMAPS,
                    write_bag=False)
 
@@ -319,14 +320,14 @@ def test_kitti_shipped_model_i_field_scaled_matches_0_255(kitti_bags, tmp_path):
 
 @need_kitti
 def test_bag2nus_kitti_i_field_and_p2(kitti_bags, tmp_path):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_core.data import geometry as geo
     bag = kitti_bags['i']
     (bag / 'ground_truth.json').write_text(json.dumps({'version': 1, 'classes': ['car'],
                                                        'keyframes': [{'stamp_ns': R.KITTI_T0,
                                                                       'boxes': []}]}))
     argv = [str(bag), '--out', str(tmp_path / 'ds'), '--version', 'v1.0-kitti',
-            '-p', 'intensity_field:=i', '-p', 'intensity_scale:=255']
+            '-p', 'intensity_field:=i', '-p', 'intensity_scale:=255.0']
     for r in R.KITTI_REMAPS:
         argv += ['-r', r]
     assert bag2nus.main(argv) == 0
@@ -389,11 +390,11 @@ def test_cuda_request_falls_back_to_cpu_with_one_warning(monkeypatch):
 @pytest.mark.parametrize('argv, expect', [
     (['-r', '/pc_scan'], "remap '/pc_scan': expected FROM:=TO"),
     (['-p', 'intensity_scal:=255'], 'unknown parameter(s) intensity_scal'),
-    (['-p', 'intensity_scale:=0'], 'intensity_scale must be a number > 0'),
+    (['-p', 'intensity_scale:=0.0'], 'intensity_scale must be a number > 0'),
     (['-p', 'image_resize:=huge'], 'image_resize must be fit, preset or a number'),
 ])
 def test_bad_options_give_one_line_and_exit_1(argv, expect, tmp_path, capsys):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     from scafusion_ros.replay import main
     bag = tmp_path / 'bag'
     bag.mkdir()
@@ -406,8 +407,8 @@ def test_bad_options_give_one_line_and_exit_1(argv, expect, tmp_path, capsys):
 
 
 def test_progress_bar_ends_with_every_frame(capsys):
-    from scafusion_ros.replay import _Progress
-    bar = _Progress(4)
+    from scafusion_core.progress import Progress
+    bar = Progress(4, 'replay')
     for k in range(4):  # replay updates after the message is processed
         bar.update(1, f'{k + 1} frames')
     bar.close()
@@ -455,7 +456,7 @@ def test_live_node_warns_about_inputs_nobody_publishes():
 
 @need_nus
 def test_bag2nus_bad_inputs_one_line(nus_bags, tmp_path, capsys):
-    from scafusion_core.data import bag2nus
+    from scafusion_ros import bag2nus
     bag = str(nus_bags['foxglove'])
     base = [bag, '--out', str(tmp_path / 'ds'), '-r', '/pc_scan:=/LIDAR_TOP']
     # images found, CameraInfo not (default /rgb_data/camera_info)
