@@ -275,8 +275,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help='write OUT/hazard_recall.{json,md}: recall at --dist-th-tp with the '
                    'LiDAR-point filter and without it (two separate tables)')
     p.add_argument('--recall-score-threshold', type=float, default=0.3,
-                   help='score threshold of the hazard recall (the node\'s default '
-                   'score_threshold)')
+                   help='score threshold of the hazard recall (default 0.3, the parameter '
+                   'table\'s score_threshold.default; the shipped lunar parameter file uses 0.1 '
+                   'for meteor and platform)')
     return p
 
 
