@@ -1,15 +1,14 @@
 """Train/serve parity: one simulated bag through bag2nus + the dataset reader and through the
 node's offline pipeline (replay) gives the same batch bit for bit and the same detections."""
-import os
 from pathlib import Path
 import subprocess
 import sys
-import tempfile
 
 import numpy as np
 import torch
 
 from scafusion_core.data import frames
+from scafusion_core.testing.bags import sim_bag
 
 ROOT = Path(__file__).resolve().parents[1]
 MATRICES = ('camera_intrinsics', 'camera2lidar', 'lidar2camera', 'lidar2image',
@@ -18,19 +17,7 @@ MATRICES = ('camera_intrinsics', 'camera2lidar', 'lidar2camera', 'lidar2image',
 
 def sim_bag_compressed() -> Path:
     """A 1.5 s 320x200 simulated bag with JPEG images (cached per user; a crash fails)."""
-    path = Path(tempfile.gettempdir()) / f'scafusion_test_bag_{os.getuid()}' / 'parity_seed0_jpeg'
-    if (path / 'ground_truth.json').exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists():
-        import shutil
-        shutil.rmtree(path)
-    r = subprocess.run([sys.executable, '-m', 'scafusion_core.cli', 'sim', '--out', str(path),
-                        '--duration', '1.5', '--width', '320', '--height', '200',
-                        '--compressed', '--quiet'],
-                       cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, f'scafusion sim failed: {r.stderr[-500:]}'
-    return path
+    return sim_bag('parity_seed0_jpeg', duration=1.5, compressed=True)
 
 
 class RecordingModel:

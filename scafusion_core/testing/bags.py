@@ -13,21 +13,26 @@ class SimulatorError(RuntimeError):
     """``scafusion sim`` failed: a simulator regression, never a reason to skip."""
 
 
-def sim_bag() -> Path:
-    """Return a 2 s 320x200 simulated lunar bag, cached per user in the temp dir.
+def sim_bag(name: str = 'lunar_seed0', duration: float = 2.0, compressed: bool = False
+            ) -> Path:
+    """Return a simulated 320x200 lunar bag (seed 0), cached per user in the temp dir.
+
+    ``name`` is the cache entry; ``duration`` in seconds; ``compressed`` records JPEG images.
 
     Raises:
         SimulatorError: ``scafusion sim`` exited non-zero (its stderr tail is in the message).
     """
-    path = Path(tempfile.gettempdir()) / f'scafusion_test_bag_{os.getuid()}' / 'lunar_seed0'
+    path = Path(tempfile.gettempdir()) / f'scafusion_test_bag_{os.getuid()}' / name
     if (path / 'ground_truth.json').exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
         shutil.rmtree(path)
-    r = subprocess.run([sys.executable, '-m', 'scafusion_core.cli', 'sim', '--out', str(path),
-                        '--duration', '2', '--width', '320', '--height', '200', '--quiet'],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    cmd = [sys.executable, '-m', 'scafusion_core.cli', 'sim', '--out', str(path),
+           '--duration', f'{duration:g}', '--width', '320', '--height', '200', '--quiet']
+    if compressed:
+        cmd.append('--compressed')
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     if r.returncode != 0:
         raise SimulatorError(f'scafusion sim failed (exit {r.returncode}): {r.stderr[-2000:]}')
     return path
