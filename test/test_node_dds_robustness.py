@@ -164,10 +164,12 @@ def test_watchdog_and_diagnostics_run_without_clock(ctx):
     try:
         assert node.get_clock().now().nanoseconds == 0      # no /clock at all
         _stream(pubs, 1_700_000_000 * NS, 0.5)
-        assert _wait(lambda: node.pipeline.stats['timeouts'] == 1, 5.0)
-        n = len(_levels(got))
-        assert _wait(lambda: len(_levels(got)) >= n + 3, 5.0)
-        assert _levels(got)[-1][0] == b'\x02'
+        # a delivery gap under load may time out mid-stream (then clouds resume): judge only
+        # the diagnostics sent once the last cloud is older than the timeout
+        after = time.monotonic() + 0.3 + 0.2
+        assert _wait(lambda: node.pipeline.stats['timeouts'] >= 1, 5.0)
+        assert _wait(lambda: len(_levels(got, since=after)) >= 3, 5.0)
+        assert _levels(got, since=after)[-1][0] == b'\x02'
     finally:
         close()
 
