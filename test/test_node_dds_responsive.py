@@ -8,7 +8,6 @@ responsive if parameter calls are answered and timers fire *while* a decode is r
 decode on the executor thread (or one that held the GIL) would make that impossible, however
 fast the machine. Bounds are generous: correctness, not speed.
 """
-import os
 import threading
 import time
 
@@ -25,14 +24,8 @@ IMAGES = 3
 
 
 @pytest.fixture(scope='module')
-def ctx():
-    rclpy = pytest.importorskip('rclpy')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    from scafusion_ros import params as P
-    c = rclpy.context.Context()
-    rclpy.init(context=c, args=['--ros-args', '--params-file', P.default_config_path()])
-    yield c
-    rclpy.shutdown(context=c)
+def ctx(ros_context):
+    return ros_context
 
 
 def _big_png():

@@ -21,14 +21,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope='module')
-def ctx():
-    rclpy = pytest.importorskip('rclpy')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    from scafusion_ros import params as P
-    c = rclpy.context.Context()
-    rclpy.init(context=c, args=['--ros-args', '--params-file', P.default_config_path()])
-    yield c
-    rclpy.shutdown(context=c)
+def ctx(ros_context):
+    return ros_context
 
 
 class SlowModel(FakeModel):

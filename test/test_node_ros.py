@@ -1,5 +1,4 @@
 """End to end over real DDS: scafusion play -> scafusion_node (lunar-lite) -> a recorder."""
-import os
 import threading
 import time
 
@@ -9,17 +8,6 @@ import pytest
 from scafusion_core.testing.bags import model_checkpoint, sim_bag
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture(scope='module')
-def ros_context():
-    rclpy = pytest.importorskip('rclpy')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    from scafusion_ros import params as P
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, args=['--ros-args', '--params-file', P.default_config_path()])
-    yield ctx
-    rclpy.shutdown(context=ctx)
 
 
 def test_play_node_record(ros_context, tmp_path):
