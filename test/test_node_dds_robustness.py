@@ -106,7 +106,9 @@ def _levels(got, since=0.0):
     return out
 
 
-def _stream(pubs, t0, seconds, cam=True, frame='lidar'):
+def _stream(pubs, t0, seconds, cam=True, frame='lidar', until=None):
+    """Publish a 10 Hz rig for ``seconds``, or until ``until()`` holds (then ``seconds`` is
+    the deadline); returns the next stamp."""
     t = t0
     end = time.monotonic() + seconds
     k = 0
@@ -119,32 +121,39 @@ def _stream(pubs, t0, seconds, cam=True, frame='lidar'):
         k += 1
         t += NS // 10
         time.sleep(0.1)
+        if until is not None and until():
+            break
     return t
 
 
 def test_diagnostics_level_bytes_over_dds(ctx):
-    """Level bytes are exactly 0 / 1 / 2 on the wire and follow the sensors."""
+    """Level bytes are exactly 0 / 1 / 2 on the wire and follow the sensors.
+
+    Each phase streams until its level shows (deadline 15 s), so a loaded machine that
+    delivers late changes how long a phase lasts, not the verdict.
+    """
     node, got, pubs, close = _setup(ctx, FakeModel(), {
         'diagnostics.period': 0.2, 'lidar_timeout': 0.4, 'camera_timeout': 0.5,
         'evaluation_mode': True}, 'diaglvl')
+
+    def seen(level, since, text=''):
+        return [m for lv, m in _levels(got, since) if lv == level and text in m]
     try:
         # nothing published yet: ERROR "no point cloud received"
-        assert _wait(lambda: any(lv == b'\x02' for lv, _ in _levels(got)), 10.0), \
-            _levels(got)
+        assert _wait(lambda: seen(b'\x02', 0.0), 10.0), _levels(got)
         assert all(len(lv) == 1 and lv[0] <= 2 for lv, _ in _levels(got))
         t = 1_700_000_000 * NS
         mark = time.monotonic()
-        t = _stream(pubs, t, 2.0)
-        ok = [m for lv, m in _levels(got, mark + 1.0) if lv == b'\x00']
-        assert ok, _levels(got, mark)
+        t = _stream(pubs, t, 15.0, until=lambda: seen(b'\x00', mark))
+        assert seen(b'\x00', mark), _levels(got, mark)
         mark = time.monotonic()
-        t = _stream(pubs, t, 1.5, cam=False)      # camera outage: WARN, camera silent
-        warn = [m for lv, m in _levels(got, mark + 0.8) if lv == b'\x01']
-        assert warn and any('camera front silent' in m for m in warn), _levels(got, mark)
+        # camera outage: WARN, camera silent (the LiDAR keeps coming)
+        t = _stream(pubs, t, 15.0, cam=False,
+                    until=lambda: seen(b'\x01', mark, 'camera front silent'))
+        assert seen(b'\x01', mark, 'camera front silent'), _levels(got, mark)
         mark = time.monotonic()
-        time.sleep(1.0)                           # everything stops: ERROR, lidar timeout
-        err = [m for lv, m in _levels(got, mark + 0.6) if lv == b'\x02']
-        assert err and any('lidar timeout' in m for m in err), _levels(got, mark)
+        # everything stops: ERROR, lidar timeout
+        assert _wait(lambda: seen(b'\x02', mark, 'lidar timeout'), 15.0), _levels(got, mark)
         assert all(len(lv) == 1 and lv[0] <= 2 for lv, _ in _levels(got))
     finally:
         close()

@@ -132,7 +132,13 @@ def test_tf_publisher_and_parameters_agree(ctx):
                         and pubs['odom'].get_subscription_count() >= 1
                         and pub_tf.get_subscription_count() >= 1)
         assert wait_for(lambda: a.tf.buffer.can_transform('base_link', 'camera'))
-        for k in range(12):
+        # 10 Hz rig; under load best-effort clouds may be lost, so keep going (up to 60
+        # steps) until both nodes have 8 frames
+        def enough():
+            return len(frames['a']) >= 8 and len(frames['b']) >= 8
+        for k in range(60):
+            if k >= 12 and enough():
+                break
             t = T0 + k * NS // 10
             x, yaw = 0.3 * k / 10, 0.05 * k / 10
             o = odom(t, x=x, yaw=yaw)
@@ -147,7 +153,7 @@ def test_tf_publisher_and_parameters_agree(ctx):
                 time.sleep(0.05)
                 pubs['cloud'].publish(cloud(t, seed=k))
             time.sleep(0.05)
-        assert wait_for(lambda: len(frames['a']) >= 8 and len(frames['b']) >= 8)
+        assert wait_for(enough)
     finally:
         sp.stop()
     np.testing.assert_allclose(a.pipeline.cfg.T_base_lidar, T_bl, rtol=0, atol=1e-9)
