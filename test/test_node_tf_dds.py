@@ -134,6 +134,7 @@ def test_tf_publisher_and_parameters_agree(ctx):
         assert wait_for(lambda: a.tf.buffer.can_transform('base_link', 'camera'))
         # 10 Hz rig; under load best-effort clouds may be lost, so keep going (up to 60
         # steps) until both nodes have 8 frames
+
         def enough():
             return len(frames['a']) >= 8 and len(frames['b']) >= 8
         for k in range(60):
