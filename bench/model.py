@@ -182,7 +182,7 @@ class SparsePairCounter:
 
     def __enter__(self):
         def counted(feats, weight, rules, **kw):
-            pairs = int((rules.table < rules.n_in).sum())
+            pairs = int(rules.pairs()[1].shape[0])
             self.flop += 2 * pairs * weight.shape[0] * weight.shape[-1]
             return self.orig(feats, weight, rules, **kw)
         self.le.apply_table = counted

@@ -142,3 +142,55 @@ def test_encoder_native_equals_torch_table_path():
     assert _rel(fast, slow.double()) < 1e-5
     with pytest.raises(ValueError, match='cpu_backend'):
         enc.set_cpu_backend('cuda')
+
+
+def test_strided_sites_on_a_grid_taller_than_64():
+    """The output-site bitmask spans several 64-bit words per column."""
+    shape = (9, 7, 150)
+    coords = _coords(800, shape, 21)
+    for ks, stride, pad in (((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((1, 1, 3), (1, 1, 2), (0, 0, 0))):
+        fast = build_table(coords, shape, ks, stride, pad)
+        slow = build_table(coords, shape, ks, stride, pad, native=False)
+        assert torch.equal(fast.out_coords, slow.out_coords)
+        assert torch.equal(fast.table, slow.table)
+
+
+def test_transposed_pairs_equal_the_inverse_table():
+    coords = _coords(1500, (24, 20, 11), 8)
+    for subm, stride in ((True, 1), (False, 2)):
+        rules = build_table(coords, (24, 20, 11), (3, 3, 3), (stride,) * 3, (1, 1, 1), subm)
+        inv_ptr, inv = rules.inverse_pairs()
+        table = rules.inverse()
+        valid = table < rules.table.shape[0]
+        assert torch.equal(inv_ptr[1:] - inv_ptr[:-1], valid.sum(1))
+        assert torch.equal(inv[:, 0].long(), valid.nonzero()[:, 1])
+        assert torch.equal(inv[:, 1].long(), table[valid])
+
+
+def test_pthreads_build_gives_the_same_bits(monkeypatch):
+    """The fallback build (no OpenMP) computes exactly what the OpenMP build does."""
+    try:
+        other = sparse_native._open(sparse_native.build(openmp=not sparse_native.uses_openmp()))
+    except (RuntimeError, OSError) as exc:
+        pytest.skip(f'the other build is unavailable here: {exc}')
+    assert bool(other.scaf_uses_openmp()) != sparse_native.uses_openmp()
+    coords = _coords(1500, (24, 20, 11), 9)
+    g = torch.Generator().manual_seed(10)
+    feats = torch.randn(len(coords), 16, generator=g)
+    weight = torch.randn(32, 3, 3, 3, 16, generator=g)
+
+    def run():
+        outs = []
+        for subm, stride in ((True, 1), (False, 2)):
+            rules = build_table(coords, (24, 20, 11), (3, 3, 3), (stride,) * 3, (1, 1, 1),
+                                subm)
+            f = feats.clone().requires_grad_()
+            w = weight.clone().requires_grad_()
+            out = apply_table(f, w, rules)
+            out.square().sum().backward()
+            outs += [rules.out_coords, rules.table, out.detach(), f.grad, w.grad]
+        return outs
+    ref = run()
+    monkeypatch.setattr(sparse_native, '_lib', other)
+    for a, b in zip(ref, run()):
+        assert torch.equal(a, b)

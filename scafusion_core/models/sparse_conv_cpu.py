@@ -5,14 +5,15 @@ The CPU compute path of the :class:`~scafusion_core.models.lidar_encoder.SparseE
 :mod:`scafusion_core.testing.sparse_reference`, the slow, obviously-correct oracle this
 module is tested against).
 
-Rulebook: for every output site and kernel offset, the index of the input site it reads (or
-``N``, none), an ``(M, K)`` :class:`NeighbourTable`, built once per indice key and frame and
-shared by every layer with that key. With the C kernels of :mod:`.sparse_native` (the default
-on CPU) the table comes from a hash table of the input sites, and the convolution visits only
-the real pairs: ``out[i] = sum_k x[table[i, k]] @ W_k`` with the accumulator in registers,
-rows split over threads, empty neighbours skipped rather than multiplied by zero. Its backward
-is the transposed convolution over the inverse table and a per-offset sum for the weight
-gradient, again over real pairs only.
+Rulebook (:class:`NeighbourTable`): for every output site its real (offset, input) pairs, built
+once per indice key and frame and shared by every layer with that key. With the C kernels of
+:mod:`.sparse_native` (the default on CPU) the pairs come straight from a column index of the
+input sites (sites grouped by BEV column, z ascending: one short contiguous scan per
+neighbouring column, no hash probes, no dense table), and the convolution visits only the real
+pairs: ``out[i] = sum_k x[j_k] @ W_k`` with the accumulator in registers, rows split over
+threads. Its backward is the transposed convolution over the transposed pairs and a per-offset
+sum for the weight gradient, again over real pairs only. The dense ``(M, K)`` table is derived
+only when asked for.
 
 Fallback (no compiler, ``SCAFUSION_NATIVE=0``, a dtype other than float32): the table from a
 vectorised ``searchsorted``, and ``feats_padded[table].view(M, K * C_in) @ W`` (one gather of
@@ -28,77 +29,109 @@ from . import sparse_native
 
 
 class NeighbourTable:
-    """Rulebook of one sparse convolution in table form.
+    """Rulebook of one sparse convolution.
 
     Attributes:
         out_coords: ``(M, 4)`` int32 ``(b, d0, d1, d2)`` output sites.
         out_shape: output grid ``(D0, D1, D2)``.
-        table: ``(M, K)`` int64, the input row read by (output, offset); ``N`` = none.
         n_in: ``N``, the number of input sites.
+        kernel_volume: ``K``.
+
+    Holds the real pairs (:meth:`pairs`), the dense table (:attr:`table`) or both; each is
+    derived from the other on first use.
     """
 
-    __slots__ = ('out_coords', 'out_shape', 'table', 'n_in', '_inverse', '_pairs',
-                 '_inverse_pairs')
+    __slots__ = ('out_coords', 'out_shape', 'n_in', 'kernel_volume', '_table', '_inverse',
+                 '_pairs', '_inverse_pairs')
 
     def __init__(self, out_coords: torch.Tensor, out_shape: Tuple[int, int, int],
-                 table: torch.Tensor, n_in: int):
+                 table: Optional[torch.Tensor], n_in: int,
+                 pairs: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                 kernel_volume: Optional[int] = None):
+        if table is None and (pairs is None or kernel_volume is None):
+            raise ValueError('NeighbourTable needs a table, or pairs and kernel_volume')
         self.out_coords = out_coords
         self.out_shape = out_shape
-        self.table = table
         self.n_in = int(n_in)
+        self.kernel_volume = int(table.shape[1] if table is not None else kernel_volume)
+        self._table = table
         self._inverse = None
-        self._pairs = None
+        self._pairs = pairs
         self._inverse_pairs = None
+
+    @property
+    def table(self) -> torch.Tensor:
+        """``(M, K)`` int64, the input row read by (output, offset); ``N`` = none."""
+        if self._table is None:
+            row_ptr, pairs = self._pairs
+            m, k = row_ptr.shape[0] - 1, self.kernel_volume
+            lib = sparse_native.load()
+            if lib is not None:
+                table = torch.empty((m, k), dtype=torch.long)
+                lib.scaf_pairs_to_table(_ptr(row_ptr), _ptr(pairs), m, k, self.n_in,
+                                        _ptr(table))
+            else:
+                table = torch.full((m * k,), self.n_in, dtype=torch.long)
+                rows = torch.repeat_interleave(torch.arange(m), row_ptr.diff())
+                table[rows * k + pairs[:, 0].long()] = pairs[:, 1].long()
+                table = table.view(m, k)
+            self._table = table
+        return self._table
 
     def pairs(self) -> Tuple[torch.Tensor, torch.Tensor]:
         """Return the real pairs, compacted per output row (C kernels' layout, built once).
 
         Returns:
             ``row_ptr (M + 1,)`` int64 and ``pairs (P, 2)`` int32 ``(offset k, input row j)``;
-            output row ``i``'s pairs are ``pairs[row_ptr[i]:row_ptr[i + 1]]``.
+            output row ``i``'s pairs are ``pairs[row_ptr[i]:row_ptr[i + 1]]``, offset order.
         """
         if self._pairs is None:
-            self._pairs = _compact(self.table, self.n_in)
+            self._pairs = _compact(self._table, self.n_in)
         return self._pairs
 
     def inverse_pairs(self) -> Tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`pairs` of the inverse table (for the input gradient)."""
+        """:meth:`pairs` of the transposed rulebook, ``(k, output row i)`` per input row."""
         if self._inverse_pairs is None:
-            self._inverse_pairs = _compact(self.inverse(), self.table.shape[0])
+            lib = sparse_native.load()
+            if lib is not None:
+                row_ptr, pairs = self.pairs()
+                inv_ptr = torch.empty(self.n_in + 1, dtype=torch.long)
+                inv = torch.empty_like(pairs)
+                if lib.scaf_transpose_pairs(_ptr(row_ptr), _ptr(pairs), row_ptr.shape[0] - 1,
+                                            self.n_in, _ptr(inv_ptr), _ptr(inv)):
+                    raise MemoryError('sparse conv: out of memory transposing the rulebook')
+                self._inverse_pairs = inv_ptr, inv
+            else:
+                self._inverse_pairs = _compact(self.inverse(), self.table.shape[0])
         return self._inverse_pairs
 
     def inverse(self) -> torch.Tensor:
         """``(N, K)`` int64: the output row that reads input ``j`` at offset ``k``, or ``M``.
 
-        Built once (on the first backward) and kept with the rulebook.
+        Built once and kept with the rulebook.
         """
         if self._inverse is None:
-            m, k = self.table.shape
-            lib = sparse_native.load()
-            if lib is not None and not self.table.is_cuda:
-                inv = torch.empty((self.n_in, k), dtype=torch.long)
-                lib.scaf_invert_table(_ptr(self.table), m, k, self.n_in, _ptr(inv))
-            else:
-                inv = torch.full((self.n_in * k + 1,), m, dtype=torch.long,
-                                 device=self.table.device)
-                rows = torch.arange(m, device=self.table.device)[:, None].expand(m, k)
-                offs = torch.arange(k, device=self.table.device)[None].expand(m, k)
-                flat = torch.where(self.table < self.n_in, self.table * k + offs,
-                                   torch.full_like(self.table, self.n_in * k))
-                inv[flat.reshape(-1)] = rows.reshape(-1)
-                inv = inv[:-1].view(self.n_in, k)
-            self._inverse = inv
+            table = self.table
+            m, k = table.shape
+            inv = torch.full((self.n_in * k + 1,), m, dtype=torch.long, device=table.device)
+            rows = torch.arange(m, device=table.device)[:, None].expand(m, k)
+            offs = torch.arange(k, device=table.device)[None].expand(m, k)
+            flat = torch.where(table < self.n_in, table * k + offs,
+                               torch.full_like(table, self.n_in * k))
+            inv[flat.reshape(-1)] = rows.reshape(-1)
+            self._inverse = inv[:-1].view(self.n_in, k)
         return self._inverse
 
 
 def _compact(table: torch.Tensor, n_in: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    lib = sparse_native.load()
+    """Dense ``(M, K)`` table -> ``row_ptr (M + 1,)``, ``pairs (P, 2)`` int32, offset order."""
     m, k = table.shape
-    row_ptr = torch.empty(m + 1, dtype=torch.long)
-    lib.scaf_compact(_ptr(table), m, k, n_in, _ptr(row_ptr), None, _threads())
-    pairs = torch.empty((int(row_ptr[-1]), 2), dtype=torch.int32)
-    lib.scaf_compact(_ptr(table), m, k, n_in, _ptr(row_ptr), _ptr(pairs), _threads())
-    return row_ptr, pairs
+    valid = table < n_in
+    row_ptr = torch.zeros(m + 1, dtype=torch.long, device=table.device)
+    row_ptr[1:] = valid.sum(1).cumsum(0)
+    offs = torch.arange(k, device=table.device).expand(m, k)
+    pairs = torch.stack([offs[valid], table[valid]], 1).int()
+    return row_ptr, pairs.contiguous()
 
 
 def _i64(values) -> 'ctypes.Array':
@@ -132,23 +165,36 @@ def _decode_keys(keys: torch.Tensor, out_shape) -> torch.Tensor:
                         (r // out_shape[2]) % out_shape[1], r % out_shape[2]], 1)
 
 
-def _native_strided(lib, c: torch.Tensor, ks, stride, padding, out_shape) -> NeighbourTable:
-    """Regular convolution's rulebook from its (input, offset) candidates (C kernels)."""
-    n = c.shape[0]
+def _native_rulebook(lib, c32: torch.Tensor, in_shape, out_c: torch.Tensor, out_shape,
+                     ks, stride, padding) -> NeighbourTable:
+    """Rulebook of outputs ``out_c`` over inputs ``c32`` from the C column index."""
+    n, m = c32.shape[0], out_c.shape[0]
     k_total = ks[0] * ks[1] * ks[2]
-    c32 = c.int().contiguous()
-    cand = torch.empty((n, k_total), dtype=torch.long)
-    uniq = torch.empty(max(1, n * k_total), dtype=torch.long)
+    row_ptr = torch.empty(m + 1, dtype=torch.long)
+    pairs = torch.empty((max(1, m * k_total), 2), dtype=torch.int32)   # room for all
+    shp, k_, s_, p_ = (_i64(v) for v in (in_shape, ks, stride, padding))
+    total = lib.scaf_rulebook(_ptr(c32), n, shp, _ptr(out_c), m, k_, s_, p_, _ptr(row_ptr),
+                              _ptr(pairs), _threads())
+    if total < 0:
+        raise MemoryError('sparse conv: out of memory building the rulebook')
+    return NeighbourTable(out_c, tuple(out_shape), None, n,
+                          pairs=(row_ptr, pairs[:total]), kernel_volume=k_total)
+
+
+def _native_strided_sites(lib, c32: torch.Tensor, ks, stride, padding,
+                          out_shape) -> Optional[torch.Tensor]:
+    """Output sites ``(M, 4)`` int32 of a regular convolution, in linear-key order."""
+    n = c32.shape[0]
+    batch = int(c32[:, 0].max()) + 1 if n else 1
+    words = (out_shape[2] + 63) // 64
+    mask = torch.zeros(batch * out_shape[0] * out_shape[1] * words, dtype=torch.long)
     shp, k_, s_, p_ = (_i64(v) for v in (out_shape, ks, stride, padding))
-    m = lib.scaf_strided_outputs(_ptr(c32), n, shp, k_, s_, p_, _ptr(cand), _ptr(uniq))
+    m = lib.scaf_strided_mask(_ptr(c32), n, shp, k_, s_, p_, _ptr(mask), words, batch)
     if m < 0:
-        raise MemoryError('sparse conv: out of memory building the rulebook hash table')
-    keys, order = torch.sort(uniq[:m])
-    rank = torch.empty(m, dtype=torch.long)
-    rank[order] = torch.arange(m)
-    table = torch.empty((m, k_total), dtype=torch.long)
-    lib.scaf_strided_table(_ptr(cand), n, k_total, _ptr(rank), m, _ptr(table))
-    return NeighbourTable(_decode_keys(keys, out_shape).int(), out_shape, table, n)
+        return None                     # kernel wider than the C path handles: torch path
+    out_c = torch.empty((m, 4), dtype=torch.int32)
+    lib.scaf_mask_sites(_ptr(mask), words, batch, shp, _ptr(out_c))
+    return out_c
 
 
 def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
@@ -162,7 +208,7 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
         spatial_shape: input grid ``(D0, D1, D2)``.
         kernel_size, stride, padding: per axis; ``subm`` forces stride 1 and a centred kernel.
         subm: submanifold convolution (output sites = input sites, same order).
-        native: use the C kernels (hash table) when loaded and ``coords`` is on the CPU;
+        native: use the C kernels (column index) when loaded and ``coords`` is on the CPU;
             ``False`` forces the vectorised ``searchsorted`` path (same result).
 
     Returns:
@@ -180,23 +226,18 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
         out_c = c
         if lib is not None:
             c32 = c.int().contiguous()
-            table = torch.empty((n, ks[0] * ks[1] * ks[2]), dtype=torch.long)
-            shp, k_, s_, p_ = (_i64(v) for v in (in_shape, ks, stride, padding))
-            if all(k % 2 for k in ks):      # point-symmetric kernel: half the lookups
-                rc = lib.scaf_build_table_subm(_ptr(c32), n, shp, k_, _ptr(table), _threads())
-            else:
-                rc = lib.scaf_build_table(_ptr(c32), n, shp, _ptr(c32), n, k_, s_, p_,
-                                          _ptr(table), _threads())
-            if rc:
-                raise MemoryError('sparse conv: out of memory building the rulebook hash table')
-            return NeighbourTable(c32, out_shape, table, n)
+            return _native_rulebook(lib, c32, in_shape, c32, out_shape, ks, stride, padding)
     else:
         stride = tuple(int(s) for s in stride)
         padding = tuple(int(p) for p in padding)
         out_shape = tuple((in_shape[a] + 2 * padding[a] - ks[a]) // stride[a] + 1
                           for a in range(3))
         if lib is not None:
-            return _native_strided(lib, c, ks, stride, padding, out_shape)
+            c32 = c.int().contiguous()
+            out_c = _native_strided_sites(lib, c32, ks, stride, padding, out_shape)
+            if out_c is not None:
+                return _native_rulebook(lib, c32, in_shape, out_c, out_shape, ks, stride,
+                                        padding)
         offs = _offsets(ks, c.device)                                # (K, 3)
         # every (input, offset) that hits an output site: out * s = in + p - off
         num = c[:, None, 1:] + torch.tensor(padding, device=c.device) - offs[None]  # (N,K,3)

@@ -1,8 +1,11 @@
 """Build and load the C kernels of the CPU sparse convolution (``csrc/sparse_conv.c``).
 
-The kernels are plain C with pthreads (no torch headers, so the build takes about a second),
-compiled with the machine's C compiler on first use into a per-user cache keyed by the source,
-the flags, the compiler and the CPU, and called through :mod:`ctypes` on contiguous tensors'
+The kernels are plain C (no torch headers, so the build takes about a second), threaded on the
+OpenMP pool torch already holds (``-fopenmp``; ``libgomp.so.1`` resolves to torch's copy, so
+there is one pool and torch's spinning workers do not compete with a second set of threads),
+or on pthreads where that build or load fails. They are compiled with the machine's C compiler
+on first use into a per-user cache keyed by the source, the flags, the compiler and the CPU,
+and called through :mod:`ctypes` on contiguous tensors'
 data pointers. Where no compiler is found, or the build fails, :func:`load` returns ``None``
 (the reason is in :func:`load_error`) and the SparseEncoder falls back to the pure-torch table
 path of :mod:`.sparse_conv_cpu`.
@@ -27,6 +30,9 @@ from typing import Optional
 _SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc', 'sparse_conv.c')
 _FLAGS = ('-O3', '-march=native', '-fPIC', '-shared', '-pthread', '-std=gnu99',
           '-fno-strict-aliasing')
+# First choice: the kernels run on the OpenMP pool torch already holds (libgomp.so.1 resolves
+# to torch's copy), so they do not compete with torch's spinning workers; else pthreads.
+_OPENMP_FLAGS = ('-fopenmp',)
 
 _lock = threading.Lock()
 _lib = None
@@ -36,15 +42,16 @@ _tried = False
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
 _SIGNATURES = {
-    'scaf_build_table': [_P, _I, _P, _P, _I, _P, _P, _P, _P, ctypes.c_int],
-    'scaf_build_table_subm': [_P, _I, _P, _P, _P, ctypes.c_int],
-    'scaf_strided_outputs': [_P, _I, _P, _P, _P, _P, _P, _P],
-    'scaf_strided_table': [_P, _I, _I, _P, _I, _P],
-    'scaf_invert_table': [_P, _I, _I, _I, _P],
-    'scaf_compact': [_P, _I, _I, _I, _P, _P, ctypes.c_int],
+    'scaf_rulebook': [_P, _I, _P, _P, _I, _P, _P, _P, _P, _P, ctypes.c_int],
+    'scaf_strided_mask': [_P, _I, _P, _P, _P, _P, _P, _I, _I],
+    'scaf_mask_sites': [_P, _I, _I, _P, _P],
+    'scaf_transpose_pairs': [_P, _P, _I, _I, _P, _P],
+    'scaf_pairs_to_table': [_P, _P, _I, _I, _I, _P],
     'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, ctypes.c_int, ctypes.c_int],
     'scaf_conv_weight_grad': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
+    'scaf_uses_openmp': [],
 }
+_RETURNS_INT64 = ('scaf_rulebook', 'scaf_strided_mask')
 
 
 def cache_dir() -> str:
@@ -75,19 +82,26 @@ def _compiler_version(cc: str) -> str:
         return ''
 
 
-def library_path(cc: str) -> str:
+def _flags(openmp: bool) -> tuple:
+    return _FLAGS + _OPENMP_FLAGS if openmp else _FLAGS
+
+
+def library_path(cc: str, openmp: bool = True) -> str:
     """Cache path of the built kernels for compiler ``cc`` on this CPU."""
     with open(_SOURCE, 'rb') as f:
         src = f.read()
     h = hashlib.sha256(src)
-    for part in (' '.join(_FLAGS), cc, _compiler_version(cc), _cpu_signature(),
+    for part in (' '.join(_flags(openmp)), cc, _compiler_version(cc), _cpu_signature(),
                  platform.machine()):
         h.update(part.encode())
     return os.path.join(cache_dir(), f'sparse_conv_{h.hexdigest()[:16]}.so')
 
 
-def build(cc: Optional[str] = None) -> str:
+def build(cc: Optional[str] = None, openmp: bool = True) -> str:
     """Compile the kernels (if not cached) and return the shared library's path.
+
+    ``openmp``: build with ``-fopenmp`` (chunks on the process's OpenMP pool) instead of
+    pthreads.
 
     Raises:
         RuntimeError: no compiler, or the compiler failed (its message included).
@@ -95,7 +109,7 @@ def build(cc: Optional[str] = None) -> str:
     cc = cc or os.environ.get('CC', 'cc')
     if shutil.which(cc) is None:
         raise RuntimeError(f'no C compiler {cc!r} on PATH')
-    path = library_path(cc)
+    path = library_path(cc, openmp)
     if os.path.exists(path):
         return path
     try:
@@ -111,7 +125,7 @@ def build(cc: Optional[str] = None) -> str:
     fd, tmp = tempfile.mkstemp(suffix='.so', dir=os.path.dirname(path))
     os.close(fd)
     try:
-        proc = subprocess.run([cc, *_FLAGS, _SOURCE, '-o', tmp], capture_output=True,
+        proc = subprocess.run([cc, *_flags(openmp), _SOURCE, '-o', tmp], capture_output=True,
                               text=True, timeout=300)
         if proc.returncode != 0:
             raise RuntimeError(f'{cc} failed on {_SOURCE}: {proc.stderr.strip()[-2000:]}')
@@ -120,6 +134,21 @@ def build(cc: Optional[str] = None) -> str:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def _open(path: str) -> ctypes.CDLL:
+    lib = ctypes.CDLL(path)
+    for name, args in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.argtypes = args
+        fn.restype = ctypes.c_int64 if name in _RETURNS_INT64 else ctypes.c_int
+    return lib
+
+
+def uses_openmp() -> bool:
+    """Return True when the loaded kernels run on the OpenMP pool (False: pthreads / none)."""
+    lib = load()
+    return bool(lib is not None and lib.scaf_uses_openmp())
 
 
 def load() -> Optional[ctypes.CDLL]:
@@ -136,16 +165,16 @@ def load() -> Optional[ctypes.CDLL]:
         if os.environ.get('SCAFUSION_NATIVE', '1') == '0':
             _error = 'disabled by SCAFUSION_NATIVE=0'
         else:
-            try:
-                lib = ctypes.CDLL(build())
-                for name, args in _SIGNATURES.items():
-                    fn = getattr(lib, name)
-                    fn.argtypes = args
-                    fn.restype = ctypes.c_int64 if name == 'scaf_strided_outputs' \
-                        else ctypes.c_int
-                _lib = lib
-            except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
-                _error = str(exc)
+            errors = []
+            for openmp in (True, False):
+                try:
+                    _lib = _open(build(openmp=openmp))
+                    break
+                except (RuntimeError, OSError, AttributeError,
+                        subprocess.SubprocessError) as exc:
+                    errors.append(f'{"openmp" if openmp else "pthreads"} build: {exc}')
+            if _lib is None:
+                _error = '; '.join(errors)
         _tried = True
     return _lib
 

@@ -1,9 +1,9 @@
 /*
- * CPU kernels of the SparseEncoder's sparse 3-D convolutions: rulebook construction with a
- * hash table, and convolution over real (input, output) pairs only.
+ * CPU kernels of the SparseEncoder's sparse 3-D convolutions: rulebook construction from a
+ * column index of the sites, and convolution over real (input, output) pairs only.
  *
- * Plain C with pthreads (no torch headers, no OpenMP runtime beside torch's), compiled at first
- * use by scafusion_core/models/sparse_native.py and called through ctypes on contiguous
+ * Plain C (no torch headers) on torch's OpenMP pool (or pthreads where OpenMP is missing),
+ * compiled at first use by scafusion_core/models/sparse_native.py and called through ctypes on contiguous
  * tensors' data pointers. Every function is deterministic for a given thread count; the
  * forward, the input gradient and the weight gradient give the same bits for any thread count
  * (each output row is summed by one thread, offsets in a fixed order; the weight gradient is
@@ -11,7 +11,7 @@
  *
  * Layouts (row-major):
  *   coords (N, 4) int32 (b, d0, d1, d2);   table (M, K) int64, input row or N for "none";
- *   compacted table: row_ptr (M + 1) int64 and pairs (P, 2) int32 (offset k, input row j),
+ *   rulebook: row_ptr (M + 1) int64 and pairs (P, 2) int32 (offset k, input row j),
  *   the real pairs of each output row in offset order;
  *   x (N, Ci) float32;  w (K, Ci, Co) float32 (offset k slowest);  out (M, Co) float32.
  */
@@ -24,6 +24,28 @@
 /* fn(ctx, lo, hi, chunk): rows [lo, hi) of chunk number `chunk`. */
 typedef void (*range_fn)(void *ctx, int64_t lo, int64_t hi, int chunk);
 
+/* Split [0, n) into `nchunks` contiguous chunks taken dynamically by `threads` threads (the
+ * calling thread included): a thread slowed by a busy neighbour process takes fewer chunks
+ * instead of holding up the others. Which thread runs a chunk never changes its result.
+ *
+ * Built with -fopenmp (the default), the chunks run on the process's OpenMP pool: the loader
+ * resolves libgomp.so.1 to the one torch already loaded, so the kernels and torch share one
+ * set of worker threads (a second pool would compete with torch's spinning workers for the
+ * same cores). Without OpenMP, pthreads started per call. */
+#ifdef _OPENMP
+#include <omp.h>
+
+static void parallel_chunks(int threads, int64_t n, int nchunks, range_fn fn, void *ctx) {
+    if (nchunks < 1) nchunks = 1;
+    if (threads > nchunks) threads = nchunks;
+    if (threads <= 1) {
+        for (int c = 0; c < nchunks; c++) fn(ctx, n * c / nchunks, n * (c + 1) / nchunks, c);
+        return;
+    }
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads)
+    for (int c = 0; c < nchunks; c++) fn(ctx, n * c / nchunks, n * (c + 1) / nchunks, c);
+}
+#else
 typedef struct {
     range_fn fn;
     void *ctx;
@@ -42,9 +64,6 @@ static void *run_chunks(void *p) {
     return NULL;
 }
 
-/* Split [0, n) into `nchunks` contiguous chunks taken dynamically by `threads` threads (the
- * calling thread included): a thread slowed by a busy neighbour process takes fewer chunks
- * instead of holding up the others. Which thread runs a chunk never changes its result. */
 static void parallel_chunks(int threads, int64_t n, int nchunks, range_fn fn, void *ctx) {
     if (nchunks < 1) nchunks = 1;
     if (threads > nchunks) threads = nchunks;
@@ -62,6 +81,16 @@ static void parallel_chunks(int threads, int64_t n, int nchunks, range_fn fn, vo
     for (int t = 1; t < threads; t++)
         if (started[t]) pthread_join(th[t], NULL);
 }
+#endif
+
+/* Whether the kernels run on the OpenMP pool (1) or on their own pthreads (0). */
+int scaf_uses_openmp(void) {
+#ifdef _OPENMP
+    return 1;
+#else
+    return 0;
+#endif
+}
 
 /* Rows in chunks of at least min_chunk, about 8 chunks per thread. */
 static void parallel_for(int threads, int64_t n, int64_t min_chunk, range_fn fn, void *ctx) {
@@ -73,352 +102,274 @@ static void parallel_for(int threads, int64_t n, int64_t min_chunk, range_fn fn,
     parallel_chunks(threads, n, (int)nchunks, fn, ctx);
 }
 
-/* --------------------------------------------------------------- hash table */
-/* Open addressing, linear probing; key and value side by side. A key is a linear site index
- * col * zdim + z; a column's sites start probing at neighbouring slots (hash of the column plus
- * z), so the three z-neighbours of a lookup usually share a cache line. */
+/* ------------------------------------------------------------ column index */
+/* The sites of a sparse tensor grouped by BEV column (b, d0, d1), d2 ascending within a
+ * column: the sites of column c are entries [s[c], s[c + 1]) of z / row. A neighbour lookup
+ * reads one column's short, contiguous list instead of probing a hash table per offset, and
+ * the columns of neighbouring sites are neighbours in memory. Built in O(N + columns). */
 typedef struct {
-    int64_t key;     /* -1 = empty */
-    int64_t val;
-} slot_t;
+    int32_t *s;      /* (ncol + 2) */
+    int32_t *z;      /* (N) d2 of each site, in column order */
+    int32_t *row;    /* (N) its row in the input */
+    int64_t ncol;
+} colidx_t;
 
-typedef struct {
-    slot_t *slots;
-    uint64_t mask;
-    int64_t zdim;
-} hash_t;
-
-static inline uint64_t mix(uint64_t k) {
-    k ^= k >> 33;
-    k *= 0xff51afd7ed558ccdULL;
-    k ^= k >> 33;
-    return k;
+static inline int64_t col_of(const int32_t *c, const int64_t *shape) {
+    return ((int64_t)c[0] * shape[0] + c[1]) * shape[1] + c[2];
 }
 
-static int hash_init(hash_t *h, int64_t n, int64_t zdim) {
-    uint64_t cap = 16;
-    while (cap < (uint64_t)(2 * n + 1)) cap <<= 1;
-    h->slots = (slot_t *)malloc(cap * sizeof(slot_t));
-    if (!h->slots) return -1;
-    memset(h->slots, 0xff, cap * sizeof(slot_t));
-    h->mask = cap - 1;
-    h->zdim = zdim > 0 ? zdim : 1;
+typedef struct {
+    colidx_t *ci;
+} sort_ctx;
+
+static void sort_columns(void *p, int64_t lo, int64_t hi, int tid) {
+    (void)tid;
+    const colidx_t *ci = ((const sort_ctx *)p)->ci;
+    for (int64_t c = lo; c < hi; c++) {
+        const int32_t b = ci->s[c], e = ci->s[c + 1];
+        for (int32_t t = b + 1; t < e; t++) {        /* insertion sort: columns are short */
+            const int32_t zt = ci->z[t], rt = ci->row[t];
+            int32_t u = t - 1;
+            while (u >= b && ci->z[u] > zt) {
+                ci->z[u + 1] = ci->z[u];
+                ci->row[u + 1] = ci->row[u];
+                u--;
+            }
+            ci->z[u + 1] = zt;
+            ci->row[u + 1] = rt;
+        }
+    }
+}
+
+static int64_t batch_count(const int32_t *coords, int64_t n) {
+    int64_t b = 0;
+    for (int64_t i = 0; i < n; i++)
+        if (coords[4 * i] + 1 > b) b = coords[4 * i] + 1;
+    return b;
+}
+
+/* Returns 0, or -1 when out of memory (nothing left allocated). */
+static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t batch,
+                        const int64_t *shape, int threads) {
+    ci->ncol = batch * shape[0] * shape[1];
+    ci->s = (int32_t *)calloc((size_t)ci->ncol + 2, sizeof(int32_t));
+    ci->z = (int32_t *)malloc(sizeof(int32_t) * (n > 0 ? n : 1));
+    ci->row = (int32_t *)malloc(sizeof(int32_t) * (n > 0 ? n : 1));
+    if (!ci->s || !ci->z || !ci->row) {
+        free(ci->s);
+        free(ci->z);
+        free(ci->row);
+        return -1;
+    }
+    int32_t *s = ci->s;
+    for (int64_t i = 0; i < n; i++) s[col_of(coords + 4 * i, shape) + 2]++;
+    for (int64_t c = 0; c < ci->ncol; c++) s[c + 2] += s[c + 1];
+    for (int64_t i = 0; i < n; i++) {          /* s[c + 1]: cursor from start(c) to end(c) */
+        const int32_t e = s[col_of(coords + 4 * i, shape) + 1]++;
+        ci->z[e] = coords[4 * i + 3];
+        ci->row[e] = (int32_t)i;
+    }
+    sort_ctx sc = {ci};
+    parallel_for(threads, ci->ncol, 1 << 16, sort_columns, &sc);
     return 0;
 }
 
-static void hash_free(hash_t *h) { free(h->slots); }
-
-static inline uint64_t hash_start(const hash_t *h, int64_t col, int64_t z) {
-    return (mix((uint64_t)col) + (uint64_t)z) & h->mask;
-}
-
-/* Insert key = col * zdim + z -> val unless present; returns 1 when inserted. */
-static inline int hash_put(hash_t *h, int64_t col, int64_t z, int64_t val) {
-    const int64_t key = col * h->zdim + z;
-    uint64_t s = hash_start(h, col, z);
-    while (h->slots[s].key != -1) {
-        if (h->slots[s].key == key) return 0;
-        s = (s + 1) & h->mask;
-    }
-    h->slots[s].key = key;
-    h->slots[s].val = val;
-    return 1;
-}
-
-static inline int64_t hash_get(const hash_t *h, int64_t col, int64_t z, int64_t missing) {
-    const int64_t key = col * h->zdim + z;
-    uint64_t s = hash_start(h, col, z);
-    while (1) {
-        int64_t k = h->slots[s].key;
-        if (k == key) return h->slots[s].val;
-        if (k == -1) return missing;
-        s = (s + 1) & h->mask;
-    }
-}
-
-static inline int64_t col_key(int64_t b, int64_t x, int64_t y, const int64_t *shape) {
-    return (b * shape[0] + x) * shape[1] + y;
-}
-
-/* Kernel offsets in spconv's weight order (k0 slowest): off[3 * k + a]. */
-static void kernel_offsets(const int64_t *ks, int64_t *off) {
-    int64_t k = 0;
-    for (int64_t a = 0; a < ks[0]; a++)
-        for (int64_t b = 0; b < ks[1]; b++)
-            for (int64_t d = 0; d < ks[2]; d++, k++) {
-                off[3 * k] = a;
-                off[3 * k + 1] = b;
-                off[3 * k + 2] = d;
-            }
+static void colidx_free(colidx_t *ci) {
+    free(ci->s);
+    free(ci->z);
+    free(ci->row);
 }
 
 /* ------------------------------------------------------------------ rulebook */
+/* Real pairs of a sparse convolution (dilation 1): output site o at (b, o0, o1, o2) reads the
+ * input site at o * stride - pad + (a, b', d) with kernel offset k = (a * ks1 + b') * ks2 + d
+ * (spconv's weight order, k0 slowest). Each output row's pairs are written in offset order
+ * into its chunk's region (the chunk's first row * K), then the regions are moved together. */
 typedef struct {
+    const colidx_t *ci;
     const int32_t *out_coords;
-    const hash_t *h;
-    const int64_t *in_shape, *off, *stride, *pad;
-    int64_t n_in, K;
-    int64_t *table;
-} table_ctx;
+    const int64_t *in_shape, *ks, *stride, *pad;
+    int64_t K, nchunks, m;
+    int64_t *row_ptr;
+    int32_t *pairs;
+    int64_t *chunk_len;
+} rule_ctx;
 
-static void table_rows(void *p, int64_t lo, int64_t hi, int tid) {
-    (void)tid;
-    const table_ctx *c = (const table_ctx *)p;
-    const int64_t s0 = c->in_shape[0], s1 = c->in_shape[1], s2 = c->in_shape[2];
+static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
+    const rule_ctx *r = (const rule_ctx *)p;
+    const colidx_t *ci = r->ci;
+    const int64_t *shp = r->in_shape, *ks = r->ks, *st = r->stride, *pd = r->pad;
+    int32_t *out = r->pairs + 2 * lo * r->K;
+    int64_t e = 0;
     for (int64_t i = lo; i < hi; i++) {
-        const int32_t *oc = c->out_coords + 4 * i;
-        int64_t *row = c->table + i * c->K;
-        const int64_t a0 = oc[1] * c->stride[0] - c->pad[0];
-        const int64_t b0 = oc[2] * c->stride[1] - c->pad[1];
-        const int64_t d0 = oc[3] * c->stride[2] - c->pad[2];
-        for (int64_t k = 0; k < c->K; k++) {
-            const int64_t a = a0 + c->off[3 * k], b = b0 + c->off[3 * k + 1];
-            const int64_t d = d0 + c->off[3 * k + 2];
-            if (a < 0 || b < 0 || d < 0 || a >= s0 || b >= s1 || d >= s2) {
-                row[k] = c->n_in;
-                continue;
+        const int32_t *oc = r->out_coords + 4 * i;
+        const int64_t x0 = (int64_t)oc[1] * st[0] - pd[0];
+        const int64_t y0 = (int64_t)oc[2] * st[1] - pd[1];
+        const int64_t z0 = (int64_t)oc[3] * st[2] - pd[2];
+        const int64_t e0 = e;
+        for (int64_t a = 0; a < ks[0]; a++) {
+            const int64_t x = x0 + a;
+            if (x < 0 || x >= shp[0]) continue;
+            for (int64_t bb = 0; bb < ks[1]; bb++) {
+                const int64_t y = y0 + bb;
+                if (y < 0 || y >= shp[1]) continue;
+                const int64_t c = ((int64_t)oc[0] * shp[0] + x) * shp[1] + y;
+                const int32_t end = ci->s[c + 1];
+                const int32_t kb = (int32_t)((a * ks[1] + bb) * ks[2]);
+                for (int32_t t = ci->s[c]; t < end; t++) {
+                    const int64_t d = ci->z[t] - z0;
+                    if (d < 0) continue;
+                    if (d >= ks[2]) break;
+                    out[2 * e] = kb + (int32_t)d;
+                    out[2 * e + 1] = ci->row[t];
+                    e++;
+                }
             }
-            row[k] = hash_get(c->h, col_key(oc[0], a, b, c->in_shape), d, c->n_in);
         }
+        r->row_ptr[i + 1] = e - e0;
     }
+    r->chunk_len[chunk] = e;
 }
 
-/* Hash every input site (key -> row) and list the kernel offsets; the caller frees both.
- * Returns 0, or -1 when out of memory (nothing left allocated). */
-static int index_sites(const int32_t *coords, int64_t n, const int64_t *shape,
-                       const int64_t *ks, hash_t *h, int64_t **off) {
-    *off = (int64_t *)malloc(sizeof(int64_t) * 3 * ks[0] * ks[1] * ks[2]);
-    if (!*off) return -1;
-    if (hash_init(h, n, shape[2])) {
-        free(*off);
+/* Compacted rulebook: row_ptr (M + 1) int64 and pairs (room for M * K pairs) (k, j) int32 of
+ * the outputs out_coords (M, 4) over the inputs in_coords (N, 4) (unique sites) in grid
+ * in_shape. Returns the number of pairs P (pairs[:P] valid), or -1 when out of memory. */
+int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_shape,
+                      const int32_t *out_coords, int64_t m, const int64_t *ks,
+                      const int64_t *stride, const int64_t *pad, int64_t *row_ptr,
+                      int32_t *pairs, int threads) {
+    const int64_t K = ks[0] * ks[1] * ks[2];
+    row_ptr[0] = 0;
+    if (m == 0) return 0;
+    int64_t batch = batch_count(in_coords, n_in);
+    const int64_t bo = batch_count(out_coords, m);
+    if (bo > batch) batch = bo;
+    colidx_t ci;
+    if (colidx_build(&ci, in_coords, n_in, batch, in_shape, threads)) return -1;
+    if (threads < 1) threads = 1;
+    int64_t nchunks = m / 1024;
+    if (nchunks > 8 * (int64_t)threads) nchunks = 8 * (int64_t)threads;
+    if (nchunks < 1) nchunks = 1;
+    int64_t *chunk_len = (int64_t *)malloc(sizeof(int64_t) * nchunks);
+    if (!chunk_len) {
+        colidx_free(&ci);
         return -1;
     }
-    kernel_offsets(ks, *off);
-    for (int64_t i = 0; i < n; i++) {
-        const int32_t *c = coords + 4 * i;
-        hash_put(h, col_key(c[0], c[1], c[2], shape), c[3], i);
+    rule_ctx r = {&ci, out_coords, in_shape, ks, stride, pad, K, nchunks, m, row_ptr, pairs,
+                  chunk_len};
+    parallel_chunks(threads, m, (int)nchunks, rule_rows, &r);
+    int64_t total = 0;
+    for (int64_t c = 0; c < nchunks; c++) {
+        const int64_t lo = m * c / nchunks;
+        if (total != lo * K)
+            memmove(pairs + 2 * total, pairs + 2 * lo * K, sizeof(int32_t) * 2 * chunk_len[c]);
+        total += chunk_len[c];
     }
-    return 0;
+    for (int64_t i = 0; i < m; i++) row_ptr[i + 1] += row_ptr[i];
+    free(chunk_len);
+    colidx_free(&ci);
+    return total;
 }
 
-/* Neighbour table by lookup: table[i, k] = row of the input site read by output i at offset
- * k, or n_in. Offsets in spconv's weight order (k0 slowest). Used for submanifold
- * convolutions (outputs = inputs). Returns 0, or -1 when out of memory. */
-int scaf_build_table(const int32_t *in_coords, int64_t n_in, const int64_t *in_shape,
-                     const int32_t *out_coords, int64_t n_out, const int64_t *ks,
-                     const int64_t *stride, const int64_t *pad, int64_t *table, int threads) {
-    const int64_t K = ks[0] * ks[1] * ks[2];
-    hash_t h;
-    int64_t *off;
-    if (index_sites(in_coords, n_in, in_shape, ks, &h, &off)) return -1;
-    table_ctx ctx = {out_coords, &h, in_shape, off, stride, pad, n_in, K, table};
-    parallel_for(threads, n_out, 2048, table_rows, &ctx);
-    hash_free(&h);
-    free(off);
-    return 0;
-}
-
-/* Submanifold table with the kernel's point symmetry: offset k of site i reads j exactly
- * when offset K-1-k of site j reads i, so only the offsets before the centre are looked up and
- * each hit fills both entries (half the hash probes). Needs odd kernel sizes, stride 1 and
- * centred padding (a SubM convolution). */
-typedef struct {
-    const int32_t *coords;
-    const hash_t *h;
-    const int64_t *shape, *off, *pad;
-    int64_t n, K;
-    int64_t *table;
-} subm_ctx;
-
-static void subm_init_rows(void *p, int64_t lo, int64_t hi, int tid) {
-    (void)tid;
-    const subm_ctx *c = (const subm_ctx *)p;
-    const int64_t centre = c->K / 2;
-    for (int64_t i = lo; i < hi; i++) {
-        int64_t *row = c->table + i * c->K;
-        for (int64_t k = centre + 1; k < c->K; k++) row[k] = c->n;
-        row[centre] = i;
-    }
-}
-
-static void subm_lookup_rows(void *p, int64_t lo, int64_t hi, int tid) {
-    (void)tid;
-    const subm_ctx *c = (const subm_ctx *)p;
-    const int64_t centre = c->K / 2;
-    const int64_t s0 = c->shape[0], s1 = c->shape[1], s2 = c->shape[2];
-    for (int64_t i = lo; i < hi; i++) {
-        const int32_t *ic = c->coords + 4 * i;
-        int64_t *row = c->table + i * c->K;
-        for (int64_t k = 0; k < centre; k++) {
-            const int64_t a = ic[1] - c->pad[0] + c->off[3 * k];
-            const int64_t b = ic[2] - c->pad[1] + c->off[3 * k + 1];
-            const int64_t d = ic[3] - c->pad[2] + c->off[3 * k + 2];
-            int64_t j = c->n;
-            if (a >= 0 && b >= 0 && d >= 0 && a < s0 && b < s1 && d < s2)
-                j = hash_get(c->h, col_key(ic[0], a, b, c->shape), d, c->n);
-            row[k] = j;
-            if (j < c->n) c->table[j * c->K + (c->K - 1 - k)] = i;
-        }
-    }
-}
-
-int scaf_build_table_subm(const int32_t *coords, int64_t n, const int64_t *shape,
-                          const int64_t *ks, int64_t *table, int threads) {
-    const int64_t K = ks[0] * ks[1] * ks[2];
-    const int64_t pad[3] = {ks[0] / 2, ks[1] / 2, ks[2] / 2};
-    if (!(ks[0] & 1) || !(ks[1] & 1) || !(ks[2] & 1)) return -2;
-    hash_t h;
-    int64_t *off;
-    if (index_sites(coords, n, shape, ks, &h, &off)) return -1;
-    subm_ctx ctx = {coords, &h, shape, off, pad, n, K, table};
-    parallel_for(threads, n, 2048, subm_init_rows, &ctx);   /* all rows before any mirror write */
-    parallel_for(threads, n, 2048, subm_lookup_rows, &ctx);
-    hash_free(&h);
-    free(off);
-    return 0;
-}
-
-/* Regular (strided) convolution, step 1: for every input and offset with in + pad - off
- * divisible by the stride and inside the output grid, the output site's first-seen id
- * (cand, (N, K) int64, -1 where none); the distinct output keys (linear index in out_shape)
- * in first-seen order into uniq (room for N * K). Returns their number M, or -1 when out of
- * memory. */
-int64_t scaf_strided_outputs(const int32_t *in_coords, int64_t n_in, const int64_t *out_shape,
-                             const int64_t *ks, const int64_t *stride, const int64_t *pad,
-                             int64_t *cand, int64_t *uniq) {
-    const int64_t K = ks[0] * ks[1] * ks[2];
-    const int64_t zdim = out_shape[2];
-    int64_t *off = (int64_t *)malloc(sizeof(int64_t) * 3 * K);
-    if (!off) return -1;
-    kernel_offsets(ks, off);
-    hash_t h;
-    if (hash_init(&h, n_in * 4 + 16, zdim)) {
-        free(off);
-        return -1;
-    }
-    int64_t m = 0;
+/* Output sites of a regular (strided) convolution: every output reached by some input,
+ * o = (in + pad - off) / stride exactly, inside out_shape. Marks them in a bitmask of
+ * words uint64 per output column (mask, zeroed by the caller, (B * O0 * O1 * words)); then
+ * scaf_mask_sites lists them. Returns the number of output sites, or -2 for a kernel wider
+ * than 32 along an axis. */
+int64_t scaf_strided_mask(const int32_t *in_coords, int64_t n_in, const int64_t *out_shape,
+                          const int64_t *ks, const int64_t *stride, const int64_t *pad,
+                          uint64_t *mask, int64_t words, int64_t batch) {
+    if (ks[0] > 32 || ks[1] > 32 || ks[2] > 32) return -2;
     for (int64_t i = 0; i < n_in; i++) {
         const int32_t *c = in_coords + 4 * i;
-        for (int64_t k = 0; k < K; k++) {
-            int64_t o[3];
-            int ok = 1;
-            for (int a = 0; a < 3 && ok; a++) {
-                const int64_t num = c[a + 1] + pad[a] - off[3 * k + a];
-                if (num < 0) ok = 0;
-                else if (stride[a] == 1) o[a] = num;
-                else if (stride[a] == 2) {
-                    if (num & 1) ok = 0;
-                    o[a] = num >> 1;
-                } else {
-                    if (num % stride[a]) ok = 0;
-                    o[a] = num / stride[a];
-                }
-                if (ok && o[a] >= out_shape[a]) ok = 0;
+        int64_t o[3][32];
+        int no[3] = {0, 0, 0};
+        for (int a = 0; a < 3; a++)
+            for (int64_t off = 0; off < ks[a]; off++) {
+                const int64_t num = c[a + 1] + pad[a] - off;
+                if (num < 0 || num % stride[a]) continue;
+                const int64_t v = num / stride[a];
+                if (v < out_shape[a]) o[a][no[a]++] = v;
             }
-            if (!ok) {
-                cand[i * K + k] = -1;
-                continue;
+        for (int p = 0; p < no[0]; p++)
+            for (int q = 0; q < no[1]; q++) {
+                uint64_t *w = mask + (((int64_t)c[0] * out_shape[0] + o[0][p]) * out_shape[1]
+                                      + o[1][q]) * words;
+                for (int t = 0; t < no[2]; t++) w[o[2][t] >> 6] |= 1ULL << (o[2][t] & 63);
             }
-            const int64_t col = col_key(c[0], o[0], o[1], out_shape);
-            if (hash_put(&h, col, o[2], m)) {
-                cand[i * K + k] = m;
-                uniq[m++] = col * zdim + o[2];
-                if ((uint64_t)(2 * m + 1) > h.mask) {   /* grow: keep the load <= 1/2 */
-                    hash_t g;
-                    if (hash_init(&g, 2 * m, zdim)) {
-                        hash_free(&h);
-                        free(off);
-                        return -1;
-                    }
-                    for (uint64_t t = 0; t <= h.mask; t++)
-                        if (h.slots[t].key != -1)
-                            hash_put(&g, h.slots[t].key / zdim, h.slots[t].key % zdim,
-                                     h.slots[t].val);
-                    hash_free(&h);
-                    h = g;
-                }
-            } else {
-                cand[i * K + k] = hash_get(&h, col, o[2], -1);
-            }
-        }
     }
-    hash_free(&h);
-    free(off);
+    int64_t m = 0;
+    const int64_t nw = batch * out_shape[0] * out_shape[1] * words;
+    for (int64_t t = 0; t < nw; t++) m += __builtin_popcountll(mask[t]);
     return m;
 }
 
-/* Step 2: with rank[id] the sorted position of output id (from sorting uniq[:M]),
- * table[rank[cand[i, k]], k] = i, n_in elsewhere. Each (output, offset) is hit by at most one
- * input. */
-int scaf_strided_table(const int64_t *cand, int64_t n_in, int64_t K, const int64_t *rank,
-                       int64_t m, int64_t *table) {
-    for (int64_t t = 0; t < m * K; t++) table[t] = n_in;
-    for (int64_t i = 0; i < n_in; i++)
-        for (int64_t k = 0; k < K; k++) {
-            const int64_t id = cand[i * K + k];
-            if (id >= 0) table[rank[id] * K + k] = i;
-        }
-    return 0;
-}
-
-/* Inverse table: inv[j, k] = the output row i with table[i, k] = j, or n_out. (M, K) -> (N, K). */
-int scaf_invert_table(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in,
-                      int64_t *inv) {
-    for (int64_t t = 0; t < n_in * K; t++) inv[t] = n_out;
-    for (int64_t i = 0; i < n_out; i++)
-        for (int64_t k = 0; k < K; k++) {
-            int64_t j = table[i * K + k];
-            if (j < n_in) inv[j * K + k] = i;
-        }
-    return 0;
-}
-
-/* Compact a table to its real pairs, row by row: row_ptr (M + 1) and pairs (P, 2) int32
- * (offset k, input row j). Call with pairs NULL to get row_ptr only (P = row_ptr[M]); then
- * again with pairs (room for P) to fill them. Counting and filling are split over threads. */
-typedef struct {
-    const int64_t *table;
-    int64_t K, n_in;
-    int64_t *row_ptr;
-    int32_t *pairs;
-} compact_ctx;
-
-static void compact_count(void *p, int64_t lo, int64_t hi, int tid) {
-    (void)tid;
-    const compact_ctx *c = (const compact_ctx *)p;
-    for (int64_t i = lo; i < hi; i++) {
-        const int64_t *row = c->table + i * c->K;
-        int64_t cnt = 0;
-        for (int64_t k = 0; k < c->K; k++) cnt += row[k] < c->n_in;
-        c->row_ptr[i + 1] = cnt;
-    }
-}
-
-static void compact_fill(void *p, int64_t lo, int64_t hi, int tid) {
-    (void)tid;
-    const compact_ctx *c = (const compact_ctx *)p;
-    for (int64_t i = lo; i < hi; i++) {
-        const int64_t *row = c->table + i * c->K;
-        int64_t e = c->row_ptr[i];
-        for (int64_t k = 0; k < c->K; k++)
-            if (row[k] < c->n_in) {
-                c->pairs[2 * e] = (int32_t)k;
-                c->pairs[2 * e + 1] = (int32_t)row[k];
-                e++;
+/* The marked sites (b, o0, o1, o2) in linear-key order into out_coords (M, 4) int32. */
+int scaf_mask_sites(const uint64_t *mask, int64_t words, int64_t batch,
+                    const int64_t *out_shape, int32_t *out_coords) {
+    int64_t e = 0;
+    for (int64_t b = 0; b < batch; b++)
+        for (int64_t x = 0; x < out_shape[0]; x++)
+            for (int64_t y = 0; y < out_shape[1]; y++) {
+                const uint64_t *w = mask + ((b * out_shape[0] + x) * out_shape[1] + y) * words;
+                for (int64_t t = 0; t < words; t++) {
+                    uint64_t v = w[t];
+                    while (v) {
+                        const int bit = __builtin_ctzll(v);
+                        v &= v - 1;
+                        int32_t *oc = out_coords + 4 * e++;
+                        oc[0] = (int32_t)b;
+                        oc[1] = (int32_t)x;
+                        oc[2] = (int32_t)y;
+                        oc[3] = (int32_t)(t * 64 + bit);
+                    }
+                }
             }
-    }
+    return 0;
 }
 
-int scaf_compact(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in,
-                 int64_t *row_ptr, int32_t *pairs, int threads) {
-    compact_ctx ctx = {table, K, n_in, row_ptr, pairs};
-    if (!pairs) {
-        row_ptr[0] = 0;
-        parallel_for(threads, n_out, 4096, compact_count, &ctx);
-        for (int64_t i = 0; i < n_out; i++) row_ptr[i + 1] += row_ptr[i];
-    } else {
-        parallel_for(threads, n_out, 4096, compact_fill, &ctx);
+/* Transposed rulebook (for the input gradient): inv_row_ptr (N + 1) and inv_pairs (P, 2)
+ * (k, i) with input j's entries in offset order. Each (j, k) has at most one output. */
+int scaf_transpose_pairs(const int64_t *row_ptr, const int32_t *pairs, int64_t m, int64_t n_in,
+                         int64_t *inv_row_ptr, int32_t *inv_pairs) {
+    const int64_t total = row_ptr[m];
+    memset(inv_row_ptr, 0, sizeof(int64_t) * (n_in + 1));
+    for (int64_t e = 0; e < total; e++) inv_row_ptr[pairs[2 * e + 1] + 1]++;
+    for (int64_t j = 0; j < n_in; j++) inv_row_ptr[j + 1] += inv_row_ptr[j];
+    int64_t *cur = (int64_t *)malloc(sizeof(int64_t) * (n_in > 0 ? n_in : 1));
+    if (!cur) return -1;
+    memcpy(cur, inv_row_ptr, sizeof(int64_t) * n_in);
+    for (int64_t i = 0; i < m; i++)
+        for (int64_t e = row_ptr[i]; e < row_ptr[i + 1]; e++) {
+            const int64_t t = cur[pairs[2 * e + 1]]++;
+            inv_pairs[2 * t] = pairs[2 * e];
+            inv_pairs[2 * t + 1] = (int32_t)i;
+        }
+    free(cur);
+    for (int64_t j = 0; j < n_in; j++) {          /* offset order within each input row */
+        const int64_t b = inv_row_ptr[j], end = inv_row_ptr[j + 1];
+        for (int64_t t = b + 1; t < end; t++) {
+            const int32_t k = inv_pairs[2 * t], i = inv_pairs[2 * t + 1];
+            int64_t u = t - 1;
+            while (u >= b && inv_pairs[2 * u] > k) {
+                inv_pairs[2 * (u + 1)] = inv_pairs[2 * u];
+                inv_pairs[2 * (u + 1) + 1] = inv_pairs[2 * u + 1];
+                u--;
+            }
+            inv_pairs[2 * (u + 1)] = k;
+            inv_pairs[2 * (u + 1) + 1] = i;
+        }
     }
+    return 0;
+}
+
+/* Dense (M, K) table from the pairs: table[i, k] = j, n_in where output i has no input at k. */
+int scaf_pairs_to_table(const int64_t *row_ptr, const int32_t *pairs, int64_t m, int64_t K,
+                        int64_t n_in, int64_t *table) {
+    for (int64_t t = 0; t < m * K; t++) table[t] = n_in;
+    for (int64_t i = 0; i < m; i++)
+        for (int64_t e = row_ptr[i]; e < row_ptr[i + 1]; e++)
+            table[i * K + pairs[2 * e]] = pairs[2 * e + 1];
     return 0;
 }
 

@@ -167,7 +167,9 @@ class TransformerDecoderLayer(nn.Module):
 
         q = query + q_pe
         query = self.norm1(query + self.dropout1(self.self_attn(q, q, q, need_weights=False)[0]))
-        kv = key + k_pe
+        # contiguous (N, B, C): a permuted view makes MHA's in-projection a bmm over an
+        # expanded weight, one tiny GEMM per BEV cell (50x slower on CPU)
+        kv = (key + k_pe).contiguous()
         query2 = self.multihead_attn(query + q_pe, kv, kv, need_weights=False)[0]
         query = self.norm2(query + self.dropout2(query2))
         query2 = self.linear2(self.dropout(F.relu(self.linear1(query))))
