@@ -42,7 +42,7 @@ class NeighbourTable:
     """
 
     __slots__ = ('out_coords', 'out_shape', 'n_in', 'kernel_volume', '_table', '_inverse',
-                 '_pairs', '_inverse_pairs')
+                 '_pairs', '_inverse_pairs', '_kmajor')
 
     def __init__(self, out_coords: torch.Tensor, out_shape: Tuple[int, int, int],
                  table: Optional[torch.Tensor], n_in: int,
@@ -58,6 +58,29 @@ class NeighbourTable:
         self._inverse = None
         self._pairs = pairs
         self._inverse_pairs = None
+        self._kmajor = {}
+
+    def kmajor(self, inverse: bool = False) -> Tuple[int, torch.Tensor, torch.Tensor]:
+        """The (inverse) pairs grouped by offset within chunks of output rows (C kernels).
+
+        Returns:
+            ``nchunks``, ``kptr (nchunks * (K + 1),)`` int64 and ``kpairs (P, 2)`` int32
+            ``(output row i, input row j)``; chunk ``c`` owns rows ``[M c / n, M (c + 1) / n)``
+            and its offset-``k`` pairs are ``kpairs[kptr[c (K + 1) + k]:kptr[c (K + 1) + k +
+            1]]``. The chunking depends only on ``M``, never on the thread count.
+        """
+        if inverse not in self._kmajor:
+            row_ptr, pairs = self.inverse_pairs() if inverse else self.pairs()
+            m, k = row_ptr.shape[0] - 1, self.kernel_volume
+            nchunks = max(1, min(64, m // 128))
+            kptr = torch.empty(nchunks * (k + 1), dtype=torch.long)
+            kpairs = torch.empty_like(pairs)
+            lib = sparse_native.load()
+            if lib.scaf_kmajor(_ptr(row_ptr), _ptr(pairs), m, k, nchunks, _ptr(kptr),
+                               _ptr(kpairs), _threads()):
+                raise ValueError(f'sparse conv: kernel volume {k} too large for the C kernels')
+            self._kmajor[inverse] = nchunks, kptr, kpairs
+        return self._kmajor[inverse]
 
     @property
     def table(self) -> torch.Tensor:
@@ -271,17 +294,20 @@ def _weight_kio(weight: torch.Tensor) -> torch.Tensor:
     return weight.reshape(c_out, -1, c_in).permute(1, 2, 0).contiguous()
 
 
-def _native_conv(lib, x: torch.Tensor, w_kio: torch.Tensor,
-                 pairs: Tuple[torch.Tensor, torch.Tensor], bias: Optional[torch.Tensor] = None,
+def _native_conv(lib, x: torch.Tensor, w_kio: torch.Tensor, rules: NeighbourTable,
+                 inverse: bool = False, bias: Optional[torch.Tensor] = None,
                  residual: Optional[torch.Tensor] = None, relu: bool = False) -> torch.Tensor:
-    """Convolve ``(N, C_i)`` -> ``(M, C_o)`` over the compacted real pairs (C kernel).
+    """Convolve ``(N, C_i)`` -> ``(M, C_o)`` over the rulebook's real pairs (C kernel).
 
-    The fused epilogue ``relu?(out + bias + residual)`` is applied in the same pass
-    (inference only: no autograd through it).
+    ``inverse``: over the transposed pairs (the input gradient; ``w_kio`` then ``(K, Co, Ci)``
+    of the forward). Widths the offset-major kernel takes (``scaf_kmajor_width``: 32, 64, 128,
+    ... on AVX-512) go through it, narrower ones through the row-major kernel. The fused
+    epilogue ``relu?(out + bias + residual)`` is applied in the same pass (inference only: no
+    autograd through it).
     """
     x = x.contiguous()
     _, ci, co = w_kio.shape
-    row_ptr, pr = pairs
+    row_ptr, pr = rules.inverse_pairs() if inverse else rules.pairs()
     m = row_ptr.shape[0] - 1
     out = torch.empty((m, co), dtype=x.dtype)
     if bias is not None:
@@ -291,9 +317,16 @@ def _native_conv(lib, x: torch.Tensor, w_kio: torch.Tensor,
         if residual.shape != (m, co) or residual.dtype != torch.float32:
             raise ValueError(f'sparse conv residual must be ({m}, {co}) float32, got '
                              f'{tuple(residual.shape)} {residual.dtype}')
-    lib.scaf_conv_forward(_ptr(x), ci, _ptr(w_kio), co, _ptr(row_ptr), _ptr(pr), m, _ptr(out),
-                          None if bias is None else _ptr(bias),
-                          None if residual is None else _ptr(residual), int(relu), _threads())
+    b_ptr = None if bias is None else _ptr(bias)
+    r_ptr = None if residual is None else _ptr(residual)
+    if lib.scaf_kmajor_width(co):
+        nchunks, kptr, kpairs = rules.kmajor(inverse)
+        lib.scaf_conv_kmajor(_ptr(x), ci, _ptr(w_kio), co, _ptr(kptr), _ptr(kpairs),
+                             w_kio.shape[0], nchunks, m, _ptr(out), b_ptr, r_ptr, int(relu),
+                             _threads())
+    else:
+        lib.scaf_conv_forward(_ptr(x), ci, _ptr(w_kio), co, _ptr(row_ptr), _ptr(pr), m,
+                              _ptr(out), b_ptr, r_ptr, int(relu), _threads())
     return out
 
 
@@ -318,7 +351,7 @@ class _NativeSparseConv(torch.autograd.Function):
     def forward(ctx, feats, weight, rules, lib):
         ctx.save_for_backward(feats, weight)
         ctx.rules, ctx.lib = rules, lib
-        return _native_conv(lib, feats, _weight_kio(weight), rules.pairs())
+        return _native_conv(lib, feats, _weight_kio(weight), rules)
 
     @staticmethod
     def backward(ctx, grad_out):
@@ -330,7 +363,7 @@ class _NativeSparseConv(torch.autograd.Function):
         g_feats = g_weight = None
         if ctx.needs_input_grad[0]:
             w_koi = weight.reshape(c_out, k, c_in).permute(1, 0, 2).contiguous()  # (K, Co, Ci)
-            g_feats = _native_conv(lib, grad_out, w_koi, rules.inverse_pairs())
+            g_feats = _native_conv(lib, grad_out, w_koi, rules, inverse=True)
         if ctx.needs_input_grad[1]:
             gw = torch.empty((k, c_in, c_out), dtype=feats.dtype)
             x = feats.contiguous()
@@ -362,8 +395,8 @@ def apply_table(feats: torch.Tensor, weight: torch.Tensor, rules: NeighbourTable
         grads = torch.is_grad_enabled() and any(
             t is not None and t.requires_grad for t in (feats, weight, bias, residual))
         if not grads:
-            return _native_conv(lib, feats, _weight_kio(weight), rules.pairs(), bias,
-                                residual, relu)
+            return _native_conv(lib, feats, _weight_kio(weight), rules, bias=bias,
+                                residual=residual, relu=relu)
         return epilogue(_NativeSparseConv.apply(feats, weight, rules, lib), bias, residual,
                         relu)
     c_out, c_in = weight.shape[0], weight.shape[-1]

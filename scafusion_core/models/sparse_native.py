@@ -50,6 +50,10 @@ _SIGNATURES = {
     'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, ctypes.c_int, ctypes.c_int],
     'scaf_conv_weight_grad': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
     'scaf_uses_openmp': [],
+    'scaf_kmajor': [_P, _P, _I, _I, _I, _P, _P, ctypes.c_int],
+    'scaf_kmajor_width': [_I],
+    'scaf_conv_kmajor': [_P, _I, _P, _I, _P, _P, _I, _I, _I, _P, _P, _P, ctypes.c_int,
+                         ctypes.c_int],
 }
 _RETURNS_INT64 = ('scaf_rulebook', 'scaf_strided_mask')
 

@@ -485,6 +485,152 @@ static void conv_rows_any(void *p, int64_t lo, int64_t hi, int tid) {
     }
 }
 
+/* ---------------------------------------------------- offset-major convolution */
+/* The same convolution with the pairs of each chunk of output rows grouped by offset:
+ * kptr (nchunks * (K + 1)) int64 and kpairs (P, 2) int32 (output row i, input row j); chunk c
+ * owns rows [m * c / nchunks, m * (c + 1) / nchunks) and its offset-k pairs are
+ * kpairs[kptr[c * (K + 1) + k] : kptr[c * (K + 1) + k + 1]], rows ascending. For wide layers
+ * the kernel walks one offset at a time: a tile of W_k stays in L1 and every weight vector
+ * loaded serves R pairs (R output rows) at once, where the row-major kernel reloads all 27
+ * weight matrices (up to 1.7 MB) for each output row. Each output row is still summed by one
+ * chunk in offset order, so the result does not depend on the thread count. */
+typedef struct {
+    const int64_t *row_ptr;
+    const int32_t *pairs;
+    int64_t m, K, nchunks;
+    int64_t *kptr;
+    int32_t *kpairs;
+} kmajor_ctx;
+
+static void kmajor_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
+    (void)lo_unused;
+    (void)hi_unused;
+    const kmajor_ctx *r = (const kmajor_ctx *)p;
+    const int64_t K = r->K, lo = r->m * c / r->nchunks, hi = r->m * (c + 1) / r->nchunks;
+    int64_t *kp = r->kptr + (int64_t)c * (K + 1);
+    for (int64_t k = 0; k <= K; k++) kp[k] = 0;
+    for (int64_t e = r->row_ptr[lo]; e < r->row_ptr[hi]; e++) kp[r->pairs[2 * e] + 1]++;
+    kp[0] = r->row_ptr[lo];
+    for (int64_t k = 0; k < K; k++) kp[k + 1] += kp[k];
+    int64_t cur[K > 0 ? K : 1];
+    for (int64_t k = 0; k < K; k++) cur[k] = kp[k];
+    for (int64_t i = lo; i < hi; i++)
+        for (int64_t e = r->row_ptr[i]; e < r->row_ptr[i + 1]; e++) {
+            const int64_t t = cur[r->pairs[2 * e]]++;
+            r->kpairs[2 * t] = (int32_t)i;
+            r->kpairs[2 * t + 1] = r->pairs[2 * e + 1];
+        }
+}
+
+int scaf_kmajor(const int64_t *row_ptr, const int32_t *pairs, int64_t m, int64_t K,
+                int64_t nchunks, int64_t *kptr, int32_t *kpairs, int threads) {
+    if (K > 4096) return -2;
+    kmajor_ctx ctx = {row_ptr, pairs, m, K, nchunks, kptr, kpairs};
+    parallel_chunks(threads, m, (int)nchunks, kmajor_chunk, &ctx);
+    return 0;
+}
+
+typedef struct {
+    const float *x, *w;
+    const int64_t *kptr;
+    const int32_t *kpairs;
+    float *out;
+    int64_t ci, co, K, m, nchunks;
+    const float *bias, *residual;
+    int relu;
+} kconv_ctx;
+
+/* One tile of NV vectors (NV * VW outputs starting at column o0) for R pairs at a time. */
+#define DEFINE_KMAJOR(NAME, VT, VW, NV, R)                                                  \
+    static void NAME(const kconv_ctx *c, const int32_t *kp, int64_t n, const float *wk,     \
+                     int64_t o0) {                                                          \
+        const int64_t ci = c->ci, co = c->co;                                               \
+        int64_t e = 0;                                                                      \
+        for (; e + (R) <= n; e += (R)) {                                                    \
+            VT acc[R][NV];                                                                  \
+            const float *xr[R];                                                             \
+            float *orow[R];                                                                 \
+            for (int r = 0; r < (R); r++) {                                                 \
+                orow[r] = c->out + (int64_t)kp[2 * (e + r)] * co + o0;                      \
+                xr[r] = c->x + (int64_t)kp[2 * (e + r) + 1] * ci;                           \
+                for (int v = 0; v < (NV); v++) acc[r][v] = *(const VT *)(orow[r] + v * (VW)); \
+            }                                                                               \
+            for (int64_t q = 0; q < ci; q++) {                                              \
+                const VT *wr = (const VT *)(wk + q * co + o0);                              \
+                VT wv[NV];                                                                  \
+                for (int v = 0; v < (NV); v++) wv[v] = wr[v];                               \
+                for (int r = 0; r < (R); r++) {                                             \
+                    const float b = xr[r][q];                                               \
+                    for (int v = 0; v < (NV); v++) acc[r][v] += b * wv[v];                  \
+                }                                                                           \
+            }                                                                               \
+            for (int r = 0; r < (R); r++)                                                   \
+                for (int v = 0; v < (NV); v++) *(VT *)(orow[r] + v * (VW)) = acc[r][v];     \
+        }                                                                                   \
+        for (; e < n; e++) {                                                                \
+            float *orow = c->out + (int64_t)kp[2 * e] * co + o0;                            \
+            const float *xr = c->x + (int64_t)kp[2 * e + 1] * ci;                           \
+            VT acc[NV];                                                                     \
+            for (int v = 0; v < (NV); v++) acc[v] = *(const VT *)(orow + v * (VW));         \
+            for (int64_t q = 0; q < ci; q++) {                                              \
+                const VT *wr = (const VT *)(wk + q * co + o0);                              \
+                const float b = xr[q];                                                      \
+                for (int v = 0; v < (NV); v++) acc[v] += b * wr[v];                         \
+            }                                                                               \
+            for (int v = 0; v < (NV); v++) *(VT *)(orow + v * (VW)) = acc[v];               \
+        }                                                                                   \
+    }
+
+#if defined(__AVX512F__)
+enum { KM_VW = 16, KM_NV = 4 };
+DEFINE_KMAJOR(kmajor_tile, v16f, 16, 4, 4)
+DEFINE_KMAJOR(kmajor_tile_half, v16f, 16, 2, 6)
+#else
+enum { KM_VW = 8, KM_NV = 4 };
+DEFINE_KMAJOR(kmajor_tile, v8f, 8, 4, 2)
+DEFINE_KMAJOR(kmajor_tile_half, v8f, 8, 2, 4)
+#endif
+
+static void kconv_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
+    (void)lo_unused;
+    (void)hi_unused;
+    const kconv_ctx *x = (const kconv_ctx *)p;
+    const int64_t K = x->K, co = x->co, ci = x->ci;
+    const int64_t lo = x->m * c / x->nchunks, hi = x->m * (c + 1) / x->nchunks;
+    memset(x->out + lo * co, 0, sizeof(float) * (hi - lo) * co);
+    const int64_t *kp = x->kptr + (int64_t)c * (K + 1);
+    const int64_t tile = KM_NV * KM_VW;
+    for (int64_t k = 0; k < K; k++) {
+        const int64_t n = kp[k + 1] - kp[k];
+        if (!n) continue;
+        const int32_t *pk = x->kpairs + 2 * kp[k];
+        const float *wk = x->w + k * ci * co;
+        int64_t o0 = 0;
+        for (; o0 + tile <= co; o0 += tile) kmajor_tile(x, pk, n, wk, o0);
+        for (; o0 + tile / 2 <= co; o0 += tile / 2) kmajor_tile_half(x, pk, n, wk, o0);
+    }
+    const conv_ctx ep = {x->x, x->w, NULL, NULL, x->out, ci, co, x->bias, x->residual,
+                         x->relu};
+    for (int64_t i = lo; i < hi; i++) epilogue(&ep, i, x->out + i * co);
+}
+
+/* Whether scaf_conv_kmajor takes C_out = co (a multiple of half its tile). */
+int scaf_kmajor_width(int64_t co) {
+    return co > 0 && co % (KM_NV * KM_VW / 2) == 0;
+}
+
+/* out (M, Co) over the offset-major pairs (kptr, kpairs, nchunks chunks), then the same
+ * optional epilogue as scaf_conv_forward. Returns -2 for an unsupported C_out. */
+int scaf_conv_kmajor(const float *x, int64_t ci, const float *w, int64_t co,
+                     const int64_t *kptr, const int32_t *kpairs, int64_t K, int64_t nchunks,
+                     int64_t m, float *out, const float *bias, const float *residual, int relu,
+                     int threads) {
+    if (!scaf_kmajor_width(co)) return -2;
+    kconv_ctx ctx = {x, w, kptr, kpairs, out, ci, co, K, m, nchunks, bias, residual, relu};
+    parallel_chunks(threads, m, (int)nchunks, kconv_chunk, &ctx);
+    return 0;
+}
+
 /* out (M, Co) = gather-GEMM over the real pairs (row_ptr, pairs) of a compacted table, then
  * optionally + bias (Co), + residual (M, Co) and ReLU (inference epilogue; NULL / 0 = none).
  * Also the input gradient, called with the compacted inverse table, the output gradient as x
