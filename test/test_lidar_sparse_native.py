@@ -19,8 +19,9 @@ CASES = [
     (True, (3, 1, 5), (1, 1, 1), (1, 0, 2)),     # SubM, anisotropic odd kernel (symmetric)
     (True, (2, 3, 3), (1, 1, 1), (1, 1, 1)),     # SubM, even kernel (plain lookups)
 ]
-# every specialised output width (8, 16, 32, 64, 128) and generic ones (5, 7, 24)
-WIDTHS = [(5, 8), (8, 16), (16, 16), (16, 32), (32, 64), (64, 64), (64, 128), (13, 7),
+# every specialised output width (8, 16, 32, 64, 128; 32+ offset-major, 96 = tile + half
+# tile) and generic ones (5, 7, 24)
+WIDTHS = [(5, 8), (8, 16), (16, 16), (16, 32), (32, 64), (64, 64), (64, 128), (13, 7), (32, 96),
           (8, 5), (24, 24)]
 
 
@@ -194,3 +195,20 @@ def test_pthreads_build_gives_the_same_bits(monkeypatch):
     monkeypatch.setattr(sparse_native, '_lib', other)
     for a, b in zip(ref, run()):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize('c_out', [16, 64])        # row-major and offset-major kernels
+def test_fused_epilogue_equals_torch_epilogue(c_out):
+    from scafusion_core.models.sparse_conv_cpu import epilogue
+    coords = _coords(1500, (24, 20, 11), 12)
+    rules = build_table(coords, (24, 20, 11), (3, 3, 3), subm=True)
+    g = torch.Generator().manual_seed(13)
+    feats = torch.randn(len(coords), 32, generator=g)
+    weight = torch.randn(c_out, 3, 3, 3, 32, generator=g)
+    bias = torch.randn(c_out, generator=g)
+    residual = torch.randn(len(coords), c_out, generator=g)
+    with torch.no_grad():
+        fused = apply_table(feats, weight, rules, bias=bias, residual=residual, relu=True)
+        plain = epilogue(apply_table(feats, weight, rules), bias, residual, True)
+    assert (fused == 0).any() and (fused > 0).any()
+    torch.testing.assert_close(fused, plain, rtol=1e-6, atol=1e-5)
