@@ -204,8 +204,11 @@ def test_no_leak_across_roll_seam(monkeypatch):
         monkeypatch.setattr(bb, 'shifted_window_mask',
                             lambda hp, wp, ws, s, device=None: torch.zeros(
                                 (hp // ws) * (wp // ws), ws * ws, ws * ws))
-        c = block._attention(x.view(1, -1, 8), (14, 14)).view(1, 14, 14, 8)
-        d = block._attention(x2.view(1, -1, 8), (14, 14)).view(1, 14, 14, 8)
+        # a fresh block (the first one keeps the mask it built)
+        unmasked = SwinBlock(8, 1, 7, 3, 4.0, True, None, 0.0, 0.0, 0.0, False, MonaConfig())
+        unmasked.load_state_dict(block.state_dict())
+        c = unmasked._attention(x.view(1, -1, 8), (14, 14)).view(1, 14, 14, 8)
+        d = unmasked._attention(x2.view(1, -1, 8), (14, 14)).view(1, 14, 14, 8)
         assert not torch.allclose(c[0, 13, 13], d[0, 13, 13])
 
 
@@ -230,3 +233,17 @@ def test_mona_freeze_one_step():
     # The method form returns the trainable element count.
     plain = SwinTransformer(_tiny_cfg(mona=True))
     assert plain.freeze_non_mona() == _count(plain, lambda n: 'mona' in n)
+
+
+def test_inference_bias_cache_follows_the_weights():
+    """The inference path's cached bias + mask is rebuilt when the bias table changes."""
+    torch.manual_seed(0)
+    block = SwinBlock(16, 2, 7, 3, 4.0, True, None, 0.0, 0.0, 0.0, False, MonaConfig()).eval()
+    x = torch.randn(1, 14 * 14, 16)
+    with torch.no_grad():
+        first = block._attention(x, (14, 14))
+        block.attn.relative_position_bias_table.normal_()
+        changed = block._attention(x, (14, 14))
+        want = _naive_window_attention(block, x, (14, 14))
+    assert not torch.allclose(first, changed)
+    assert torch.allclose(changed, want, atol=1e-5)

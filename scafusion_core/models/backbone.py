@@ -126,17 +126,41 @@ class WindowAttention(nn.Module):
         self.proj_drop = nn.Dropout(proj_drop)
         nn.init.trunc_normal_(self.relative_position_bias_table, std=0.02)
 
+    def _inference_bias(self, n: int, mask: Optional[torch.Tensor],
+                        dtype: torch.dtype) -> torch.Tensor:
+        """Relative position bias (+ shift mask) ``(1 or nW, heads, L, L)``, kept per shape.
+
+        The mask's -100 becomes -inf here: the same softmax in float32 (e^-100 is below its
+        resolution beside the unmasked weights), but no denormal weights, which made the
+        shifted blocks' attention and projection 3-10x slower on CPU. Rebuilt when the bias
+        table changes (its version counter moves on every in-place update, e.g. a load).
+        """
+        table = self.relative_position_bias_table
+        # an inference tensor (made under inference_mode) has no version counter: not cached
+        cacheable = not table.is_inference()
+        key = (n, table._version if cacheable else None, table.data_ptr(), dtype, table.device,
+               None if mask is None else (tuple(mask.shape), mask.data_ptr()))
+        cached = self.__dict__.get('_bias_cache')
+        if cacheable and cached is not None and cached[0] == key:
+            return cached[1]
+        bias = table[self.relative_position_index.reshape(-1)]
+        bias = bias.reshape(n, n, -1).permute(2, 0, 1).unsqueeze(0).to(dtype)
+        if mask is not None:
+            bias = bias + mask[:, None].to(dtype).masked_fill(mask[:, None] < 0, float('-inf'))
+        bias = bias.contiguous()
+        if cacheable:
+            self.__dict__['_bias_cache'] = (key, bias)
+        return bias
+
     def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         bw, n, c = x.shape
         qkv = self.qkv(x).reshape(bw, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]
         if not self.training and not torch.is_grad_enabled():
             # inference: one fused attention kernel, bias (+ shift mask) as its additive mask
-            bias = self.relative_position_bias_table[self.relative_position_index.reshape(-1)]
-            bias = bias.reshape(n, n, -1).permute(2, 0, 1).unsqueeze(0).to(q.dtype)
+            bias = self._inference_bias(n, mask, q.dtype)
             if mask is not None:
-                nw = mask.shape[0]
-                bias = (bias + mask[:, None].to(q.dtype)).repeat(bw // nw, 1, 1, 1)
+                bias = bias.repeat(bw // mask.shape[0], 1, 1, 1)
             x = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=self.scale)
             return self.proj(x.transpose(1, 2).reshape(bw, n, c))
         attn = (q * self.scale) @ k.transpose(-2, -1)  # (bw, heads, n, n)
@@ -188,6 +212,15 @@ class SwinBlock(nn.Module):
             self.mona1 = Mona(dim, mona_cfg)
             self.mona2 = Mona(dim, mona_cfg)
 
+    def _shift_mask(self, hp: int, wp: int, x: torch.Tensor) -> torch.Tensor:
+        """SW-MSA mask for the padded map, built once per (shape, device, dtype)."""
+        key = (hp, wp, x.device, x.dtype)
+        cached = self.__dict__.get('_mask_cache')
+        if cached is None or cached[0] != key:
+            mask = shifted_window_mask(hp, wp, self.window, self.shift, device=x.device)
+            self.__dict__['_mask_cache'] = cached = (key, mask.to(x.dtype))
+        return cached[1]
+
     def _attention(self, x: torch.Tensor, hw_shape: Tuple[int, int]) -> torch.Tensor:
         b, _, c = x.shape
         h, w = hw_shape
@@ -200,7 +233,7 @@ class SwinBlock(nn.Module):
         mask = None
         if self.shift > 0:
             x = torch.roll(x, shifts=(-self.shift, -self.shift), dims=(1, 2))
-            mask = shifted_window_mask(hp, wp, ws, self.shift, device=x.device).to(x.dtype)
+            mask = self._shift_mask(hp, wp, x)
         win = self.attn(window_partition(x, ws), mask)
         x = window_reverse(win, ws, hp, wp)
         if self.shift > 0:
