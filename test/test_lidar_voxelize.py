@@ -89,3 +89,41 @@ def test_voxelize_empty_cloud():
     far = torch.full((3, 5), 100.0)
     feats, coords, num = vox([far, torch.zeros((0, 5))])
     assert feats.shape == (0, 5) and coords.shape == (0, 4) and num.shape == (0,)
+
+
+@pytest.mark.parametrize('max_points,max_voxels', [(10, 60000), (3, 1000), (2, 25), (1, 1)])
+def test_native_voxelizer_equals_torch_path(monkeypatch, max_points, max_voxels):
+    """The C pass (float32 CPU) gives the torch specification's voxels bit for bit."""
+    from scafusion_core.models import sparse_native
+    from scafusion_core.models import voxelize as vox
+    if not sparse_native.available():
+        pytest.skip(f'C kernels unavailable: {sparse_native.load_error()}')
+    pts = _cloud(4000, 11)
+    pts[::97, 0] = float('nan')               # NaN, inf, huge and out-of-range points drop
+    pts[5::89, 1] = float('inf')
+    pts[7::83, 2] = -float('inf')
+    pts[9::79, 0] = 3e38
+    pts[11::73, 1] = -1e20
+    args = ((0.25, 0.25, 0.5), (-2.0, -2.0, -1.0, 2.0, 2.0, 1.0), max_points, max_voxels)
+    native = vox.voxelize_single(pts, *args)
+    monkeypatch.setattr(vox.sparse_native, 'load', lambda: None)
+    torch_path = vox.voxelize_single(pts, *args)
+    for a, b in zip(native, torch_path):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    assert native[0].shape[0] == min(max_voxels, native[0].shape[0]) > 0
+
+
+def test_native_mean_equals_the_padded_arrays_mean(monkeypatch):
+    """BEVFusion's voxelize_reduce: the C mean (no padded array) is the torch path's mean."""
+    from scafusion_core.models import sparse_native
+    from scafusion_core.models import voxelize as vox
+    if not sparse_native.available():
+        pytest.skip(f'C kernels unavailable: {sparse_native.load_error()}')
+    pts = _cloud(6000, 12) * 3.0
+    args = ((0.25, 0.25, 0.5), (-2.0, -2.0, -1.0, 2.0, 2.0, 1.0), 10, 60000)
+    native = vox.voxelize_mean_single(pts, *args)
+    monkeypatch.setattr(vox.sparse_native, 'load', lambda: None)
+    torch_path = vox.voxelize_mean_single(pts, *args)
+    assert int(native[2].max()) > 1
+    for a, b in zip(native, torch_path):
+        assert a.dtype == b.dtype and torch.equal(a, b)

@@ -136,13 +136,16 @@ class WindowAttention(nn.Module):
         table changes (its version counter moves on every in-place update, e.g. a load).
         """
         table = self.relative_position_bias_table
-        # an inference tensor (made under inference_mode) has no version counter: not cached
-        cacheable = not table.is_inference()
-        key = (n, table._version if cacheable else None, table.data_ptr(), dtype, table.device,
-               None if mask is None else (tuple(mask.shape), mask.data_ptr()))
-        cached = self.__dict__.get('_bias_cache')
-        if cacheable and cached is not None and cached[0] == key:
-            return cached[1]
+        # not cached: an inference tensor (made under inference_mode, no version counter), or
+        # a trace / export (fake tensors; the graph computes the bias itself)
+        cacheable = not table.is_inference() and not torch.compiler.is_compiling()
+        key = None
+        if cacheable:
+            key = (n, table._version, table.data_ptr(), dtype, table.device,
+                   None if mask is None else (tuple(mask.shape), mask.data_ptr()))
+            cached = self.__dict__.get('_bias_cache')
+            if cached is not None and cached[0] == key:
+                return cached[1]
         bias = table[self.relative_position_index.reshape(-1)]
         bias = bias.reshape(n, n, -1).permute(2, 0, 1).unsqueeze(0).to(dtype)
         if mask is not None:
@@ -214,6 +217,9 @@ class SwinBlock(nn.Module):
 
     def _shift_mask(self, hp: int, wp: int, x: torch.Tensor) -> torch.Tensor:
         """SW-MSA mask for the padded map, built once per (shape, device, dtype)."""
+        if torch.compiler.is_compiling():       # a trace / export builds it in the graph
+            return shifted_window_mask(hp, wp, self.window, self.shift,
+                                       device=x.device).to(x.dtype)
         key = (hp, wp, x.device, x.dtype)
         cached = self.__dict__.get('_mask_cache')
         if cached is None or cached[0] != key:

@@ -1,4 +1,4 @@
-"""Build and load the C kernels of the CPU sparse convolution (``csrc/sparse_conv.c``).
+"""Build and load the C kernels of the CPU LiDAR path (``csrc/sparse_conv.c``, ``voxelize.c``).
 
 The kernels are plain C (no torch headers, so the build takes about a second), threaded on the
 OpenMP pool torch already holds (``-fopenmp``; ``libgomp.so.1`` resolves to torch's copy, so
@@ -27,7 +27,9 @@ import tempfile
 import threading
 from typing import Optional
 
-_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc', 'sparse_conv.c')
+_CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc')
+# one library: the sparse convolution and the voxelizer of the LiDAR path
+_SOURCES = (os.path.join(_CSRC, 'sparse_conv.c'), os.path.join(_CSRC, 'voxelize.c'))
 _FLAGS = ('-O3', '-march=native', '-fPIC', '-shared', '-pthread', '-std=gnu99',
           '-fno-strict-aliasing')
 # First choice: the kernels run on the OpenMP pool torch already holds (libgomp.so.1 resolves
@@ -50,12 +52,15 @@ _SIGNATURES = {
     'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, ctypes.c_int, ctypes.c_int],
     'scaf_conv_weight_grad': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
     'scaf_uses_openmp': [],
+    'scaf_voxel_assign': [_P, _I, _I, _P, _P, _P, _I, _I, _P, _P, _P, _P],
+    'scaf_voxel_scatter': [_P, _I, _I, _P, _P, _I, _P],
+    'scaf_voxel_mean': [_P, _I, _I, _P, _P, _I, _P],
     'scaf_kmajor': [_P, _P, _I, _I, _I, _P, _P, ctypes.c_int],
     'scaf_kmajor_width': [_I],
     'scaf_conv_kmajor': [_P, _I, _P, _I, _P, _P, _I, _I, _I, _P, _P, _P, ctypes.c_int,
                          ctypes.c_int],
 }
-_RETURNS_INT64 = ('scaf_rulebook', 'scaf_strided_mask')
+_RETURNS_INT64 = ('scaf_rulebook', 'scaf_strided_mask', 'scaf_voxel_assign')
 
 
 def cache_dir() -> str:
@@ -92,9 +97,10 @@ def _flags(openmp: bool) -> tuple:
 
 def library_path(cc: str, openmp: bool = True) -> str:
     """Cache path of the built kernels for compiler ``cc`` on this CPU."""
-    with open(_SOURCE, 'rb') as f:
-        src = f.read()
-    h = hashlib.sha256(src)
+    h = hashlib.sha256()
+    for source in _SOURCES:
+        with open(source, 'rb') as f:
+            h.update(f.read())
     for part in (' '.join(_flags(openmp)), cc, _compiler_version(cc), _cpu_signature(),
                  platform.machine()):
         h.update(part.encode())
@@ -129,10 +135,11 @@ def build(cc: Optional[str] = None, openmp: bool = True) -> str:
     fd, tmp = tempfile.mkstemp(suffix='.so', dir=os.path.dirname(path))
     os.close(fd)
     try:
-        proc = subprocess.run([cc, *_flags(openmp), _SOURCE, '-o', tmp], capture_output=True,
+        proc = subprocess.run([cc, *_flags(openmp), *_SOURCES, '-o', tmp], capture_output=True,
                               text=True, timeout=300)
         if proc.returncode != 0:
-            raise RuntimeError(f'{cc} failed on {_SOURCE}: {proc.stderr.strip()[-2000:]}')
+            raise RuntimeError(f'{cc} failed on {" ".join(_SOURCES)}: '
+                               f'{proc.stderr.strip()[-2000:]}')
         os.replace(tmp, path)   # atomic: concurrent builders agree on the same file
     finally:
         if os.path.exists(tmp):

@@ -6,12 +6,20 @@ as long as fewer than ``max_voxels`` exist, and it keeps at most ``max_num_point
 (first-come). Coordinates come out in **(x, y, z)** order (unlike stock mmcv's z, y, x). This
 module reproduces that without a compiled kernel: the voxels are ordered by the index of their
 first point, which is exactly the order in which the sequential kernel creates them.
+
+On CPU with float32 points the same rules run as one sequential pass in C
+(``csrc/voxelize.c``, built with the sparse-conv kernels by :mod:`.sparse_native`), with the
+same results; this torch code is the specification and the fallback.
 """
 from dataclasses import dataclass
 from typing import List, Sequence, Tuple
 
+import ctypes
+
 import torch
 from torch import nn
+
+from . import sparse_native
 
 
 @dataclass
@@ -51,6 +59,10 @@ def voxelize_single(points: torch.Tensor, voxel_size: Sequence[float],
     """
     device, dtype = points.device, points.dtype
     n_ch = points.shape[1]
+    lib = _native_lib(points, max_num_points, max_voxels)
+    if lib is not None:
+        return _voxelize_native(lib, points.contiguous(), voxel_size, point_cloud_range,
+                                max_num_points, max_voxels)
     cfg = VoxelizationConfig(voxel_size=tuple(voxel_size),
                              point_cloud_range=tuple(point_cloud_range))
     grid = torch.tensor(grid_size(cfg), device=device)
@@ -93,6 +105,69 @@ def voxelize_single(points: torch.Tensor, voxel_size: Sequence[float],
     return voxels, coords, num
 
 
+def _native_lib(points: torch.Tensor, max_num_points: int, max_voxels: int):
+    """The C kernels when they take this cloud (float32 on the CPU), else ``None``."""
+    if (points.device.type != 'cpu' or points.dtype != torch.float32 or points.dim() != 2
+            or points.shape[1] < 3 or max_voxels <= 0 or max_num_points <= 0):
+        return None
+    return sparse_native.load()
+
+
+def _assign_native(lib, points, voxel_size, point_cloud_range, max_num_points, max_voxels):
+    n, n_ch = points.shape
+    cfg = VoxelizationConfig(voxel_size=tuple(voxel_size),
+                             point_cloud_range=tuple(point_cloud_range))
+    vmin = (ctypes.c_float * 3)(*[float(v) for v in point_cloud_range[:3]])
+    vsz = (ctypes.c_float * 3)(*[float(v) for v in voxel_size])
+    grid = (ctypes.c_int64 * 3)(*grid_size(cfg))
+    room = max(1, min(n, max_voxels))
+    vid = torch.empty(n, dtype=torch.int32)
+    slot = torch.empty(n, dtype=torch.int32)
+    coords = torch.empty((room, 3), dtype=torch.int32)
+    num = torch.empty(room, dtype=torch.int32)
+    m = lib.scaf_voxel_assign(points.data_ptr(), n, n_ch, vmin, vsz, grid, max_num_points,
+                              max_voxels, vid.data_ptr(), slot.data_ptr(), coords.data_ptr(),
+                              num.data_ptr())
+    if m < 0:
+        raise MemoryError('voxelization: out of memory for the voxel hash table')
+    return m, vid, slot, coords[:m].clone(), num[:m].clone()
+
+
+def _voxelize_native(lib, points: torch.Tensor, voxel_size, point_cloud_range,
+                     max_num_points: int, max_voxels: int):
+    """:func:`voxelize_single` in C (float32 CPU points; same rules, same results)."""
+    n, n_ch = points.shape
+    m, vid, slot, coords, num = _assign_native(lib, points, voxel_size, point_cloud_range,
+                                               max_num_points, max_voxels)
+    voxels = points.new_zeros((m, max_num_points, n_ch))
+    lib.scaf_voxel_scatter(points.data_ptr(), n, n_ch, vid.data_ptr(), slot.data_ptr(),
+                           max_num_points, voxels.data_ptr())
+    return voxels, coords, num
+
+
+def voxelize_mean_single(points: torch.Tensor, voxel_size: Sequence[float],
+                         point_cloud_range: Sequence[float], max_num_points: int,
+                         max_voxels: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`voxelize_single` reduced to the mean of each voxel's points.
+
+    Returns:
+        feats ``(M, C)``, coords ``(M, 3)`` int32 ``(x, y, z)``, num_points ``(M,)`` int32.
+        In C (no padded array) when the kernels take the cloud, else the padded array's mean.
+    """
+    lib = _native_lib(points, max_num_points, max_voxels)
+    if lib is None:
+        v, c, n = voxelize_single(points, voxel_size, point_cloud_range, max_num_points,
+                                  max_voxels)
+        return v.sum(dim=1) / n.clamp(min=1).to(v.dtype).view(-1, 1), c, n
+    points = points.contiguous()
+    m, vid, _, coords, num = _assign_native(lib, points, voxel_size, point_cloud_range,
+                                            max_num_points, max_voxels)
+    mean = torch.empty((m, points.shape[1]), dtype=points.dtype)
+    lib.scaf_voxel_mean(points.data_ptr(), points.shape[0], points.shape[1], vid.data_ptr(),
+                        num.data_ptr(), m, mean.data_ptr())
+    return mean, coords, num
+
+
 class Voxelization(nn.Module):
     """Hard voxelization of a batch of point clouds (spec §3.5).
 
@@ -124,15 +199,11 @@ class Voxelization(nn.Module):
         cfg = self.cfg
         max_voxels = cfg.max_voxels[0] if self.training else cfg.max_voxels[1]
         feats, coords, nums = [], [], []
+        single = voxelize_mean_single if cfg.reduce else voxelize_single
         for b, pts in enumerate(points):
-            v, c, n = voxelize_single(pts, cfg.voxel_size, cfg.point_cloud_range,
-                                      cfg.max_num_points, max_voxels)
+            v, c, n = single(pts, cfg.voxel_size, cfg.point_cloud_range, cfg.max_num_points,
+                             max_voxels)
             feats.append(v)
             coords.append(nn.functional.pad(c, (1, 0), value=b))
             nums.append(n)
-        feats = torch.cat(feats, 0)
-        coords = torch.cat(coords, 0)
-        nums = torch.cat(nums, 0)
-        if cfg.reduce:
-            feats = feats.sum(dim=1) / nums.clamp(min=1).to(feats.dtype).view(-1, 1)
-        return feats, coords, nums
+        return torch.cat(feats, 0), torch.cat(coords, 0), torch.cat(nums, 0)
