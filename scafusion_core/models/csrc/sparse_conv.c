@@ -197,36 +197,46 @@ typedef struct {
 
 static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     const rule_ctx *r = (const rule_ctx *)p;
-    const colidx_t *ci = r->ci;
-    const int64_t *shp = r->in_shape, *ks = r->ks, *st = r->stride, *pd = r->pad;
-    int32_t *out = r->pairs + 2 * lo * r->K;
+    /* locals, so the compiler need not reload them after every store to out */
+    const int32_t *restrict cs = r->ci->s;
+    const int32_t *restrict cz = r->ci->z;
+    const int32_t *restrict crow = r->ci->row;
+    const int32_t *restrict oc_all = r->out_coords;
+    int64_t *restrict row_ptr = r->row_ptr;
+    const int64_t s0 = r->in_shape[0], s1 = r->in_shape[1];
+    const int64_t k0 = r->ks[0], k1 = r->ks[1], k2 = r->ks[2];
+    const int64_t st0 = r->stride[0], st1 = r->stride[1], st2 = r->stride[2];
+    const int64_t p0 = r->pad[0], p1 = r->pad[1], p2 = r->pad[2];
+    int32_t *restrict out = r->pairs + 2 * lo * r->K;
     int64_t e = 0;
     for (int64_t i = lo; i < hi; i++) {
-        const int32_t *oc = r->out_coords + 4 * i;
-        const int64_t x0 = (int64_t)oc[1] * st[0] - pd[0];
-        const int64_t y0 = (int64_t)oc[2] * st[1] - pd[1];
-        const int64_t z0 = (int64_t)oc[3] * st[2] - pd[2];
+        const int32_t *oc = oc_all + 4 * i;
+        const int64_t x0 = (int64_t)oc[1] * st0 - p0;
+        const int64_t y0 = (int64_t)oc[2] * st1 - p1;
+        const int32_t z0 = (int32_t)((int64_t)oc[3] * st2 - p2);
+        const int64_t cb = (int64_t)oc[0] * s0;
         const int64_t e0 = e;
-        for (int64_t a = 0; a < ks[0]; a++) {
+        for (int64_t a = 0; a < k0; a++) {
             const int64_t x = x0 + a;
-            if (x < 0 || x >= shp[0]) continue;
-            for (int64_t bb = 0; bb < ks[1]; bb++) {
+            if (x < 0 || x >= s0) continue;
+            const int64_t cx = (cb + x) * s1;
+            for (int64_t bb = 0; bb < k1; bb++) {
                 const int64_t y = y0 + bb;
-                if (y < 0 || y >= shp[1]) continue;
-                const int64_t c = ((int64_t)oc[0] * shp[0] + x) * shp[1] + y;
-                const int32_t end = ci->s[c + 1];
-                const int32_t kb = (int32_t)((a * ks[1] + bb) * ks[2]);
-                for (int32_t t = ci->s[c]; t < end; t++) {
-                    const int64_t d = ci->z[t] - z0;
+                if (y < 0 || y >= s1) continue;
+                const int64_t c = cx + y;
+                const int32_t end = cs[c + 1];
+                const int32_t kb = (int32_t)((a * k1 + bb) * k2);
+                for (int32_t t = cs[c]; t < end; t++) {
+                    const int32_t d = cz[t] - z0;
                     if (d < 0) continue;
-                    if (d >= ks[2]) break;
-                    out[2 * e] = kb + (int32_t)d;
-                    out[2 * e + 1] = ci->row[t];
+                    if (d >= k2) break;
+                    out[2 * e] = kb + d;
+                    out[2 * e + 1] = crow[t];
                     e++;
                 }
             }
         }
-        r->row_ptr[i + 1] = e - e0;
+        row_ptr[i + 1] = e - e0;
     }
     r->chunk_len[chunk] = e;
 }
@@ -585,10 +595,12 @@ typedef struct {
 enum { KM_VW = 16, KM_NV = 4 };
 DEFINE_KMAJOR(kmajor_tile, v16f, 16, 4, 4)
 DEFINE_KMAJOR(kmajor_tile_half, v16f, 16, 2, 6)
+DEFINE_KMAJOR(kmajor_tile_quarter, v16f, 16, 1, 12)
 #else
 enum { KM_VW = 8, KM_NV = 4 };
 DEFINE_KMAJOR(kmajor_tile, v8f, 8, 4, 2)
 DEFINE_KMAJOR(kmajor_tile_half, v8f, 8, 2, 4)
+DEFINE_KMAJOR(kmajor_tile_quarter, v8f, 8, 1, 8)
 #endif
 
 static void kconv_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
@@ -608,15 +620,17 @@ static void kconv_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
         int64_t o0 = 0;
         for (; o0 + tile <= co; o0 += tile) kmajor_tile(x, pk, n, wk, o0);
         for (; o0 + tile / 2 <= co; o0 += tile / 2) kmajor_tile_half(x, pk, n, wk, o0);
+        for (; o0 + tile / 4 <= co; o0 += tile / 4) kmajor_tile_quarter(x, pk, n, wk, o0);
     }
     const conv_ctx ep = {x->x, x->w, NULL, NULL, x->out, ci, co, x->bias, x->residual,
                          x->relu};
     for (int64_t i = lo; i < hi; i++) epilogue(&ep, i, x->out + i * co);
 }
 
-/* Whether scaf_conv_kmajor takes C_out = co (a multiple of half its tile). */
+/* Whether scaf_conv_kmajor takes C_out = co (a multiple of a quarter of its tile, i.e. of
+ * the vector width). */
 int scaf_kmajor_width(int64_t co) {
-    return co > 0 && co % (KM_NV * KM_VW / 2) == 0;
+    return co > 0 && co % (KM_NV * KM_VW / 4) == 0;
 }
 
 /* out (M, Co) over the offset-major pairs (kptr, kpairs, nchunks chunks), then the same
