@@ -367,9 +367,17 @@ class _NativeSparseConv(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             gw = torch.empty((k, c_in, c_out), dtype=feats.dtype)
             x = feats.contiguous()
-            row_ptr, pr = rules.pairs()
-            if lib.scaf_conv_weight_grad(_ptr(x), c_in, _ptr(grad_out), c_out, k, _ptr(row_ptr),
-                                         _ptr(pr), row_ptr.shape[0] - 1, _ptr(gw), _threads()):
+            if lib.scaf_kmajor_width(c_out):     # offset-major, register-tiled
+                nchunks, kptr, kpairs = rules.kmajor()
+                rc = lib.scaf_conv_weight_grad_kmajor(_ptr(x), c_in, _ptr(grad_out), c_out, k,
+                                                      _ptr(kptr), _ptr(kpairs), nchunks,
+                                                      _ptr(gw), _threads())
+            else:
+                row_ptr, pr = rules.pairs()
+                rc = lib.scaf_conv_weight_grad(_ptr(x), c_in, _ptr(grad_out), c_out, k,
+                                               _ptr(row_ptr), _ptr(pr), row_ptr.shape[0] - 1,
+                                               _ptr(gw), _threads())
+            if rc:
                 raise MemoryError('sparse conv: out of memory for the weight gradient')
             g_weight = gw.permute(2, 0, 1).reshape(weight.shape)
         return g_feats, g_weight, None, None

@@ -57,6 +57,7 @@ _SIGNATURES = {
     'scaf_voxel_mean': [_P, _I, _I, _P, _P, _I, _P],
     'scaf_kmajor': [_P, _P, _I, _I, _I, _P, _P, ctypes.c_int],
     'scaf_kmajor_width': [_I],
+    'scaf_conv_weight_grad_kmajor': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
     'scaf_conv_kmajor': [_P, _I, _P, _I, _P, _P, _I, _I, _I, _P, _P, _P, ctypes.c_int,
                          ctypes.c_int],
 }

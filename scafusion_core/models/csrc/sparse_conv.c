@@ -713,3 +713,92 @@ int scaf_conv_weight_grad(const float *x, int64_t ci, const float *go, int64_t c
     free(bufs);
     return 0;
 }
+
+/* Weight gradient over the offset-major pairs (kptr, kpairs of the forward rulebook):
+ * gw[k] (Ci, Co) = sum over offset k's pairs (i, j) of x[j]^T go[i]. One offset per work item,
+ * its pairs visited chunk by chunk in order, so every entry is summed in the same order at any
+ * thread count. Register tiles of Q input channels x NV vectors of output channels; the pairs
+ * in segments of KW_SEG, so that a segment's rows stay in L2 while every tile passes over
+ * them. Needs C_out a multiple of the vector width (scaf_kmajor_width). */
+typedef struct {
+    const float *x, *go;
+    const int64_t *kptr;
+    const int32_t *kpairs;
+    int64_t ci, co, K, nchunks;
+    float *gw;
+} kwgrad_ctx;
+
+enum { KW_SEG = 1024 };
+
+#define DEFINE_WGRAD(NAME, VT, VW, Q, NV)                                                   \
+    static void NAME(const kwgrad_ctx *c, const int32_t *kp, int64_t n, float *gk,          \
+                     int64_t q0, int64_t o0) {                                              \
+        const int64_t ci = c->ci, co = c->co;                                               \
+        VT acc[Q][NV];                                                                      \
+        for (int r = 0; r < (Q); r++)                                                       \
+            for (int v = 0; v < (NV); v++)                                                  \
+                acc[r][v] = *(const VT *)(gk + (q0 + r) * co + o0 + v * (VW));              \
+        for (int64_t e = 0; e < n; e++) {                                                   \
+            const float *g = c->go + (int64_t)kp[2 * e] * co + o0;                          \
+            const float *xr = c->x + (int64_t)kp[2 * e + 1] * ci + q0;                      \
+            VT gv[NV];                                                                      \
+            for (int v = 0; v < (NV); v++) gv[v] = *(const VT *)(g + v * (VW));             \
+            for (int r = 0; r < (Q); r++) {                                                 \
+                const float b = xr[r];                                                      \
+                for (int v = 0; v < (NV); v++) acc[r][v] += b * gv[v];                      \
+            }                                                                               \
+        }                                                                                   \
+        for (int r = 0; r < (Q); r++)                                                       \
+            for (int v = 0; v < (NV); v++)                                                  \
+                *(VT *)(gk + (q0 + r) * co + o0 + v * (VW)) = acc[r][v];                    \
+    }
+
+#if defined(__AVX512F__)
+#define KW_VT v16f
+#else
+#define KW_VT v8f
+#endif
+DEFINE_WGRAD(wgrad_6x4, KW_VT, KM_VW, 6, 4)
+DEFINE_WGRAD(wgrad_6x2, KW_VT, KM_VW, 6, 2)
+DEFINE_WGRAD(wgrad_6x1, KW_VT, KM_VW, 6, 1)
+DEFINE_WGRAD(wgrad_1x4, KW_VT, KM_VW, 1, 4)
+DEFINE_WGRAD(wgrad_1x2, KW_VT, KM_VW, 1, 2)
+DEFINE_WGRAD(wgrad_1x1, KW_VT, KM_VW, 1, 1)
+
+static void kwgrad_offset(void *p, int64_t lo_unused, int64_t hi_unused, int k) {
+    (void)lo_unused;
+    (void)hi_unused;
+    const kwgrad_ctx *c = (const kwgrad_ctx *)p;
+    const int64_t ci = c->ci, co = c->co, K = c->K;
+    float *gk = c->gw + (int64_t)k * ci * co;
+    memset(gk, 0, sizeof(float) * ci * co);
+    for (int64_t ch = 0; ch < c->nchunks; ch++) {
+        const int64_t *kp = c->kptr + ch * (K + 1);
+        for (int64_t s = kp[k]; s < kp[k + 1]; s += KW_SEG) {
+            const int64_t n = kp[k + 1] - s < KW_SEG ? kp[k + 1] - s : KW_SEG;
+            const int32_t *seg = c->kpairs + 2 * s;
+            int64_t q0 = 0;
+            for (; q0 + 6 <= ci; q0 += 6) {
+                int64_t o0 = 0;
+                for (; o0 + 4 * KM_VW <= co; o0 += 4 * KM_VW) wgrad_6x4(c, seg, n, gk, q0, o0);
+                for (; o0 + 2 * KM_VW <= co; o0 += 2 * KM_VW) wgrad_6x2(c, seg, n, gk, q0, o0);
+                for (; o0 + KM_VW <= co; o0 += KM_VW) wgrad_6x1(c, seg, n, gk, q0, o0);
+            }
+            for (; q0 < ci; q0++) {
+                int64_t o0 = 0;
+                for (; o0 + 4 * KM_VW <= co; o0 += 4 * KM_VW) wgrad_1x4(c, seg, n, gk, q0, o0);
+                for (; o0 + 2 * KM_VW <= co; o0 += 2 * KM_VW) wgrad_1x2(c, seg, n, gk, q0, o0);
+                for (; o0 + KM_VW <= co; o0 += KM_VW) wgrad_1x1(c, seg, n, gk, q0, o0);
+            }
+        }
+    }
+}
+
+int scaf_conv_weight_grad_kmajor(const float *x, int64_t ci, const float *go, int64_t co,
+                                 int64_t K, const int64_t *kptr, const int32_t *kpairs,
+                                 int64_t nchunks, float *gw, int threads) {
+    if (co % KM_VW) return -2;
+    kwgrad_ctx ctx = {x, go, kptr, kpairs, ci, co, K, nchunks, gw};
+    parallel_chunks(threads, K, (int)K, kwgrad_offset, &ctx);
+    return 0;
+}
