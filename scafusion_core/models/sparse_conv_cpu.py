@@ -200,8 +200,9 @@ def _native_rulebook(lib, c32: torch.Tensor, in_shape, out_c: torch.Tensor, out_
                               _ptr(pairs), _threads())
     if total < 0:
         raise MemoryError('sparse conv: out of memory building the rulebook')
+    # a copy of the real pairs: the room for M * K of them is given back at once
     return NeighbourTable(out_c, tuple(out_shape), None, n,
-                          pairs=(row_ptr, pairs[:total]), kernel_volume=k_total)
+                          pairs=(row_ptr, pairs[:total].clone()), kernel_volume=k_total)
 
 
 def _native_strided_sites(lib, c32: torch.Tensor, ks, stride, padding,
