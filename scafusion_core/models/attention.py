@@ -89,7 +89,11 @@ class SectionAwareCoordAttention(nn.Module):
         a_x, a_y = self.ca(x)
         if self.cfg.mode == 'parallel':
             a_s = torch.sigmoid(self._spatial(x))
-            y = x * a_x * a_y * a_s
+            if torch.is_grad_enabled():
+                y = x * a_x * a_y * a_s
+            else:       # same products in the same order, one output buffer instead of three
+                y = x * a_x
+                y.mul_(a_y).mul_(a_s)
         else:
             y = x * a_x * a_y
             a_s = h_swish(self._spatial(y))
