@@ -29,6 +29,7 @@ setup(
     packages=find_packages(exclude=['test', 'test.*', 'bench']),
     package_data={
         'scafusion_ros': ['config/*.yaml', 'config/*.xml'],
+        'msg_adapters': ['csrc/*.c'],   # the PointCloud2 decoder, compiled on first use
         'scafusion_core': ['weights/*.safetensors', 'weights/*.json', 'weights/*.md',
                            'models/csrc/*.c'],
     },

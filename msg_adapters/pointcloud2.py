@@ -4,7 +4,10 @@ Decoding: :func:`cloud_dtype` builds the structured dtype of a cloud (explicit b
 ``itemsize = point_step``, sensor_msgs_py naming: ``unnamed_field_i`` and ``name_k`` for
 ``count > 1``). :func:`read_structured` returns a read-only structured view of ``msg.data`` when
 rows are unpadded and the cloud is little-endian, otherwise a copy. :func:`read_points` returns
-selected fields as an ``(N, k)`` float32 array.
+selected fields as an ``(N, k)`` float32 array: in one pass of a compiled C decoder
+(``csrc/pointcloud2.c``, built on first use into the per-user cache by
+:mod:`scafusion_core.native_build`) when a C compiler is there, else with numpy (the same
+bits; :func:`native_decoder_error` says why the decoder is not used).
 
 Unlike sensor_msgs_py: organised clouds reshape to ``(height, width)`` (row-major), big-endian
 clouds are byte-swapped into a copy (``msg.data`` untouched), ``row_step`` padding is honoured and
@@ -14,20 +17,47 @@ Encoding: :func:`encode_cloud` packs a dict of arrays into a :class:`CloudLayout
 ``point_step`` and ``bytes``), :func:`to_pointcloud2` builds a message with a backend (rclpy
 classes by default, or a rosbags typestore).
 """
+import ctypes
 from dataclasses import dataclass
 import functools
+import operator
+import os
 import sys
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from msg_adapters.backend import get_backend
+from scafusion_core.native_build import NativeLibrary
 
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 DATATYPES = {INT8: 'i1', UINT8: 'u1', INT16: 'i2', UINT16: 'u2', INT32: 'i4', UINT32: 'u4',
              FLOAT32: 'f4', FLOAT64: 'f8'}
 _CODES = {np.dtype(v).str[1:]: k for k, v in DATATYPES.items()}
 _HOST_BIG = sys.byteorder == 'big'
+
+# The compiled single-pass decoder (csrc/pointcloud2.c), built on first use; numpy otherwise.
+_NATIVE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc',
+                              'pointcloud2.c')
+_NATIVE_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared', '-std=gnu99',
+                 '-fno-strict-aliasing')
+_P, _I64 = ctypes.c_void_p, ctypes.c_int64
+_NATIVE = NativeLibrary(_NATIVE_SOURCE, 'pointcloud2', _NATIVE_FLAGS, {
+    'scaf_pc2_decode': ([_P, _I64, _I64, _I64, _I64, _P, _P], _I64)})
+_K_COPY4, _K_COPY8 = 9, 10
+
+
+def native_decoder_available() -> bool:
+    """Tell whether :func:`read_points` uses the compiled decoder (built on first call)."""
+    return _NATIVE.available()
+
+
+def native_decoder_error() -> Optional[str]:
+    """Why the compiled decoder is not used (no compiler, build error, ``SCAFUSION_NATIVE=0``).
+
+    ``None`` when it is loaded; :func:`read_points` then falls back to numpy (same results).
+    """
+    return _NATIVE.load_error()
 
 
 def _data_buffer(msg) -> np.ndarray:
@@ -60,7 +90,21 @@ def _field_tuple(f, i):
 
 def cloud_dtype(fields, point_step, is_bigendian=False) -> np.dtype:
     """Structured dtype of PointFields (validated; ``count > 1`` expands to ``name_k``)."""
+    try:   # the fields' raw values as the cache key: one C-level getter call per field
+        return _cloud_dtype_raw(tuple(map(_FIELD_VALUES, fields)), point_step, is_bigendian)
+    except (AttributeError, TypeError):   # unhashable values, or not a PointField: say which
+        pass
     key = tuple(_field_tuple(f, i) for i, f in enumerate(fields))
+    return _cloud_dtype(key, int(point_step), bool(is_bigendian))
+
+
+_FIELD_VALUES = operator.attrgetter('name', 'offset', 'datatype', 'count')
+
+
+@functools.lru_cache(maxsize=256)
+def _cloud_dtype_raw(raw, point_step, is_bigendian):
+    """:func:`_cloud_dtype` of the fields' raw values (equal values convert equally)."""
+    key = tuple((str(n), int(o), int(d), int(c)) for n, o, d, c in raw)
     return _cloud_dtype(key, int(point_step), bool(is_bigendian))
 
 
@@ -180,7 +224,7 @@ def field_names(msg) -> List[str]:
 
 def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool = True,
                 organized: bool = False, return_num_dropped: bool = False,
-                dtype=np.float32):
+                dtype=np.float32, native: Optional[bool] = None):
     """Read selected fields as an ``(N, k)`` float32 array (a new array).
 
     Args:
@@ -192,6 +236,9 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
         return_num_dropped: also return the number of dropped points.
         dtype: ``np.float32`` (default) or ``np.float64`` (keeps float64 fields such as a
             per-point ``timestamp`` exact).
+        native: use the compiled decoder: None (default) when it is available, False never
+            (numpy), True always (RuntimeError when it is unavailable). Both give the same
+            bits; with dropped points the compiled result is a view of its first rows.
     """
     out_dt = np.dtype(dtype)
     if out_dt not in (np.dtype(np.float32), np.dtype(np.float64)):
@@ -205,6 +252,20 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     plan = _read_plan(dtype, fields, point_step, big, out_dt, bool(remove_nans))
     n = height * width
     k = len(plan.cols)
+    lib = None if native is False else _NATIVE.load()
+    if native and lib is None:
+        raise RuntimeError(f'read_points: compiled decoder unavailable: {_NATIVE.load_error()}')
+    if lib is not None and n:
+        out = np.empty((n, k), out_dt)
+        m = lib.scaf_pc2_decode(buf.ctypes.data, height, width, point_step, row_step,
+                                plan.prog_ptr, out.ctypes.data)
+        if m < 0:   # cannot happen after _validated; a guard, not a path
+            raise RuntimeError('read_points: compiled decoder refused the layout')
+        if m < n:
+            out = out[:m]
+        if organized:
+            out = out.reshape(height, width, k)
+        return (out, n - m) if return_num_dropped else out
     if row_step == width * point_step or n == 0:
         flat = buf[:n * point_step]
     else:
@@ -260,6 +321,8 @@ class _ReadPlan:
     check: Tuple[int, ...]                # output columns that must be finite (empty: none)
     source_check: Optional[Tuple[Tuple[np.dtype, int], ...]]   # (fmt, offset) to mask from
     word: Optional[tuple]                 # (first word, k, fixes) of the word-copy path
+    prog: np.ndarray                      # int32 program of the C decoder (see _native_prog)
+    prog_ptr: int                         # its address (the array lives in the cached plan)
 
 
 @functools.lru_cache(maxsize=256)
@@ -292,8 +355,57 @@ def _read_plan(dtype, fields, point_step, big, out_dt, remove_nans) -> _ReadPlan
                 break
             source.append((fmt, off))
     word = _word_layout(dtype, cols, point_step, big) if out_dt == np.float32 else None
+    prog = _native_prog(dtype, cols, check, bool(big) != _HOST_BIG, out_dt, word)
     return _ReadPlan(tuple(cols), tuple(check), None if source is None else tuple(source),
-                     word)
+                     word, prog, prog.ctypes.data)
+
+
+def _native_prog(dtype, cols, check, swap, out_dt, word) -> np.ndarray:
+    """Program of ``scaf_pc2_decode``: ``[k, f64, swap, n_ops, n_check, check..., ops...]``.
+
+    ``check``: the output columns that must be finite, of them only the float fields (an
+    integer converts to a finite float); ops: :func:`_native_ops`.
+    """
+    ops = _native_ops(dtype, cols, swap, out_dt, word)
+    checked = [j for j in check if dtype.fields[cols[j]][0].kind == 'f']
+    head = [len(cols), int(out_dt == np.float64), int(swap), len(ops), len(checked)]
+    prog = np.array(head + checked + ops.reshape(-1).tolist(), np.int32)
+    prog.flags.writeable = False
+    return prog
+
+
+def _native_ops(dtype, cols, swap, out_dt, word=None) -> np.ndarray:
+    """``(n_ops, 4)`` int32 ``(kind, offset, column, length)`` of the C decoder.
+
+    Each column is one conversion of its PointField datatype; runs of adjacent columns whose
+    values sit back to back in the point and already have the output type (float32 into
+    float32, float64 into float64, no byte swap) become one bit copy. With a word layout
+    (``word``: the fields in consecutive 4-byte words, float32 output) all the words are
+    copied at once and the non-float32 columns converted over their copied words (a point
+    step of exactly those words is one block copy).
+    """
+    if word is not None and not swap:
+        lo, k, fix = word
+        ops = [[_K_COPY4, 4 * lo, 0, k]]
+        ops += [[_CODES[fmt.str[1:]], 4 * lo + off, j, 1] for j, fmt, off in fix]
+        return np.array(ops, np.int32).reshape(-1, 4)
+    same = 'f4' if out_dt == np.float32 else 'f8'
+    size = np.dtype(same).itemsize
+    copy_kind = _K_COPY4 if size == 4 else _K_COPY8
+    ops: List[List[int]] = []
+    for j, c in enumerate(cols):
+        fmt, off = dtype.fields[c][:2]
+        code = _CODES[fmt.str[1:]]
+        if fmt.str[1:] == same and not swap:
+            last = ops[-1] if ops else None
+            if last is not None and last[0] == copy_kind and \
+                    last[1] + size * last[3] == off and last[2] + last[3] == j:
+                last[3] += 1
+                continue
+            ops.append([copy_kind, off, j, 1])
+        else:
+            ops.append([code, off, j, 1])
+    return np.array(ops, np.int32).reshape(-1, 4)
 
 
 def _finite_rows(flat, n, point_step, source_check):

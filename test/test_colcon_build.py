@@ -65,6 +65,9 @@ def test_colcon_build_installs_an_ament_python_package(tmp_path):
     site = next((inst / 'lib').glob('python3*/site-packages'))
     for pkg in ('scafusion_core', 'msg_adapters', 'scafusion_ros'):
         assert (site / pkg / '__init__.py').is_file(), pkg
+    # the C sources compiled on first use (sparse convolution, PointCloud2 decoder)
+    for rel in ('scafusion_core/models/csrc/sparse_conv.c', 'msg_adapters/csrc/pointcloud2.c'):
+        assert (site / rel).is_file(), rel
 
     # The installed packages (not this checkout) resolve config and the shipped model.
     probe = ('import scafusion_core, scafusion_ros\n'

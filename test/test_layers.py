@@ -6,7 +6,8 @@ Direction (bottom first)::
         <- engine (checkpoint, convert, deploy, onnx_deploy, training) <- eval / experiments
         <- tools (cli, tools, sim, bag2nus)
     msg_adapters: torch-free (numpy / cv2 / ROS messages); of the project it imports only
-        scafusion_core.structures (the numpy Detections it converts to messages)
+        scafusion_core.structures (the numpy Detections it converts to messages) and
+        scafusion_core.native_build (builds its C PointCloud2 decoder; standard library only)
     scafusion_ros: on top of both; never the training side
 
 Every ``import`` / ``from ... import`` counts, also the lazy ones inside functions. To move a
@@ -24,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CORE_LAYERS: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ('structures', ('scafusion_core.structures',        # detection output (numpy only)
                     'scafusion_core.progress',          # the one stderr progress bar
+                    'scafusion_core.native_build',      # C source -> cached .so (stdlib)
                     'scafusion_core.data.categories')),  # class / camera vocabulary
     ('data', ('scafusion_core.data',)),                 # readers, transforms, collate
     ('models', ('scafusion_core.models',)),             # one module per stage
@@ -193,14 +195,28 @@ def test_core_does_not_import_the_ros_side():
     assert not bad, 'core -> ROS side:\n' + '\n'.join(bad)
 
 
-# The one core module msg_adapters may import: the model's output structure (numpy only).
-MSG_ADAPTERS_MAY_IMPORT = ('scafusion_core.structures',)
+# The core modules msg_adapters may import: the model's output structure (numpy only) and
+# the C build helper (standard library only) of its compiled PointCloud2 decoder.
+MSG_ADAPTERS_MAY_IMPORT = ('scafusion_core.structures', 'scafusion_core.native_build')
+# Modules that must import nothing but the standard library (the helper above).
+STDLIB_ONLY = ('scafusion_core.native_build',)
 
 
 def test_msg_adapters_is_a_torch_free_leaf():
     bad = [f'{where}: {src} imports {mod}' for src, mod, where in _edges('msg_adapters')
            if mod.split('.')[0] in ('torch', 'scafusion_core', 'scafusion_ros')
            and not _prefix_of(mod, MSG_ADAPTERS_MAY_IMPORT)]
+    assert not bad, '\n'.join(bad)
+
+
+def test_stdlib_only_modules_import_only_the_standard_library():
+    import sys
+    bad = []
+    for name in STDLIB_ONLY:
+        path = ROOT.joinpath(*name.split('.')).with_suffix('.py')
+        for mod, line in imports_of(path):
+            if mod.split('.')[0] not in sys.stdlib_module_names:
+                bad.append(f'{path.relative_to(ROOT)}:{line}: {name} imports {mod}')
     assert not bad, '\n'.join(bad)
 
 

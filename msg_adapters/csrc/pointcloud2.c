@@ -1,0 +1,377 @@
+/*
+ * Single-pass decoder of sensor_msgs/PointCloud2 points into an (N, k) float32 / float64 array.
+ *
+ * Plain C (no Python headers), compiled at first use by msg_adapters/pointcloud2.py (through
+ * scafusion_core/native_build.py) and called through ctypes. Each point's selected fields are
+ * read at their offsets (any point_step, rows of row_step bytes), byte-swapped when the cloud's
+ * byte order is not the host's, converted to the output type exactly as numpy's casts do
+ * (C conversions: integers and float64 round to nearest, float64 beyond float32's range becomes
+ * +-inf; float32 -> float32 and float64 -> float64 keep every bit), and written once. With
+ * check columns, a point whose checked output values are not all finite is dropped in the same
+ * pass (the next point overwrites its row).
+ *
+ * Operations (4 int32 per op: kind, source offset, output column, length):
+ *   kind 1..8  one value of PointField datatype `kind` (INT8 .. FLOAT64), converted;
+ *   kind 9     `length` consecutive 4-byte values copied bit for bit (float32 in and out,
+ *              no byte swap);
+ *   kind 10    `length` consecutive 8-byte values copied bit for bit (float64 in and out,
+ *              no byte swap).
+ * The caller (Python) validated the layout: every op lies inside point_step, the buffer holds
+ * height * row_step bytes, row_step >= width * point_step.
+ */
+#include <stdint.h>
+#include <string.h>
+
+enum { K_INT8 = 1, K_UINT8, K_INT16, K_UINT16, K_INT32, K_UINT32, K_FLOAT32, K_FLOAT64,
+       K_COPY4, K_COPY8 };
+
+static inline uint16_t ld16(const uint8_t *p, int swap)
+{
+    uint16_t v;
+    memcpy(&v, p, 2);
+    return swap ? __builtin_bswap16(v) : v;
+}
+
+static inline uint32_t ld32(const uint8_t *p, int swap)
+{
+    uint32_t v;
+    memcpy(&v, p, 4);
+    return swap ? __builtin_bswap32(v) : v;
+}
+
+static inline uint64_t ld64(const uint8_t *p, int swap)
+{
+    uint64_t v;
+    memcpy(&v, p, 8);
+    return swap ? __builtin_bswap64(v) : v;
+}
+
+#define BLOCK 128   /* points per block: a block's input and output stay in L1 */
+
+/* one operation over cnt points: a tight loop per kind (no dispatch per point) */
+#define DEFINE_OP(NAME, T, SWAP)                                                           \
+static inline __attribute__((always_inline)) void NAME(const uint8_t *p, int64_t ps, T *o, \
+                                                       int64_t k, int64_t cnt,             \
+                                                       const int32_t *op)                  \
+{                                                                                          \
+    const uint8_t *s = p + op[1];                                                          \
+    T *d = o + op[2];                                                                      \
+    int64_t i;                                                                             \
+    switch (op[0]) {                                                                       \
+    case K_INT8:                                                                           \
+        for (i = 0; i < cnt; i++) d[i * k] = (T)(int8_t)s[i * ps];                         \
+        break;                                                                             \
+    case K_UINT8:                                                                          \
+        for (i = 0; i < cnt; i++) d[i * k] = (T)s[i * ps];                                 \
+        break;                                                                             \
+    case K_INT16:                                                                          \
+        for (i = 0; i < cnt; i++) d[i * k] = (T)(int16_t)ld16(s + i * ps, SWAP);           \
+        break;                                                                             \
+    case K_UINT16:                                                                         \
+        for (i = 0; i < cnt; i++) d[i * k] = (T)ld16(s + i * ps, SWAP);                    \
+        break;                                                                             \
+    case K_INT32:                                                                          \
+        for (i = 0; i < cnt; i++) d[i * k] = (T)(int32_t)ld32(s + i * ps, SWAP);           \
+        break;                                                                             \
+    case K_UINT32:                                                                         \
+        for (i = 0; i < cnt; i++) d[i * k] = (T)ld32(s + i * ps, SWAP);                    \
+        break;                                                                             \
+    case K_FLOAT32:                                                                        \
+        for (i = 0; i < cnt; i++) {                                                        \
+            uint32_t u = ld32(s + i * ps, SWAP);                                           \
+            float f;                                                                       \
+            memcpy(&f, &u, 4);                                                             \
+            if (sizeof(T) == 4)                                                            \
+                memcpy(d + i * k, &u, 4);                                                  \
+            else                                                                           \
+                d[i * k] = (T)f;                                                           \
+        }                                                                                  \
+        break;                                                                             \
+    case K_FLOAT64:                                                                        \
+        for (i = 0; i < cnt; i++) {                                                        \
+            uint64_t u = ld64(s + i * ps, SWAP);                                           \
+            double f;                                                                      \
+            memcpy(&f, &u, 8);                                                             \
+            if (sizeof(T) == 8)                                                            \
+                memcpy(d + i * k, &u, 8);                                                  \
+            else                                                                           \
+                d[i * k] = (T)f;                                                           \
+        }                                                                                  \
+        break;                                                                             \
+    case K_COPY4:                                                                          \
+    case K_COPY8:                                                                          \
+        copy_run(s, ps, d, (int64_t)sizeof(T) * k, cnt,                                    \
+                 (op[0] == K_COPY4 ? 4 : 8) * (int64_t)op[3]);                             \
+        break;                                                                             \
+    default:                                                                               \
+        break;                                                                             \
+    }                                                                                      \
+}
+
+/* bit copy of `bytes` (a multiple of 4) per point, cnt points: fixed sizes are single moves */
+#define COPY_LOOP(N)                                                                       \
+    for (i = 0; i < cnt; i++)                                                              \
+        memcpy(d + i * dstride, s + i * ps, N);                                            \
+    break;
+
+static inline void copy_run(const uint8_t *s, int64_t ps, void *dst, int64_t dstride,
+                            int64_t cnt, int64_t bytes)
+{
+    uint8_t *d = (uint8_t *)dst;
+    int64_t i;
+    if (bytes == ps && dstride == ps) {   /* whole points back to back: one block copy */
+        memcpy(d, s, (size_t)(cnt * ps));
+        return;
+    }
+    switch (bytes) {
+    case 4: COPY_LOOP(4)
+    case 8: COPY_LOOP(8)
+    case 12: COPY_LOOP(12)
+    case 16: COPY_LOOP(16)
+    case 20: COPY_LOOP(20)
+    case 24: COPY_LOOP(24)
+    case 28: COPY_LOOP(28)
+    case 32: COPY_LOOP(32)
+    case 40: COPY_LOOP(40)
+    case 48: COPY_LOOP(48)
+    case 64: COPY_LOOP(64)
+    default: COPY_LOOP((size_t)bytes)
+    }
+}
+
+DEFINE_OP(op_f32, float, 0)
+DEFINE_OP(op_f32_swap, float, 1)
+DEFINE_OP(op_f64, double, 0)
+DEFINE_OP(op_f64_swap, double, 1)
+
+/*
+ * Checked rows of a block. The block's output words are tested in one contiguous (vectorised)
+ * loop against a per-word mask: a checked column's word is bad when its exponent bits are
+ * all ones (mask = the exponent bits); an unchecked one (mask 0) never is. Only a block with
+ * a bad word gets bad[i] per row (an 8-byte load of the row's word flags when k <= 8).
+ * Without a mask (k > PATTERN_COLS) the checked columns are tested row by row. Return
+ * whether any row is bad.
+ */
+#define PATTERN_COLS 16   /* up to this many output columns use the pattern (else per row) */
+
+#define DEFINE_BAD(NAME, T, U, MASK)                                                       \
+static int NAME(const T *o, int64_t k, int64_t cnt, const U *pm, const int32_t *check,     \
+                int32_t ncheck, uint8_t *bad)                                              \
+{                                                                                          \
+    int64_t i, words = cnt * k;                                                            \
+    uint8_t anyrow = 0;                                                                    \
+    if (pm != NULL) {                                                                      \
+        uint8_t wb[BLOCK * PATTERN_COLS + 8];                                              \
+        uint8_t any = 0;                                                                   \
+        for (i = 0; i < words; i++) {                                                      \
+            U u;                                                                           \
+            memcpy(&u, o + i, sizeof(U));                                                  \
+            wb[i] = (uint8_t)((u & pm[i]) == MASK);                                        \
+            any |= wb[i];                                                                  \
+        }                                                                                  \
+        if (!any)                                                                          \
+            return 0;                                                                      \
+        memset(wb + words, 0, 8);                                                          \
+        if (k <= 8) {                                                                      \
+            uint64_t low = k == 8 ? ~0ull : (1ull << (8 * k)) - 1;                         \
+            for (i = 0; i < cnt; i++) {                                                    \
+                uint64_t x;                                                                \
+                memcpy(&x, wb + i * k, 8);                                                 \
+                bad[i] = (uint8_t)((x & low) != 0);                                        \
+            }                                                                              \
+        } else {                                                                           \
+            for (i = 0; i < cnt; i++) {                                                    \
+                uint8_t b = 0;                                                             \
+                for (int64_t j = 0; j < k; j++)                                            \
+                    b |= wb[i * k + j];                                                    \
+                bad[i] = b;                                                                \
+            }                                                                              \
+        }                                                                                  \
+        return 1;                                                                          \
+    }                                                                                      \
+    for (i = 0; i < cnt; i++) {                                                            \
+        uint8_t b = 0;                                                                     \
+        for (int32_t c = 0; c < ncheck; c++) {                                             \
+            U u;                                                                           \
+            memcpy(&u, o + i * k + check[c], sizeof(U));                                   \
+            b |= (uint8_t)((u & MASK) == MASK);                                            \
+        }                                                                                  \
+        bad[i] = b;                                                                        \
+        anyrow |= b;                                                                       \
+    }                                                                                      \
+    return anyrow;                                                                         \
+}
+
+DEFINE_BAD(bad_f32, float, uint32_t, 0x7f800000u)
+DEFINE_BAD(bad_f64, double, uint64_t, 0x7ff0000000000000ull)
+
+/* the mask pattern of BLOCK rows of k columns (k <= PATTERN_COLS) */
+#define DEFINE_PATTERN(NAME, U, MASK)                                                      \
+static void NAME(int64_t k, const int32_t *check, int32_t ncheck, U *pm)                  \
+{                                                                                          \
+    for (int64_t j = 0; j < k; j++)                                                        \
+        pm[j] = 0;                                                                         \
+    for (int32_t c = 0; c < ncheck; c++)                                                   \
+        pm[check[c]] = MASK;                                                               \
+    for (int64_t i = 1; i < BLOCK; i++)                                                    \
+        memcpy(pm + i * k, pm, (size_t)k * sizeof(U));                                     \
+}
+
+DEFINE_PATTERN(pattern_f32, uint32_t, 0x7f800000u)
+DEFINE_PATTERN(pattern_f64, uint64_t, 0x7ff0000000000000ull)
+
+/*
+ * Copy cnt whole points (words of U, back to back in input and output) and test the checked
+ * words in the same loop; return whether a checked word is not finite.
+ */
+#define DEFINE_COPY_CHECK(NAME, U, MASK)                                                   \
+static inline int NAME(const uint8_t *p, void *o, int64_t words, const U *pm)              \
+{                                                                                          \
+    U any = 0;                                                                             \
+    uint8_t *d = (uint8_t *)o;                                                             \
+    for (int64_t i = 0; i < words; i++) {                                                  \
+        U u;                                                                               \
+        memcpy(&u, p + i * sizeof(U), sizeof(U));                                          \
+        memcpy(d + i * sizeof(U), &u, sizeof(U));                                          \
+        any |= (U)((u & pm[i]) == MASK);                                                   \
+    }                                                                                      \
+    return any != 0;                                                                       \
+}
+
+DEFINE_COPY_CHECK(copy_check_f32, uint32_t, 0x7f800000u)
+DEFINE_COPY_CHECK(copy_check_f64, uint64_t, 0x7ff0000000000000ull)
+
+/*
+ * Move the kept rows (bad[i] == 0) of a block of cnt rows of `bytes` bytes down over the
+ * dropped ones, in order; return how many are kept. Branch-free: every row from the first
+ * dropped one on is copied to the next free slot, which only advances past a kept row (the
+ * slot is always below the row, so they never overlap).
+ */
+#define COMPACT_LOOP(N)                                                                    \
+    for (; i < cnt; i++) {                                                                 \
+        memcpy(d + w * (N), d + i * (N), N);                                               \
+        w += !bad[i];                                                                      \
+    }                                                                                      \
+    break;
+
+static int64_t compact(void *o, int64_t bytes, int64_t cnt, const uint8_t *bad)
+{
+    uint8_t *d = (uint8_t *)o;
+    int64_t i = 0, w;
+    while (i < cnt && !bad[i])
+        i++;
+    w = i;
+    switch (bytes) {
+    case 4: COMPACT_LOOP(4)
+    case 8: COMPACT_LOOP(8)
+    case 12: COMPACT_LOOP(12)
+    case 16: COMPACT_LOOP(16)
+    case 20: COMPACT_LOOP(20)
+    case 24: COMPACT_LOOP(24)
+    case 28: COMPACT_LOOP(28)
+    case 32: COMPACT_LOOP(32)
+    case 40: COMPACT_LOOP(40)
+    case 48: COMPACT_LOOP(48)
+    case 56: COMPACT_LOOP(56)
+    case 64: COMPACT_LOOP(64)
+    default:
+        for (; i < cnt; i++) {
+            if (w != i)
+                memmove(d + w * bytes, d + i * bytes, (size_t)bytes);
+            w += !bad[i];
+        }
+    }
+    return w;
+}
+
+/*
+ * 1 when the first op copies whole points back to back (point_step = k values of the output
+ * type) and no later op writes a checked column: the copy can test the checked words itself.
+ */
+static int fusable(const int32_t *ops, int32_t nops, const int32_t *check, int32_t ncheck,
+                   int64_t k, int64_t ps, int64_t size)
+{
+    if (nops < 1 || ncheck < 1 || ops[1] != 0 || ops[2] != 0 || ops[3] != k ||
+            ps != k * size || ops[0] != (size == 4 ? K_COPY4 : K_COPY8))
+        return 0;
+    for (int32_t j = 1; j < nops; j++)
+        for (int32_t c = 0; c < ncheck; c++)
+            if (ops[4 * j + 2] == check[c])
+                return 0;
+    return 1;
+}
+
+/*
+ * Rows of a block are decoded straight into their place in the output (row m onwards), then
+ * checked; a block with dropped rows is compacted in place (runs of kept rows move down).
+ */
+#define DEFINE_ROWS(NAME, T, U, OP, BAD, PATTERN, COPY_CHECK)                             \
+static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t ps,        \
+                    int64_t row_step, const int32_t *ops, int32_t nops, const int32_t *check, \
+                    int32_t ncheck, int64_t k, T *out)                                      \
+{                                                                                          \
+    uint8_t bad[BLOCK];                                                                    \
+    int pattern = ncheck > 0 && k <= PATTERN_COLS;                                         \
+    U pm[pattern ? BLOCK * k : 1];    /* on the stack: at most BLOCK * PATTERN_COLS words */ \
+    if (pattern)                                                                           \
+        PATTERN(k, check, ncheck, pm);                                                     \
+    int fused = pattern && fusable(ops, nops, check, ncheck, k, ps, (int64_t)sizeof(T));   \
+    int64_t m = 0;                                                                         \
+    for (int64_t r = 0; r < height; r++) {                                                 \
+        const uint8_t *row = data + r * row_step;                                          \
+        for (int64_t c0 = 0; c0 < width; c0 += BLOCK) {                                    \
+            int64_t cnt = width - c0 < BLOCK ? width - c0 : BLOCK;                         \
+            const uint8_t *p = row + c0 * ps;                                              \
+            T *o = out + m * k;                                                            \
+            int any;                                                                       \
+            if (fused) {                                                                   \
+                any = COPY_CHECK(p, o, cnt * k, pm);                                       \
+                for (int32_t j = 1; j < nops; j++)                                         \
+                    OP(p, ps, o, k, cnt, ops + 4 * j);                                     \
+                if (any)                                                                   \
+                    any = BAD(o, k, cnt, pm, check, ncheck, bad);                          \
+            } else {                                                                       \
+                for (int32_t j = 0; j < nops; j++)                                         \
+                    OP(p, ps, o, k, cnt, ops + 4 * j);                                     \
+                any = ncheck > 0 && BAD(o, k, cnt, pattern ? pm : NULL, check, ncheck, bad); \
+            }                                                                              \
+            if (!any) {                                                                    \
+                m += cnt;                                                                  \
+                continue;                                                                  \
+            }                                                                              \
+            m += compact(o, k * (int64_t)sizeof(T), cnt, bad);                             \
+        }                                                                                  \
+    }                                                                                      \
+    return m;                                                                              \
+}
+
+DEFINE_ROWS(rows_f32, float, uint32_t, op_f32, bad_f32, pattern_f32, copy_check_f32)
+DEFINE_ROWS(rows_f32_swap, float, uint32_t, op_f32_swap, bad_f32, pattern_f32, copy_check_f32)
+DEFINE_ROWS(rows_f64, double, uint64_t, op_f64, bad_f64, pattern_f64, copy_check_f64)
+DEFINE_ROWS(rows_f64_swap, double, uint64_t, op_f64_swap, bad_f64, pattern_f64, copy_check_f64)
+
+/*
+ * Decode height x width points into out ((height * width, k), row-major). prog (int32):
+ * [k, out_f64, swap, nops, ncheck, check[ncheck], ops[4 * nops]]: out_f64 1 for float64
+ * output (else float32), swap 1 when the cloud's byte order is not the host's, check the
+ * output columns that must be finite for a point to be kept (ncheck 0: keep all). Return the
+ * number of rows written (the kept points, in order); -1 on bad arguments.
+ */
+int64_t scaf_pc2_decode(const uint8_t *data, int64_t height, int64_t width, int64_t point_step,
+                        int64_t row_step, const int32_t *prog, void *out)
+{
+    int32_t k = prog[0], out_f64 = prog[1], swap = prog[2], nops = prog[3], ncheck = prog[4];
+    const int32_t *check = prog + 5, *ops = prog + 5 + ncheck;
+    if (height < 0 || width < 0 || point_step < 0 || row_step < width * point_step ||
+            nops < 0 || ncheck < 0 || k <= 0)
+        return -1;
+    if (out_f64)
+        return swap ? rows_f64_swap(data, height, width, point_step, row_step, ops, nops,
+                                    check, ncheck, k, (double *)out)
+                    : rows_f64(data, height, width, point_step, row_step, ops, nops, check,
+                               ncheck, k, (double *)out);
+    return swap ? rows_f32_swap(data, height, width, point_step, row_step, ops, nops, check,
+                                ncheck, k, (float *)out)
+                : rows_f32(data, height, width, point_step, row_step, ops, nops, check,
+                           ncheck, k, (float *)out);
+}

@@ -1,0 +1,167 @@
+"""Compile a plain-C source file into a per-user cache and load it through :mod:`ctypes`.
+
+Standard library only (no torch, no numpy): used by the sparse-convolution kernels
+(:mod:`scafusion_core.models.sparse_native`) and by the PointCloud2 decoder of
+:mod:`msg_adapters.pointcloud2`. A :class:`NativeLibrary` builds its source with the machine's C
+compiler on first use, into a cache file keyed by the source, the flags, the compiler (path
+and version) and the CPU, and loads it once per process. Where no compiler is found, the build
+fails or the library is disabled, :meth:`NativeLibrary.load` returns ``None`` and
+:meth:`NativeLibrary.load_error` says why (callers fall back to their Python path).
+
+Environment:
+
+- ``SCAFUSION_NATIVE_CACHE``: cache folder (default ``$XDG_CACHE_HOME/scafusion`` or
+  ``~/.cache/scafusion``; a per-user folder in the temp dir when that is not writable).
+- ``SCAFUSION_NATIVE=0``: never build or load any native library.
+- ``CC``: the compiler (default ``cc``).
+"""
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from typing import Dict, Optional, Sequence
+
+DISABLE_ENV = 'SCAFUSION_NATIVE'
+
+
+def cache_dir() -> str:
+    """Per-user cache folder of built libraries (and exported ONNX graphs)."""
+    explicit = os.environ.get('SCAFUSION_NATIVE_CACHE')
+    if explicit:
+        return explicit
+    base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
+    return os.path.join(base, 'scafusion')
+
+
+def cpu_signature() -> str:
+    """CPU feature line of ``/proc/cpuinfo`` (the processor name elsewhere)."""
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith(('flags', 'Features')):
+                    return line.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def compiler_version(cc: str) -> str:
+    """First line of ``cc --version`` ('' when it cannot be run)."""
+    try:
+        return subprocess.run([cc, '--version'], capture_output=True, text=True,
+                              timeout=30).stdout.splitlines()[0]
+    except (OSError, subprocess.SubprocessError, IndexError):
+        return ''
+
+
+def library_path(source: str, stem: str, flags: Sequence[str], cc: str) -> str:
+    """Cache path ``<cache>/<stem>_<key>.so`` of ``source`` built with ``cc`` and ``flags``."""
+    with open(source, 'rb') as f:
+        src = f.read()
+    h = hashlib.sha256(src)
+    for part in (' '.join(flags), cc, compiler_version(cc), cpu_signature(),
+                 platform.machine()):
+        h.update(part.encode())
+    return os.path.join(cache_dir(), f'{stem}_{h.hexdigest()[:16]}.so')
+
+
+def build(source: str, stem: str, flags: Sequence[str], cc: Optional[str] = None) -> str:
+    """Compile ``source`` (if not cached) and return the shared library's path.
+
+    Raises:
+        RuntimeError: no compiler, or the compiler failed (its message included).
+    """
+    cc = cc or os.environ.get('CC', 'cc')
+    if shutil.which(cc) is None:
+        raise RuntimeError(f'no C compiler {cc!r} on PATH')
+    path = library_path(source, stem, flags, cc)
+    if os.path.exists(path):
+        return path
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        if not os.access(os.path.dirname(path), os.W_OK):
+            raise PermissionError(os.path.dirname(path))
+    except OSError:   # read-only home: a per-user folder in the temp dir
+        path = os.path.join(tempfile.gettempdir(), f'scafusion-{os.getuid()}',
+                            os.path.basename(path))
+        if os.path.exists(path):
+            return path
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix='.so', dir=os.path.dirname(path))
+    os.close(fd)
+    try:
+        proc = subprocess.run([cc, *flags, source, '-o', tmp], capture_output=True,
+                              text=True, timeout=300)
+        if proc.returncode != 0:
+            raise RuntimeError(f'{cc} failed on {source}: {proc.stderr.strip()[-2000:]}')
+        os.replace(tmp, path)   # atomic: concurrent builders agree on the same file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+class NativeLibrary:
+    """One C source file, built on first :meth:`load` and loaded once per process.
+
+    Args:
+        source: path of the ``.c`` file.
+        stem: name prefix of the cached library.
+        flags: compiler flags (must make a shared library, e.g. ``-shared -fPIC``).
+        signatures: function name -> ``(argtypes, restype)`` set on the loaded functions.
+    """
+
+    def __init__(self, source: str, stem: str, flags: Sequence[str],
+                 signatures: Dict[str, tuple]):
+        self.source = source
+        self.stem = stem
+        self.flags = tuple(flags)
+        self.signatures = dict(signatures)
+        self._lock = threading.Lock()
+        self._lib: Optional[ctypes.CDLL] = None
+        self._error: Optional[str] = None
+        self._tried = False
+
+    def library_path(self, cc: str) -> str:
+        """Cache path of the library built with compiler ``cc`` on this CPU."""
+        return library_path(self.source, self.stem, self.flags, cc)
+
+    def build(self, cc: Optional[str] = None) -> str:
+        """Compile (if not cached) and return the library's path (RuntimeError on failure)."""
+        return build(self.source, self.stem, self.flags, cc)
+
+    def load(self) -> Optional[ctypes.CDLL]:
+        """Return the library, building it on first use; ``None`` if unavailable."""
+        if self._tried:
+            return self._lib
+        with self._lock:
+            if self._tried:
+                return self._lib
+            if os.environ.get(DISABLE_ENV, '1') == '0':
+                self._error = f'disabled by {DISABLE_ENV}=0'
+            else:
+                try:
+                    lib = ctypes.CDLL(self.build())
+                    for name, (args, res) in self.signatures.items():
+                        fn = getattr(lib, name)
+                        fn.argtypes = list(args)
+                        fn.restype = res
+                    self._lib = lib
+                except (RuntimeError, OSError, subprocess.SubprocessError,
+                        AttributeError) as exc:
+                    self._error = str(exc)
+            self._tried = True
+        return self._lib
+
+    def load_error(self) -> Optional[str]:
+        """Why :meth:`load` returned ``None`` (``None`` when the library is loaded)."""
+        self.load()
+        return self._error
+
+    def available(self) -> bool:
+        """Return True when the library is built and loaded."""
+        return self.load() is not None

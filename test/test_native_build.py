@@ -1,0 +1,76 @@
+"""``scafusion_core.native_build``: C source -> per-user cache -> ctypes, with honest fallbacks."""
+import ctypes
+import shutil
+
+import pytest
+
+from scafusion_core import native_build as NB
+from scafusion_core.models import sparse_native
+
+FLAGS = ('-O2', '-fPIC', '-shared')
+SIG = {'twice': ([ctypes.c_int64], ctypes.c_int64)}
+HAVE_CC = shutil.which('cc') is not None
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv('SCAFUSION_NATIVE_CACHE', str(tmp_path / 'cache'))
+    monkeypatch.delenv('SCAFUSION_NATIVE', raising=False)
+    monkeypatch.delenv('CC', raising=False)
+    return tmp_path / 'cache'
+
+
+def _source(tmp_path, body='return 2 * x;'):
+    src = tmp_path / 'twice.c'
+    src.write_text('#include <stdint.h>\nint64_t twice(int64_t x) { ' + body + ' }\n')
+    return str(src)
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+def test_build_load_and_cache_key(tmp_path, cache):
+    src = _source(tmp_path)
+    lib = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert lib.available() and lib.load_error() is None
+    assert lib.load().twice(21) == 42
+    path = lib.library_path('cc')
+    assert path.startswith(str(cache)) and path.endswith('.so')
+    assert [p.name for p in cache.iterdir()] == [path.split('/')[-1]]
+    # the key follows the source and the flags; the same inputs give the same file
+    assert NB.library_path(src, 'twice', FLAGS, 'cc') == path
+    assert NB.library_path(src, 'twice', FLAGS + ('-g',), 'cc') != path
+    _source(tmp_path, 'return 3 * x;')
+    assert NB.library_path(src, 'twice', FLAGS, 'cc') != path
+    fresh = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert fresh.load().twice(21) == 63 and len(list(cache.iterdir())) == 2
+
+
+def test_no_compiler_and_disabled(tmp_path, cache, monkeypatch):
+    src = _source(tmp_path)
+    monkeypatch.setenv('CC', str(tmp_path / 'no-such-cc'))
+    lib = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert lib.load() is None and 'no C compiler' in lib.load_error()
+    monkeypatch.delenv('CC')
+    monkeypatch.setenv('SCAFUSION_NATIVE', '0')
+    off = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert not off.available() and off.load_error() == 'disabled by SCAFUSION_NATIVE=0'
+    assert not cache.exists()   # nothing was built
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+def test_failed_build_reports_the_compiler_error(tmp_path, cache):
+    src = _source(tmp_path, 'return undefined_name;')
+    lib = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert lib.load() is None
+    assert 'failed on' in lib.load_error() and 'undefined_name' in lib.load_error()
+    assert not list(cache.glob('*.so'))   # no half-written library left behind
+    missing = NB.NativeLibrary(_source(tmp_path), 'twice', FLAGS,
+                               {'absent': ([], ctypes.c_int)})
+    assert missing.load() is None and 'absent' in missing.load_error()
+
+
+def test_sparse_native_uses_the_helper():
+    """The sparse kernels' library is a NativeLibrary: one build path for both."""
+    assert isinstance(sparse_native._LIBRARY, NB.NativeLibrary)
+    assert sparse_native.cache_dir is NB.cache_dir
+    assert sparse_native.library_path('cc') == NB.library_path(
+        sparse_native._SOURCE, 'sparse_conv', sparse_native._FLAGS, 'cc')
