@@ -17,9 +17,20 @@ def health(pipe, now: Optional[int] = None, transport: Optional[dict] = None):
     a camera silent for ``camera_timeout`` or masked in most recent frames, odometry
     missing, counts (malformed, stamp outliers, resets, process errors, out-of-order
     stamps, approximate-sync fallbacks) rising since the previous call (late images are
-    only counted: a camera slower than ``camera_wait`` shows as masked frames), clouds
-    lost in transport (``transport``: ``{'cloud_publishers': n, 'loss': fraction}`` from
-    the node). Each call advances the "previous" counts.
+    only counted: a camera slower than ``camera_wait`` shows as masked frames), and input
+    the node did not take, told apart by cause (``transport`` from the node:
+    ``{'cloud_publishers': n, 'loss': fraction from the stamp gaps, 'lost_in_transport':
+    the middleware's message_lost total (-1: the RMW has none), 'dropped_busy': frames and
+    clouds the node dropped because its worker or decoder was still busy}``):
+
+    - ``lost_in_transport`` rising: "N cloud(s) lost in transport" (the only message that
+      blames the transport);
+    - ``dropped_busy`` rising: "the node is slower than the input rate, frames dropped: N";
+    - stamp gaps over 20 % with nothing lost in transport: the clouds were not taken (the
+      node's executor is slower than the LiDAR); without a message_lost count the cause is
+      not known and the message says so.
+
+    Each call advances the "previous" counts.
     """
     now = int(pipe.wall()) if now is None else int(now)
     cfg, st = pipe.cfg, pipe.stats
@@ -71,11 +82,32 @@ def health(pipe, now: Optional[int] = None, transport: Optional[dict] = None):
         for k, v in counts.items():
             if v > prev.get(k, 0):
                 warns.append(f'{k} +{v - prev.get(k, 0)}')
+        lost = transport.get('lost_in_transport')
+        known = lost is not None and lost >= 0
+        busy = transport.get('dropped_busy')
+        if known:
+            counts['_lost_in_transport'] = lost
+        if busy is not None:
+            counts['_dropped_busy'] = busy
+        lost_new = lost - prev.get('_lost_in_transport', 0) if known else 0
+        busy_new = busy - prev.get('_dropped_busy', 0) if busy is not None else 0
         pipe._prev_counts = counts
+        if busy_new > 0:
+            warns.append(f'the node is slower than the input rate, frames dropped: '
+                         f'{busy_new} (total {busy})')
         loss = transport.get('loss')
-        if loss is not None and loss > 0.2:
-            warns.append(f'~{100 * loss:.0f}% of the clouds lost in transport (stamp gaps; '
-                         'see docs/transport.md)')
+        gaps = loss is not None and loss > 0.2
+        if lost_new > 0:
+            warns.append(f'{lost_new} cloud(s) lost in transport (middleware message_lost'
+                         + (f'; ~{100 * loss:.0f}% missing by the stamp gaps' if gaps else '')
+                         + '; see docs/transport.md)')
+        elif gaps and known:
+            warns.append(f'~{100 * loss:.0f}% of the clouds not taken (stamp gaps, nothing '
+                         'lost in transport): the node is slower than the input rate')
+        elif gaps:
+            warns.append(f'~{100 * loss:.0f}% of the clouds missing (stamp gaps; no '
+                         'message_lost count to tell transport loss from a busy node, see '
+                         'docs/transport.md)')
     if errors:
         return ERROR, '; '.join(errors + warns)
     if warns:

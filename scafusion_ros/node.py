@@ -1,9 +1,10 @@
 """``scafusion_node``: the ROS 2 detector node (``scafusion node`` / ``scafusion_node``).
 
 Thin rclpy shell around :class:`scafusion_ros.pipeline.DetectionPipeline`: callbacks hand the
-messages to the pipeline (decode + sync, never blocking), frames go to an
-:class:`~scafusion_ros.worker.InferenceWorker` (queue of one, newest wins, drops counted) and
-results are published from the worker thread.
+messages to the pipeline (sync, never blocking); clouds and images are decoded off the executor
+thread by one decoder thread per input (queue of one, newest wins, drops counted), frames go to
+an :class:`~scafusion_ros.worker.InferenceWorker` (the same queue) and results are published
+from the worker thread.
 
 Inputs (parameters, see ``config/scafusion_node.yaml``): the cloud, per camera an image (or
 ``<topic>/compressed``) and camera_info, odometry; all best-effort (cloud and images depth 1,
@@ -119,9 +120,13 @@ class ScafusionNode(Node):
         self.last_timings = {}
         self._pub_lock = threading.Lock()
         self._last_malformed = 0
+        self._malformed_lock = threading.Lock()
         self._setup_io()
         self.worker = InferenceWorker(self.pipeline.process, self._publish_result)
-        # image decoding runs off the executor thread (newest image per camera wins)
+        # cloud and image decoding run off the executor thread (the newest message of each
+        # input wins; the executor only deserialises and hands the message over)
+        self.cloud_decoder = InferenceWorker(self._decode_cloud, None,
+                                             name='scafusion-decode-cloud')
         self.decoders = [InferenceWorker(lambda m, i=i: self._decode(i, m), None,
                                          name=f'scafusion-decode-{i}')
                          for i in range(len(self.cfg.cameras))]
@@ -284,8 +289,11 @@ class ScafusionNode(Node):
             self.pub_markers, self.pub_hazard, self.pub_objects, self.pub_detections))
 
     def _after_input(self):
+        """Log (throttled) when the malformed count moved; called from every input thread."""
         n = sum(self.pipeline.stats['malformed'].values())
-        if n != self._last_malformed:
+        with self._malformed_lock:
+            if n == self._last_malformed:
+                return
             self._last_malformed = n
             self.get_logger().warning(
                 f'malformed input skipped ({n} so far): {self.pipeline.last_error}',
@@ -306,6 +314,10 @@ class ScafusionNode(Node):
     def _on_cloud(self, msg):
         self.tf.before_cloud(_frame_id(msg))
         self._log_tf()
+        self.cloud_decoder.submit(msg)
+
+    def _decode_cloud(self, msg):
+        """Decode + sync one cloud (decoder thread); a malformed one is counted and logged."""
         self._submit(self.pipeline.on_cloud(msg))
         self._after_input()
 
@@ -372,17 +384,29 @@ class ScafusionNode(Node):
                 'published': self.published, 'sync_mode': self.cfg.sync_mode,
                 'worker_errors': self.worker.errors,
                 'image_decode_dropped': sum(d.dropped for d in self.decoders),
+                'cloud_decode_dropped': self.cloud_decoder.dropped,
                 'transport_profile': os.environ.get(P.PROFILE_ENV, ''),
                 'cloud_publishers': self.subs[0].get_publisher_count(),
                 'cloud_lost_in_transport': self.cloud_lost_in_transport,
                 **self.tf.diagnostics()}
+
+    def transport_state(self) -> dict:
+        """What the health check needs to tell transport loss from a node that is too slow.
+
+        ``lost_in_transport``: the cloud subscription's message_lost total (-1 without the
+        event); ``dropped_busy``: frames replaced in the inference queue and clouds replaced
+        in the cloud decoder's queue while they were busy.
+        """
+        return {'cloud_publishers': self.subs[0].get_publisher_count(),
+                'lost_in_transport': self.cloud_lost_in_transport,
+                'dropped_busy': self.worker.replaced + self.cloud_decoder.replaced}
 
     def _publish_diagnostics(self):
         msg = self.outputs.diagnostics(
             self.pipeline, max(self.get_clock().now().nanoseconds, 0),
             self.diagnostics_extra(), self.last_timings,
             float(self.p['diagnostics.max_processing_time_ms']),
-            transport={'cloud_publishers': self.subs[0].get_publisher_count()})
+            transport=self.transport_state())
         with self._pub_lock:
             self.pub_diag.publish(msg)
 
@@ -402,9 +426,14 @@ class ScafusionNode(Node):
         self.get_logger().warning('no point cloud for '
                                   f'{self.cfg.lidar_timeout_s:.2f} s: outputs cleared')
 
+    @property
+    def threads(self) -> List[InferenceWorker]:
+        """The node's own threads: cloud decoder, image decoders, inference worker."""
+        return [self.cloud_decoder] + self.decoders + [self.worker]
+
     def shutdown(self, timeout: float = 10.0):
         """Stop the decoders and the worker (the running frame finishes first)."""
-        for d in self.decoders:
+        for d in [self.cloud_decoder] + self.decoders:
             d.stop(timeout)
         self.worker.stop(timeout)
 
@@ -527,7 +556,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         rclpy.try_shutdown()
         for sig, h in old.items():
             signal.signal(sig, h)
-    if node is not None and not all(not w.alive for w in [node.worker] + node.decoders):
+    if node is not None and not all(not w.alive for w in node.threads):
         # a frame is still inside the model: interpreter finalisation would abort in torch
         # ("terminate called without an active exception"); everything ROS is shut down
         print('scafusion node: a frame was still running at shutdown; exiting without '

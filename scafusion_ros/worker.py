@@ -1,9 +1,10 @@
 """Inference worker thread with a queue of one: the newest frame wins.
 
-``submit(job)`` never blocks: it replaces a pending job (counted in ``dropped``) and wakes
-the thread, which calls ``fn(job)`` and hands the return value to ``on_result``. Exceptions
-in ``fn`` / ``on_result`` are counted in ``errors`` (the last one kept in ``last_error``)
-and never kill the thread.
+``submit(job)`` never blocks: it replaces a pending job (counted in ``dropped`` and in
+``replaced``: the thread was slower than the jobs came) and wakes the thread, which calls
+``fn(job)`` and hands the return value to ``on_result``. Exceptions in ``fn`` /
+``on_result`` are counted in ``errors`` (the last one kept in ``last_error``) and never kill
+the thread.
 """
 import threading
 from typing import Callable, Optional
@@ -22,7 +23,8 @@ class InferenceWorker:
         self._busy = False
         self._stop = False
         self.submitted = 0
-        self.dropped = 0
+        self.dropped = 0        # every job that was not run (replaced, discarded, at stop)
+        self.replaced = 0       # jobs replaced by a newer one while the thread was busy
         self.done = 0
         self.errors = 0
         self.last_error = ''
@@ -35,6 +37,7 @@ class InferenceWorker:
             dropped = self._has_pending
             if dropped:
                 self.dropped += 1
+                self.replaced += 1
             self._pending = job
             self._has_pending = True
             self.submitted += 1

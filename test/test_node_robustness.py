@@ -12,7 +12,8 @@ import pytest
 from msg_adapters import numpy_to_compressed, to_pointcloud2
 from msg_adapters.hazards import occupancy_grid_to_numpy, read_detection_table, UNKNOWN
 from scafusion_ros import params as P
-from scafusion_ros.pipeline import DetectionPipeline, ERROR, OutputBuilder, PipelineConfig, WARN
+from scafusion_ros.pipeline import (DetectionPipeline, ERROR, OK, OutputBuilder, PipelineConfig,
+                                    WARN)
 from test_node_pipeline import CFG, cloud, FakeModel, image, info, odom
 
 NS = 1_000_000_000
@@ -227,12 +228,56 @@ def test_transport_loss_is_reported():
         pipe.on_image(0, image(t))
         if rng.random() < 0.5:
             pipe.on_cloud(cloud(t))
-    assert 0.4 < pipe.cloud_loss() < 0.6
-    lv, msg = pipe.health(transport={'loss': pipe.cloud_loss()})
-    assert lv == WARN and 'lost in transport' in msg
+    loss = pipe.cloud_loss()
+    assert 0.4 < loss < 0.6
+    # without a message_lost count the cause is unknown: the transport is not blamed
+    lv, msg = pipe.health(transport={'loss': loss})
+    assert lv == WARN and 'clouds missing' in msg and 'lost in transport' not in msg
+    # the middleware lost 40 clouds since the last report: real transport loss
+    lv, msg = pipe.health(transport={'loss': loss, 'lost_in_transport': 40})
+    assert lv == WARN and '40 cloud(s) lost in transport' in msg
+    # the same gaps with nothing more lost in transport: clouds not taken by the node
+    lv, msg = pipe.health(transport={'loss': loss, 'lost_in_transport': 40})
+    assert lv == WARN and 'lost in transport' not in msg.replace('nothing lost in', '')
+    assert 'not taken' in msg and 'slower than the input rate' in msg
     pipe2, c2 = make()
     lv, msg = pipe2.health(transport={'cloud_publishers': 1})
     assert lv == ERROR and 'publisher(s) matched' in msg
+
+
+def test_busy_node_says_so_instead_of_blaming_the_transport():
+    """Frames dropped because the worker is busy: the node is slower than its input."""
+    pipe, c = make()
+    healthy_rig(pipe, c, 10)
+    ok = {'cloud_publishers': 1, 'lost_in_transport': 0, 'dropped_busy': 0}
+    assert pipe.health(transport=ok) == (OK, 'ok')
+    lv, msg = pipe.health(transport=dict(ok, dropped_busy=7))
+    assert lv == WARN and 'transport' not in msg
+    assert 'the node is slower than the input rate, frames dropped: 7 (total 7)' in msg
+    assert pipe.health(transport=dict(ok, dropped_busy=7)) == (OK, 'ok')   # not rising
+    lv, msg = pipe.health(transport=dict(ok, dropped_busy=9, lost_in_transport=3))
+    assert 'frames dropped: 2 (total 9)' in msg and '3 cloud(s) lost in transport' in msg
+    # -1: the RMW has no message_lost event (never read as a loss)
+    assert pipe.health(transport=dict(ok, dropped_busy=9, lost_in_transport=-1)) == \
+        (OK, 'ok')
+
+
+def test_node_transport_state_counts_busy_drops():
+    """The node's numbers for health: queue replacements of the worker and cloud decoder."""
+    from scafusion_ros.worker import InferenceWorker
+    import threading
+    gate = threading.Event()
+    w = InferenceWorker(lambda job: gate.wait(5))
+    try:
+        for k in range(4):   # the first runs (blocked), the next ones replace each other
+            w.submit(k)
+            time.sleep(0.05)
+        assert w.replaced == 2 and w.dropped == 2
+        w.discard_pending()  # a clear's discard is not the node being slow
+        assert w.replaced == 2 and w.dropped == 3
+    finally:
+        gate.set()
+        w.stop(5)
 
 
 # ----------------------------------------------------------------- clocks
