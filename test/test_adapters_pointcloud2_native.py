@@ -250,6 +250,43 @@ def test_blocks_with_every_drop_pattern():
 
 
 @needs_native
+@pytest.mark.parametrize('dt', [1, 2, 3, 4])
+def test_small_integers_inside_float_words(dt):
+    """x y z float32 + a 1- or 2-byte integer at each byte of its own word (a point step of
+    whole words: the copy converts the integers in the same loop), every extreme value."""
+    rng = np.random.default_rng(dt)
+    n = 1000
+    size = np.dtype(NP[dt]).itemsize
+    for r in range(0, 5 - size):
+        for tail in (False, True):
+            fields = [('x', 0, 7, 1), ('y', 4, 7, 1), ('z', 8, 7, 1), ('v', 12 + r, dt, 1)]
+            if tail:
+                fields.append(('t', 16, 7, 1))
+            step = 16 + 4 * tail
+            rec = np.zeros(n, np.dtype({'names': [f[0] for f in fields],
+                                        'formats': ['<' + NP[f[2]] for f in fields],
+                                        'offsets': [f[1] for f in fields],
+                                        'itemsize': step}))
+            for name, _, d, _ in fields:
+                rec[name] = _values(rng, d, (n,), 0.1)
+            info = np.iinfo(NP[dt])
+            rec['v'][:4] = [info.min, info.max, 0, -1 if info.min else 1]
+            raw = bytearray(rng.integers(0, 256, n * step, dtype=np.uint8).tobytes())
+            mask = np.zeros(step, bool)
+            for _, o, d, _ in fields:
+                mask[o:o + np.dtype(NP[d]).itemsize] = True
+            merged = np.where(mask, np.frombuffer(rec.tobytes(), np.uint8).reshape(n, step),
+                              np.frombuffer(raw, np.uint8).reshape(n, step))
+            msg = _msg(fields, merged.tobytes(), 1, n, step, n * step, False, False)
+            for remove in (True, False):
+                a, b = _both(msg, [f[0] for f in fields], remove_nans=remove,
+                             return_num_dropped=True)
+                _same(a, b)
+                if not remove:   # the extremes, exactly
+                    assert a[0][:4, 3].tolist() == rec['v'][:4].astype(np.float32).tolist()
+
+
+@needs_native
 def test_real_sweeps_bit_identical(tmp_path):
     if not R.HAVE_NUS or not R.HAVE_KITTI:
         pytest.skip('../shared/realdata not present')
