@@ -4,6 +4,8 @@ PointCloud2: a 32-beam cloud (57,600 points, x y z intensity f4, ring u2, time f
 per point); every ratio divides by a memcpy of the cloud's bytes. Targets (issue 12):
 ``pointcloud_decode_over_memcpy`` <= 1.5 (all six fields, dense) and
 ``pointcloud_decode_nan_over_memcpy`` <= 4 (10 % of the points NaN, removed).
+``pointcloud_decoder`` says which decoder ran: ``c`` (msg_adapters/csrc/pointcloud2.c) or
+``numpy (<why the C decoder is not used>)``.
 """
 import json
 import time
@@ -14,7 +16,8 @@ from msg_adapters.detections import Detections
 from msg_adapters.hazards import hazard_grid_msg
 from msg_adapters.image import image_to_numpy, numpy_to_image
 from msg_adapters.markers import MarkerPublisherState
-from msg_adapters.pointcloud2 import read_points, to_pointcloud2
+from msg_adapters.pointcloud2 import (native_decoder_available, native_decoder_error,
+                                      read_points, to_pointcloud2)
 
 
 def best(fn, reps):
@@ -86,6 +89,8 @@ def main():
         'image_decode_over_memcpy': round(im['decode'] / im['copy'], 2),
         'image_decode_ms': round(im['decode'] * 1e3, 3),
         'outputs_200_boxes_ms': round(t_out * 1e3, 1),
+        'pointcloud_decoder': 'c' if native_decoder_available() else
+        f'numpy ({native_decoder_error()})',
     }
     print(json.dumps(result))
 

@@ -45,6 +45,7 @@ _P, _I64 = ctypes.c_void_p, ctypes.c_int64
 _NATIVE = NativeLibrary(_NATIVE_SOURCE, 'pointcloud2', _NATIVE_FLAGS, {
     'scaf_pc2_decode': ([_P, _I64, _I64, _I64, _I64, _P, _P], _I64)})
 _K_COPY4, _K_COPY8 = 9, 10
+_OUT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def native_decoder_available() -> bool:
@@ -241,7 +242,7 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
             bits; with dropped points the compiled result is a view of its first rows.
     """
     out_dt = np.dtype(dtype)
-    if out_dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+    if out_dt not in _OUT_DTYPES:
         raise ValueError(f'read_points: dtype must be float32 or float64, got {out_dt}')
     fields = tuple(fields)
     if not fields:
