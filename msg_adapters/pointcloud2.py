@@ -48,6 +48,13 @@ _K_COPY4, _K_COPY8 = 9, 10
 _OUT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
+def _address(arr: np.ndarray) -> int:
+    """Data address of a non-empty contiguous array (a writable one without ``.ctypes``)."""
+    if arr.flags.writeable:
+        return ctypes.addressof(ctypes.c_char.from_buffer(arr))
+    return arr.ctypes.data
+
+
 def native_decoder_available() -> bool:
     """Tell whether :func:`read_points` uses the compiled decoder (built on first call)."""
     return _NATIVE.available()
@@ -258,8 +265,8 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
         raise RuntimeError(f'read_points: compiled decoder unavailable: {_NATIVE.load_error()}')
     if lib is not None and n:
         out = np.empty((n, k), out_dt)
-        m = lib.scaf_pc2_decode(buf.ctypes.data, height, width, point_step, row_step,
-                                plan.prog_ptr, out.ctypes.data)
+        m = lib.scaf_pc2_decode(_address(buf), height, width, point_step, row_step,
+                                plan.prog_ptr, _address(out))
         if m < 0:   # cannot happen after _validated; a guard, not a path
             raise RuntimeError('read_points: compiled decoder refused the layout')
         if m < n:
