@@ -242,58 +242,6 @@ DEFINE_COPY_CHECK(copy_check_f32, uint32_t, 0x7f800000u)
 DEFINE_COPY_CHECK(copy_check_f64, uint64_t, 0x7ff0000000000000ull)
 
 /*
- * Float32 output of whole points whose words are float32 values or small integers (1 or 2
- * bytes inside their own word): one loop copies every word, converts the integer ones and
- * tests the checked ones. Per word, ctl: 0 copies the word; else bits 0-7 are the left shift
- * that puts the integer's top bit at bit 31, bits 8-15 the right shift back (arithmetic when
- * bit 16 is set: signed), bit 17 marks it. Return whether a checked word is not finite.
- */
-static int copy_fix_check(const uint8_t *p, float *o, int64_t words, const uint32_t *pm,
-                          const uint32_t *ctl)
-{
-    uint32_t any = 0;
-    uint8_t *d = (uint8_t *)o;
-    for (int64_t i = 0; i < words; i++) {
-        uint32_t u, c = ctl[i], fb;
-        memcpy(&u, p + 4 * i, 4);
-        uint32_t l = u << (c & 31u), sh = (c >> 8) & 31u;
-        uint32_t sgn = 0u - ((c >> 16) & 1u), act = 0u - (c >> 17);    /* all-ones masks */
-        uint32_t v = ((uint32_t)((int32_t)l >> sh) & sgn) | ((l >> sh) & ~sgn);
-        float f = (float)(int32_t)v;
-        memcpy(&fb, &f, 4);
-        uint32_t w = (fb & act) | (u & ~act);
-        memcpy(d + 4 * i, &w, 4);
-        any |= (uint32_t)((u & pm[i]) == 0x7f800000u);
-    }
-    return any != 0;
-}
-
-/*
- * The ctl words of one point (see copy_fix_check) when the first op copies whole points back
- * to back as float32 words (point_step = 4 k) and every other op converts a 1- or 2-byte
- * integer that lies inside its own column's word; else 0.
- */
-static int fix_row(const int32_t *ops, int32_t nops, int64_t k, int64_t ps, uint32_t *ctl)
-{
-    if (nops < 2 || k > PATTERN_COLS || ops[0] != K_COPY4 || ops[1] != 0 || ops[2] != 0 ||
-            ops[3] != k || ps != 4 * k)
-        return 0;
-    for (int64_t j = 0; j < k; j++)
-        ctl[j] = 0;
-    for (int32_t j = 1; j < nops; j++) {
-        const int32_t *op = ops + 4 * j;
-        int32_t size = op[0] == K_INT8 || op[0] == K_UINT8 ? 1 : 2;
-        if (op[0] < K_INT8 || op[0] > K_UINT16 || op[2] < 0 || op[2] >= k ||
-                op[1] / 4 != op[2] || op[1] % 4 + size > 4 || ctl[op[2]] != 0)
-            return 0;
-        uint32_t shl = (uint32_t)(32 - 8 * (op[1] % 4 + size)), shr = (uint32_t)(32 - 8 * size);
-        uint32_t sgn = op[0] == K_INT8 || op[0] == K_INT16;
-        ctl[op[2]] = shl | shr << 8 | sgn << 16 | 1u << 17;
-    }
-    return 1;
-}
-
-/*
  * Move the kept rows (bad[i] == 0) of a block of cnt rows of `bytes` bytes down over the
  * dropped ones, in order; return how many are kept. Branch-free: every row from the first
  * dropped one on is copied to the next free slot, which only advances past a kept row (the
@@ -363,16 +311,10 @@ static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t 
                     int32_t ncheck, int64_t k, T *out)                                      \
 {                                                                                          \
     uint8_t bad[BLOCK];                                                                    \
-    uint32_t ctl_row[PATTERN_COLS];                                                        \
-    int fixed = sizeof(T) == 4 && fix_row(ops, nops, k, ps, ctl_row);                      \
-    int pattern = (ncheck > 0 || fixed) && k <= PATTERN_COLS;                              \
-    /* on the stack: at most BLOCK * PATTERN_COLS words each */                            \
-    U pm[pattern ? BLOCK * k : 1];                                                         \
-    uint32_t ctl[fixed ? BLOCK * k : 1];                                                   \
+    int pattern = ncheck > 0 && k <= PATTERN_COLS;                                         \
+    U pm[pattern ? BLOCK * k : 1];    /* on the stack: at most BLOCK * PATTERN_COLS words */ \
     if (pattern)                                                                           \
         PATTERN(k, check, ncheck, pm);                                                     \
-    for (int64_t i = 0; fixed && i < BLOCK; i++)                                           \
-        memcpy(ctl + i * k, ctl_row, (size_t)k * sizeof(uint32_t));                        \
     int fused = pattern && fusable(ops, nops, check, ncheck, k, ps, (int64_t)sizeof(T));   \
     int64_t m = 0;                                                                         \
     for (int64_t r = 0; r < height; r++) {                                                 \
@@ -382,11 +324,7 @@ static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t 
             const uint8_t *p = row + c0 * ps;                                              \
             T *o = out + m * k;                                                            \
             int any;                                                                       \
-            if (fixed) {                                                                   \
-                any = copy_fix_check(p, (float *)o, cnt * k, (const uint32_t *)pm, ctl);   \
-                if (any)                                                                   \
-                    any = BAD(o, k, cnt, pm, check, ncheck, bad);                          \
-            } else if (fused) {                                                            \
+            if (fused) {                                                                   \
                 any = COPY_CHECK(p, o, cnt * k, pm);                                       \
                 for (int32_t j = 1; j < nops; j++)                                         \
                     OP(p, ps, o, k, cnt, ops + 4 * j);                                     \
