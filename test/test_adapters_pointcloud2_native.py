@@ -287,6 +287,25 @@ def test_small_integers_inside_float_words(dt):
 
 
 @needs_native
+@pytest.mark.parametrize('count', [5, 12, 40])
+def test_many_columns(count):
+    """Up to 8, up to 16 and more output columns (the C decoder's three check paths)."""
+    rng = np.random.default_rng(count)
+    n = 700
+    xyz = rng.normal(size=(n, 3)).astype(np.float32)
+    xyz[rng.random(n) < 0.2, 1] = np.nan
+    extra = rng.normal(size=(n, count)).astype(np.float32)
+    extra[rng.random((n, count)) < 0.05] = np.inf     # not checked: x, y, z are there
+    for arrays in ({'x': xyz[:, 0], 'y': xyz[:, 1], 'z': xyz[:, 2], 'v': extra},
+                   {'v': extra, 'w': extra[:, 0].astype(np.float64)}):
+        msg = P.to_pointcloud2(arrays)
+        for out in (np.float32, np.float64):
+            a, b = _both(msg, P.field_names(msg), dtype=out, return_num_dropped=True)
+            _same(a, b)
+            assert a[1] > 0
+
+
+@needs_native
 def test_real_sweeps_bit_identical(tmp_path):
     if not R.HAVE_NUS or not R.HAVE_KITTI:
         pytest.skip('../shared/realdata not present')
