@@ -49,7 +49,7 @@ _OUT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def _address(arr: np.ndarray) -> int:
-    """Data address of a non-empty contiguous array (a writable one without ``.ctypes``)."""
+    """Return the data address of a non-empty contiguous array (writable: no ``.ctypes``)."""
     if arr.flags.writeable:
         return ctypes.addressof(ctypes.c_char.from_buffer(arr))
     return arr.ctypes.data

@@ -391,7 +391,7 @@ class ScafusionNode(Node):
                 **self.tf.diagnostics()}
 
     def transport_state(self) -> dict:
-        """What the health check needs to tell transport loss from a node that is too slow.
+        """Return what health needs to tell transport loss from a node that is too slow.
 
         ``lost_in_transport``: the cloud subscription's message_lost total (-1 without the
         event); ``dropped_busy``: frames replaced in the inference queue and clouds replaced
@@ -428,7 +428,7 @@ class ScafusionNode(Node):
 
     @property
     def threads(self) -> List[InferenceWorker]:
-        """The node's own threads: cloud decoder, image decoders, inference worker."""
+        """Return the node's own threads: cloud decoder, image decoders, inference worker."""
         return [self.cloud_decoder] + self.decoders + [self.worker]
 
     def shutdown(self, timeout: float = 10.0):
