@@ -23,9 +23,14 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Tuple, Union
 
 DISABLE_ENV = 'SCAFUSION_NATIVE'
+Sources = Union[str, Sequence[str]]
+
+
+def _sources(source: Sources) -> Tuple[str, ...]:
+    return (source,) if isinstance(source, str) else tuple(source)
 
 
 def cache_dir() -> str:
@@ -58,18 +63,22 @@ def compiler_version(cc: str) -> str:
         return ''
 
 
-def library_path(source: str, stem: str, flags: Sequence[str], cc: str) -> str:
-    """Cache path ``<cache>/<stem>_<key>.so`` of ``source`` built with ``cc`` and ``flags``."""
-    with open(source, 'rb') as f:
-        src = f.read()
-    h = hashlib.sha256(src)
+def library_path(source: Sources, stem: str, flags: Sequence[str], cc: str) -> str:
+    """Cache path ``<cache>/<stem>_<key>.so`` of ``source`` built with ``cc`` and ``flags``.
+
+    ``source``: one ``.c`` file or several (compiled into one library, hashed in order).
+    """
+    h = hashlib.sha256()
+    for path in _sources(source):
+        with open(path, 'rb') as f:
+            h.update(f.read())
     for part in (' '.join(flags), cc, compiler_version(cc), cpu_signature(),
                  platform.machine()):
         h.update(part.encode())
     return os.path.join(cache_dir(), f'{stem}_{h.hexdigest()[:16]}.so')
 
 
-def build(source: str, stem: str, flags: Sequence[str], cc: Optional[str] = None) -> str:
+def build(source: Sources, stem: str, flags: Sequence[str], cc: Optional[str] = None) -> str:
     """Compile ``source`` (if not cached) and return the shared library's path.
 
     Raises:
@@ -94,10 +103,11 @@ def build(source: str, stem: str, flags: Sequence[str], cc: Optional[str] = None
     fd, tmp = tempfile.mkstemp(suffix='.so', dir=os.path.dirname(path))
     os.close(fd)
     try:
-        proc = subprocess.run([cc, *flags, source, '-o', tmp], capture_output=True,
+        proc = subprocess.run([cc, *flags, *_sources(source), '-o', tmp], capture_output=True,
                               text=True, timeout=300)
         if proc.returncode != 0:
-            raise RuntimeError(f'{cc} failed on {source}: {proc.stderr.strip()[-2000:]}')
+            raise RuntimeError(f'{cc} failed on {" ".join(_sources(source))}: '
+                               f'{proc.stderr.strip()[-2000:]}')
         os.replace(tmp, path)   # atomic: concurrent builders agree on the same file
     finally:
         if os.path.exists(tmp):
@@ -106,20 +116,24 @@ def build(source: str, stem: str, flags: Sequence[str], cc: Optional[str] = None
 
 
 class NativeLibrary:
-    """One C source file, built on first :meth:`load` and loaded once per process.
+    """C source file(s), built on first :meth:`load` and loaded once per process.
 
     Args:
-        source: path of the ``.c`` file.
+        source: path of the ``.c`` file, or several paths (one library).
         stem: name prefix of the cached library.
         flags: compiler flags (must make a shared library, e.g. ``-shared -fPIC``).
         signatures: function name -> ``(argtypes, restype)`` set on the loaded functions.
+        fallback_flags: further flag sets tried in order when a build or load with the
+            previous ones fails (e.g. without ``-fopenmp``); the errors of all are reported.
     """
 
-    def __init__(self, source: str, stem: str, flags: Sequence[str],
-                 signatures: Dict[str, tuple]):
-        self.source = source
+    def __init__(self, source: Sources, stem: str, flags: Sequence[str],
+                 signatures: Dict[str, tuple], fallback_flags: Sequence[Sequence[str]] = ()):
+        self.source = _sources(source)
         self.stem = stem
         self.flags = tuple(flags)
+        self.flag_sets = (self.flags,) + tuple(tuple(f) for f in fallback_flags)
+        self.loaded_flags: Optional[Tuple[str, ...]] = None
         self.signatures = dict(signatures)
         self._lock = threading.Lock()
         self._lib: Optional[ctypes.CDLL] = None
@@ -130,9 +144,9 @@ class NativeLibrary:
         """Cache path of the library built with compiler ``cc`` on this CPU."""
         return library_path(self.source, self.stem, self.flags, cc)
 
-    def build(self, cc: Optional[str] = None) -> str:
+    def build(self, cc: Optional[str] = None, flags: Optional[Sequence[str]] = None) -> str:
         """Compile (if not cached) and return the library's path (RuntimeError on failure)."""
-        return build(self.source, self.stem, self.flags, cc)
+        return build(self.source, self.stem, self.flags if flags is None else flags, cc)
 
     def load(self) -> Optional[ctypes.CDLL]:
         """Return the library, building it on first use; ``None`` if unavailable."""
@@ -144,16 +158,23 @@ class NativeLibrary:
             if os.environ.get(DISABLE_ENV, '1') == '0':
                 self._error = f'disabled by {DISABLE_ENV}=0'
             else:
-                try:
-                    lib = ctypes.CDLL(self.build())
-                    for name, (args, res) in self.signatures.items():
-                        fn = getattr(lib, name)
-                        fn.argtypes = list(args)
-                        fn.restype = res
-                    self._lib = lib
-                except (RuntimeError, OSError, subprocess.SubprocessError,
-                        AttributeError) as exc:
-                    self._error = str(exc)
+                errors = []
+                for flags in self.flag_sets:
+                    try:
+                        lib = ctypes.CDLL(self.build(flags=flags))
+                        for name, (args, res) in self.signatures.items():
+                            fn = getattr(lib, name)
+                            fn.argtypes = list(args)
+                            fn.restype = res
+                    except (RuntimeError, OSError, subprocess.SubprocessError,
+                            AttributeError) as exc:
+                        errors.append(str(exc) if len(self.flag_sets) == 1 else
+                                      f'{" ".join(flags)}: {exc}')
+                        continue
+                    self._lib, self.loaded_flags = lib, tuple(flags)
+                    break
+                if self._lib is None:
+                    self._error = '; '.join(errors)
             self._tried = True
         return self._lib
 

@@ -74,3 +74,22 @@ def test_sparse_native_uses_the_helper():
     assert sparse_native.cache_dir is NB.cache_dir
     assert sparse_native.library_path('cc') == NB.library_path(
         sparse_native._SOURCE, 'sparse_conv', sparse_native._FLAGS, 'cc')
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+def test_several_sources_and_fallback_flags(tmp_path, cache):
+    """Two files make one library; a flag set that fails falls back to the next one."""
+    a = tmp_path / 'a.c'
+    b = tmp_path / 'b.c'
+    a.write_text('#include <stdint.h>\nint64_t helper(int64_t x);\n'
+                 'int64_t twice(int64_t x) { return helper(x) * 2; }\n')
+    b.write_text('#include <stdint.h>\nint64_t helper(int64_t x) { return x + 1; }\n')
+    lib = NB.NativeLibrary([str(a), str(b)], 'two', ('-fno-such-flag',) + FLAGS, SIG,
+                           fallback_flags=[FLAGS])
+    assert lib.load().twice(20) == 42 and lib.loaded_flags == FLAGS
+    assert NB.library_path(str(a), 'one', FLAGS, 'cc') != \
+        NB.library_path([str(a), str(b)], 'one', FLAGS, 'cc')
+    bad = NB.NativeLibrary([str(a)], 'alone', ('-fno-such-flag',) + FLAGS, SIG,
+                           fallback_flags=[FLAGS])
+    assert bad.load() is None      # helper undefined: both flag sets fail, both reported
+    assert bad.load_error().count('failed on') + bad.load_error().count('undefined') >= 2
