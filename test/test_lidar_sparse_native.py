@@ -171,7 +171,8 @@ def test_transposed_pairs_equal_the_inverse_table():
 def test_pthreads_build_gives_the_same_bits(monkeypatch):
     """The fallback build (no OpenMP) computes exactly what the OpenMP build does."""
     try:
-        other = sparse_native._open(sparse_native.build(openmp=not sparse_native.uses_openmp()))
+        other = sparse_native.open_library(
+            sparse_native.build(openmp=not sparse_native.uses_openmp()))
     except (RuntimeError, OSError) as exc:
         pytest.skip(f'the other build is unavailable here: {exc}')
     assert bool(other.scaf_uses_openmp()) != sparse_native.uses_openmp()
@@ -192,7 +193,7 @@ def test_pthreads_build_gives_the_same_bits(monkeypatch):
             outs += [rules.out_coords, rules.table, out.detach(), f.grad, w.grad]
         return outs
     ref = run()
-    monkeypatch.setattr(sparse_native, '_lib', other)
+    monkeypatch.setattr(sparse_native, 'load', lambda: other)
     for a, b in zip(ref, run()):
         assert torch.equal(a, b)
 

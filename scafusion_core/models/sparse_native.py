@@ -4,11 +4,11 @@ The kernels are plain C (no torch headers, so the build takes about a second), t
 OpenMP pool torch already holds (``-fopenmp``; ``libgomp.so.1`` resolves to torch's copy, so
 there is one pool and torch's spinning workers do not compete with a second set of threads),
 or on pthreads where that build or load fails. They are compiled with the machine's C compiler
-on first use into a per-user cache keyed by the source, the flags, the compiler and the CPU,
-and called through :mod:`ctypes` on contiguous tensors'
-data pointers. Where no compiler is found, or the build fails, :func:`load` returns ``None``
+on first use into a per-user cache keyed by the sources, the flags, the compiler and the CPU
+(:mod:`scafusion_core.native_build`), and called through :mod:`ctypes` on contiguous tensors'
+data pointers. Where no compiler is found, or every build fails, :func:`load` returns ``None``
 (the reason is in :func:`load_error`) and the SparseEncoder falls back to the pure-torch table
-path of :mod:`.sparse_conv_cpu`.
+path of :mod:`.sparse_conv_cpu` (the voxelizer to the torch code of :mod:`.voxelize`).
 
 Environment:
 
@@ -18,14 +18,11 @@ Environment:
 - ``CC``: the compiler (default ``cc``).
 """
 import ctypes
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
-import threading
 from typing import Optional
+
+from scafusion_core import native_build
+from scafusion_core.native_build import cache_dir  # noqa: F401 (public: onnx_deploy)
 
 _CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc')
 # one library: the sparse convolution and the voxelizer of the LiDAR path
@@ -36,60 +33,29 @@ _FLAGS = ('-O3', '-march=native', '-fPIC', '-shared', '-pthread', '-std=gnu99',
 # to torch's copy), so they do not compete with torch's spinning workers; else pthreads.
 _OPENMP_FLAGS = ('-fopenmp',)
 
-_lock = threading.Lock()
-_lib = None
-_error: Optional[str] = None
-_tried = False
-
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
+_C = ctypes.c_int
 _SIGNATURES = {
-    'scaf_rulebook': [_P, _I, _P, _P, _I, _P, _P, _P, _P, _P, ctypes.c_int],
-    'scaf_strided_mask': [_P, _I, _P, _P, _P, _P, _P, _I, _I],
-    'scaf_mask_sites': [_P, _I, _I, _P, _P],
-    'scaf_transpose_pairs': [_P, _P, _I, _I, _P, _P],
-    'scaf_pairs_to_table': [_P, _P, _I, _I, _I, _P],
-    'scaf_conv_forward': [_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, ctypes.c_int, ctypes.c_int],
-    'scaf_conv_weight_grad': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
-    'scaf_uses_openmp': [],
-    'scaf_voxel_assign': [_P, _I, _I, _P, _P, _P, _I, _I, _P, _P, _P, _P],
-    'scaf_voxel_scatter': [_P, _I, _I, _P, _P, _I, _P],
-    'scaf_voxel_mean': [_P, _I, _I, _P, _P, _I, _P],
-    'scaf_kmajor': [_P, _P, _I, _I, _I, _P, _P, ctypes.c_int],
-    'scaf_kmajor_width': [_I],
-    'scaf_conv_weight_grad_kmajor': [_P, _I, _P, _I, _I, _P, _P, _I, _P, ctypes.c_int],
-    'scaf_conv_kmajor': [_P, _I, _P, _I, _P, _P, _I, _I, _I, _P, _P, _P, ctypes.c_int,
-                         ctypes.c_int],
+    'scaf_rulebook': ([_P, _I, _P, _P, _I, _P, _P, _P, _P, _P, _C], _I),
+    'scaf_strided_mask': ([_P, _I, _P, _P, _P, _P, _P, _I, _I], _I),
+    'scaf_mask_sites': ([_P, _I, _I, _P, _P], _C),
+    'scaf_transpose_pairs': ([_P, _P, _I, _I, _P, _P], _C),
+    'scaf_pairs_to_table': ([_P, _P, _I, _I, _I, _P], _C),
+    'scaf_conv_forward': ([_P, _I, _P, _I, _P, _P, _I, _P, _P, _P, _C, _C], _C),
+    'scaf_conv_weight_grad': ([_P, _I, _P, _I, _I, _P, _P, _I, _P, _C], _C),
+    'scaf_uses_openmp': ([], _C),
+    'scaf_voxel_assign': ([_P, _I, _I, _P, _P, _P, _I, _I, _P, _P, _P, _P], _I),
+    'scaf_voxel_scatter': ([_P, _I, _I, _P, _P, _I, _P], _C),
+    'scaf_voxel_mean': ([_P, _I, _I, _P, _P, _I, _P], _C),
+    'scaf_kmajor': ([_P, _P, _I, _I, _I, _P, _P, _C], _C),
+    'scaf_kmajor_width': ([_I], _C),
+    'scaf_conv_weight_grad_kmajor': ([_P, _I, _P, _I, _I, _P, _P, _I, _P, _C], _C),
+    'scaf_conv_kmajor': ([_P, _I, _P, _I, _P, _P, _I, _I, _I, _P, _P, _P, _C, _C], _C),
 }
-_RETURNS_INT64 = ('scaf_rulebook', 'scaf_strided_mask', 'scaf_voxel_assign')
 
-
-def cache_dir() -> str:
-    """Per-user cache folder of built kernels (and exported ONNX graphs)."""
-    explicit = os.environ.get('SCAFUSION_NATIVE_CACHE')
-    if explicit:
-        return explicit
-    base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
-    return os.path.join(base, 'scafusion')
-
-
-def _cpu_signature() -> str:
-    try:
-        with open('/proc/cpuinfo') as f:
-            for line in f:
-                if line.startswith(('flags', 'Features')):
-                    return line.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _compiler_version(cc: str) -> str:
-    try:
-        return subprocess.run([cc, '--version'], capture_output=True, text=True,
-                              timeout=30).stdout.splitlines()[0]
-    except (OSError, subprocess.SubprocessError, IndexError):
-        return ''
+_LIBRARY = native_build.NativeLibrary(_SOURCES, 'sparse_conv', _FLAGS + _OPENMP_FLAGS,
+                                      _SIGNATURES, fallback_flags=(_FLAGS,))
 
 
 def _flags(openmp: bool) -> tuple:
@@ -98,14 +64,7 @@ def _flags(openmp: bool) -> tuple:
 
 def library_path(cc: str, openmp: bool = True) -> str:
     """Cache path of the built kernels for compiler ``cc`` on this CPU."""
-    h = hashlib.sha256()
-    for source in _SOURCES:
-        with open(source, 'rb') as f:
-            h.update(f.read())
-    for part in (' '.join(_flags(openmp)), cc, _compiler_version(cc), _cpu_signature(),
-                 platform.machine()):
-        h.update(part.encode())
-    return os.path.join(cache_dir(), f'sparse_conv_{h.hexdigest()[:16]}.so')
+    return native_build.library_path(_SOURCES, 'sparse_conv', _flags(openmp), cc)
 
 
 def build(cc: Optional[str] = None, openmp: bool = True) -> str:
@@ -117,50 +76,17 @@ def build(cc: Optional[str] = None, openmp: bool = True) -> str:
     Raises:
         RuntimeError: no compiler, or the compiler failed (its message included).
     """
-    cc = cc or os.environ.get('CC', 'cc')
-    if shutil.which(cc) is None:
-        raise RuntimeError(f'no C compiler {cc!r} on PATH')
-    path = library_path(cc, openmp)
-    if os.path.exists(path):
-        return path
-    try:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        if not os.access(os.path.dirname(path), os.W_OK):
-            raise PermissionError(os.path.dirname(path))
-    except OSError:   # read-only home: a per-user folder in the temp dir
-        path = os.path.join(tempfile.gettempdir(), f'scafusion-{os.getuid()}',
-                            os.path.basename(path))
-        if os.path.exists(path):
-            return path
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix='.so', dir=os.path.dirname(path))
-    os.close(fd)
-    try:
-        proc = subprocess.run([cc, *_flags(openmp), *_SOURCES, '-o', tmp], capture_output=True,
-                              text=True, timeout=300)
-        if proc.returncode != 0:
-            raise RuntimeError(f'{cc} failed on {" ".join(_SOURCES)}: '
-                               f'{proc.stderr.strip()[-2000:]}')
-        os.replace(tmp, path)   # atomic: concurrent builders agree on the same file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return _LIBRARY.build(cc, flags=_flags(openmp))
 
 
-def _open(path: str) -> ctypes.CDLL:
+def open_library(path: str) -> ctypes.CDLL:
+    """Load a built kernel library at ``path`` with the kernels' signatures set."""
     lib = ctypes.CDLL(path)
-    for name, args in _SIGNATURES.items():
+    for name, (args, res) in _SIGNATURES.items():
         fn = getattr(lib, name)
-        fn.argtypes = args
-        fn.restype = ctypes.c_int64 if name in _RETURNS_INT64 else ctypes.c_int
+        fn.argtypes = list(args)
+        fn.restype = res
     return lib
-
-
-def uses_openmp() -> bool:
-    """Return True when the loaded kernels run on the OpenMP pool (False: pthreads / none)."""
-    lib = load()
-    return bool(lib is not None and lib.scaf_uses_openmp())
 
 
 def load() -> Optional[ctypes.CDLL]:
@@ -168,35 +94,20 @@ def load() -> Optional[ctypes.CDLL]:
 
     ``None`` if they are unavailable (see :func:`load_error`).
     """
-    global _lib, _error, _tried
-    if _tried:
-        return _lib
-    with _lock:
-        if _tried:
-            return _lib
-        if os.environ.get('SCAFUSION_NATIVE', '1') == '0':
-            _error = 'disabled by SCAFUSION_NATIVE=0'
-        else:
-            errors = []
-            for openmp in (True, False):
-                try:
-                    _lib = _open(build(openmp=openmp))
-                    break
-                except (RuntimeError, OSError, AttributeError,
-                        subprocess.SubprocessError) as exc:
-                    errors.append(f'{"openmp" if openmp else "pthreads"} build: {exc}')
-            if _lib is None:
-                _error = '; '.join(errors)
-        _tried = True
-    return _lib
+    return _LIBRARY.load()
 
 
 def load_error() -> Optional[str]:
     """Why :func:`load` returned ``None`` (``None`` when the kernels are loaded)."""
-    load()
-    return _error
+    return _LIBRARY.load_error()
 
 
 def available() -> bool:
     """Return True when the C kernels are built and loaded."""
-    return load() is not None
+    return _LIBRARY.available()
+
+
+def uses_openmp() -> bool:
+    """Return True when the loaded kernels run on the OpenMP pool (False: pthreads / none)."""
+    lib = load()
+    return bool(lib is not None and lib.scaf_uses_openmp())

@@ -1,0 +1,97 @@
+"""``scafusion_core.native_build``: C source -> per-user cache -> ctypes, with honest fallbacks."""
+import ctypes
+import shutil
+
+import pytest
+
+from scafusion_core import native_build as NB
+from scafusion_core.models import sparse_native
+
+FLAGS = ('-O2', '-fPIC', '-shared')
+SIG = {'twice': ([ctypes.c_int64], ctypes.c_int64)}
+HAVE_CC = shutil.which('cc') is not None
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv('SCAFUSION_NATIVE_CACHE', str(tmp_path / 'cache'))
+    monkeypatch.delenv('SCAFUSION_NATIVE', raising=False)
+    monkeypatch.delenv('CC', raising=False)
+    return tmp_path / 'cache'
+
+
+def _source(tmp_path, body='return 2 * x;'):
+    src = tmp_path / 'twice.c'
+    src.write_text('#include <stdint.h>\nint64_t twice(int64_t x) { ' + body + ' }\n')
+    return str(src)
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+def test_build_load_and_cache_key(tmp_path, cache):
+    src = _source(tmp_path)
+    lib = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert lib.available() and lib.load_error() is None
+    assert lib.load().twice(21) == 42
+    path = lib.library_path('cc')
+    assert path.startswith(str(cache)) and path.endswith('.so')
+    assert [p.name for p in cache.iterdir()] == [path.split('/')[-1]]
+    # the key follows the source and the flags; the same inputs give the same file
+    assert NB.library_path(src, 'twice', FLAGS, 'cc') == path
+    assert NB.library_path(src, 'twice', FLAGS + ('-g',), 'cc') != path
+    _source(tmp_path, 'return 3 * x;')
+    assert NB.library_path(src, 'twice', FLAGS, 'cc') != path
+    fresh = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert fresh.load().twice(21) == 63 and len(list(cache.iterdir())) == 2
+
+
+def test_no_compiler_and_disabled(tmp_path, cache, monkeypatch):
+    src = _source(tmp_path)
+    monkeypatch.setenv('CC', str(tmp_path / 'no-such-cc'))
+    lib = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert lib.load() is None and 'no C compiler' in lib.load_error()
+    monkeypatch.delenv('CC')
+    monkeypatch.setenv('SCAFUSION_NATIVE', '0')
+    off = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert not off.available() and off.load_error() == 'disabled by SCAFUSION_NATIVE=0'
+    assert not cache.exists()   # nothing was built
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+def test_failed_build_reports_the_compiler_error(tmp_path, cache):
+    src = _source(tmp_path, 'return undefined_name;')
+    lib = NB.NativeLibrary(src, 'twice', FLAGS, SIG)
+    assert lib.load() is None
+    assert 'failed on' in lib.load_error() and 'undefined_name' in lib.load_error()
+    assert not list(cache.glob('*.so'))   # no half-written library left behind
+    missing = NB.NativeLibrary(_source(tmp_path), 'twice', FLAGS,
+                               {'absent': ([], ctypes.c_int)})
+    assert missing.load() is None and 'absent' in missing.load_error()
+
+
+def test_sparse_native_uses_the_helper():
+    """The sparse kernels' library is a NativeLibrary: one build path for both."""
+    assert isinstance(sparse_native._LIBRARY, NB.NativeLibrary)
+    assert sparse_native.cache_dir is NB.cache_dir
+    assert sparse_native.library_path('cc') == NB.library_path(
+        sparse_native._SOURCES, 'sparse_conv', sparse_native._FLAGS + ('-fopenmp',), 'cc')
+    assert sparse_native.library_path('cc', openmp=False) == NB.library_path(
+        sparse_native._SOURCES, 'sparse_conv', sparse_native._FLAGS, 'cc')
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+def test_several_sources_and_fallback_flags(tmp_path, cache):
+    """Two files make one library; a flag set that fails falls back to the next one."""
+    a = tmp_path / 'a.c'
+    b = tmp_path / 'b.c'
+    a.write_text('#include <stdint.h>\nint64_t helper(int64_t x);\n'
+                 'int64_t twice(int64_t x) { return helper(x) * 2; }\n')
+    b.write_text('#include <stdint.h>\nint64_t helper(int64_t x) { return x + 1; }\n')
+    lib = NB.NativeLibrary([str(a), str(b)], 'two', ('-fno-such-flag',) + FLAGS, SIG,
+                           fallback_flags=[FLAGS])
+    assert lib.load().twice(20) == 42 and lib.loaded_flags == FLAGS
+    assert NB.library_path(str(a), 'one', FLAGS, 'cc') != \
+        NB.library_path([str(a), str(b)], 'one', FLAGS, 'cc')
+    bad = NB.NativeLibrary([str(a)], 'alone', ('-fno-such-flag',) + FLAGS, SIG,
+                           fallback_flags=[FLAGS])
+    assert bad.load() is None      # helper undefined: both flag sets fail, both reported
+    assert bad.load_error().count('failed on') + bad.load_error().count('undefined') >= 2
