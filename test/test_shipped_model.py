@@ -14,11 +14,11 @@ from scafusion_core.data.benchmark import BENCHMARK_SEEDS
 pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
-#: The shipped model measured 0.529 on exactly these two scenes (the previous one 0.555), and
-#: 0.629 on the 24-scene benchmark of the model card (scafusion_core/weights/MODEL_CARD.md).
+#: The shipped model measured 0.555 on exactly these two scenes (the previous one 0.529), and
+#: 0.650 on the 24-scene benchmark of the model card (scafusion_core/weights/MODEL_CARD.md).
 #: Two 4 s scenes are 16 key frames, so the floor leaves about 0.1 for noise: a model that
 #: lost a fifth of its mAP fails here.
-MAP_FLOOR = 0.42
+MAP_FLOOR = 0.45
 
 
 def test_shipped_checkpoint_exists_and_is_deployable():
