@@ -61,7 +61,7 @@ class NeighbourTable:
         self._kmajor = {}
 
     def kmajor(self, inverse: bool = False) -> Tuple[int, torch.Tensor, torch.Tensor]:
-        """The (inverse) pairs grouped by offset within chunks of output rows (C kernels).
+        """Return the (inverse) pairs grouped by offset within chunks of output rows (C kernels).
 
         Returns:
             ``nchunks``, ``kptr (nchunks * (K + 1),)`` int64 and ``kpairs (P, 2)`` int32

@@ -106,7 +106,7 @@ def voxelize_single(points: torch.Tensor, voxel_size: Sequence[float],
 
 
 def _native_lib(points: torch.Tensor, max_num_points: int, max_voxels: int):
-    """The C kernels when they take this cloud (float32 on the CPU), else ``None``."""
+    """Return the C kernels when they take this cloud (float32 on the CPU), else ``None``."""
     if (points.device.type != 'cpu' or points.dtype != torch.float32 or points.dim() != 2
             or points.shape[1] < 3 or max_voxels <= 0 or max_num_points <= 0):
         return None
