@@ -247,3 +247,15 @@ def test_inference_bias_cache_follows_the_weights():
         want = _naive_window_attention(block, x, (14, 14))
     assert not torch.allclose(first, changed)
     assert torch.allclose(changed, want, atol=1e-5)
+
+
+def test_inference_bias_follows_the_padded_grid():
+    """Two grids with the same number of windows but different masks give different biases."""
+    torch.manual_seed(0)
+    block = SwinBlock(16, 2, 7, 3, 4.0, True, None, 0.0, 0.0, 0.0, False, MonaConfig()).eval()
+    with torch.no_grad():
+        for hw in ((14, 28), (28, 14), (14, 28)):
+            x = torch.randn(1, hw[0] * hw[1], 16)
+            got = block._attention(x, hw)
+            want = _naive_window_attention(block, x, hw)
+            assert torch.allclose(got, want, atol=1e-5), hw

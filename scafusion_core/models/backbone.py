@@ -141,18 +141,18 @@ class WindowAttention(nn.Module):
         cacheable = not table.is_inference() and not torch.compiler.is_compiling()
         key = None
         if cacheable:
-            key = (n, table._version, table.data_ptr(), dtype, table.device,
-                   None if mask is None else (tuple(mask.shape), mask.data_ptr()))
+            # the mask by identity: the cache holds a reference, so its id cannot be reused
+            key = (n, table._version, table.data_ptr(), dtype, table.device)
             cached = self.__dict__.get('_bias_cache')
-            if cached is not None and cached[0] == key:
-                return cached[1]
+            if cached is not None and cached[0] == key and cached[1] is mask:
+                return cached[2]
         bias = table[self.relative_position_index.reshape(-1)]
         bias = bias.reshape(n, n, -1).permute(2, 0, 1).unsqueeze(0).to(dtype)
         if mask is not None:
             bias = bias + mask[:, None].to(dtype).masked_fill(mask[:, None] < 0, float('-inf'))
         bias = bias.contiguous()
         if cacheable:
-            self.__dict__['_bias_cache'] = (key, bias)
+            self.__dict__['_bias_cache'] = (key, mask, bias)
         return bias
 
     def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
