@@ -19,7 +19,7 @@ CASES = [
     (True, (3, 1, 5), (1, 1, 1), (1, 0, 2)),     # SubM, anisotropic odd kernel (symmetric)
     (True, (2, 3, 3), (1, 1, 1), (1, 1, 1)),     # SubM, even kernel (plain lookups)
 ]
-# every specialised output width (8, 16, 32, 64, 128; 32+ offset-major, 96 = tile + half
+# every output width path: 8 row-major; 16, 32, 64, 128 offset-major (96 = tile + half
 # tile) and generic ones (5, 7, 24)
 WIDTHS = [(5, 8), (8, 16), (16, 16), (16, 32), (32, 64), (64, 64), (64, 128), (13, 7), (32, 96),
           (8, 5), (24, 24)]

@@ -12,6 +12,7 @@ import time
 import pytest
 
 from test_node_pipeline import cloud, FakeModel
+from scafusion_core.testing.fixtures import wait_until as _wait
 
 pytestmark = pytest.mark.ros
 NS = 1_000_000_000
@@ -29,15 +30,6 @@ def node(ros_context):
     yield n
     n.shutdown(timeout=5.0)
     n.destroy_node()
-
-
-def _wait(cond, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def test_cloud_callback_returns_while_the_decode_runs_elsewhere(node):

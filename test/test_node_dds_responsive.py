@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from test_node_pipeline import FakeModel
+from scafusion_core.testing.fixtures import wait_until as _wait
 
 pytestmark = pytest.mark.ros
 NS = 1_000_000_000
@@ -139,12 +140,3 @@ def test_executor_answers_during_large_image_decodes(ctx):
     ticks = [t for t in diag_times if _inside(t, t, done)]
     if sum(b - a for a, b in done) > 5 * overrides['diagnostics.period']:
         assert ticks, f'no diagnostics (timer) during decodes {spans_s}'
-
-
-def _wait(pred, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from test_node_pipeline import CFG, cloud, FakeModel, image, info, odom
+from scafusion_core.testing.fixtures import wait_until as _wait
 
 pytestmark = pytest.mark.ros
 NS = 1_000_000_000
@@ -86,15 +87,6 @@ def _setup(ctx, model, overrides, ns):
         node.destroy_node()
         peer.destroy_node()
     return node, got, pubs, close
-
-
-def _wait(pred, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def _levels(got, since=0.0):

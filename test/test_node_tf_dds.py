@@ -15,6 +15,7 @@ import pytest
 from msg_adapters.detections import Detections
 from scafusion_ros import params as P
 from test_node_pipeline import CFG, cloud, image, info, NS, odom, T0
+from scafusion_core.testing.fixtures import wait_until
 
 pytestmark = pytest.mark.ros
 rclpy = pytest.importorskip('rclpy')
@@ -70,12 +71,8 @@ class Spinner:
 
 
 def wait_for(cond, timeout=20.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
+    """This module's waits: 20 s (DDS discovery of several nodes), polled every 50 ms."""
+    return wait_until(cond, timeout, 0.05)
 
 
 def make_node(ctx, name, overrides):

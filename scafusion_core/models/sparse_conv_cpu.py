@@ -301,7 +301,7 @@ def _native_conv(lib, x: torch.Tensor, w_kio: torch.Tensor, rules: NeighbourTabl
     """Convolve ``(N, C_i)`` -> ``(M, C_o)`` over the rulebook's real pairs (C kernel).
 
     ``inverse``: over the transposed pairs (the input gradient; ``w_kio`` then ``(K, Co, Ci)``
-    of the forward). Widths the offset-major kernel takes (``scaf_kmajor_width``: 32, 64, 128,
+    of the forward). Widths the offset-major kernel takes (``scaf_kmajor_width``: 16, 32, 64, 128,
     ... on AVX-512) go through it, narrower ones through the row-major kernel. The fused
     epilogue ``relu?(out + bias + residual)`` is applied in the same pass (inference only: no
     autograd through it).

@@ -59,3 +59,14 @@ def synthetic_batch(cfg, batch_size=1, n_points=3000, n_boxes=3, seed=0):
                                                 generator=g))
         batch['metas'].append({'sample_token': f's{b}', 'stamp_ns': 1000 + b})
     return batch
+
+
+def wait_until(pred, timeout: float = 10.0, poll: float = 0.02) -> bool:
+    """Poll ``pred()`` every ``poll`` s until it holds or ``timeout`` s pass (True if it held)."""
+    import time
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())

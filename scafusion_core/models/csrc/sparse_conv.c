@@ -460,19 +460,9 @@ typedef float v16f __attribute__((vector_size(64), aligned(4)));
         }                                                                                   \
     }
 
-/* 16-wide where AVX-512 has the registers, 8-wide otherwise; 8 or more chains at each width. */
+/* Widths that are multiples of the vector width go through the offset-major kernel below
+ * (scaf_kmajor_width); the row-major kernel keeps 8 (below AVX-512's 16) and any other width. */
 DEFINE_CONV_VEC(8, v8f, 8, 4)
-#if defined(__AVX512F__)
-DEFINE_CONV_VEC(16, v16f, 16, 4)
-DEFINE_CONV_VEC(32, v16f, 16, 4)
-DEFINE_CONV_VEC(64, v16f, 16, 2)
-DEFINE_CONV_VEC(128, v16f, 16, 1)
-#else
-DEFINE_CONV_VEC(16, v8f, 8, 4)
-DEFINE_CONV_VEC(32, v8f, 8, 2)
-DEFINE_CONV_VEC(64, v8f, 8, 2)
-DEFINE_CONV_VEC(128, v8f, 8, 1)
-#endif
 
 /* Any width: accumulate straight into the output row. */
 static void conv_rows_any(void *p, int64_t lo, int64_t hi, int tid) {
@@ -656,10 +646,6 @@ int scaf_conv_forward(const float *x, int64_t ci, const float *w, int64_t co,
     range_fn fn;
     switch (co) {
         case 8: fn = conv_rows_8; break;
-        case 16: fn = conv_rows_16; break;
-        case 32: fn = conv_rows_32; break;
-        case 64: fn = conv_rows_64; break;
-        case 128: fn = conv_rows_128; break;
         default: fn = conv_rows_any; break;
     }
     parallel_for(threads, n_out, 512, fn, &ctx);
