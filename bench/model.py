@@ -14,7 +14,11 @@ Per preset (``presets.<name>``, each in a fresh process):
   real (input, output) pairs only, ``2 * pairs * C_in * C_out``; ``sparse_gflop`` the latter.
 - ``roof_fraction = useful_gflop / frame_cost_gemm_gflop``.
 - ``stages_ms``: median per stage (forward hooks), ``other`` = post-processing and glue.
-- ``peak_rss_gib``, ``points``, ``voxels``.
+- ``peak_rss_gib``, ``points``, ``voxels``; ``page_faults_per_forward`` (minor faults, median).
+
+Every child process keeps freed memory for reuse as the node, replay, eval and training do
+(:func:`scafusion_core.allocator.retain_freed_memory`; ``retain_freed_memory`` in each child's
+JSON says whether it took effect).
 
 lunar-lite only:
 
@@ -34,7 +38,10 @@ lunar-lite only:
   640 x 400, replayed through the node's pipeline): median forward and frame cost.
 
 Also ``scafusion_over_baseline`` (lunar preset, SCAFusion deploy model over the BEVFusion
-baseline, interleaved, goal <= 1.035) and ``lean_pool_memory_ratio`` (goal <= 0.5).
+baseline, 9 forwards each interleaved, ratio of the medians, goal <= 1.035; a single lunar
+forward varies by up to 25 % on the 2-core machine, so ``_pairwise``, the median of the
+adjacent pairs' ratios, and ``_min``, the ratio of the fastest forwards, are printed beside
+it) and ``lean_pool_memory_ratio`` (goal <= 0.5).
 
 Point clouds are synthetic 32-beam sweeps (57,600 points per sweep for the lunar presets,
 34,688 for nuScenes, as in the real scene-0061 sweep) times the preset's sweep count,
@@ -44,6 +51,7 @@ absolute times 4-10x off (the ratios hold better).
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -56,6 +64,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from scafusion_core.allocator import retain_freed_memory  # noqa: E402
 from scafusion_core.testing.fixtures import synthetic_batch  # noqa: E402
 
 POINTS_PER_SWEEP = {'lunar-lite': 57_600, 'lunar': 57_600, 'nuscenes': 34_688}
@@ -224,11 +233,13 @@ def run_preset(name, repeats, device):
     probe = GemmProbe(device)
     _forward_s(model, batch, device)                      # warm-up (kernels, caches)
     timer = StageTimer(model, device)
-    times, stage_runs = [], []
+    times, stage_runs, faults = [], [], []
     for _ in range(repeats):
         probe()
         timer.ms = {}
+        f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         times.append(_forward_s(model, batch, device))
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
         stage_runs.append(dict(timer.ms))
     fwd = statistics.median(times)
     gf = probe.gflops()
@@ -242,6 +253,7 @@ def run_preset(name, repeats, device):
            'frame_cost_gemm_gflop': round(cost, 1), 'useful_gflop': round(useful, 2),
            'sparse_gflop': round(sparse / 1e9, 2), 'roof_fraction': round(useful / cost, 3),
            'stages_ms': stages, 'peak_rss_gib': round(_peak_gib(), 3),
+           'page_faults_per_forward': int(statistics.median(faults)),
            'points': int(batch['points'][0].shape[0]), 'voxels': int(n_vox),
            'target_frame_cost': TARGETS.get(name)}
     if name == 'lunar-lite' and device == 'cpu':
@@ -418,8 +430,11 @@ def run_ratio(repeats):
         for m in order:
             (tf if m is full else tb).append(_forward_s(m, batch, 'cpu'))
     mf, mb = statistics.median(tf), statistics.median(tb)
+    pairwise = statistics.median(f / b for f, b in zip(tf, tb))
     return {'scafusion_over_baseline': round(mf / mb, 4), 'scafusion_forward_s': round(mf, 3),
-            'baseline_forward_s': round(mb, 3), 'runs_each': repeats}
+            'baseline_forward_s': round(mb, 3), 'runs_each': repeats,
+            'scafusion_over_baseline_pairwise': round(pairwise, 4),
+            'scafusion_over_baseline_min': round(min(tf) / min(tb), 4)}
 
 
 def pool_timing(repeats=3):
@@ -470,6 +485,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.child:
         kind, arg = args.child
+        # as the node, replay, eval and training run (scafusion_core/allocator.py)
+        retained = retain_freed_memory()
         if kind == 'preset':
             name, reps = arg.split(':')
             res = run_preset(name, int(reps), args.device)
@@ -481,6 +498,7 @@ def main(argv=None):
             res = run_sim(int(arg))
         else:
             res = run_ratio(int(arg))
+        res['retain_freed_memory'] = retained
         print(json.dumps(res))
         return 0
     t0 = time.perf_counter()
@@ -514,7 +532,7 @@ def main(argv=None):
         result['train_cost_gemm_gflop_per_sample'] = \
             result['train']['train_cost_gemm_gflop_per_sample']
         result['sim_frames'] = _child(['--child', 'sim', str(3 if quick else 6)])
-        result.update(_child(['--child', 'ratio', str(2 if quick else 5)]))
+        result.update(_child(['--child', 'ratio', str(2 if quick else 9)]))
         from scafusion_core.testing.pool_memory import pool_memory_benchmark
         mem = pool_memory_benchmark()
         t = pool_timing(2 if quick else 3)

@@ -45,6 +45,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Float64
 from visualization_msgs.msg import MarkerArray
 
+from scafusion_core.allocator import retain_freed_memory
 from scafusion_ros import params as P
 from scafusion_ros.pipeline import (DetectionPipeline, load_model, OutputBuilder,
                                     PipelineConfig, resolve_device, set_threads)
@@ -98,6 +99,7 @@ class ScafusionNode(Node):
         P.validate(self.p)
         self.p['device'] = resolve_device(self.p['device'], self._log)
         set_threads(int(self.p['threads']))
+        retain_freed_memory()
         self.model = model if model is not None else load_model(
             self.p['checkpoint'], self.p['device'], self.p['preset'], self.p['runtime'],
             self.p['onnx_dir'], log=self.get_logger().info)

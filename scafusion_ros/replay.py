@@ -32,6 +32,7 @@ from typing import Optional
 import numpy as np
 
 from msg_adapters.odometry import odometry_to_tq
+from scafusion_core.allocator import retain_freed_memory
 from scafusion_core.data import results as res_fmt
 from scafusion_core.data.categories import YAW_PERIOD_PI_CLASSES
 from scafusion_core.data.frames import PoseTrack
@@ -110,6 +111,7 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
         warn(line)
     p['device'] = resolve_device(p['device'], lambda lv, t: warn(t))
     set_threads(int(p['threads']))
+    retain_freed_memory()
     if model is None:
         try:
             model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'],

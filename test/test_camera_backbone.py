@@ -3,6 +3,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from scafusion_core.models import backbone as bb
 from scafusion_core.models.backbone import SwinBlock, SwinConfig, SwinTransformer
@@ -64,6 +65,43 @@ def test_mona_shapes_and_count():
     assert torch.allclose(m.gamma, torch.full((24,), 1e-6))
     with pytest.raises(ValueError):
         m(x, (6, 7))
+
+
+def test_mona_inference_form_equals_training_form():
+    """Without gradients Mona folds gamma into the LayerNorm affine and adds in place: the
+    same outputs as the written form, the input left untouched, the fold rebuilt after an
+    in-place weight change and absent from the state dict."""
+    torch.manual_seed(0)
+    m = Mona(24, MonaConfig()).double()
+    for p in m.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    x = torch.randn(2, 5 * 7, 24, dtype=torch.float64)
+
+    def reference(x):
+        xn = m.norm(x) * m.gamma + x * m.gammax
+        p = m.project1(xn).reshape(2, 5, 7, -1).permute(0, 3, 1, 2)
+        p = m.adapter_conv(p).permute(0, 2, 3, 1).reshape(2, 35, -1)
+        return x + m.project2(F.gelu(p))
+
+    m.eval()
+    keys = set(m.state_dict())
+    with torch.enable_grad():
+        want = reference(x).detach()
+    x0 = x.clone()
+    with torch.inference_mode():
+        assert torch.allclose(m(x, (5, 7)), want, atol=1e-12)
+        assert torch.equal(x, x0)
+        first = m.fused_norm()[0]
+        m.gamma.mul_(-3.0)
+        assert m.fused_norm()[0] is not first
+    with torch.enable_grad():
+        want = reference(x).detach()
+    with torch.no_grad():
+        assert torch.allclose(m(x, (5, 7)), want, atol=1e-12)
+    assert set(m.state_dict()) == keys
+    out = m(x, (5, 7))                           # grad enabled: the written form, trainable
+    out.sum().backward()
+    assert m.gamma.grad is not None and m.gamma.grad.abs().sum() > 0
 
 
 def test_mona_op_fused_eval_equals_training_form():

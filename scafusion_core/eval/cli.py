@@ -310,7 +310,9 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         if not args.dataroot:
             p.error('--checkpoint needs --dataroot and --version (the images and point clouds)')
         from scafusion_core.checkpoint import CheckpointError
+        from scafusion_core.allocator import retain_freed_memory
         from scafusion_core.deploy import load_deploy
+        retain_freed_memory()
         try:
             if args.runtime == 'onnxruntime':
                 if args.device != 'cpu' or args.batch_size != 1:

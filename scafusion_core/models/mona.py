@@ -102,17 +102,43 @@ class Mona(nn.Module):
         self.adapter_conv = MonaOp(cfg.hidden)
         self.dropout = nn.Dropout(cfg.dropout)
         self.project2 = nn.Linear(cfg.hidden, dim)
+        self._fused_norm = None     # (key, weight * gamma, bias * gamma)
+
+    @torch.no_grad()
+    def fused_norm(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Return the LayerNorm affine with ``gamma`` folded in: ``(weight*gamma, bias*gamma)``.
+
+        ``LN(x) * gamma == layer_norm(x, weight * gamma, bias * gamma)``; cached like
+        :meth:`MonaOp.fused_weights` (rebuilt whenever a weight changes, never saved).
+        """
+        params = (self.norm.weight, self.norm.bias, self.gamma)
+        key = tuple((id(t), t._version, t.device, t.dtype) for t in params)
+        if self._fused_norm is None or self._fused_norm[0] != key:
+            with torch.inference_mode(False):
+                w, b, g = params
+                self._fused_norm = (key, w * g, b * g)
+        return self._fused_norm[1:]
 
     def forward(self, x: torch.Tensor, hw_shape: Tuple[int, int]) -> torch.Tensor:
-        """Adapt tokens ``x (B, H*W, C)`` laid out on the ``hw_shape = (H, W)`` grid."""
-        b, n, _ = x.shape
+        """Adapt tokens ``x (B, H*W, C)`` laid out on the ``hw_shape = (H, W)`` grid.
+
+        Without gradients the same map runs with ``gamma`` folded into the LayerNorm affine
+        and the two adds done in place (three fewer ``(B, H*W, C)`` buffers per call).
+        """
+        b, n, c = x.shape
         h, w = hw_shape
         if n != h * w:
             raise ValueError(f'Mona: {n} tokens do not match grid {h}x{w}')
-        xn = self.norm(x) * self.gamma + x * self.gammax
+        if self.training or torch.is_grad_enabled():
+            xn = self.norm(x) * self.gamma + x * self.gammax
+        else:
+            nw, nb = self.fused_norm()
+            xn = F.layer_norm(x, (c,), nw, nb, self.norm.eps).addcmul_(x, self.gammax)
         p = self.project1(xn)
         p = p.reshape(b, h, w, -1).permute(0, 3, 1, 2)
         p = self.adapter_conv(p)
         p = p.permute(0, 2, 3, 1).reshape(b, n, -1)
         z = self.project2(self.dropout(F.gelu(p)))
-        return x + z
+        if self.training or torch.is_grad_enabled():
+            return x + z
+        return z.add_(x)

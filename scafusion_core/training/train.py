@@ -57,6 +57,7 @@ import torch
 
 from scafusion_core import checkpoint as ckpt_io
 from scafusion_core import config as config_mod
+from scafusion_core.allocator import retain_freed_memory
 from scafusion_core.data.benchmark import BENCHMARK_SPLIT
 from scafusion_core.data.collate import collate
 from scafusion_core.deploy import config_metadata, SWITCHES
@@ -310,6 +311,7 @@ def train(args, info: Optional[dist_mod.DistInfo] = None) -> dict:
 def _train(args, info: dist_mod.DistInfo) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
+    retain_freed_memory()
     if args.split == BENCHMARK_SPLIT:
         raise ValueError(f'{BENCHMARK_SPLIT!r} is the held-out benchmark; do not train on it')
     if args.amp and args.device != 'cuda':
