@@ -18,6 +18,7 @@ from msg_adapters.image import image_to_numpy, numpy_to_image
 from msg_adapters.markers import MarkerPublisherState
 from msg_adapters.pointcloud2 import (native_decoder_available, native_decoder_error,
                                       read_points, to_pointcloud2)
+from scafusion_core.allocator import retain_freed_memory
 
 
 def best(fn, reps):
@@ -43,6 +44,7 @@ def interleaved(fns, reps):
 
 
 def main():
+    retain_freed_memory()     # as the node runs (scafusion_core/allocator.py)
     rng = np.random.default_rng(0)
     n = 57600  # 32 beams x 1800 azimuths
     arrays = {k: rng.normal(size=n).astype(np.float32) for k in ('x', 'y', 'z', 'intensity')}

@@ -46,7 +46,7 @@ static inline uint64_t ld64(const uint8_t *p, int swap)
     return swap ? __builtin_bswap64(v) : v;
 }
 
-#define BLOCK 128   /* points per block: a block's input and output stay in L1 */
+#define BLOCK 64    /* points per block: a block's input and output stay in L1 */
 
 /* one operation over cnt points: a tight loop per kind (no dispatch per point) */
 #define DEFINE_OP(NAME, T, SWAP)                                                           \
