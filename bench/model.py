@@ -38,7 +38,7 @@ lunar-lite only:
   640 x 400, replayed through the node's pipeline): median forward and frame cost.
 
 Also ``scafusion_over_baseline`` (lunar preset, SCAFusion deploy model over the BEVFusion
-baseline, 9 forwards each interleaved, ratio of the medians, goal <= 1.035; a single lunar
+baseline, 15 forwards each interleaved, ratio of the medians, goal <= 1.035; a single lunar
 forward varies by up to 25 % on the 2-core machine, so ``_pairwise``, the median of the
 adjacent pairs' ratios, and ``_min``, the ratio of the fastest forwards, are printed beside
 it) and ``lean_pool_memory_ratio`` (goal <= 0.5).
@@ -532,7 +532,7 @@ def main(argv=None):
         result['train_cost_gemm_gflop_per_sample'] = \
             result['train']['train_cost_gemm_gflop_per_sample']
         result['sim_frames'] = _child(['--child', 'sim', str(3 if quick else 6)])
-        result.update(_child(['--child', 'ratio', str(2 if quick else 9)]))
+        result.update(_child(['--child', 'ratio', str(2 if quick else 15)]))
         from scafusion_core.testing.pool_memory import pool_memory_benchmark
         mem = pool_memory_benchmark()
         t = pool_timing(2 if quick else 3)

@@ -22,8 +22,7 @@ from msg_adapters.image import (compressed_to_numpy, decode_camera_image, image_
                                 numpy_to_compressed, numpy_to_image, to_rgb8)
 from msg_adapters.lidar import decode_cloud
 from msg_adapters.markers import MarkerConfig, MarkerPublisherState
-from msg_adapters.odometry import (odometry_to_pose, odometry_to_tq, OdomSample, PoseBuffer,
-                                   PoseLookupError)
+from msg_adapters.odometry import odometry_to_pose, odometry_to_tq, OdomSample
 from msg_adapters.pointcloud2 import (cloud_dtype, CloudLayout, encode_cloud, read_points,
                                       read_structured, read_xyz, to_pointcloud2)
 
@@ -33,7 +32,7 @@ __all__ = [
     'to_pointcloud2', 'image_to_numpy', 'compressed_to_numpy', 'numpy_to_image',
     'numpy_to_compressed', 'camera_info_to_intrinsics', 'CameraIntrinsics',
     'intrinsics_to_camera_info', 'undistort_maps', 'UndistortCache', 'odometry_to_pose',
-    'OdomSample', 'PoseBuffer', 'PoseLookupError', 'MarkerConfig', 'MarkerPublisherState',
+    'OdomSample', 'MarkerConfig', 'MarkerPublisherState',
     'HazardGridConfig', 'rasterize_hazards', 'hazard_grid_msg', 'detection_table',
     'detection_table_msg', 'read_detection_table', 'header_stamp_ns', 'decode_camera_image',
     'to_rgb8', 'decode_cloud', 'odometry_to_tq',

@@ -1,16 +1,13 @@
-"""``nav_msgs/Odometry`` -> poses, and a bounded, interpolating pose buffer."""
-import bisect
-from collections import deque
+"""``nav_msgs/Odometry`` -> poses, and the quaternion helpers of the adapters.
+
+Pose tracking over time (bounded, interpolating) is the core's
+:class:`scafusion_core.data.frames.PoseTrack`, fed with :func:`odometry_to_tq`.
+"""
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
 from msg_adapters.backend import stamp_to_ns
-
-
-class PoseLookupError(LookupError, ValueError):
-    """A stamp lies outside the PoseBuffer window (or the buffer is empty)."""
 
 
 @dataclass
@@ -120,102 +117,3 @@ def odometry_to_tq(msg):
     p, o = msg.pose.pose.position, msg.pose.pose.orientation
     return (stamp_to_ns(msg.header.stamp), np.array([p.x, p.y, p.z], np.float64),
             np.array([o.w, o.x, o.y, o.z], np.float64))
-
-
-class PoseBuffer:
-    """Time-sorted, bounded buffer of poses with SE(3) interpolation.
-
-    ``lookup(t)`` interpolates (translation lerp, quaternion slerp) for stamps inside
-    ``[oldest - max_extrapolation_ns, newest + max_extrapolation_ns]`` (outside the samples the
-    end pose is held) and raises :class:`PoseLookupError` otherwise. Out-of-order samples are
-    inserted in order; a sample older than the newest by more than ``reset_on_jump_ns`` (e.g.
-    a bag loop) resets the buffer. Call :meth:`reset` on detected time jumps.
-    """
-
-    def __init__(self, max_size: int = 2000, max_extrapolation_ns: int = 0,
-                 reset_on_jump_ns: Optional[int] = None):
-        if max_size < 2:
-            raise ValueError('PoseBuffer: max_size must be >= 2')
-        self.max_size = int(max_size)
-        self.max_extrapolation_ns = int(max_extrapolation_ns)
-        self.reset_on_jump_ns = reset_on_jump_ns
-        self.reset()
-
-    def reset(self):
-        """Forget every sample."""
-        self._t = deque()
-        self._pos = deque()
-        self._q = deque()
-
-    def __len__(self):
-        return len(self._t)
-
-    @property
-    def window(self):
-        """``(oldest_ns, newest_ns)``; PoseLookupError when empty."""
-        if not self._t:
-            raise PoseLookupError('PoseBuffer is empty')
-        return self._t[0], self._t[-1]
-
-    def add(self, sample_or_msg, pose: Optional[np.ndarray] = None):
-        """Add an Odometry message, an OdomSample, or ``(stamp_ns, pose (4, 4))``."""
-        if pose is not None:
-            stamp, T = int(sample_or_msg), np.asarray(pose, np.float64)
-            if T.shape != (4, 4) or not np.isfinite(T).all():
-                raise ValueError('PoseBuffer.add: pose must be a finite (4, 4) matrix')
-        else:
-            s = sample_or_msg if isinstance(sample_or_msg, OdomSample) else \
-                odometry_to_pose(sample_or_msg)
-            stamp, T = s.stamp_ns, s.pose
-        if self._t and self.reset_on_jump_ns is not None and \
-                stamp < self._t[-1] - self.reset_on_jump_ns:
-            self.reset()
-        q = matrix_to_quat(T[:3, :3])
-        pos = T[:3, 3].copy()
-        if not self._t or stamp > self._t[-1]:
-            self._t.append(stamp)
-            self._pos.append(pos)
-            self._q.append(q)
-        else:
-            i = bisect.bisect_left(self._t, stamp)
-            if i < len(self._t) and self._t[i] == stamp:
-                self._pos[i], self._q[i] = pos, q
-            else:
-                self._t.insert(i, stamp)
-                self._pos.insert(i, pos)
-                self._q.insert(i, q)
-        while len(self._t) > self.max_size:
-            self._t.popleft()
-            self._pos.popleft()
-            self._q.popleft()
-
-    def lookup(self, stamp_ns: int) -> np.ndarray:
-        """(4, 4) pose at ``stamp_ns``; PoseLookupError outside the window."""
-        t0, t1 = self.window
-        stamp = int(stamp_ns)
-        tol = self.max_extrapolation_ns
-        if stamp < t0 - tol or stamp > t1 + tol:
-            raise PoseLookupError(f'PoseBuffer: stamp {stamp} ns outside the window '
-                                  f'[{t0}, {t1}] ns (tolerance {tol} ns)')
-        T = np.eye(4)
-        if stamp <= t0:
-            pos, q = self._pos[0], self._q[0]
-        elif stamp >= t1:
-            pos, q = self._pos[-1], self._q[-1]
-        else:
-            i = bisect.bisect_right(self._t, stamp)
-            ta, tb = self._t[i - 1], self._t[i]
-            a = (stamp - ta) / (tb - ta)
-            pos = (1 - a) * self._pos[i - 1] + a * self._pos[i]
-            q = slerp(self._q[i - 1], self._q[i], a)
-        T[:3, :3] = quat_to_matrix(q)
-        T[:3, 3] = pos
-        return T
-
-    def relative(self, from_ns: int, to_ns: int) -> np.ndarray:
-        """Return the (4, 4) motion between two stamps.
-
-        It maps points of the body frame at ``from_ns`` into the body frame at ``to_ns``
-        (``inv(T(to)) @ T(from)``).
-        """
-        return np.linalg.inv(self.lookup(to_ns)) @ self.lookup(from_ns)

@@ -1,4 +1,4 @@
-"""CameraInfo intrinsics / undistortion cache and Odometry / PoseBuffer."""
+"""CameraInfo intrinsics / undistortion cache and Odometry (into the core's PoseTrack)."""
 import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
@@ -7,8 +7,8 @@ from sensor_msgs.msg import CameraInfo
 
 from msg_adapters.camera_info import (camera_info_to_intrinsics, intrinsics_to_camera_info,
                                       UndistortCache)
-from msg_adapters.odometry import (matrix_to_quat, odometry_to_pose, PoseBuffer,
-                                   PoseLookupError, quat_to_matrix)
+from msg_adapters.odometry import matrix_to_quat, odometry_to_pose, odometry_to_tq, quat_to_matrix
+from scafusion_core.data.frames import PoseLookupError, PoseTrack
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 K = [500.0, 0, 320, 0, 510, 240, 0, 0, 1]
@@ -88,31 +88,24 @@ def test_odometry_parse_and_reject():
         odometry_to_pose(z)
 
 
-def test_pose_buffer_interpolation_and_window():
-    buf = PoseBuffer(max_size=5)
+def test_odometry_feeds_the_pose_track():
+    """Odometry messages through odometry_to_tq into PoseTrack (as the pipeline feeds it):
+    bounded, interpolating (lerp + slerp), errors outside the window."""
+    track = PoseTrack(max_size=5)
     with pytest.raises(PoseLookupError):
-        buf.lookup(0)
+        track.lookup(0)
     for i in range(7):
-        buf.add(odom(i * 100_000_000, float(i), 0.2 * i))
-    assert len(buf) == 5 and buf.window == (200_000_000, 600_000_000)
-    T = buf.lookup(250_000_000)
+        track.add(*odometry_to_tq(odom(i * 100_000_000, float(i), 0.2 * i)))
+    assert len(track) == 5 and track.window == (200_000_000, 600_000_000)
+    T = track.lookup(250_000_000)
     np.testing.assert_allclose(T[0, 3], 2.5)
     np.testing.assert_allclose(np.arctan2(T[1, 0], T[0, 0]), 0.5, atol=1e-9)
+    np.testing.assert_allclose(T, odometry_to_pose(odom(250_000_000, 2.5, 0.5)).pose,
+                               atol=1e-9)
     with pytest.raises(PoseLookupError, match='outside'):
-        buf.lookup(100_000_000)
+        track.lookup(100_000_000)
     with pytest.raises(LookupError):
-        buf.lookup(700_000_000)
-    with pytest.raises(ValueError):
-        buf.lookup(700_000_000)
-    rel = buf.relative(200_000_000, 300_000_000)
-    np.testing.assert_allclose(np.linalg.inv(buf.lookup(300_000_000)) @
-                               buf.lookup(200_000_000), rel)
-    buf.reset()
-    assert len(buf) == 0
-    jb = PoseBuffer(reset_on_jump_ns=10 ** 9)
-    jb.add(odom(5 * 10 ** 9, 0.0, 0.0))
-    jb.add(odom(10 ** 9, 1.0, 0.0))
-    assert jb.window == (10 ** 9, 10 ** 9)
+        track.lookup(700_000_000)
 
 
 def test_quaternion_helpers():
