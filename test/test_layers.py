@@ -26,6 +26,7 @@ CORE_LAYERS: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ('structures', ('scafusion_core.structures',        # detection output (numpy only)
                     'scafusion_core.progress',          # the one stderr progress bar
                     'scafusion_core.native_build',      # C source -> cached .so (stdlib)
+                    'scafusion_core.allocator',         # glibc malloc thresholds (stdlib)
                     'scafusion_core.data.categories')),  # class / camera vocabulary
     ('data', ('scafusion_core.data',)),                 # readers, transforms, collate
     ('models', ('scafusion_core.models',)),             # one module per stage
