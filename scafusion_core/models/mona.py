@@ -122,8 +122,9 @@ class Mona(nn.Module):
     def forward(self, x: torch.Tensor, hw_shape: Tuple[int, int]) -> torch.Tensor:
         """Adapt tokens ``x (B, H*W, C)`` laid out on the ``hw_shape = (H, W)`` grid.
 
-        Without gradients the same map runs with ``gamma`` folded into the LayerNorm affine
-        and the two adds done in place (three fewer ``(B, H*W, C)`` buffers per call).
+        Without gradients the same map runs with ``gamma`` folded into the LayerNorm affine,
+        the ``x * gammax`` add in place and the residual as the GEMM's accumulator (three
+        fewer ``(B, H*W, C)`` buffers and passes per call); equal to float rounding.
         """
         b, n, c = x.shape
         h, w = hw_shape
@@ -138,7 +139,10 @@ class Mona(nn.Module):
         p = p.reshape(b, h, w, -1).permute(0, 3, 1, 2)
         p = self.adapter_conv(p)
         p = p.permute(0, 2, 3, 1).reshape(b, n, -1)
-        z = self.project2(self.dropout(F.gelu(p)))
         if self.training or torch.is_grad_enabled():
-            return x + z
-        return z.add_(x)
+            return x + self.project2(self.dropout(F.gelu(p)))
+        # x + b2 first, then the GEMM accumulates into it: two passes over (B, H*W, C)
+        # instead of three (Linear's bias copy, its GEMM, the residual add)
+        z = x.add(self.project2.bias)
+        z.view(b * n, c).addmm_(F.gelu(p).view(b * n, -1), self.project2.weight.t())
+        return z
