@@ -48,19 +48,6 @@ _K_COPY4, _K_COPY8 = 9, 10
 _OUT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
-def _empty_aligned(shape, dtype, align: int = 64) -> np.ndarray:
-    """``np.empty(shape, dtype)`` starting on an ``align``-byte (cache line) boundary.
-
-    numpy only guarantees 16 bytes; the decoder's vector stores into a row block that starts
-    mid-line split cache lines.
-    """
-    dt = np.dtype(dtype)
-    count = int(np.prod(shape))
-    raw = np.empty(count * dt.itemsize + align, np.uint8)
-    off = (-raw.ctypes.data) % align
-    return raw[off:off + count * dt.itemsize].view(dt).reshape(shape)
-
-
 def _address(arr: np.ndarray) -> int:
     """Return the data address of a non-empty contiguous array (writable: no ``.ctypes``)."""
     if arr.flags.writeable:
@@ -277,7 +264,7 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     if native and lib is None:
         raise RuntimeError(f'read_points: compiled decoder unavailable: {_NATIVE.load_error()}')
     if lib is not None and n:
-        out = _empty_aligned((n, k), out_dt)
+        out = np.empty((n, k), out_dt)
         m = lib.scaf_pc2_decode(_address(buf), height, width, point_step, row_step,
                                 plan.prog_ptr, _address(out))
         if m < 0:   # cannot happen after _validated; a guard, not a path
