@@ -435,9 +435,8 @@ class ScafusionNode(Node):
 
     def shutdown(self, timeout: float = 10.0):
         """Stop the decoders and the worker (the running frame finishes first)."""
-        for d in [self.cloud_decoder] + self.decoders:
-            d.stop(timeout)
-        self.worker.stop(timeout)
+        for t in self.threads:      # decoders first, the worker last
+            t.stop(timeout)
 
 
 def make_node_class():

@@ -48,6 +48,22 @@ static inline uint64_t ld64(const uint8_t *p, int swap)
 
 #define BLOCK 64    /* points per block: a block's input and output stay in L1 */
 
+/*
+ * One float field of type F (raw bits U, loaded by LD) into output type T: bit for bit when
+ * T is F (NaN payloads kept), else the C conversion. Uses DEFINE_OP's s, d, ps, k, cnt, i.
+ */
+#define FLOAT_LOOP(T, SWAP, U, F, LD)                                                      \
+        for (i = 0; i < cnt; i++) {                                                        \
+            U u = LD(s + i * ps, SWAP);                                                    \
+            F f;                                                                           \
+            memcpy(&f, &u, sizeof(U));                                                     \
+            if (sizeof(T) == sizeof(F))                                                    \
+                memcpy(d + i * k, &u, sizeof(U));                                          \
+            else                                                                           \
+                d[i * k] = (T)f;                                                           \
+        }                                                                                  \
+        break;
+
 /* one operation over cnt points: a tight loop per kind (no dispatch per point) */
 #define DEFINE_OP(NAME, T, SWAP)                                                           \
 static inline __attribute__((always_inline)) void NAME(const uint8_t *p, int64_t ps, T *o, \
@@ -77,27 +93,9 @@ static inline __attribute__((always_inline)) void NAME(const uint8_t *p, int64_t
         for (i = 0; i < cnt; i++) d[i * k] = (T)ld32(s + i * ps, SWAP);                    \
         break;                                                                             \
     case K_FLOAT32:                                                                        \
-        for (i = 0; i < cnt; i++) {                                                        \
-            uint32_t u = ld32(s + i * ps, SWAP);                                           \
-            float f;                                                                       \
-            memcpy(&f, &u, 4);                                                             \
-            if (sizeof(T) == 4)                                                            \
-                memcpy(d + i * k, &u, 4);                                                  \
-            else                                                                           \
-                d[i * k] = (T)f;                                                           \
-        }                                                                                  \
-        break;                                                                             \
+        FLOAT_LOOP(T, SWAP, uint32_t, float, ld32)                                         \
     case K_FLOAT64:                                                                        \
-        for (i = 0; i < cnt; i++) {                                                        \
-            uint64_t u = ld64(s + i * ps, SWAP);                                           \
-            double f;                                                                      \
-            memcpy(&f, &u, 8);                                                             \
-            if (sizeof(T) == 8)                                                            \
-                memcpy(d + i * k, &u, 8);                                                  \
-            else                                                                           \
-                d[i * k] = (T)f;                                                           \
-        }                                                                                  \
-        break;                                                                             \
+        FLOAT_LOOP(T, SWAP, uint64_t, double, ld64)                                        \
     case K_COPY4:                                                                          \
     case K_COPY8:                                                                          \
         copy_run(s, ps, d, (int64_t)sizeof(T) * k, cnt,                                    \
