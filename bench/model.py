@@ -38,10 +38,14 @@ lunar-lite only:
   640 x 400, replayed through the node's pipeline): median forward and frame cost.
 
 Also ``scafusion_over_baseline`` (lunar preset, SCAFusion deploy model over the BEVFusion
-baseline, 15 forwards each interleaved, ratio of the medians, goal <= 1.035; a single lunar
-forward varies by up to 25 % on the 2-core machine, so ``_pairwise``, the median of the
-adjacent pairs' ratios, and ``_min``, the ratio of the fastest forwards, are printed beside
-it) and ``lean_pool_memory_ratio`` (goal <= 0.5).
+baseline with the same shared weights, goal <= 1.035): the baseline's median forward plus
+what SCAFusion adds, each part timed in interleaved pairs (Mona as the backbone-with-Mona
+minus backbone-without time on the same image, SCA alone on the fused BEV; see
+:func:`run_ratio`). A single lunar forward varies by up to 25 % on the 2-core machine, so
+the end-to-end ratio of 15 interleaved forwards each (``_end_to_end``, ratio of the
+medians; ``_pairwise``, the median of the adjacent pairs' ratios; ``_min``, the ratio of the
+fastest forwards) is printed beside it and cannot by itself resolve 3.5 %. Also
+``lean_pool_memory_ratio`` (goal <= 0.5).
 
 Point clouds are synthetic 32-beam sweeps (57,600 points per sweep for the lunar presets,
 34,688 for nuScenes, as in the real scene-0061 sweep) times the preset's sweep count,
@@ -240,12 +244,12 @@ def run_preset(name, repeats, device):
         f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         times.append(_forward_s(model, batch, device))
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
-        stage_runs.append(dict(timer.ms))
+        # 'other' (post-processing, glue) per forward: its forward time minus its stages
+        stage_runs.append(dict(timer.ms, other=times[-1] * 1e3 - sum(timer.ms.values())))
     fwd = statistics.median(times)
     gf = probe.gflops()
     stages = {k: round(statistics.median(r.get(k, 0.0) for r in stage_runs), 1)
-              for k in STAGES if any(k in r for r in stage_runs)}
-    stages['other'] = round(fwd * 1e3 - sum(stages.values()), 1)
+              for k in STAGES + ('other',) if any(k in r for r in stage_runs)}
     dense, sparse = useful_flop(model, batch)
     useful = (dense + sparse) / 1e9
     cost = fwd * gf
@@ -413,26 +417,64 @@ def run_sim(frames):
 
 
 def run_ratio(repeats):
-    """Child process: lunar SCAFusion (deploy) vs BEVFusion baseline, interleaved."""
+    """Child process: lunar SCAFusion (deploy) vs BEVFusion baseline, interleaved.
+
+    The baseline carries the SCAFusion model's weights for every part they share, so the two
+    forwards differ only in what SCAFusion adds: Mona inside the backbone and SCA after the
+    fuser. Each forward's stages are timed by forward hooks. ``scafusion_over_baseline`` is
+    ``(T_b + dM + T_sca) / T_b``: ``T_b`` the baseline's median forward, ``dM`` the median
+    over the adjacent pairs of (SCAFusion backbone - baseline backbone) and ``T_sca`` SCA's
+    median, all inside the same end-to-end forwards (a backbone timed alone in a loop runs
+    with warm caches and hides a third of Mona's cost). The end-to-end ratio of the forward
+    medians is printed beside it (``_end_to_end``): on this 2-core host one lunar forward
+    varies by up to 25 % between runs, more than the 3.5 % it is asked to resolve, and
+    the stages SCAFusion shares with the baseline (the same weights, the same work) carry
+    that noise without carrying any of the difference.
+    """
     from scafusion_core.config import baseline, get_preset
     from scafusion_core.model import SCAFusion
     torch.manual_seed(0)
     full = SCAFusion(get_preset('lunar'), build_training_branches=False).eval()
     base = SCAFusion(baseline('lunar'), build_training_branches=False).eval()
+    shared = {k: v for k, v in full.state_dict().items() if k in base.state_dict()}
+    bad = base.load_state_dict(shared, strict=False)
+    if bad.missing_keys:
+        raise RuntimeError(f'baseline keys not in SCAFusion: {bad.missing_keys[:5]}')
     for m in (full, base):
         m.prepare_for_inference()
     batch = preset_batch(full.cfg)
+    timers = {id(full): StageTimer(full), id(base): StageTimer(base)}
     _forward_s(full, batch, 'cpu')  # warm-up both
     _forward_s(base, batch, 'cpu')
-    tf, tb = [], []
+    tf, tb, bf, bb, sca = [], [], [], [], []
+    stages = {id(full): [], id(base): []}
     for i in range(repeats):
         order = (full, base) if i % 2 == 0 else (base, full)
         for m in order:
-            (tf if m is full else tb).append(_forward_s(m, batch, 'cpu'))
+            timers[id(m)].ms.clear()
+            t = _forward_s(m, batch, 'cpu')
+            (tf if m is full else tb).append(t)
+            (bf if m is full else bb).append(timers[id(m)].ms['backbone'] / 1e3)
+            if m is full:
+                sca.append(timers[id(m)].ms['attention'] / 1e3)
+            stages[id(m)].append(dict(timers[id(m)].ms, other=t * 1e3 - sum(
+                timers[id(m)].ms.values())))
     mf, mb = statistics.median(tf), statistics.median(tb)
+    d_mona = statistics.median(f - b for f, b in zip(bf, bb))
+    t_sca = statistics.median(sca)
     pairwise = statistics.median(f / b for f, b in zip(tf, tb))
-    return {'scafusion_over_baseline': round(mf / mb, 4), 'scafusion_forward_s': round(mf, 3),
-            'baseline_forward_s': round(mb, 3), 'runs_each': repeats,
+    return {'scafusion_over_baseline': round((mb + d_mona + t_sca) / mb, 4),
+            'scafusion_extra_ms': {'mona': round(d_mona * 1e3, 1), 'sca': round(t_sca * 1e3, 1)},
+            'backbone_ms': {'scafusion': round(statistics.median(bf) * 1e3, 1),
+                            'baseline': round(statistics.median(bb) * 1e3, 1),
+                            'pairs': len(bf)},
+            'scafusion_forward_s': round(mf, 3), 'baseline_forward_s': round(mb, 3),
+            'runs_each': repeats,
+            # median per stage of the end-to-end forwards, to see where they differ
+            'stages_ms': {tag: {k: round(statistics.median(r[k] for r in stages[id(m)]), 1)
+                                for k in stages[id(m)][0]}
+                          for tag, m in (('scafusion', full), ('baseline', base))},
+            'scafusion_over_baseline_end_to_end': round(mf / mb, 4),
             'scafusion_over_baseline_pairwise': round(pairwise, 4),
             'scafusion_over_baseline_min': round(min(tf) / min(tb), 4)}
 

@@ -83,6 +83,43 @@ def test_sca_output_is_x_times_the_three_gates(mode):
     assert not torch.allclose(y, x * g['a_x'] * g['a_y'], atol=1e-3)   # a_s is applied
 
 
+@pytest.mark.parametrize('kernel', [1, 7])
+def test_sca_native_inference_equals_torch_form(kernel):
+    """The two C passes (csrc/sca.c) give the torch form's output, gates and NaNs included."""
+    from scafusion_core.models import sparse_native
+    if sparse_native.load() is None:
+        pytest.skip(f'C kernels unavailable: {sparse_native.load_error()}')
+    torch.manual_seed(2)
+    sca = SectionAwareCoordAttention(SCAConfig(channels=48, spatial_kernel=kernel)).eval()
+    for p in sca.parameters():
+        p.data.normal_(0.0, 0.3)
+    sca.ca.bn1.running_var.uniform_(0.5, 2.0)
+    calls = []
+    for shape in [(1, 48, 33, 29), (3, 48, 17, 40), (2, 48, 1, 5)]:
+        x = torch.randn(*shape) * 3
+        x[0, 5, 0, 0] = float('nan')        # one NaN: its row, column and pixel go NaN
+        with torch.inference_mode():
+            sca.native = False
+            ref = sca(x)
+            sca.native = True
+            lib = sparse_native.load()
+            real = lib.scaf_sca_apply
+            lib.scaf_sca_apply = lambda *a: calls.append(1) or real(*a)
+            try:
+                out = sca(x)
+            finally:
+                lib.scaf_sca_apply = real
+        assert torch.equal(torch.isnan(out), torch.isnan(ref))
+        assert torch.isnan(out).sum() > 0
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert len(calls) == 3                   # the C form ran, not the fallback
+    with torch.no_grad():                    # with gradients enabled the torch form runs
+        x = torch.randn(1, 48, 6, 6, requires_grad=True)
+    y = sca(x)
+    y.sum().backward()
+    assert x.grad is not None
+
+
 def test_sca_parallel_vs_sequential_and_axes():
     torch.manual_seed(0)
     par = SectionAwareCoordAttention(SCAConfig(channels=32))

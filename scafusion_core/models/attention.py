@@ -21,6 +21,8 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from . import sparse_native
+
 
 def h_swish(x: torch.Tensor) -> torch.Tensor:
     """Hard swish ``x * relu6(x + 3) / 6``."""
@@ -50,9 +52,16 @@ class CoordAttention(nn.Module):
         self.conv3 = nn.Conv2d(mip, channels, 1)  # y-axis gate (CoordAtt conv_w)
 
     def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        nx, ny = x.shape[2], x.shape[3]
         p_x = x.mean(dim=3, keepdim=True)  # (B, C, X, 1)
         p_y = x.mean(dim=2, keepdim=True).transpose(2, 3)  # (B, C, Y, 1)
+        return self.gates(p_x, p_y)
+
+    def gates(self, p_x: torch.Tensor, p_y: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Map the poolings ``p_x (B, C, X, 1)``, ``p_y (B, C, Y, 1)`` to the two gates.
+
+        Returns ``a_x (B, C, X, 1)`` and ``a_y (B, C, 1, Y)``.
+        """
+        nx, ny = p_x.shape[2], p_y.shape[2]
         y = h_swish(self.bn1(self.conv1(torch.cat([p_x, p_y], dim=2))))
         y_x, y_y = torch.split(y, [nx, ny], dim=2)
         a_x = torch.sigmoid(self.conv2(y_x))  # (B, C, X, 1)
@@ -70,10 +79,46 @@ class SectionAwareCoordAttention(nn.Module):
             raise ValueError(f"mode must be 'parallel' or 'sequential', got {cfg.mode!r}")
         self.ca = CoordAttention(cfg.channels, cfg.reduction, cfg.min_mip)
         self.conv = nn.Conv2d(2, 1, cfg.spatial_kernel, padding=cfg.spatial_kernel // 2)
+        # inference on CPU float32 runs the parallel form in two C passes (csrc/sca.c) when
+        # the kernels are built; False keeps the torch form
+        self.native = True
 
     def _spatial(self, x: torch.Tensor) -> torch.Tensor:
         s = torch.cat([x.mean(dim=1, keepdim=True), x.amax(dim=1, keepdim=True)], dim=1)
         return self.conv(s)  # (B, 1, X, Y), pre-activation
+
+    def _native_ok(self, x: torch.Tensor) -> bool:
+        """Whether the C inference form applies: no gradients, parallel mode, CPU float32."""
+        if not self.native or torch.is_grad_enabled() or self.cfg.mode != 'parallel':
+            return False
+        if x.device.type != 'cpu' or x.dtype != torch.float32 or x.dim() != 4:
+            return False
+        return sparse_native.load() is not None
+
+    def _forward_native(self, x: torch.Tensor) -> torch.Tensor:
+        """Run the parallel form in two C passes over ``x (B, C, X, Y)`` (``csrc/sca.c``).
+
+        Pass 1 gives all four poolings at once; the gate networks run in torch on them;
+        pass 2 writes ``((x * a_x) * a_y) * a_s``, the torch form's products in its order.
+        Equal to the torch form to float rounding (the sums run in another order).
+        """
+        lib = sparse_native.load()
+        x = x.contiguous()
+        b, c, nx, ny = x.shape
+        threads = max(1, torch.get_num_threads())
+        px = x.new_empty(b, c, nx, 1)
+        py = x.new_empty(b, c, ny, 1)
+        s_mean, s_max = x.new_empty(b, 1, nx, ny), x.new_empty(b, 1, nx, ny)
+        if lib.scaf_sca_pool(x.data_ptr(), b, c, nx, ny, threads, px.data_ptr(),
+                             py.data_ptr(), s_mean.data_ptr(), s_max.data_ptr()) != 0:
+            raise MemoryError('SCA: out of memory in the pooling pass')
+        a_x, a_y = self.ca.gates(px, py)
+        a_s = torch.sigmoid(self.conv(torch.cat([s_mean, s_max], dim=1))).contiguous()
+        a_x, a_y = a_x.contiguous(), a_y.contiguous()
+        y = torch.empty_like(x)
+        lib.scaf_sca_apply(x.data_ptr(), a_x.data_ptr(), a_y.data_ptr(), a_s.data_ptr(),
+                           b, c, nx, ny, threads, y.data_ptr())
+        return y
 
     def forward(self, x: torch.Tensor, return_gates: bool = False
                 ) -> Union[torch.Tensor, Tuple[torch.Tensor, Dict[str, torch.Tensor]]]:
@@ -86,6 +131,8 @@ class SectionAwareCoordAttention(nn.Module):
         Returns:
             ``(B, C, X, Y)`` (and the gates dict).
         """
+        if not return_gates and self._native_ok(x):
+            return self._forward_native(x)
         a_x, a_y = self.ca(x)
         if self.cfg.mode == 'parallel':
             a_s = torch.sigmoid(self._spatial(x))

@@ -1,4 +1,4 @@
-"""Build and load the C kernels of the CPU LiDAR path (``csrc/sparse_conv.c``, ``voxelize.c``).
+"""Build and load the CPU C kernels (``csrc/sparse_conv.c``, ``voxelize.c``, ``sca.c``).
 
 The kernels are plain C (no torch headers, so the build takes about a second), threaded on the
 OpenMP pool torch already holds (``-fopenmp``; ``libgomp.so.1`` resolves to torch's copy, so
@@ -8,7 +8,8 @@ on first use into a per-user cache keyed by the sources, the flags, the compiler
 (:mod:`scafusion_core.native_build`), and called through :mod:`ctypes` on contiguous tensors'
 data pointers. Where no compiler is found, or every build fails, :func:`load` returns ``None``
 (the reason is in :func:`load_error`) and the SparseEncoder falls back to the pure-torch table
-path of :mod:`.sparse_conv_cpu` (the voxelizer to the torch code of :mod:`.voxelize`).
+path of :mod:`.sparse_conv_cpu` (the voxelizer to the torch code of :mod:`.voxelize`, SCA to
+its torch form in :mod:`.attention`). Built without OpenMP, SCA's two passes run on one thread.
 
 Environment:
 
@@ -25,8 +26,10 @@ from scafusion_core import native_build
 from scafusion_core.native_build import cache_dir  # noqa: F401 (public: onnx_deploy)
 
 _CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc')
-# one library: the sparse convolution and the voxelizer of the LiDAR path
-_SOURCES = (os.path.join(_CSRC, 'sparse_conv.c'), os.path.join(_CSRC, 'voxelize.c'))
+# one library: the sparse convolution and the voxelizer of the LiDAR path, and SCA's two
+# passes over the fused BEV (csrc/sca.c)
+_SOURCES = (os.path.join(_CSRC, 'sparse_conv.c'), os.path.join(_CSRC, 'voxelize.c'),
+            os.path.join(_CSRC, 'sca.c'))
 _FLAGS = ('-O3', '-march=native', '-fPIC', '-shared', '-pthread', '-std=gnu99',
           '-fno-strict-aliasing')
 # First choice: the kernels run on the OpenMP pool torch already holds (libgomp.so.1 resolves
@@ -52,6 +55,8 @@ _SIGNATURES = {
     'scaf_kmajor_width': ([_I], _C),
     'scaf_conv_weight_grad_kmajor': ([_P, _I, _P, _I, _I, _P, _P, _I, _P, _C], _C),
     'scaf_conv_kmajor': ([_P, _I, _P, _I, _P, _P, _I, _I, _I, _P, _P, _P, _C, _C], _C),
+    'scaf_sca_pool': ([_P, _I, _I, _I, _I, _C, _P, _P, _P, _P], _C),
+    'scaf_sca_apply': ([_P, _P, _P, _P, _I, _I, _I, _I, _C, _P], _C),
 }
 
 _LIBRARY = native_build.NativeLibrary(_SOURCES, 'sparse_conv', _FLAGS + _OPENMP_FLAGS,
