@@ -93,6 +93,9 @@ class SectionAwareCoordAttention(nn.Module):
             return False
         if x.device.type != 'cpu' or x.dtype != torch.float32 or x.dim() != 4:
             return False
+        if torch.jit.is_tracing() or torch.compiler.is_compiling() or \
+                torch.onnx.is_in_onnx_export():
+            return False     # a traced graph (ONNX export, torch.compile) keeps the torch ops
         return sparse_native.load() is not None
 
     def _forward_native(self, x: torch.Tensor) -> torch.Tensor:
