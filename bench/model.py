@@ -448,11 +448,14 @@ def run_ratio(repeats):
     _forward_s(base, batch, 'cpu')
     tf, tb, bf, bb, sca = [], [], [], [], []
     stages = {id(full): [], id(base): []}
+    faults = {id(full): [], id(base): []}
     for i in range(repeats):
         order = (full, base) if i % 2 == 0 else (base, full)
         for m in order:
             timers[id(m)].ms.clear()
+            f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             t = _forward_s(m, batch, 'cpu')
+            faults[id(m)].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
             (tf if m is full else tb).append(t)
             (bf if m is full else bb).append(timers[id(m)].ms['backbone'] / 1e3)
             if m is full:
@@ -474,6 +477,8 @@ def run_ratio(repeats):
             'stages_ms': {tag: {k: round(statistics.median(r[k] for r in stages[id(m)]), 1)
                                 for k in stages[id(m)][0]}
                           for tag, m in (('scafusion', full), ('baseline', base))},
+            'page_faults_per_forward': {'scafusion': int(statistics.median(faults[id(full)])),
+                                        'baseline': int(statistics.median(faults[id(base)]))},
             'scafusion_over_baseline_end_to_end': round(mf / mb, 4),
             'scafusion_over_baseline_pairwise': round(pairwise, 4),
             'scafusion_over_baseline_min': round(min(tf) / min(tb), 4)}
