@@ -44,7 +44,9 @@ minus backbone-without time on the same image, SCA alone on the fused BEV; see
 :func:`run_ratio`). A single lunar forward varies by up to 25 % on the 2-core machine, so
 the end-to-end ratio of 15 interleaved forwards each (``_end_to_end``, ratio of the
 medians; ``_pairwise``, the median of the adjacent pairs' ratios; ``_min``, the ratio of the
-fastest forwards) is printed beside it and cannot by itself resolve 3.5 %. Also
+fastest forwards) is printed beside it and cannot by itself resolve 3.5 %. ``placebo`` holds
+the same keys measured with the baseline against a second copy of itself (what the host's
+noise alone gives; 1.0 in a quiet world). Also
 ``lean_pool_memory_ratio`` (goal <= 0.5).
 
 Point clouds are synthetic 32-beam sweeps (57,600 points per sweep for the lunar presets,
@@ -416,8 +418,11 @@ def run_sim(frames):
             'lidar_beams': 32}
 
 
-def run_ratio(repeats):
+def run_ratio(repeats, placebo=False):
     """Child process: lunar SCAFusion (deploy) vs BEVFusion baseline, interleaved.
+
+    ``placebo``: the same measurement with a second copy of the baseline in SCAFusion's place
+    (the same weights, the same work): its ratios show this host's noise floor.
 
     The baseline carries the SCAFusion model's weights for every part they share, so the two
     forwards differ only in what SCAFusion adds: Mona inside the backbone and SCA after the
@@ -434,7 +439,8 @@ def run_ratio(repeats):
     from scafusion_core.config import baseline, get_preset
     from scafusion_core.model import SCAFusion
     torch.manual_seed(0)
-    full = SCAFusion(get_preset('lunar'), build_training_branches=False).eval()
+    full = SCAFusion(baseline('lunar') if placebo else get_preset('lunar'),
+                     build_training_branches=False).eval()
     base = SCAFusion(baseline('lunar'), build_training_branches=False).eval()
     shared = {k: v for k, v in full.state_dict().items() if k in base.state_dict()}
     bad = base.load_state_dict(shared, strict=False)
@@ -459,7 +465,7 @@ def run_ratio(repeats):
             (tf if m is full else tb).append(t)
             (bf if m is full else bb).append(timers[id(m)].ms['backbone'] / 1e3)
             if m is full:
-                sca.append(timers[id(m)].ms['attention'] / 1e3)
+                sca.append(timers[id(m)].ms.get('attention', 0.0) / 1e3)
             stages[id(m)].append(dict(timers[id(m)].ms, other=t * 1e3 - sum(
                 timers[id(m)].ms.values())))
     mf, mb = statistics.median(tf), statistics.median(tb)
@@ -543,6 +549,8 @@ def main(argv=None):
             res = run_train(int(arg))
         elif kind == 'sim':
             res = run_sim(int(arg))
+        elif kind == 'placebo':
+            res = run_ratio(int(arg), placebo=True)
         else:
             res = run_ratio(int(arg))
         res['retain_freed_memory'] = retained
@@ -580,6 +588,12 @@ def main(argv=None):
             result['train']['train_cost_gemm_gflop_per_sample']
         result['sim_frames'] = _child(['--child', 'sim', str(3 if quick else 6)])
         result.update(_child(['--child', 'ratio', str(2 if quick else 15)]))
+        # the same with the baseline against itself: the noise floor of those ratios
+        placebo = _child(['--child', 'placebo', str(2 if quick else 15)])
+        result['placebo'] = {k: placebo[k] for k in (
+            'scafusion_over_baseline', 'scafusion_over_baseline_end_to_end',
+            'scafusion_over_baseline_pairwise', 'scafusion_over_baseline_min',
+            'scafusion_extra_ms', 'scafusion_forward_s', 'baseline_forward_s')}
         from scafusion_core.testing.pool_memory import pool_memory_benchmark
         mem = pool_memory_benchmark()
         t = pool_timing(2 if quick else 3)
