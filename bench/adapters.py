@@ -1,7 +1,8 @@
 """Benchmark of the msg_adapters codecs; prints one JSON line at the end.
 
 PointCloud2: a 32-beam cloud (57,600 points, x y z intensity f4, ring u2, time f4; 24 B
-per point); every ratio divides by a memcpy of the cloud's bytes. Targets (issue 12):
+per point); every ratio divides by a memcpy of the cloud's bytes (``np.copy``), timed
+interleaved with that decode alone, 300 times each, medians. Targets (issue 12):
 ``pointcloud_decode_over_memcpy`` <= 1.5 (all six fields, dense) and
 ``pointcloud_decode_nan_over_memcpy`` <= 4 (10 % of the points NaN, removed).
 ``pointcloud_decoder`` says which decoder ran: ``c`` (msg_adapters/csrc/pointcloud2.c) or
@@ -60,15 +61,20 @@ def main():
     cloud_nan = to_pointcloud2(nan_arrays, 'lidar', 1)
     assert len(read_points(cloud_nan, fields)) < n
     nan_buf = np.frombuffer(cloud_nan.data, np.uint8)
-    pc = interleaved({
-        'copy': lambda: np.copy(buf),
-        'dense': lambda: read_points(cloud, fields),
-        'raw': lambda: read_points(cloud, fields, remove_nans=False),
-        'nan_copy': lambda: np.copy(nan_buf),
-        'nan': lambda: read_points(cloud_nan, fields),
+    # each ratio from its own interleaved pair: the copy and the decode alternate, so both
+    # get the block the other just freed (a longer rotation hands them different blocks,
+    # some still in cache and some not, and the ratio then measures the allocator's order)
+    pairs = {
+        'dense': (buf, lambda: read_points(cloud, fields)),
+        'raw': (buf, lambda: read_points(cloud, fields, remove_nans=False)),
+        'nan': (nan_buf, lambda: read_points(cloud_nan, fields)),
         # what the node reads: x, y, z, intensity of the padded 24-byte layout
-        'xyzi': lambda: read_points(cloud, ('x', 'y', 'z', 'intensity')),
-    }, 300)
+        'xyzi': (buf, lambda: read_points(cloud, ('x', 'y', 'z', 'intensity'))),
+    }
+    pc, pc_copy = {}, {}
+    for name, (src, fn) in pairs.items():
+        r = interleaved({'copy': lambda src=src: np.copy(src), name: fn}, 300)
+        pc[name], pc_copy[name] = r[name], r['copy']
 
     bgr = rng.integers(0, 256, (1200, 1900, 3), dtype=np.uint8)
     img = numpy_to_image(bgr, encoding='bgr8')
@@ -83,11 +89,12 @@ def main():
     state = MarkerPublisherState()
     t_out = best(lambda: (state.build(dets), hazard_grid_msg(dets)), 10)
     result = {
-        'pointcloud_decode_over_memcpy': round(pc['dense'] / pc['copy'], 2),
+        'pointcloud_decode_over_memcpy': round(pc['dense'] / pc_copy['dense'], 2),
         'pointcloud_decode_ms': round(pc['dense'] * 1e3, 3),
-        'pointcloud_decode_no_nan_filter_over_memcpy': round(pc['raw'] / pc['copy'], 2),
-        'pointcloud_decode_nan_over_memcpy': round(pc['nan'] / pc['nan_copy'], 2),
-        'pointcloud_decode_xyzi_over_memcpy': round(pc['xyzi'] / pc['copy'], 2),
+        'pointcloud_memcpy_ms': round(pc_copy['dense'] * 1e3, 3),
+        'pointcloud_decode_no_nan_filter_over_memcpy': round(pc['raw'] / pc_copy['raw'], 2),
+        'pointcloud_decode_nan_over_memcpy': round(pc['nan'] / pc_copy['nan'], 2),
+        'pointcloud_decode_xyzi_over_memcpy': round(pc['xyzi'] / pc_copy['xyzi'], 2),
         'image_decode_over_memcpy': round(im['decode'] / im['copy'], 2),
         'image_decode_ms': round(im['decode'] * 1e3, 3),
         'outputs_200_boxes_ms': round(t_out * 1e3, 1),
