@@ -14,8 +14,8 @@ from scafusion_core.data.benchmark import BENCHMARK_SEEDS
 pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
-#: The shipped model measured 0.542 on exactly these two scenes (the two before it 0.555 and
-#: 0.529), and 0.661 on the 24-scene benchmark of the model card
+#: The shipped model measured 0.560 on exactly these two scenes (the three before it 0.542,
+#: 0.555 and 0.529), and 0.665 on the 24-scene benchmark of the model card
 #: (scafusion_core/weights/MODEL_CARD.md).
 #: Two 4 s scenes are 16 key frames, so the floor leaves about 0.1 for noise: a model that
 #: lost a fifth of its mAP fails here.
