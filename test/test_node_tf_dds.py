@@ -173,14 +173,13 @@ def test_tf_publisher_and_parameters_agree(ctx):
     for s in both:
         ra, rb = fa[s], fb[s]
         assert steady(ra.reasons) == steady(rb.reasons)
-        if ra.reasons != rb.reasons or len(ra.past) != len(rb.past):
-            continue
+        if ra.reasons != rb.reasons or [p[0] for p in ra.past] != [p[0] for p in rb.past]:
+            continue        # a node that lost a best-effort cloud holds another past sweep
         if 'no_odometry' in ra.reasons or ra.camera_mask[0] == 0:
             continue
         compared += 1
         np.testing.assert_allclose(ra.camera2lidar[0], rb.camera2lidar[0], rtol=0, atol=1e-9)
-        for (la, _, Ta), (lb, _, Tb) in zip(ra.past, rb.past):
-            assert la == lb
+        for (_, _, Ta), (_, _, Tb) in zip(ra.past, rb.past):
             np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9)
     assert compared >= 4
     for t in (T0 + NS // 2, T0 + 9 * NS // 10):       # odometry from /tf == /odom
