@@ -39,15 +39,14 @@ lunar-lite only:
 
 Also ``scafusion_over_baseline`` (lunar preset, SCAFusion deploy model over the BEVFusion
 baseline with the same shared weights, goal <= 1.035): the baseline's median forward plus
-what SCAFusion adds, each part timed in interleaved pairs (Mona as the backbone-with-Mona
-minus backbone-without time on the same image, SCA alone on the fused BEV; see
-:func:`run_ratio`). A single lunar forward varies by up to 25 % on the 2-core machine, so
-the end-to-end ratio of 15 interleaved forwards each (``_end_to_end``, ratio of the
+what SCAFusion adds, both timed by stage hooks inside the same 15 interleaved forwards each
+(Mona as the median over adjacent pairs of backbone-with-Mona minus backbone-without, SCA
+as its median; see :func:`run_ratio`). A single lunar forward varies by up to 25 % on the
+2-core machine, so the end-to-end ratio of those forwards (``_end_to_end``, ratio of the
 medians; ``_pairwise``, the median of the adjacent pairs' ratios; ``_min``, the ratio of the
 fastest forwards) is printed beside it and cannot by itself resolve 3.5 %. ``placebo`` holds
 the same keys measured with the baseline against a second copy of itself (what the host's
-noise alone gives; 1.0 in a quiet world). Also
-``lean_pool_memory_ratio`` (goal <= 0.5).
+noise alone gives; 1.0 in a quiet world). Also ``lean_pool_memory_ratio`` (goal <= 0.5).
 
 Point clouds are synthetic 32-beam sweeps (57,600 points per sweep for the lunar presets,
 34,688 for nuScenes, as in the real scene-0061 sweep) times the preset's sweep count,
