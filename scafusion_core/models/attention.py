@@ -87,25 +87,27 @@ class SectionAwareCoordAttention(nn.Module):
         s = torch.cat([x.mean(dim=1, keepdim=True), x.amax(dim=1, keepdim=True)], dim=1)
         return self.conv(s)  # (B, 1, X, Y), pre-activation
 
-    def _native_ok(self, x: torch.Tensor) -> bool:
-        """Whether the C inference form applies: no gradients, parallel mode, CPU float32."""
+    def _native_lib(self, x: torch.Tensor):
+        """Return the C kernels when their inference form applies, else None.
+
+        It applies without gradients, in parallel mode, on CPU float32, outside a traced graph.
+        """
         if not self.native or torch.is_grad_enabled() or self.cfg.mode != 'parallel':
-            return False
+            return None
         if x.device.type != 'cpu' or x.dtype != torch.float32 or x.dim() != 4:
-            return False
+            return None
         if torch.jit.is_tracing() or torch.compiler.is_compiling() or \
                 torch.onnx.is_in_onnx_export():
-            return False     # a traced graph (ONNX export, torch.compile) keeps the torch ops
-        return sparse_native.load() is not None
+            return None      # a traced graph (ONNX export, torch.compile) keeps the torch ops
+        return sparse_native.load()
 
-    def _forward_native(self, x: torch.Tensor) -> torch.Tensor:
+    def _forward_native(self, x: torch.Tensor, lib) -> torch.Tensor:
         """Run the parallel form in two C passes over ``x (B, C, X, Y)`` (``csrc/sca.c``).
 
         Pass 1 gives all four poolings at once; the gate networks run in torch on them;
         pass 2 writes ``((x * a_x) * a_y) * a_s``, the torch form's products in its order.
         Equal to the torch form to float rounding (the sums run in another order).
         """
-        lib = sparse_native.load()
         x = x.contiguous()
         b, c, nx, ny = x.shape
         threads = max(1, torch.get_num_threads())
@@ -134,8 +136,9 @@ class SectionAwareCoordAttention(nn.Module):
         Returns:
             ``(B, C, X, Y)`` (and the gates dict).
         """
-        if not return_gates and self._native_ok(x):
-            return self._forward_native(x)
+        lib = None if return_gates else self._native_lib(x)
+        if lib is not None:
+            return self._forward_native(x, lib)
         a_x, a_y = self.ca(x)
         if self.cfg.mode == 'parallel':
             a_s = torch.sigmoid(self._spatial(x))
