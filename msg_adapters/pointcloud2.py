@@ -17,6 +17,7 @@ Encoding: :func:`encode_cloud` packs a dict of arrays into a :class:`CloudLayout
 ``point_step`` and ``bytes``), :func:`to_pointcloud2` builds a message with a backend (rclpy
 classes by default, or a rosbags typestore).
 """
+import array
 import ctypes
 from dataclasses import dataclass
 import functools
@@ -68,10 +69,12 @@ def native_decoder_error() -> Optional[str]:
     return _NATIVE.load_error()
 
 
-def _data_buffer(msg) -> np.ndarray:
+def _data_buffer(msg, data=None) -> np.ndarray:
     """``msg.data`` as a flat uint8 array (zero-copy for bytes / array / contiguous numpy)."""
-    data = msg.data
+    data = msg.data if data is None else data
     try:
+        if type(data) is array.array and data.typecode == 'B':   # rclpy's uint8[]
+            return np.frombuffer(data, np.uint8)
         if isinstance(data, np.ndarray):
             if data.dtype.itemsize != 1:
                 raise ValueError(f'data has dtype {data.dtype} (expected uint8)')
@@ -99,14 +102,34 @@ def _field_tuple(f, i):
 def cloud_dtype(fields, point_step, is_bigendian=False) -> np.dtype:
     """Structured dtype of PointFields (validated; ``count > 1`` expands to ``name_k``)."""
     try:   # the fields' raw values as the cache key: one C-level getter call per field
-        return _cloud_dtype_raw(tuple(map(_FIELD_VALUES, fields)), point_step, is_bigendian)
+        classes = set(map(type, fields))
+        get = _getter(classes.pop(), _FIELD_ATTRS) if len(classes) == 1 else _FIELD_VALUES
+        return _cloud_dtype_raw(tuple(map(get, fields)), point_step, is_bigendian)
     except (AttributeError, TypeError):   # unhashable values, or not a PointField: say which
         pass
     key = tuple(_field_tuple(f, i) for i, f in enumerate(fields))
     return _cloud_dtype(key, int(point_step), bool(is_bigendian))
 
 
-_FIELD_VALUES = operator.attrgetter('name', 'offset', 'datatype', 'count')
+_FIELD_ATTRS = ('name', 'offset', 'datatype', 'count')
+_FIELD_VALUES = operator.attrgetter(*_FIELD_ATTRS)
+_CLOUD_ATTRS = ('height', 'width', 'point_step', 'row_step', 'is_bigendian', 'fields', 'data')
+
+
+@functools.lru_cache(maxsize=64)
+def _getter(cls, attrs):
+    """``operator.attrgetter`` of ``attrs`` for instances of ``cls``.
+
+    A rosidl-generated message class (rclpy's) keeps each field in the slot ``_<name>`` and
+    its property only returns that slot: the getter then reads the slots (C-level, no Python
+    call per field). Any other class (rosbags' dataclasses, test doubles) is read through its
+    public attributes.
+    """
+    slots = getattr(cls, '__slots__', ())
+    if hasattr(cls, '_fields_and_field_types') and \
+            all('_' + a in slots and isinstance(getattr(cls, a, None), property) for a in attrs):
+        return operator.attrgetter(*('_' + a for a in attrs))
+    return operator.attrgetter(*attrs)
 
 
 @functools.lru_cache(maxsize=256)
@@ -158,10 +181,12 @@ def _cloud_dtype(key, point_step, is_bigendian):
 
 def _validated(msg):
     try:
-        height, width = int(msg.height), int(msg.width)
-        point_step, row_step = int(msg.point_step), int(msg.row_step)
-        big = bool(msg.is_bigendian)
-        fields = list(msg.fields)
+        height, width, point_step, row_step, big, fields, data = \
+            _getter(type(msg), _CLOUD_ATTRS)(msg)
+        height, width = int(height), int(width)
+        point_step, row_step = int(point_step), int(row_step)
+        big = bool(big)
+        fields = list(fields)
     except AttributeError as e:
         raise ValueError(f'PointCloud2: not a PointCloud2 message ({e})') from None
     if height < 0 or width < 0:
@@ -173,7 +198,7 @@ def _validated(msg):
     if n and row_step < width * point_step:
         raise ValueError(f'PointCloud2: row_step {row_step} < width {width} * point_step '
                          f'{point_step}')
-    buf = _data_buffer(msg)
+    buf = _data_buffer(msg, data)
     need = row_step * height
     if n and buf.size < need:
         raise ValueError(f'PointCloud2: data has {buf.size} B, expected row_step*height = '

@@ -250,10 +250,12 @@ def test_blocks_with_every_drop_pattern():
 
 
 @needs_native
-@pytest.mark.parametrize('dt', [1, 2, 3, 4])
+@pytest.mark.parametrize('dt', [1, 2, 3, 4, 5, 6])
 def test_small_integers_inside_float_words(dt):
-    """x y z float32 + a 1- or 2-byte integer at each byte of its own word (a point step of
-    whole words: the copy converts the integers in the same loop), every extreme value."""
+    """x y z float32 + a 1-, 2- or 4-byte integer at each byte of its own word (a point step
+    of whole words: the copy converts the integers in the same vector loop, signed and
+    unsigned, uint32 beyond 2**31 and int32 beyond float32's 24-bit mantissa rounding as
+    numpy's cast), every extreme value."""
     rng = np.random.default_rng(dt)
     n = 1000
     size = np.dtype(NP[dt]).itemsize

@@ -300,10 +300,79 @@ static int fusable(const int32_t *ops, int32_t nops, const int32_t *check, int32
 }
 
 /*
+ * Word layouts into float32 (no byte swap): the first op copies all k 4-byte words of a point
+ * (point_step = 4k) and every later op converts one integer field that lies inside its own
+ * output column's word. Then one vectorisable loop per block copies, converts and checks:
+ * each word of the block's pattern has a mode (0: bit copy, 1: signed, 2: unsigned integer)
+ * and the two shifts that bring its field's bytes down ((w << ls) >> rs, arithmetic for signed).
+ * The conversions are C's (round to nearest), as numpy's casts.
+ */
+static int word_fusable(const int32_t *ops, int32_t nops, int64_t k, int64_t ps)
+{
+    static const int size[] = {0, 1, 1, 2, 2, 4, 4};
+    if (nops < 2 || k > PATTERN_COLS || ops[0] != K_COPY4 || ops[1] != 0 || ops[2] != 0 ||
+            ops[3] != k || ps != 4 * k)
+        return 0;
+    for (int32_t j = 1; j < nops; j++) {
+        const int32_t *op = ops + 4 * j;
+        int32_t b = op[1] - 4 * op[2];
+        if (op[0] < K_INT8 || op[0] > K_UINT32 || op[3] != 1 || op[2] < 0 || op[2] >= k ||
+                b < 0 || b + size[op[0]] > 4)
+            return 0;
+    }
+    return 1;
+}
+
+static void word_tables(const int32_t *ops, int32_t nops, int64_t k, uint32_t *mode,
+                        uint32_t *ls, uint32_t *rs)
+{
+    static const int size[] = {0, 1, 1, 2, 2, 4, 4};
+    for (int64_t j = 0; j < k; j++)
+        mode[j] = ls[j] = rs[j] = 0;
+    for (int32_t j = 1; j < nops; j++) {
+        const int32_t *op = ops + 4 * j;
+        int32_t c = op[2], sz = size[op[0]], b = op[1] - 4 * c;
+        mode[c] = (op[0] == K_INT8 || op[0] == K_INT16 || op[0] == K_INT32) ? 1 : 2;
+        ls[c] = (uint32_t)(32 - 8 * (b + sz));
+        rs[c] = (uint32_t)(32 - 8 * sz);
+    }
+    for (int64_t i = 1; i < BLOCK; i++) {
+        memcpy(mode + i * k, mode, (size_t)k * sizeof(uint32_t));
+        memcpy(ls + i * k, ls, (size_t)k * sizeof(uint32_t));
+        memcpy(rs + i * k, rs, (size_t)k * sizeof(uint32_t));
+    }
+}
+
+/* copy + convert + check `words` words of whole points; return whether a checked word is bad */
+static inline int copy_conv_check_f32(const uint8_t *p, void *o, int64_t words,
+                                      const uint32_t *pm, const uint32_t *mode,
+                                      const uint32_t *ls, const uint32_t *rs)
+{
+    uint32_t any = 0;
+    uint8_t *d = (uint8_t *)o;
+    for (int64_t i = 0; i < words; i++) {
+        uint32_t u, t, bs, bu, v;
+        memcpy(&u, p + 4 * i, 4);
+        any |= (uint32_t)((u & pm[i]) == 0x7f800000u);
+        t = u << ls[i];
+        float fs = (float)((int32_t)t >> rs[i]), fu = (float)(t >> rs[i]);
+        memcpy(&bs, &fs, 4);
+        memcpy(&bu, &fu, 4);
+        /* mode: 0 copy, 1 signed, 2 unsigned; selected with masks (a branch stops the
+           vectoriser) */
+        uint32_t keep = (uint32_t)0 - (uint32_t)(mode[i] == 0);
+        uint32_t sgn = (uint32_t)0 - (uint32_t)(mode[i] == 1);
+        v = (u & keep) | (((bs & sgn) | (bu & ~sgn)) & ~keep);
+        memcpy(d + 4 * i, &v, 4);
+    }
+    return any != 0;
+}
+
+/*
  * Rows of a block are decoded straight into their place in the output (row m onwards), then
  * checked; a block with dropped rows is compacted in place (runs of kept rows move down).
  */
-#define DEFINE_ROWS(NAME, T, U, OP, BAD, PATTERN, COPY_CHECK)                             \
+#define DEFINE_ROWS(NAME, T, U, OP, BAD, PATTERN, COPY_CHECK, WORD)                       \
 static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t ps,        \
                     int64_t row_step, const int32_t *ops, int32_t nops, const int32_t *check, \
                     int32_t ncheck, int64_t k, T *out)                                      \
@@ -314,6 +383,16 @@ static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t 
     if (pattern)                                                                           \
         PATTERN(k, check, ncheck, pm);                                                     \
     int fused = pattern && fusable(ops, nops, check, ncheck, k, ps, (int64_t)sizeof(T));   \
+    int word = WORD && word_fusable(ops, nops, k, ps);                                     \
+    uint32_t wpm[word ? BLOCK * k : 1], wmode[word ? BLOCK * k : 1];                       \
+    uint32_t wls[word ? BLOCK * k : 1], wrs[word ? BLOCK * k : 1];                         \
+    if (word) {                                                                            \
+        word_tables(ops, nops, k, wmode, wls, wrs);                                        \
+        if (pattern)                                                                       \
+            memcpy(wpm, pm, sizeof(wpm));                                                  \
+        else                                                                               \
+            memset(wpm, 0, sizeof(wpm));    /* nothing checked: no word is ever bad */     \
+    }                                                                                      \
     int64_t m = 0;                                                                         \
     for (int64_t r = 0; r < height; r++) {                                                 \
         const uint8_t *row = data + r * row_step;                                          \
@@ -322,7 +401,11 @@ static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t 
             const uint8_t *p = row + c0 * ps;                                              \
             T *o = out + m * k;                                                            \
             int any;                                                                       \
-            if (fused) {                                                                   \
+            if (word) {                                                                    \
+                any = copy_conv_check_f32(p, o, cnt * k, wpm, wmode, wls, wrs);            \
+                if (any)                                                                   \
+                    any = BAD(o, k, cnt, pm, check, ncheck, bad);                          \
+            } else if (fused) {                                                            \
                 any = COPY_CHECK(p, o, cnt * k, pm);                                       \
                 for (int32_t j = 1; j < nops; j++)                                         \
                     OP(p, ps, o, k, cnt, ops + 4 * j);                                     \
@@ -343,10 +426,10 @@ static int64_t NAME(const uint8_t *data, int64_t height, int64_t width, int64_t 
     return m;                                                                              \
 }
 
-DEFINE_ROWS(rows_f32, float, uint32_t, op_f32, bad_f32, pattern_f32, copy_check_f32)
-DEFINE_ROWS(rows_f32_swap, float, uint32_t, op_f32_swap, bad_f32, pattern_f32, copy_check_f32)
-DEFINE_ROWS(rows_f64, double, uint64_t, op_f64, bad_f64, pattern_f64, copy_check_f64)
-DEFINE_ROWS(rows_f64_swap, double, uint64_t, op_f64_swap, bad_f64, pattern_f64, copy_check_f64)
+DEFINE_ROWS(rows_f32, float, uint32_t, op_f32, bad_f32, pattern_f32, copy_check_f32, 1)
+DEFINE_ROWS(rows_f32_swap, float, uint32_t, op_f32_swap, bad_f32, pattern_f32, copy_check_f32, 0)
+DEFINE_ROWS(rows_f64, double, uint64_t, op_f64, bad_f64, pattern_f64, copy_check_f64, 0)
+DEFINE_ROWS(rows_f64_swap, double, uint64_t, op_f64_swap, bad_f64, pattern_f64, copy_check_f64, 0)
 
 /*
  * Decode height x width points into out ((height * width, k), row-major). prog (int32):
