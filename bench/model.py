@@ -39,9 +39,10 @@ lunar-lite only:
 
 Also ``scafusion_over_baseline`` (lunar preset, SCAFusion deploy model over the BEVFusion
 baseline with the same shared weights, goal <= 1.035): the baseline's median forward plus
-what SCAFusion adds, both timed by stage hooks inside the same 15 interleaved forwards each
-(Mona as the median over adjacent pairs of backbone-with-Mona minus backbone-without, SCA
-as its median; see :func:`run_ratio`). A single lunar forward varies by up to 25 % on the
+what SCAFusion adds, both timed by hooks inside the same 15 interleaved forwards each (the
+time inside the 24 Mona adapters and inside SCA, medians; ``_backbone_pairs`` takes Mona's
+share as the median over adjacent pairs of backbone-with-Mona minus backbone-without
+instead; see :func:`run_ratio`). A single lunar forward varies by up to 25 % on the
 2-core machine, so the end-to-end ratio of those forwards (``_end_to_end``, ratio of the
 medians; ``_pairwise``, the median of the adjacent pairs' ratios; ``_min``, the ratio of the
 fastest forwards) is printed beside it and cannot by itself resolve 3.5 %. ``placebo`` holds
@@ -183,6 +184,29 @@ class StageTimer:
             _sync(self.device)
             self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - self._t0[name]) * 1e3
         return hook
+
+
+class ModuleTimer:
+    """Wall time (ms, summed in ``ms``) inside every submodule of type ``kind``, via hooks."""
+
+    def __init__(self, model, kind, device='cpu'):
+        self.device = device
+        self.ms = 0.0
+        self.count = 0
+        self._t0 = {}
+        for mod in model.modules():
+            if isinstance(mod, kind):
+                mod.register_forward_pre_hook(self._pre)
+                mod.register_forward_hook(self._post)
+                self.count += 1
+
+    def _pre(self, mod, _a):
+        _sync(self.device)
+        self._t0[id(mod)] = time.perf_counter()
+
+    def _post(self, mod, _a, _o):
+        _sync(self.device)
+        self.ms += (time.perf_counter() - self._t0[id(mod)]) * 1e3
 
 
 class SparsePairCounter:
@@ -425,18 +449,25 @@ def run_ratio(repeats, placebo=False):
 
     The baseline carries the SCAFusion model's weights for every part they share, so the two
     forwards differ only in what SCAFusion adds: Mona inside the backbone and SCA after the
-    fuser. Each forward's stages are timed by forward hooks. ``scafusion_over_baseline`` is
-    ``(T_b + dM + T_sca) / T_b``: ``T_b`` the baseline's median forward, ``dM`` the median
-    over the adjacent pairs of (SCAFusion backbone - baseline backbone) and ``T_sca`` SCA's
-    median, all inside the same end-to-end forwards (a backbone timed alone in a loop runs
-    with warm caches and hides a third of Mona's cost). The end-to-end ratio of the forward
-    medians is printed beside it (``_end_to_end``): on this 2-core host one lunar forward
-    varies by up to 25 % between runs, more than the 3.5 % it is asked to resolve, and
-    the stages SCAFusion shares with the baseline (the same weights, the same work) carry
-    that noise without carrying any of the difference.
+    fuser. Each forward's stages, and each of the 24 Mona adapters, are timed by forward
+    hooks. ``scafusion_over_baseline`` is ``(T_b + T_mona + T_sca) / T_b``: ``T_b`` the
+    baseline's median forward, ``T_mona`` the median over SCAFusion's forwards of the time
+    spent inside its adapters and ``T_sca`` SCA's median, all inside the same end-to-end
+    forwards (a module timed alone in a loop runs with warm caches and hides a third of
+    Mona's cost; inside the forward it pays for the real cache state).
+
+    Beside it: ``_backbone_pairs``, the same with Mona's share taken as the median over the
+    adjacent pairs of (SCAFusion backbone - baseline backbone), which also holds any indirect
+    cost Mona puts on the Swin layers around it (``scafusion_extra_ms.mona_indirect`` is the
+    difference); it subtracts two 250-450 ms timings, so its spread between runs is a few per
+    cent of the frame. The end-to-end ratio of the forward medians (``_end_to_end``): on this
+    2-core host one lunar forward varies by up to 25 % between runs, more than the 3.5 % it is
+    asked to resolve, and the stages SCAFusion shares with the baseline (the same weights, the
+    same work) carry that noise without carrying any of the difference.
     """
     from scafusion_core.config import baseline, get_preset
     from scafusion_core.model import SCAFusion
+    from scafusion_core.models.mona import Mona
     torch.manual_seed(0)
     full = SCAFusion(baseline('lunar') if placebo else get_preset('lunar'),
                      build_training_branches=False).eval()
@@ -449,15 +480,17 @@ def run_ratio(repeats, placebo=False):
         m.prepare_for_inference()
     batch = preset_batch(full.cfg)
     timers = {id(full): StageTimer(full), id(base): StageTimer(base)}
+    mona = ModuleTimer(full, Mona)
     _forward_s(full, batch, 'cpu')  # warm-up both
     _forward_s(base, batch, 'cpu')
-    tf, tb, bf, bb, sca = [], [], [], [], []
+    tf, tb, bf, bb, sca, in_mona = [], [], [], [], [], []
     stages = {id(full): [], id(base): []}
     faults = {id(full): [], id(base): []}
     for i in range(repeats):
         order = (full, base) if i % 2 == 0 else (base, full)
         for m in order:
             timers[id(m)].ms.clear()
+            mona.ms = 0.0
             f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             t = _forward_s(m, batch, 'cpu')
             faults[id(m)].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
@@ -465,14 +498,20 @@ def run_ratio(repeats, placebo=False):
             (bf if m is full else bb).append(timers[id(m)].ms['backbone'] / 1e3)
             if m is full:
                 sca.append(timers[id(m)].ms.get('attention', 0.0) / 1e3)
+                in_mona.append(mona.ms / 1e3)
             stages[id(m)].append(dict(timers[id(m)].ms, other=t * 1e3 - sum(
                 timers[id(m)].ms.values())))
     mf, mb = statistics.median(tf), statistics.median(tb)
     d_mona = statistics.median(f - b for f, b in zip(bf, bb))
+    t_mona = statistics.median(in_mona)
     t_sca = statistics.median(sca)
     pairwise = statistics.median(f / b for f, b in zip(tf, tb))
-    return {'scafusion_over_baseline': round((mb + d_mona + t_sca) / mb, 4),
-            'scafusion_extra_ms': {'mona': round(d_mona * 1e3, 1), 'sca': round(t_sca * 1e3, 1)},
+    return {'scafusion_over_baseline': round((mb + t_mona + t_sca) / mb, 4),
+            'scafusion_over_baseline_backbone_pairs': round((mb + d_mona + t_sca) / mb, 4),
+            'scafusion_extra_ms': {'mona': round(t_mona * 1e3, 1),
+                                   'mona_backbone_pairs': round(d_mona * 1e3, 1),
+                                   'mona_indirect': round((d_mona - t_mona) * 1e3, 1),
+                                   'sca': round(t_sca * 1e3, 1), 'adapters': mona.count},
             'backbone_ms': {'scafusion': round(statistics.median(bf) * 1e3, 1),
                             'baseline': round(statistics.median(bb) * 1e3, 1),
                             'pairs': len(bf)},
@@ -590,7 +629,8 @@ def main(argv=None):
         # the same with the baseline against itself: the noise floor of those ratios
         placebo = _child(['--child', 'placebo', str(2 if quick else 15)])
         result['placebo'] = {k: placebo[k] for k in (
-            'scafusion_over_baseline', 'scafusion_over_baseline_end_to_end',
+            'scafusion_over_baseline', 'scafusion_over_baseline_backbone_pairs',
+            'scafusion_over_baseline_end_to_end',
             'scafusion_over_baseline_pairwise', 'scafusion_over_baseline_min',
             'scafusion_extra_ms', 'scafusion_forward_s', 'baseline_forward_s')}
         from scafusion_core.testing.pool_memory import pool_memory_benchmark
