@@ -125,11 +125,17 @@ def _getter(cls, attrs):
     call per field). Any other class (rosbags' dataclasses, test doubles) is read through its
     public attributes.
     """
-    slots = getattr(cls, '__slots__', ())
-    if hasattr(cls, '_fields_and_field_types') and \
-            all('_' + a in slots and isinstance(getattr(cls, a, None), property) for a in attrs):
+    if _reads_slots(cls, attrs):
         return operator.attrgetter(*('_' + a for a in attrs))
     return operator.attrgetter(*attrs)
+
+
+@functools.lru_cache(maxsize=64)
+def _reads_slots(cls, attrs) -> bool:
+    """Tell whether ``cls`` is a rosidl-generated class keeping ``attrs`` in ``_<name>`` slots."""
+    slots = getattr(cls, '__slots__', ())
+    return hasattr(cls, '_fields_and_field_types') and \
+        all('_' + a in slots and isinstance(getattr(cls, a, None), property) for a in attrs)
 
 
 @functools.lru_cache(maxsize=256)
@@ -198,12 +204,28 @@ def _validated(msg):
     if n and row_step < width * point_step:
         raise ValueError(f'PointCloud2: row_step {row_step} < width {width} * point_step '
                          f'{point_step}')
-    buf = _data_buffer(msg, data)
+    if type(data) is array.array and data.typecode == 'B':
+        buf, size = data, len(data)     # rclpy's uint8[]: numpy view made only when needed
+    else:
+        buf = _data_buffer(msg, data)
+        size = buf.size
     need = row_step * height
-    if n and buf.size < need:
-        raise ValueError(f'PointCloud2: data has {buf.size} B, expected row_step*height = '
+    if n and size < need:
+        raise ValueError(f'PointCloud2: data has {size} B, expected row_step*height = '
                          f'{need} B')
     return height, width, point_step, row_step, big, dtype, buf
+
+
+def _as_array(buf) -> np.ndarray:
+    """Return the flat uint8 array of a :func:`_validated` buffer (zero-copy)."""
+    return buf if isinstance(buf, np.ndarray) else np.frombuffer(buf, np.uint8)
+
+
+def _buffer_address(buf) -> int:
+    """Return the data address of a non-empty :func:`_validated` buffer."""
+    if type(buf) is array.array:
+        return buf.buffer_info()[0]
+    return _address(buf)
 
 
 def read_structured(msg, organized: bool = False) -> np.ndarray:
@@ -213,6 +235,7 @@ def read_structured(msg, organized: bool = False) -> np.ndarray:
     little-endian, else a copy in little-endian order.
     """
     height, width, point_step, row_step, big, dtype, buf = _validated(msg)
+    buf = _as_array(buf)
     n = height * width
     if n == 0:
         arr = np.zeros(0, dtype.newbyteorder('<'))
@@ -273,6 +296,14 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
             (numpy), True always (RuntimeError when it is unavailable). Both give the same
             bits; with dropped points the compiled result is a view of its first rows.
     """
+    lib = None if native is False else _NATIVE.load()
+    request = _fast_request(msg, fields, remove_nans, dtype) \
+        if lib is not None and not organized else None
+    fast = None if request is None else _VALIDATED_REQUESTS.get(request[0])
+    if fast is not None:
+        fast = _decode_validated(lib, fast, *request[1:])
+        if fast is not None:
+            return fast if return_num_dropped else fast[0]
     out_dt = np.dtype(dtype)
     if out_dt not in _OUT_DTYPES:
         raise ValueError(f'read_points: dtype must be float32 or float64, got {out_dt}')
@@ -285,13 +316,16 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     plan = _read_plan(dtype, fields, point_step, big, out_dt, bool(remove_nans))
     n = height * width
     k = len(plan.cols)
-    lib = None if native is False else _NATIVE.load()
     if native and lib is None:
         raise RuntimeError(f'read_points: compiled decoder unavailable: {_NATIVE.load_error()}')
+    if request is not None:    # validated: the next cloud of this layout takes the fast path
+        if len(_VALIDATED_REQUESTS) >= _MAX_REQUESTS:
+            _VALIDATED_REQUESTS.clear()
+        _VALIDATED_REQUESTS[request[0]] = plan
     if lib is not None and n:
         out = np.empty((n, k), out_dt)
-        m = lib.scaf_pc2_decode(_address(buf), height, width, point_step, row_step,
-                                plan.prog_ptr, _address(out))
+        m = lib.scaf_pc2_decode(_buffer_address(buf), height, width, point_step, row_step,
+                                plan.prog_ptr, ctypes.addressof(ctypes.c_char.from_buffer(out)))
         if m < 0:   # cannot happen after _validated; a guard, not a path
             raise RuntimeError('read_points: compiled decoder refused the layout')
         if m < n:
@@ -299,6 +333,7 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
         if organized:
             out = out.reshape(height, width, k)
         return (out, n - m) if return_num_dropped else out
+    buf = _as_array(buf)
     if row_step == width * point_step or n == 0:
         flat = buf[:n * point_step]
     else:
@@ -346,6 +381,54 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
     return (out, dropped) if return_num_dropped else out
 
 
+# Fast path of read_points for rclpy clouds (slots, uint8[] as array.array): a request whose
+# layout and arguments passed the validated path once is decoded again in a few Python steps
+# (the cold interpreter path costs about a tenth of a 32-beam cloud's memcpy otherwise).
+# Key: (the fields' raw values, point_step, is_bigendian, fields, remove_nans, dtype) as given.
+_VALIDATED_REQUESTS: Dict[tuple, '_ReadPlan'] = {}
+_MAX_REQUESTS = 256
+
+
+def _fast_request(msg, fields, remove_nans, dtype):
+    """``(key, height, width, point_step, row_step, data)`` of an rclpy cloud, else None.
+
+    None (take the validated path) for any other message class, data that is not rclpy's
+    ``array.array('B')``, no fields, unhashable arguments or fields that are not PointFields.
+    """
+    if not _reads_slots(type(msg), _CLOUD_ATTRS):
+        return None
+    try:
+        height, width, point_step, row_step, big, flds, data = \
+            _getter(type(msg), _CLOUD_ATTRS)(msg)
+        if type(data) is not array.array or data.typecode != 'B' or not flds or \
+                not _reads_slots(type(flds[0]), _FIELD_ATTRS):
+            return None
+        fget = _getter(type(flds[0]), _FIELD_ATTRS)
+        key = (tuple(map(fget, flds)), point_step, big, fields, remove_nans, dtype)
+        hash(key)
+    except (AttributeError, TypeError):
+        return None
+    return key, height, width, point_step, row_step, data
+
+
+def _decode_validated(lib, plan, height, width, point_step, row_step, data):
+    """Decode a validated request with the compiled decoder: ``(points, dropped)``.
+
+    Only the sizes are checked again (the layout and the arguments were validated with the
+    same key); None when they need the validated path (no points, or sizes it rejects).
+    """
+    n = height * width
+    if not n or point_step <= 0 or row_step < width * point_step or \
+            len(data) < row_step * height:
+        return None
+    out = np.empty((n, len(plan.cols)), plan.out_dt)
+    m = lib.scaf_pc2_decode(data.buffer_info()[0], height, width, point_step, row_step,
+                            plan.prog_ptr, ctypes.addressof(ctypes.c_char.from_buffer(out)))
+    if m < 0:   # cannot happen after validation; a guard, not a path
+        raise RuntimeError('read_points: compiled decoder refused the layout')
+    return (out[:m] if m < n else out), n - m
+
+
 @dataclass(frozen=True)
 class _ReadPlan:
     """How :func:`read_points` reads one layout (cached per dtype and request)."""
@@ -356,6 +439,7 @@ class _ReadPlan:
     word: Optional[tuple]                 # (first word, k, fixes) of the word-copy path
     prog: np.ndarray                      # int32 program of the C decoder (see _native_prog)
     prog_ptr: int                         # its address (the array lives in the cached plan)
+    out_dt: np.dtype                      # float32 or float64
 
 
 @functools.lru_cache(maxsize=256)
@@ -390,7 +474,7 @@ def _read_plan(dtype, fields, point_step, big, out_dt, remove_nans) -> _ReadPlan
     word = _word_layout(dtype, cols, point_step, big) if out_dt == np.float32 else None
     prog = _native_prog(dtype, cols, check, bool(big) != _HOST_BIG, out_dt, word)
     return _ReadPlan(tuple(cols), tuple(check), None if source is None else tuple(source),
-                     word, prog, prog.ctypes.data)
+                     word, prog, prog.ctypes.data, out_dt)
 
 
 def _native_prog(dtype, cols, check, swap, out_dt, word) -> np.ndarray:

@@ -356,6 +356,51 @@ def test_malformed_clouds_fail_the_same_way():
         assert errors[0] == errors[1]
 
 
+@needs_native
+def test_validated_requests_take_the_fast_path(monkeypatch):
+    """A request validated once on an rclpy layout is decoded again without the validation
+    (the same bits and dropped counts); sizes are still checked, and anything the fast path
+    does not know goes through the validated path with its errors."""
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        msg, names, _ = _random_cloud(rng)
+        for remove in (True, False):
+            first = P.read_points(msg, tuple(names), remove_nans=remove, native=True,
+                                  return_num_dropped=True)
+            again = P.read_points(msg, tuple(names), remove_nans=remove, native=True,
+                                  return_num_dropped=True)
+            ref = P.read_points(msg, tuple(names), remove_nans=remove, native=False,
+                                return_num_dropped=True)
+            _same(first, ref)
+            _same(again, ref)
+    good = P.xyz_to_pointcloud2(rng.normal(size=(50, 3)).astype(np.float32))
+    P.read_points(good, ('x', 'y', 'z'))        # validated: registered
+    key = P._fast_request(good, ('x', 'y', 'z'), True, np.float32)[0]
+    assert key in P._VALIDATED_REQUESTS
+
+    def no_validation(msg):
+        raise AssertionError('validated path taken')
+    ref = P.read_points(good, ('x', 'y', 'z'), native=False)
+    with monkeypatch.context() as m:     # the registered request skips _validated ...
+        m.setattr(P, '_validated', no_validation)
+        assert np.array_equal(P.read_points(good, ('x', 'y', 'z')), ref)
+        with pytest.raises(AssertionError, match='validated path'):   # ... a new one not
+            P.read_points(good, ('x', 'y'))
+    fields = [(f.name, f.offset, f.datatype, f.count) for f in good.fields]
+    for data, step, row in ((bytes(good.data)[:100], 12, 600), (bytes(good.data), 12, 4),
+                            (bytes(good.data), 0, 600)):
+        bad = _msg(fields, data, 1, 50, step, row, False, True)
+        errors = []
+        for native in (True, False):
+            with pytest.raises(ValueError, match='PointCloud2') as e:
+                P.read_points(bad, ('x', 'y', 'z'), native=native)
+            errors.append(str(e.value))
+        assert errors[0] == errors[1]
+    empty = _msg(fields, b'', 1, 0, 12, 0, False, True)
+    assert P.read_points(empty, ('x', 'y', 'z')).shape == (0, 3)
+    assert P.read_points(good, ['x', 'y', 'z']).shape == (50, 3)      # a list: not hashable
+
+
 def _probe(env_extra, tmp_path):
     """Run the decoder in a fresh process; return (available, error, sha of a result)."""
     code = ('import hashlib, numpy as np\n'
