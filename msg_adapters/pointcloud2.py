@@ -101,6 +101,8 @@ def _field_tuple(f, i):
 
 def cloud_dtype(fields, point_step, is_bigendian=False) -> np.dtype:
     """Structured dtype of PointFields (validated; ``count > 1`` expands to ``name_k``)."""
+    if not isinstance(fields, (list, tuple)):
+        fields = list(fields)
     try:   # the fields' raw values as the cache key: one C-level getter call per field
         classes = set(map(type, fields))
         get = _getter(classes.pop(), _FIELD_ATTRS) if len(classes) == 1 else _FIELD_VALUES
@@ -415,12 +417,14 @@ def _decode_validated(lib, plan, height, width, point_step, row_step, data):
     """Decode a validated request with the compiled decoder: ``(points, dropped)``.
 
     Only the sizes are checked again (the layout and the arguments were validated with the
-    same key); None when they need the validated path (no points, or sizes it rejects).
+    same key); None when they need the validated path (no points, sizes it rejects, or
+    values of other types, possible when rclpy's field checks are switched off).
     """
-    n = height * width
-    if not n or point_step <= 0 or row_step < width * point_step or \
+    if not (type(height) is type(width) is type(point_step) is type(row_step) is int) or \
+            height <= 0 or width <= 0 or point_step <= 0 or row_step < width * point_step or \
             len(data) < row_step * height:
         return None
+    n = height * width
     out = np.empty((n, len(plan.cols)), plan.out_dt)
     m = lib.scaf_pc2_decode(data.buffer_info()[0], height, width, point_step, row_step,
                             plan.prog_ptr, ctypes.addressof(ctypes.c_char.from_buffer(out)))

@@ -399,6 +399,12 @@ def test_validated_requests_take_the_fast_path(monkeypatch):
     empty = _msg(fields, b'', 1, 0, 12, 0, False, True)
     assert P.read_points(empty, ('x', 'y', 'z')).shape == (0, 3)
     assert P.read_points(good, ['x', 'y', 'z']).shape == (50, 3)      # a list: not hashable
+    unchecked = _msg(fields, bytes(good.data), 1, 50, 12, 600, False, True)
+    unchecked._check_fields = False       # rclpy's setters accept anything then
+    unchecked.height = -1
+    with pytest.raises(ValueError, match='PointCloud2: negative size'):
+        P.read_points(unchecked, ('x', 'y', 'z'))
+    assert P.cloud_dtype(iter(good.fields), 12).names == ('x', 'y', 'z')   # any iterable
 
 
 def _probe(env_extra, tmp_path):
