@@ -69,12 +69,9 @@ def native_decoder_error() -> Optional[str]:
     return _NATIVE.load_error()
 
 
-def _data_buffer(msg, data=None) -> np.ndarray:
+def _data_buffer(data) -> np.ndarray:
     """``msg.data`` as a flat uint8 array (zero-copy for bytes / array / contiguous numpy)."""
-    data = msg.data if data is None else data
     try:
-        if type(data) is array.array and data.typecode == 'B':   # rclpy's uint8[]
-            return np.frombuffer(data, np.uint8)
         if isinstance(data, np.ndarray):
             if data.dtype.itemsize != 1:
                 raise ValueError(f'data has dtype {data.dtype} (expected uint8)')
@@ -209,7 +206,7 @@ def _validated(msg):
     if type(data) is array.array and data.typecode == 'B':
         buf, size = data, len(data)     # rclpy's uint8[]: numpy view made only when needed
     else:
-        buf = _data_buffer(msg, data)
+        buf = _data_buffer(data)
         size = buf.size
     need = row_step * height
     if n and size < need:
@@ -325,16 +322,11 @@ def read_points(msg, fields: Sequence[str] = ('x', 'y', 'z'), remove_nans: bool 
             _VALIDATED_REQUESTS.clear()
         _VALIDATED_REQUESTS[request[0]] = plan
     if lib is not None and n:
-        out = np.empty((n, k), out_dt)
-        m = lib.scaf_pc2_decode(_buffer_address(buf), height, width, point_step, row_step,
-                                plan.prog_ptr, ctypes.addressof(ctypes.c_char.from_buffer(out)))
-        if m < 0:   # cannot happen after _validated; a guard, not a path
-            raise RuntimeError('read_points: compiled decoder refused the layout')
-        if m < n:
-            out = out[:m]
+        out, dropped = _run_decoder(lib, plan, _buffer_address(buf), height, width, point_step,
+                                    row_step)
         if organized:
             out = out.reshape(height, width, k)
-        return (out, n - m) if return_num_dropped else out
+        return (out, dropped) if return_num_dropped else out
     buf = _as_array(buf)
     if row_step == width * point_step or n == 0:
         flat = buf[:n * point_step]
@@ -424,10 +416,18 @@ def _decode_validated(lib, plan, height, width, point_step, row_step, data):
             height <= 0 or width <= 0 or point_step <= 0 or row_step < width * point_step or \
             len(data) < row_step * height:
         return None
+    return _run_decoder(lib, plan, data.buffer_info()[0], height, width, point_step, row_step)
+
+
+def _run_decoder(lib, plan, address, height, width, point_step, row_step):
+    """Run ``scaf_pc2_decode`` on validated sizes: ``(points, dropped)``.
+
+    With dropped points the result is a view of the output's first rows.
+    """
     n = height * width
     out = np.empty((n, len(plan.cols)), plan.out_dt)
-    m = lib.scaf_pc2_decode(data.buffer_info()[0], height, width, point_step, row_step,
-                            plan.prog_ptr, ctypes.addressof(ctypes.c_char.from_buffer(out)))
+    m = lib.scaf_pc2_decode(address, height, width, point_step, row_step, plan.prog_ptr,
+                            ctypes.addressof(ctypes.c_char.from_buffer(out)))
     if m < 0:   # cannot happen after validation; a guard, not a path
         raise RuntimeError('read_points: compiled decoder refused the layout')
     return (out[:m] if m < n else out), n - m
