@@ -1,4 +1,5 @@
 """Build, export and load the frozen deploy model (no training-only modules)."""
+import dataclasses
 import json
 from typing import Optional
 
@@ -12,10 +13,15 @@ SWITCHES = ('use_mona', 'use_cam', 'use_catb', 'use_sca')
 
 
 def config_metadata(cfg: SCAFusionConfig) -> dict:
-    """Metadata that rebuilds ``cfg``: the preset name and the four switches."""
+    """Metadata that rebuilds ``cfg``: the preset name, the four switches and the sweeps.
+
+    ``data`` holds the input settings that change what the model reads (the number of past
+    LiDAR sweeps); a file without it (written before) takes the preset's.
+    """
     return {'preset': cfg.name,
             'switches': json.dumps({k: bool(getattr(cfg, k)) for k in SWITCHES}),
             'class_names': json.dumps(list(cfg.class_names)),
+            'data': json.dumps({'sweeps': int(cfg.data.sweeps)}),
             'format': 'scafusion-deploy-1'}
 
 
@@ -24,8 +30,15 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
     if 'preset' not in meta:
         raise CheckpointError(f'{source} has no "preset" metadata; not a SCAFusion checkpoint')
     switches = json.loads(meta.get('switches', '{}'))
-    return get_preset(meta['preset'], **{k: bool(v) for k, v in switches.items()
-                                         if k in SWITCHES})
+    cfg = get_preset(meta['preset'], **{k: bool(v) for k, v in switches.items()
+                                        if k in SWITCHES})
+    data = json.loads(meta.get('data', '{}'))
+    sweeps = data.get('sweeps', cfg.data.sweeps) if isinstance(data, dict) else None
+    if type(sweeps) is not int or sweeps < 0:
+        raise CheckpointError(f'{source}: metadata "data" must hold a non-negative integer '
+                              f'"sweeps", got {meta.get("data")!r}')
+    cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps)
+    return cfg
 
 
 # Frozen view-transform geometry (pixel / metre coordinates): kept in float32 by ``half``.

@@ -176,3 +176,26 @@ def test_ablate_parallel_rows(root, tmp_path, capsys):
                      '--work-dir', str(work), '--rows', '01', '--max-iters', '1',
                      '--batch-size', '1', '--no-progress']) == 1
     assert 'load_from' in capsys.readouterr().err
+
+
+def test_sweeps_and_yaw_ablation_flags_reach_the_config_and_the_checkpoint():
+    from scafusion_core import deploy
+    from scafusion_core.checkpoint import CheckpointError
+    from scafusion_core.config import get_preset
+    from scafusion_core.training import train
+    base = ['--preset', 'lunar-lite', '--dataroot', 'x', '--version', 'v', '--work-dir', 'w']
+    preset = get_preset('lunar-lite')
+    cfg = train.config_from_args(train.make_parser().parse_args(base))
+    assert cfg.data.sweeps == preset.data.sweeps and cfg.data.yaw_period_pi
+    cfg = train.config_from_args(train.make_parser().parse_args(
+        base + ['--sweeps', '3', '--no-yaw-canonical']))
+    assert cfg.data.sweeps == 3 and cfg.data.yaw_period_pi == ()
+    with pytest.raises(ValueError, match='--sweeps'):
+        train.config_from_args(train.make_parser().parse_args(base + ['--sweeps', '-1']))
+    # the sweep count travels in the metadata, so eval / export / the node read as trained
+    meta = deploy.config_metadata(cfg)
+    assert deploy.config_from_metadata(meta).data.sweeps == 3
+    old = {k: v for k, v in meta.items() if k != 'data'}      # files written before the key
+    assert deploy.config_from_metadata(old).data.sweeps == preset.data.sweeps
+    with pytest.raises(CheckpointError, match='sweeps'):
+        deploy.config_from_metadata(dict(meta, data='{"sweeps": -2}'), 'f.pt')

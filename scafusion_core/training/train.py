@@ -96,6 +96,12 @@ def make_parser() -> argparse.ArgumentParser:
                    help="the paper's Table II row (switch set)")
     for name in ('mona', 'cam', 'catb', 'sca'):
         p.add_argument(f'--no-{name}', action='store_true', help=f'switch {name.upper()} off')
+    p.add_argument('--sweeps', type=int, default=None,
+                   help='past LiDAR sweeps fused with each key frame (default: the preset); '
+                   'stored in the checkpoint, so eval and export read the same')
+    p.add_argument('--no-yaw-canonical', action='store_true',
+                   help="regress GT yaw over the full circle (drop the preset's "
+                   'yaw_period_pi classes; an ablation)')
     p.add_argument('--pretrained-swin', default=None, metavar='CKPT',
                    help='backbone weights: a training checkpoint of this project or a Swin file')
     p.add_argument('--freeze-backbone', action='store_true',
@@ -141,6 +147,12 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
     over = {k: v for k, v in (('lr', args.lr), ('epochs', args.epochs),
                               ('batch_size', args.batch_size)) if v is not None}
     cfg.train = dataclasses.replace(cfg.train, **over)
+    if args.sweeps is not None:
+        if args.sweeps < 0:
+            raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
+        cfg.data = dataclasses.replace(cfg.data, sweeps=args.sweeps)
+    if args.no_yaw_canonical:
+        cfg.data = dataclasses.replace(cfg.data, yaw_period_pi=())
     if args.mona_init:
         cfg.backbone = dataclasses.replace(cfg.backbone, mona_cfg=dataclasses.replace(
             cfg.backbone.mona_cfg, linear_init=args.mona_init))
