@@ -134,17 +134,23 @@ def test_tf_publisher_and_parameters_agree(ctx):
 
         def enough():
             return len(frames['a']) >= 8 and len(frames['b']) >= 8
+        # Odometry runs one step ahead of the sensors: a node that got the cloud at t before
+        # the odometry at t would hold the older pose (within pose_extrapolation_s) while the
+        # other interpolates, and under load the two nodes' delivery orders differ.
+
+        def publish_odometry(j):
+            t_j, x, yaw = T0 + j * NS // 10, 0.3 * j / 10, 0.05 * j / 10
+            pubs['odom'].publish(odom(t_j, x=x, yaw=yaw))
+            Tp = np.eye(4)
+            Tp[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+            Tp[0, 3] = x
+            pub_tf.publish(tf_message([('odom', 'base_link', Tp)], t_j))
+        publish_odometry(0)
         for k in range(60):
             if k >= 12 and enough():
                 break
             t = T0 + k * NS // 10
-            x, yaw = 0.3 * k / 10, 0.05 * k / 10
-            o = odom(t, x=x, yaw=yaw)
-            pubs['odom'].publish(o)
-            Tp = np.eye(4)
-            Tp[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-            Tp[0, 3] = x
-            pub_tf.publish(tf_message([('odom', 'base_link', Tp)], t))
+            publish_odometry(k + 1)
             if k >= 2:
                 pubs['info'].publish(info(t - NS // 50))
                 pubs['image'].publish(image(t - NS // 50))
