@@ -32,7 +32,10 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
     switches = json.loads(meta.get('switches', '{}'))
     cfg = get_preset(meta['preset'], **{k: bool(v) for k, v in switches.items()
                                         if k in SWITCHES})
-    data = json.loads(meta.get('data', '{}'))
+    try:
+        data = json.loads(meta.get('data', '{}'))
+    except (TypeError, ValueError):
+        data = None
     sweeps = data.get('sweeps', cfg.data.sweeps) if isinstance(data, dict) else None
     if type(sweeps) is not int or sweeps < 0:
         raise CheckpointError(f'{source}: metadata "data" must hold a non-negative integer '

@@ -197,5 +197,24 @@ def test_sweeps_and_yaw_ablation_flags_reach_the_config_and_the_checkpoint():
     assert deploy.config_from_metadata(meta).data.sweeps == 3
     old = {k: v for k, v in meta.items() if k != 'data'}      # files written before the key
     assert deploy.config_from_metadata(old).data.sweeps == preset.data.sweeps
-    with pytest.raises(CheckpointError, match='sweeps'):
-        deploy.config_from_metadata(dict(meta, data='{"sweeps": -2}'), 'f.pt')
+    for bad in ('{"sweeps": -2}', '{"sweeps": 1.5}', 'not json', '[3]'):
+        with pytest.raises(CheckpointError, match='f.pt: metadata "data"'):
+            deploy.config_from_metadata(dict(meta, data=bad), 'f.pt')
+
+
+def test_resume_keeps_the_runs_sweeps_and_yaw_classes(root, tmp_path, capsys,
+                                                      tiny_preset):  # noqa: F811
+    work = tmp_path / 'w'
+    common = ('--max-iters', '2', '--batch-size', '1', '--no-catb')
+    assert cli.main(_argv(root, work, *common, '--stop-after', '1', '--sweeps', '0',
+                          '--no-yaw-canonical')) == 0
+    mid = read_torch(str(work / 'latest.pt'))
+    assert json.loads(mid['meta']['data']) == {'sweeps': 0} and mid['yaw_period_pi'] == []
+    assert cli.main(_argv(root, work, *common, '--sweeps', '2', '--resume',
+                          str(work / 'latest.pt'))) != 0
+    assert 'trained with 0 sweeps' in capsys.readouterr().err
+    # resumed without the flags: the run's settings come from its checkpoint
+    assert cli.main(_argv(root, work, *common, '--resume', str(work / 'latest.pt'))) == 0
+    end = read_torch(str(work / 'latest.pt'))
+    assert end['iter'] == 2
+    assert json.loads(end['meta']['data']) == {'sweeps': 0} and end['yaw_period_pi'] == []

@@ -7,7 +7,7 @@ Example (lunar-lite on a ``scafusion bag2nus`` dataroot)::
 
 Outputs in ``--work-dir``: ``latest.pt`` (after every epoch, every ``--ckpt-interval``
 iterations and at the end) and ``epoch_N.pt``, each ``{'model', 'optimizer', 'scheduler',
-'scaler', 'epoch', 'iter', 'rng', 'meta', 'train_cfg'}`` (``meta`` =
+'scaler', 'epoch', 'iter', 'rng', 'meta', 'train_cfg', 'yaw_period_pi'}`` (``meta`` =
 :func:`scafusion_core.deploy.config_metadata`, so ``scafusion export`` / ``scafusion eval
 --checkpoint`` rebuild the model); ``log.jsonl`` (one line per iteration: every loss by name,
 ``loss/<branch>/<name>``, ``loss`` = their sum, the statistics as ``stat/<branch>/<name>``,
@@ -60,7 +60,7 @@ from scafusion_core import config as config_mod
 from scafusion_core.allocator import retain_freed_memory
 from scafusion_core.data.benchmark import BENCHMARK_SPLIT
 from scafusion_core.data.collate import collate
-from scafusion_core.deploy import config_metadata, SWITCHES
+from scafusion_core.deploy import config_from_metadata, config_metadata, SWITCHES
 from scafusion_core.model import SCAFusion
 from scafusion_core.models.losses import TrainingOutput
 from scafusion_core.models.mona import LINEAR_INITS
@@ -339,7 +339,14 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                                       f'{resume.get("meta", {}).get("preset")!r}')
     if resume is not None:
         switches = json.loads(resume['meta']['switches'])
+        # the data settings of the run (sweeps, yaw classes) come from the checkpoint
+        sweeps = config_from_metadata(resume['meta'], args.resume).data.sweeps
+        if args.sweeps is not None and args.sweeps != sweeps:
+            raise ValueError(f'--sweeps {args.sweeps}: {args.resume} was trained with '
+                             f'{sweeps} sweeps')
+        yaw = tuple(resume.get('yaw_period_pi', cfg.data.yaw_period_pi))
         cfg = config_mod.get_preset(cfg.name, **{k: switches[k] for k in SWITCHES})
+        cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps, yaw_period_pi=yaw)
         cfg.train = tcfg
 
     dataset = build_dataset(cfg, args.dataroot, args.version, args.split, train=True,
@@ -414,7 +421,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         return {'model': model.state_dict(), 'optimizer': optimizer.state_dict(),
                 'scheduler': scheduler.state_dict(), 'scaler': scaler.state_dict(),
                 'epoch': epoch_done, 'iter': it, 'rng': rng, 'meta': config_metadata(cfg),
-                'train_cfg': train_cfg}
+                'train_cfg': train_cfg, 'yaw_period_pi': list(cfg.data.yaw_period_pi)}
 
     def checkpoint(names):
         s = state(it // ipe)
