@@ -25,17 +25,12 @@ import numpy as np
 
 from scafusion_core.data import geometry as geo
 from scafusion_core.data.nuscenes import NuScenesDataset
+from scafusion_core.sim.record import points_in_box
 
 
 def points_in_grown_box(pts, center, lwh, yaw, margin):
     """Count the points ``(P, 3)`` inside a yawed box grown by ``margin`` on every side."""
-    d = pts - center
-    c, s = np.cos(yaw), np.sin(yaw)
-    lx = c * d[:, 0] + s * d[:, 1]
-    ly = -s * d[:, 0] + c * d[:, 1]
-    half = np.asarray(lwh) / 2 + margin
-    return int(((np.abs(lx) <= half[0]) & (np.abs(ly) <= half[1])
-                & (np.abs(d[:, 2]) <= half[2])).sum())
+    return int(points_in_box(pts, center, np.asarray(lwh, float) + 2 * margin, yaw).sum())
 
 
 def rescore_by_points(results, ds, classes, margin, factor):

@@ -338,15 +338,13 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         raise ckpt_io.CheckpointError(f'{args.resume} was trained with preset '
                                       f'{resume.get("meta", {}).get("preset")!r}')
     if resume is not None:
-        switches = json.loads(resume['meta']['switches'])
-        # the data settings of the run (sweeps, yaw classes) come from the checkpoint
-        sweeps = config_from_metadata(resume['meta'], args.resume).data.sweeps
-        if args.sweeps is not None and args.sweeps != sweeps:
-            raise ValueError(f'--sweeps {args.sweeps}: {args.resume} was trained with '
-                             f'{sweeps} sweeps')
+        # switches and sweeps from the checkpoint's metadata, the yaw classes from its key
         yaw = tuple(resume.get('yaw_period_pi', cfg.data.yaw_period_pi))
-        cfg = config_mod.get_preset(cfg.name, **{k: switches[k] for k in SWITCHES})
-        cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps, yaw_period_pi=yaw)
+        cfg = config_from_metadata(resume['meta'], args.resume)
+        if args.sweeps is not None and args.sweeps != cfg.data.sweeps:
+            raise ValueError(f'--sweeps {args.sweeps}: {args.resume} was trained with '
+                             f'{cfg.data.sweeps} sweeps')
+        cfg.data = dataclasses.replace(cfg.data, yaw_period_pi=yaw)
         cfg.train = tcfg
 
     dataset = build_dataset(cfg, args.dataroot, args.version, args.split, train=True,
