@@ -12,6 +12,8 @@ VERBS = {
     'sim': ('scafusion_core.sim.cli', 'record a procedural lunar scene as a rosbag2'),
     'params': ('scafusion_core.tools.params', 'per-module parameter table of a preset'),
     'export': ('scafusion_core.tools.export', 'write a deploy checkpoint (safetensors)'),
+    'refine': ('scafusion_core.tools.refine',
+               'fit the point score refiner of a trained detector (second stage)'),
     'bag2nus': ('scafusion_ros.bag2nus', 'convert bags to a nuScenes-format dataset'),
     'eval': ('scafusion_core.eval.cli', 'nuScenes-style evaluation of detections'),
     'node': ('scafusion_ros.node', 'run the ROS 2 detector node'),

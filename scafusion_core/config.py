@@ -20,13 +20,14 @@ Deviations from the paper, with reasons:
 """
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from scafusion_core.models.attention import SCAConfig
 from scafusion_core.models.backbone import SwinConfig
 from scafusion_core.models.bev_backbone import SECONDConfig, SECONDFPNConfig
 from scafusion_core.models.fuser import ConvFuserConfig
+from scafusion_core.models.heads.point_refine import PointRefineConfig
 from scafusion_core.models.heads.transfusion import TransFusionHeadConfig
 from scafusion_core.models.lidar_encoder import SparseEncoderConfig
 from scafusion_core.models.neck import GeneralizedLSSFPNConfig
@@ -159,6 +160,9 @@ class SCAFusionConfig:
     cam: CAMConfig = field(default_factory=CAMConfig)
     catb: CATBConfig = field(default_factory=CATBConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    # Second-stage point score refinement (models/heads/point_refine.py). No preset sets it:
+    # it is fitted after training (``scafusion refine``) and comes with the deploy file.
+    point_refine: Optional[PointRefineConfig] = None
 
     def __post_init__(self):
         self.backbone = dataclasses.replace(self.backbone, mona=self.use_mona)

@@ -8,6 +8,7 @@ from scafusion_core.checkpoint import (CheckpointError, deploy_state_dict, load_
                                        read_safetensors, read_torch, save_safetensors)
 from scafusion_core.config import get_preset, SCAFusionConfig
 from scafusion_core.model import SCAFusion
+from scafusion_core.models.heads.point_refine import PointRefineConfig
 
 SWITCHES = ('use_mona', 'use_cam', 'use_catb', 'use_sca')
 
@@ -16,13 +17,32 @@ def config_metadata(cfg: SCAFusionConfig) -> dict:
     """Metadata that rebuilds ``cfg``: the preset name, the four switches and the sweeps.
 
     ``data`` holds the input settings that change what the model reads (the number of past
-    LiDAR sweeps); a file without it (written before) takes the preset's.
+    LiDAR sweeps); a file without it (written before) takes the preset's. ``point_refine``
+    (only when the model has the second stage) holds its :class:`PointRefineConfig`.
     """
-    return {'preset': cfg.name,
+    meta = {'preset': cfg.name,
             'switches': json.dumps({k: bool(getattr(cfg, k)) for k in SWITCHES}),
             'class_names': json.dumps(list(cfg.class_names)),
             'data': json.dumps({'sweeps': int(cfg.data.sweeps)}),
             'format': 'scafusion-deploy-1'}
+    if cfg.point_refine is not None:
+        meta['point_refine'] = json.dumps(dataclasses.asdict(cfg.point_refine))
+    return meta
+
+
+def point_refine_from_metadata(text, source: str) -> PointRefineConfig:
+    """Parse the ``point_refine`` metadata; a malformed entry raises a CheckpointError."""
+    try:
+        raw = json.loads(text)
+        fields = {f.name for f in dataclasses.fields(PointRefineConfig)}
+        if not isinstance(raw, dict) or set(raw) - fields:
+            raise ValueError(f'unknown keys {sorted(set(raw) - fields)}'
+                             if isinstance(raw, dict) else 'not an object')
+        return PointRefineConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in raw.items()})
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f'{source}: malformed "point_refine" metadata ({exc}): '
+                              f'{text!r}') from exc
 
 
 def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionConfig:
@@ -41,6 +61,12 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
         raise CheckpointError(f'{source}: metadata "data" must hold a non-negative integer '
                               f'"sweeps", got {meta.get("data")!r}')
     cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps)
+    if meta.get('point_refine'):
+        cfg.point_refine = point_refine_from_metadata(meta['point_refine'], source)
+        unknown = [c for c in cfg.point_refine.classes if c not in cfg.class_names]
+        if unknown:
+            raise CheckpointError(f'{source}: "point_refine" rescores {unknown}, which are not '
+                                  f'classes of preset {cfg.name} {list(cfg.class_names)}')
     return cfg
 
 

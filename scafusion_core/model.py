@@ -5,6 +5,7 @@
     images --Swin-T(+Mona)--> GeneralizedLSSFPN --DepthLSS (+LiDAR depth)--> camera BEV --+
     points --voxelize--> SparseEncoder -----------------------------------> LiDAR BEV ---+
         ConvFuser --> SCA --> SECOND --> SECONDFPN --> TransFusionHead --> 3D boxes
+        (optional) PointScoreRefiner: rescore the boxes from the raw points around them
 
 Training-only parts (the Contrastive Alignment Module on the LSS input and the Camera Auxiliary
 Training Branch on the camera BEV) live in :mod:`scafusion_core.training_only` and are held in
@@ -22,6 +23,7 @@ from scafusion_core.models.attention import SectionAwareCoordAttention
 from scafusion_core.models.backbone import SwinTransformer
 from scafusion_core.models.bev_backbone import SECOND, SECONDFPN
 from scafusion_core.models.fuser import ConvFuser
+from scafusion_core.models.heads.point_refine import PointScoreRefiner
 from scafusion_core.models.heads.transfusion import TransFusionHead
 from scafusion_core.models.lidar_encoder import SparseEncoder
 from scafusion_core.models.neck import GeneralizedLSSFPN
@@ -54,6 +56,10 @@ class SCAFusion(nn.Module):
         self.bev_backbone = SECOND(cfg.second)
         self.bev_neck = SECONDFPN(cfg.second_fpn)
         self.head = TransFusionHead(cfg.head)
+        # second stage, fitted after the detector (``scafusion refine``); eval only
+        self.point_refiner: Optional[PointScoreRefiner] = None
+        if cfg.point_refine is not None:
+            self.point_refiner = PointScoreRefiner(cfg.point_refine, cfg.class_names)
         # training only (never part of a deploy checkpoint)
         self.training_branches: Optional[TrainingBranches] = None
         if build_training_branches and (cfg.use_cam or cfg.use_catb):
@@ -134,7 +140,14 @@ class SCAFusion(nn.Module):
                 losses.update(self.training_branches(
                     intermediates, cam_bev, batch['gt_boxes'], batch['gt_labels']))
             return losses
-        return self.to_detections(self.head.get_bboxes(preds), batch)
+        return self.decode(preds, batch)
+
+    def decode(self, preds, batch: Dict) -> List[Detections]:
+        """Head output -> boxes (refined scores if the model has a point refiner)."""
+        decoded = self.head.get_bboxes(preds)
+        if self.point_refiner is not None:
+            decoded = self.point_refiner(batch['points'], decoded)
+        return self.to_detections(decoded, batch)
 
     def to_detections(self, decoded, batch: Dict) -> List[Detections]:
         """Head output (bottom-centre boxes) -> :class:`Detections` (gravity centre)."""

@@ -187,7 +187,7 @@ class OnnxRuntimeDetector:
     def __call__(self, batch: Dict) -> List:
         preds = self.raw_outputs(batch)
         with torch.inference_mode():
-            return self.model.to_detections(self.model.head.get_bboxes(preds), batch)
+            return self.model.decode(preds, batch)
 
     def eval(self) -> 'OnnxRuntimeDetector':
         """Return self: the detector is always in inference mode."""

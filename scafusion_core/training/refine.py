@@ -1,0 +1,205 @@
+"""Fit the point score refiner (:mod:`scafusion_core.models.heads.point_refine`).
+
+The engine of ``scafusion refine``. After the detector is trained it stays frozen; this
+runs it over a training split, computes the point features of every proposal of the
+refined classes, labels each proposal by greedy matching (by head score, as the devkit) to
+the GT boxes within ``match_distance`` metres (BEV centre distance; GT without a LiDAR
+point are already dropped by the reader, as in training), fits one MLP per class with
+binary cross-entropy and writes a deploy file holding the detector and the refiner.
+"""
+import dataclasses
+from typing import Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from scafusion_core.checkpoint import CheckpointError, load_into, read_safetensors, read_torch
+from scafusion_core.config import SCAFusionConfig
+from scafusion_core.data.collate import collate
+from scafusion_core.deploy import config_from_metadata, export_deploy
+from scafusion_core.model import SCAFusion
+from scafusion_core.models.heads.point_refine import (PointRefineConfig, PointScoreRefiner,
+                                                      box_point_features)
+from scafusion_core.progress import Progress
+
+
+@dataclasses.dataclass
+class RefineFitConfig:
+    """How the refiner is fitted."""
+
+    match_distance: float = 1.0   # metres, BEV centre distance to a GT of the class
+    epochs: int = 100
+    batch_size: int = 4096
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+
+
+def read_detector(path: str) -> Tuple[SCAFusion, dict]:
+    """Load a deploy (``.safetensors``) or training (``.pt``) checkpoint, unprepared, eval.
+
+    Returns the model (no training branches; any point refiner the file has is dropped) and
+    the file's metadata.
+    """
+    if path.endswith('.safetensors'):
+        state, meta = read_safetensors(path)
+    else:
+        ckpt = read_torch(path)
+        if not isinstance(ckpt, dict) or 'model' not in ckpt or 'meta' not in ckpt:
+            raise CheckpointError(f'{path}: expected a SCAFusion training checkpoint with '
+                                  '"model" and "meta" entries')
+        state, meta = ckpt['model'], ckpt['meta']
+    cfg = config_from_metadata(meta, path)
+    cfg.point_refine = None
+    state = {k: v for k, v in state.items()
+             if not k.startswith(('training_branches.', 'point_refiner.'))}
+    model = SCAFusion(cfg, build_training_branches=False)
+    load_into(model, state, strict=True, source=path)
+    return model.eval().requires_grad_(False), meta
+
+
+def match_labels(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray,
+                 distance: float) -> np.ndarray:
+    """Greedy devkit-style matching: 1 for a box matched to a free GT within ``distance``.
+
+    Args:
+        boxes: ``(N, >=2)`` predicted centres (BEV x, y first).
+        scores: ``(N,)``; higher scores match first.
+        gt: ``(M, >=2)`` GT centres of the same class.
+        distance: largest BEV centre distance (m) of a match.
+    """
+    labels = np.zeros(len(boxes), np.float32)
+    taken = np.zeros(len(gt), bool)
+    for i in np.argsort(-scores, kind='stable'):
+        if taken.all():
+            break
+        d = np.hypot(gt[:, 0] - boxes[i, 0], gt[:, 1] - boxes[i, 1])
+        d[taken] = np.inf
+        j = int(np.argmin(d))
+        if d[j] < distance:
+            taken[j] = True
+            labels[i] = 1.0
+    return labels
+
+
+def collect_proposals(model: SCAFusion, dataset, cfg: PointRefineConfig,
+                      match_distance: float, progress: bool = True
+                      ) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
+    """Run ``model`` over ``dataset``; return ``{class: (features, labels)}``.
+
+    ``model`` must have no point refiner (its head scores are the features' first column).
+
+    ``features`` is ``(N, cfg.num_features)``, ``labels`` ``(N,)`` in {0, 1}.
+    """
+    if model.point_refiner is not None:
+        raise ValueError('collect_proposals needs the detector without its point refiner')
+    names = list(model.cfg.class_names)
+    out: Dict[str, Tuple[List[np.ndarray], List[np.ndarray]]] = {c: ([], []) for c in
+                                                                 cfg.classes}
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False,
+                                         collate_fn=collate)
+    bar = Progress(len(dataset), 'proposals', progress)
+    with torch.inference_mode():
+        for batch in loader:
+            for det, pts, gt_boxes, gt_labels in zip(model(batch), batch['points'],
+                                                     batch['gt_boxes'], batch['gt_labels']):
+                boxes = torch.from_numpy(det.boxes[:, :7].copy())
+                boxes[:, 2] -= boxes[:, 5] * 0.5          # gravity -> bottom centre
+                scores = torch.from_numpy(det.scores)
+                labels = torch.from_numpy(det.labels)
+                for cls in cfg.classes:
+                    k = names.index(cls)
+                    sel = labels == k
+                    if not bool(sel.any()):
+                        continue
+                    feats = box_point_features(pts, boxes[sel], scores[sel], cfg)
+                    gt = gt_boxes[gt_labels == k].numpy()
+                    out[cls][0].append(feats.numpy())
+                    out[cls][1].append(match_labels(boxes[sel].numpy(), scores[sel].numpy(),
+                                                    gt, match_distance))
+            bar.update(1)
+    bar.close()
+    return {c: (np.concatenate(f) if f else np.zeros((0, cfg.num_features), np.float32),
+                np.concatenate(y) if y else np.zeros(0, np.float32))
+            for c, (f, y) in out.items()}
+
+
+def fit_score_mlp(mlp: nn.Module, feats: np.ndarray, labels: np.ndarray,
+                  fit: RefineFitConfig) -> float:
+    """Fit one :class:`ScoreMLP` in place (standardisation, then BCE); return the last loss."""
+    if len(feats) == 0 or labels.min() == labels.max():
+        raise ValueError(f'cannot fit a score refiner on {len(feats)} proposals with '
+                         f'{int(labels.sum())} positives: it needs both matched and '
+                         'unmatched proposals')
+    gen = torch.Generator().manual_seed(fit.seed)
+    x = torch.as_tensor(feats, dtype=torch.float32)
+    y = torch.as_tensor(labels, dtype=torch.float32)
+    mlp.feature_mean.copy_(x.mean(0))
+    mlp.feature_std.copy_(x.std(0).clamp(min=1e-6) if len(x) > 1 else torch.ones(x.shape[1]))
+    with torch.random.fork_rng():
+        torch.manual_seed(fit.seed)
+        for layer in mlp.mlp:
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+    mlp.train().requires_grad_(True)
+    opt = torch.optim.Adam(mlp.parameters(), lr=fit.lr, weight_decay=fit.weight_decay)
+    loss = torch.zeros(())
+    for _ in range(fit.epochs):
+        perm = torch.randperm(len(x), generator=gen)
+        for i in range(0, len(x), fit.batch_size):
+            idx = perm[i:i + fit.batch_size]
+            loss = nn.functional.binary_cross_entropy_with_logits(mlp(x[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    mlp.eval().requires_grad_(False)
+    return float(loss.detach())
+
+
+def fit_refiner(model_cfg: SCAFusionConfig, data: Dict[str, Tuple[np.ndarray, np.ndarray]],
+                cfg: PointRefineConfig, fit: RefineFitConfig,
+                log: Callable[[str], None] = print) -> PointScoreRefiner:
+    """Return a :class:`PointScoreRefiner` fitted on ``data`` (from :func:`collect_proposals`)."""
+    refiner = PointScoreRefiner(cfg, model_cfg.class_names)
+    for cls, ensemble in zip(cfg.classes, refiner.score_mlps):
+        feats, labels = data[cls]
+        losses = [fit_score_mlp(mlp, feats, labels,
+                                dataclasses.replace(fit, seed=fit.seed + i))
+                  for i, mlp in enumerate(ensemble.members)]
+        log(f'refiner {cls}: {len(labels)} proposals, {int(labels.sum())} matched, final BCE '
+            + ' / '.join(f'{v:.4f}' for v in losses))
+    return refiner
+
+
+def refine_checkpoint(checkpoint: str, dataset_fn: Callable[[SCAFusionConfig], object],
+                      out: str, cfg: PointRefineConfig, fit: RefineFitConfig,
+                      half: Optional[bool] = None, provenance: str = '',
+                      log: Callable[[str], None] = print, progress: bool = True) -> dict:
+    """Fit a refiner for ``checkpoint`` on ``dataset_fn(model.cfg)`` and write ``out``.
+
+    ``half``: store float16 (default: as the input file was stored). Returns a summary dict.
+    """
+    model, meta = read_detector(checkpoint)
+    dataset = dataset_fn(model.cfg)
+    if len(dataset) == 0:
+        raise ValueError('scafusion refine: the split has no samples')
+    fast, _ = read_detector(checkpoint)
+    fast.prepare_for_inference()
+    data = collect_proposals(fast, dataset, cfg, fit.match_distance, progress=progress)
+    refiner = fit_refiner(model.cfg, data, cfg, fit, log=log)
+    model.cfg.point_refine = cfg
+    model.point_refiner = refiner
+    if half is None:
+        half = meta.get('stored_dtype') == 'float16'
+    summary = {'samples': len(dataset),
+               **{f'{c}_proposals': int(len(data[c][1])) for c in cfg.classes},
+               **{f'{c}_matched': int(data[c][1].sum()) for c in cfg.classes}}
+    extra = {'point_refine_fit': f'{provenance} {summary}'.strip()}
+    for key in ('precise_bn',):
+        if key in meta:
+            extra[key] = meta[key]
+    n = export_deploy(model, out, half=half, extra_metadata=extra)
+    log(f'wrote {out}: {n} tensors (detector of {checkpoint} + point refiner for '
+        f'{list(cfg.classes)})')
+    return summary
