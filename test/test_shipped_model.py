@@ -14,12 +14,12 @@ from scafusion_core.data.benchmark import BENCHMARK_SEEDS
 pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
-#: The shipped model measured 0.560 on exactly these two scenes (the three before it 0.542,
-#: 0.555 and 0.529), and 0.665 on the 24-scene benchmark of the model card
-#: (scafusion_core/weights/MODEL_CARD.md).
+#: The shipped model (stage 5 + point refiner) measured 0.600 on exactly these two scenes
+#: (the stage-5 detector alone 0.560; the models before it 0.542, 0.555 and 0.529), and 0.721
+#: on the 24-scene benchmark of the model card (scafusion_core/weights/MODEL_CARD.md).
 #: Two 4 s scenes are 16 key frames, so the floor leaves about 0.1 for noise: a model that
-#: lost a fifth of its mAP fails here.
-MAP_FLOOR = 0.45
+#: lost a sixth of its mAP fails here.
+MAP_FLOOR = 0.50
 
 
 def test_shipped_checkpoint_exists_and_is_deployable():
