@@ -29,6 +29,8 @@ def test_shipped_checkpoint_exists_and_is_deployable():
     model = load_model(path)
     assert model.cfg.name == 'lunar-lite'
     assert model.training_branches is None
+    assert model.point_refiner is not None, 'the shipped file lost its point score refiner'
+    assert model.cfg.point_refine.classes == ('meteor',)
     assert not any(p.requires_grad for p in model.parameters())
 
 
