@@ -92,12 +92,10 @@ def export_deploy(model: SCAFusion, path: str, extra_metadata: Optional[dict] = 
     return len(state)
 
 
-def load_deploy(path: str, device: str = 'cpu', prepare: bool = True) -> SCAFusion:
-    """Load a deploy checkpoint (safetensors) or a training checkpoint (``.pt``) for inference.
+def read_deploy_state(path: str):
+    """Return ``(state, metadata)`` of a deploy (``.safetensors``) or training (``.pt``) file.
 
-    The returned model is in eval mode, has ``requires_grad=False`` everywhere and builds no
-    training-only module. With ``prepare`` (default) it is also turned into the lean deploy
-    graph (:meth:`SCAFusion.prepare_for_inference`: BatchNorms folded).
+    Training-only tensors (CAM, CATB) are left out of ``state``.
     """
     if path.endswith('.safetensors'):
         state, meta = read_safetensors(path)
@@ -106,9 +104,18 @@ def load_deploy(path: str, device: str = 'cpu', prepare: bool = True) -> SCAFusi
         if not isinstance(ckpt, dict) or 'model' not in ckpt or 'meta' not in ckpt:
             raise CheckpointError(f'{path}: expected a SCAFusion training checkpoint with '
                                   '"model" and "meta" entries')
-        meta = ckpt['meta']
-        state = {k: v for k, v in ckpt['model'].items()
-                 if not k.startswith('training_branches.')}
+        state, meta = ckpt['model'], ckpt['meta']
+    return {k: v for k, v in state.items() if not k.startswith('training_branches.')}, meta
+
+
+def load_deploy(path: str, device: str = 'cpu', prepare: bool = True) -> SCAFusion:
+    """Load a deploy checkpoint (safetensors) or a training checkpoint (``.pt``) for inference.
+
+    The returned model is in eval mode, has ``requires_grad=False`` everywhere and builds no
+    training-only module. With ``prepare`` (default) it is also turned into the lean deploy
+    graph (:meth:`SCAFusion.prepare_for_inference`: BatchNorms folded).
+    """
+    state, meta = read_deploy_state(path)
     cfg = config_from_metadata(meta, path)
     model = SCAFusion(cfg, build_training_branches=False)
     load_into(model, state, strict=True, source=path)

@@ -14,10 +14,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from scafusion_core.checkpoint import CheckpointError, load_into, read_safetensors, read_torch
+from scafusion_core.checkpoint import load_into
 from scafusion_core.config import SCAFusionConfig
 from scafusion_core.data.collate import collate
-from scafusion_core.deploy import config_from_metadata, export_deploy
+from scafusion_core.deploy import config_from_metadata, export_deploy, read_deploy_state
 from scafusion_core.model import SCAFusion
 from scafusion_core.models.heads.point_refine import (PointRefineConfig, PointScoreRefiner,
                                                       box_point_features)
@@ -42,18 +42,10 @@ def read_detector(path: str) -> Tuple[SCAFusion, dict]:
     Returns the model (no training branches; any point refiner the file has is dropped) and
     the file's metadata.
     """
-    if path.endswith('.safetensors'):
-        state, meta = read_safetensors(path)
-    else:
-        ckpt = read_torch(path)
-        if not isinstance(ckpt, dict) or 'model' not in ckpt or 'meta' not in ckpt:
-            raise CheckpointError(f'{path}: expected a SCAFusion training checkpoint with '
-                                  '"model" and "meta" entries')
-        state, meta = ckpt['model'], ckpt['meta']
+    state, meta = read_deploy_state(path)
     cfg = config_from_metadata(meta, path)
     cfg.point_refine = None
-    state = {k: v for k, v in state.items()
-             if not k.startswith(('training_branches.', 'point_refiner.'))}
+    state = {k: v for k, v in state.items() if not k.startswith('point_refiner.')}
     model = SCAFusion(cfg, build_training_branches=False)
     load_into(model, state, strict=True, source=path)
     return model.eval().requires_grad_(False), meta
