@@ -24,10 +24,10 @@ scafusion_node:
     checkpoint: ''                  # '' = shipped scafusion_core/weights/lunar_lite.safetensors
     preset: ''                      # '' = the checkpoint's preset (lunar-lite)
     device: cpu                     # cpu | cuda
-    score_threshold:                # chosen on the validation scenes (seeds 5001-5004,
-      default: 0.3                  # docs/detection_quality.md): meteor = the highest that
-      meteor: 0.2                   # keeps the previous node's hazard recall (refined
-      platform: 0.1                 # scores); platform = its best-F1 point (0.072)
+    score_threshold:                # the shipped model's best-F1 points on the validation
+      default: 0.3                  # scenes (seeds 5001-5004) on a 0.1 grid: meteor 0.315
+      meteor: 0.3                   # (refined scores), platform 0.072
+      platform: 0.1                 # (docs/detection_quality.md)
     max_camera_lidar_delay: 0.12    # s; older camera frames are masked (output degraded)
     sweeps: -1                      # past sweeps merged; -1 = the preset's (lunar-lite: 1)
     max_sweep_age: 1.0              # s

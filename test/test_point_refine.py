@@ -9,9 +9,9 @@ import torch
 from scafusion_core.checkpoint import CheckpointError
 from scafusion_core.config import get_preset
 from scafusion_core.deploy import config_from_metadata, config_metadata, load_deploy
-from scafusion_core.models.heads.point_refine import (PointRefineConfig, PointScoreRefiner,
-                                                      box_point_features)
-from scafusion_core.training.refine import (fit_score_mlp, match_labels, refine_checkpoint,
+from scafusion_core.models.heads.point_refine import (box_point_features, box_point_inputs,
+                                                      PointRefineConfig, PointScoreRefiner)
+from scafusion_core.training.refine import (fit_score_net, match_labels, refine_checkpoint,
                                             RefineFitConfig)
 
 CFG = PointRefineConfig()
@@ -80,20 +80,49 @@ def test_match_labels_greedy_by_score():
     assert match_labels(boxes, scores, gt[:0], 1.0).tolist() == [0, 0, 0, 0]
 
 
+def test_neighbours_are_the_nearest_points_in_the_box_frame():
+    flat = ground(10, 0)
+    rock = np.array([[10.02, 0.0, 0.2, 30.0, 0.0]], np.float32)
+    pts = torch.from_numpy(np.concatenate([flat, rock]))
+    box = BOX.clone()
+    box[0, 6] = np.pi / 2                       # turned: box-frame x is world y
+    feats, nb = box_point_inputs(pts, box, torch.tensor([0.3]), CFG)
+    assert nb.shape == (1, CFG.max_points, CFG.point_channels + 1)
+    assert torch.equal(feats, box_point_features(pts, box, torch.tensor([0.3]), CFG))
+    assert int(nb[0, :, -1].sum()) == CFG.max_points          # plenty of ground around
+    first = nb[0, 0]                                           # the nearest: the centre point
+    assert first[0] == pytest.approx(0.0, abs=1e-5) and first[1] == pytest.approx(0.0, abs=1e-5)
+    second = nb[0, 1]                                          # the rock, 2 cm along world x
+    assert second[0] == pytest.approx(0.0, abs=1e-5)
+    assert second[1] == pytest.approx(-0.02, abs=1e-5)         # world +x is box-frame -y
+    assert second[2] == pytest.approx(0.2, abs=0.02)           # height over the ground
+    assert second[3] == pytest.approx(np.log1p(30.0), abs=1e-4) and second[4] == 1
+    dist = torch.hypot(nb[0, :, 0], nb[0, :, 1])
+    assert bool((dist[1:] >= dist[:-1] - 1e-6).all()), 'nearest first'
+    # few points: padded with mask 0
+    sparse = torch.from_numpy(np.concatenate([flat[::400], rock]))
+    _, nb = box_point_inputs(sparse, box, torch.tensor([0.3]), CFG)
+    assert 0 < int(nb[0, :, -1].sum()) < CFG.max_points
+    assert float(nb[0, nb[0, :, -1] == 0].abs().sum()) == 0
+
+
 def test_fit_separates_hits_from_misses():
     rng = np.random.default_rng(0)
     n = 2000
     y = (rng.random(n) < 0.3).astype(np.float32)
     x = rng.normal(size=(n, CFG.num_features)).astype(np.float32)
-    x[:, 5] += 2.5 * y                       # one informative column
+    nb = np.zeros((n, CFG.max_points, CFG.point_channels + 1), np.float32)
+    nb[:, :8, :-1] = rng.normal(size=(n, 8, CFG.point_channels))
+    nb[:, :8, -1] = 1
+    nb[:, 0, 2] += 2.0 * y                   # one informative point channel (height)
     refiner = PointScoreRefiner(CFG, ('meteor', 'platform'))
-    mlp = refiner.score_mlps[0].members[0]
-    fit_score_mlp(mlp, x, y, RefineFitConfig(epochs=30, batch_size=256))
+    net = refiner.score_mlps[0].members[0]
+    fit_score_net(net, x, nb, y, RefineFitConfig(epochs=20, batch_size=128))
     with torch.no_grad():
-        p = torch.sigmoid(mlp(torch.from_numpy(x))).numpy()
+        p = torch.sigmoid(net(torch.from_numpy(x), torch.from_numpy(nb))).numpy()
     assert p[y == 1].mean() > p[y == 0].mean() + 0.4
     with pytest.raises(ValueError, match='positives'):
-        fit_score_mlp(mlp, x, np.zeros(n, np.float32), RefineFitConfig(epochs=1))
+        fit_score_net(net, x, nb, np.zeros(n, np.float32), RefineFitConfig(epochs=1))
 
 
 def test_refiner_rescores_only_its_classes():
@@ -145,7 +174,7 @@ def test_refine_checkpoint_end_to_end(dataroot, tmp_path):
     summary = refine_checkpoint(
         src, lambda cfg: build_dataset(cfg, dataroot, 'v1.0-lunar'), out,
         PointRefineConfig(classes=('platform',)),
-        RefineFitConfig(match_distance=50.0, epochs=3), log=logs.append, progress=False)
+        RefineFitConfig(match_distance=50.0, epochs=2), log=logs.append, progress=False)
     assert summary['samples'] == 3 and 0 < summary['platform_matched'] <= 3
     assert summary['platform_proposals'] > summary['platform_matched']
     base, refined = load_deploy(src), load_deploy(out)
@@ -164,7 +193,7 @@ def test_refine_checkpoint_end_to_end(dataroot, tmp_path):
     again = str(tmp_path / 'again.safetensors')
     refine_checkpoint(out, lambda cfg: build_dataset(cfg, dataroot, 'v1.0-lunar'), again,
                       PointRefineConfig(classes=('platform',)),
-                      RefineFitConfig(match_distance=50.0, epochs=3), log=logs.append,
+                      RefineFitConfig(match_distance=50.0, epochs=2), log=logs.append,
                       progress=False)
     assert load_deploy(again).point_refiner is not None
 

@@ -15,8 +15,9 @@ pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
 #: The shipped model (stage 5 + point refiner) measured 0.600 on exactly these two scenes
-#: (the stage-5 detector alone 0.560; the models before it 0.542, 0.555 and 0.529), and 0.721
-#: on the 24-scene benchmark of the model card (scafusion_core/weights/MODEL_CARD.md).
+#: (the refiner without its point encoder also 0.600; the stage-5 detector alone 0.560; the
+#: models before it 0.542, 0.555 and 0.529), and 0.738 on the 24-scene benchmark of the model
+#: card (scafusion_core/weights/MODEL_CARD.md).
 #: Two 4 s scenes are 16 key frames, so the floor leaves about 0.1 for noise: a model that
 #: lost a sixth of its mAP fails here.
 MAP_FLOOR = 0.50

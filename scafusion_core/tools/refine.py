@@ -28,7 +28,7 @@ def main(argv=None) -> int:
                     help='comma list of classes to rescore (default: meteor)')
     ap.add_argument('--match-distance', type=float, default=1.0,
                     help='BEV centre distance (m) at which a proposal counts as a hit')
-    ap.add_argument('--epochs', type=int, default=100)
+    ap.add_argument('--epochs', type=int, default=30)
     ap.add_argument('--ensemble', type=int, default=3,
                     help='MLPs per class, fitted with seeds SEED, SEED+1, ... (averaged)')
     ap.add_argument('--seed', type=int, default=0)

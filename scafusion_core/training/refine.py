@@ -8,7 +8,7 @@ point are already dropped by the reader, as in training), fits one MLP per class
 binary cross-entropy and writes a deploy file holding the detector and the refiner.
 """
 import dataclasses
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -20,7 +20,7 @@ from scafusion_core.data.collate import collate
 from scafusion_core.deploy import config_from_metadata, export_deploy, read_deploy_state
 from scafusion_core.model import SCAFusion
 from scafusion_core.models.heads.point_refine import (PointRefineConfig, PointScoreRefiner,
-                                                      box_point_features)
+                                                      box_point_inputs)
 from scafusion_core.progress import Progress
 
 
@@ -29,10 +29,10 @@ class RefineFitConfig:
     """How the refiner is fitted."""
 
     match_distance: float = 1.0   # metres, BEV centre distance to a GT of the class
-    epochs: int = 100
-    batch_size: int = 4096
-    lr: float = 3e-3
-    weight_decay: float = 1e-4
+    epochs: int = 30
+    batch_size: int = 1024
+    lr: float = 2e-3               # AdamW, one-cycle schedule to this peak
+    weight_decay: float = 1e-3
     seed: int = 0
 
 
@@ -75,20 +75,21 @@ def match_labels(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray,
     return labels
 
 
+Proposals = Dict[str, Tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
 def collect_proposals(model: SCAFusion, dataset, cfg: PointRefineConfig,
-                      match_distance: float, progress: bool = True
-                      ) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
-    """Run ``model`` over ``dataset``; return ``{class: (features, labels)}``.
+                      match_distance: float, progress: bool = True) -> Proposals:
+    """Run ``model`` over ``dataset``; return ``{class: (features, neighbours, labels)}``.
 
     ``model`` must have no point refiner (its head scores are the features' first column).
-
-    ``features`` is ``(N, cfg.num_features)``, ``labels`` ``(N,)`` in {0, 1}.
+    ``features`` is ``(N, cfg.num_features)``, ``neighbours`` ``(N, cfg.max_points, 8)``
+    (:func:`box_point_inputs`), ``labels`` ``(N,)`` in {0, 1}.
     """
     if model.point_refiner is not None:
         raise ValueError('collect_proposals needs the detector without its point refiner')
     names = list(model.cfg.class_names)
-    out: Dict[str, Tuple[List[np.ndarray], List[np.ndarray]]] = {c: ([], []) for c in
-                                                                 cfg.classes}
+    out: Dict[str, Tuple[list, list, list]] = {c: ([], [], []) for c in cfg.classes}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False,
                                          collate_fn=collate)
     bar = Progress(len(dataset), 'proposals', progress)
@@ -105,60 +106,74 @@ def collect_proposals(model: SCAFusion, dataset, cfg: PointRefineConfig,
                     sel = labels == k
                     if not bool(sel.any()):
                         continue
-                    feats = box_point_features(pts, boxes[sel], scores[sel], cfg)
+                    feats, neighbours = box_point_inputs(pts, boxes[sel], scores[sel], cfg)
                     gt = gt_boxes[gt_labels == k].numpy()
                     out[cls][0].append(feats.numpy())
-                    out[cls][1].append(match_labels(boxes[sel].numpy(), scores[sel].numpy(),
+                    out[cls][1].append(neighbours.numpy())
+                    out[cls][2].append(match_labels(boxes[sel].numpy(), scores[sel].numpy(),
                                                     gt, match_distance))
             bar.update(1)
     bar.close()
+    width = cfg.point_channels + 1
     return {c: (np.concatenate(f) if f else np.zeros((0, cfg.num_features), np.float32),
+                np.concatenate(nb) if nb else np.zeros((0, cfg.max_points, width), np.float32),
                 np.concatenate(y) if y else np.zeros(0, np.float32))
-            for c, (f, y) in out.items()}
+            for c, (f, nb, y) in out.items()}
 
 
-def fit_score_mlp(mlp: nn.Module, feats: np.ndarray, labels: np.ndarray,
-                  fit: RefineFitConfig) -> float:
-    """Fit one :class:`ScoreMLP` in place (standardisation, then BCE); return the last loss."""
+def fit_score_net(net: nn.Module, feats: np.ndarray, neighbours: np.ndarray,
+                  labels: np.ndarray, fit: RefineFitConfig) -> float:
+    """Fit one :class:`ScoreNet` in place (standardisation, then BCE); return the last loss.
+
+    AdamW with a one-cycle schedule to ``fit.lr`` over ``fit.epochs`` epochs.
+    """
     if len(feats) == 0 or labels.min() == labels.max():
         raise ValueError(f'cannot fit a score refiner on {len(feats)} proposals with '
                          f'{int(labels.sum())} positives: it needs both matched and '
                          'unmatched proposals')
     gen = torch.Generator().manual_seed(fit.seed)
     x = torch.as_tensor(feats, dtype=torch.float32)
+    nb = torch.as_tensor(neighbours, dtype=torch.float32)
     y = torch.as_tensor(labels, dtype=torch.float32)
-    mlp.feature_mean.copy_(x.mean(0))
-    mlp.feature_std.copy_(x.std(0).clamp(min=1e-6) if len(x) > 1 else torch.ones(x.shape[1]))
+    valid = nb[..., -1] > 0
+    pts = nb[..., :-1][valid] if bool(valid.any()) else nb.new_zeros((2, nb.shape[-1] - 1))
+    net.feature_mean.copy_(x.mean(0))
+    net.feature_std.copy_(x.std(0).nan_to_num(1.0).clamp(min=1e-6))
+    net.point_mean.copy_(pts.mean(0))
+    net.point_std.copy_(pts.std(0).nan_to_num(1.0).clamp(min=1e-6))
     with torch.random.fork_rng():
         torch.manual_seed(fit.seed)
-        for layer in mlp.mlp:
+        for layer in net.modules():
             if isinstance(layer, nn.Linear):
                 layer.reset_parameters()
-    mlp.train().requires_grad_(True)
-    opt = torch.optim.Adam(mlp.parameters(), lr=fit.lr, weight_decay=fit.weight_decay)
+    net.train().requires_grad_(True)
+    opt = torch.optim.AdamW(net.parameters(), lr=fit.lr, weight_decay=fit.weight_decay)
+    steps = fit.epochs * ((len(x) + fit.batch_size - 1) // fit.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, fit.lr, total_steps=steps)
     loss = torch.zeros(())
     for _ in range(fit.epochs):
         perm = torch.randperm(len(x), generator=gen)
         for i in range(0, len(x), fit.batch_size):
             idx = perm[i:i + fit.batch_size]
-            loss = nn.functional.binary_cross_entropy_with_logits(mlp(x[idx]), y[idx])
+            loss = nn.functional.binary_cross_entropy_with_logits(net(x[idx], nb[idx]), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
-    mlp.eval().requires_grad_(False)
+            sched.step()
+    net.eval().requires_grad_(False)
     return float(loss.detach())
 
 
-def fit_refiner(model_cfg: SCAFusionConfig, data: Dict[str, Tuple[np.ndarray, np.ndarray]],
+def fit_refiner(model_cfg: SCAFusionConfig, data: Proposals,
                 cfg: PointRefineConfig, fit: RefineFitConfig,
                 log: Callable[[str], None] = print) -> PointScoreRefiner:
     """Return a :class:`PointScoreRefiner` fitted on ``data`` (from :func:`collect_proposals`)."""
     refiner = PointScoreRefiner(cfg, model_cfg.class_names)
     for cls, ensemble in zip(cfg.classes, refiner.score_mlps):
-        feats, labels = data[cls]
-        losses = [fit_score_mlp(mlp, feats, labels,
+        feats, neighbours, labels = data[cls]
+        losses = [fit_score_net(net, feats, neighbours, labels,
                                 dataclasses.replace(fit, seed=fit.seed + i))
-                  for i, mlp in enumerate(ensemble.members)]
+                  for i, net in enumerate(ensemble.members)]
         log(f'refiner {cls}: {len(labels)} proposals, {int(labels.sum())} matched, final BCE '
             + ' / '.join(f'{v:.4f}' for v in losses))
     return refiner
@@ -185,8 +200,8 @@ def refine_checkpoint(checkpoint: str, dataset_fn: Callable[[SCAFusionConfig], o
     if half is None:
         half = meta.get('stored_dtype') == 'float16'
     summary = {'samples': len(dataset),
-               **{f'{c}_proposals': int(len(data[c][1])) for c in cfg.classes},
-               **{f'{c}_matched': int(data[c][1].sum()) for c in cfg.classes}}
+               **{f'{c}_proposals': int(len(data[c][2])) for c in cfg.classes},
+               **{f'{c}_matched': int(data[c][2].sum()) for c in cfg.classes}}
     extra = {'point_refine_fit': f'{provenance} {summary}'.strip()}
     for key in ('precise_bn',):
         if key in meta:

@@ -6,7 +6,7 @@ get none (``docs/detection_quality.md``). The head sees the LiDAR through a 0.8 
 it cannot tell a rock with three points on it from one beside a ring of ground points: that,
 not localisation, is what limits meteor AP. This stage looks at the raw points around each
 box, as the second stage of a two-stage detector does (PointRCNN, CenterPoint's stage two),
-but with fixed geometric features instead of a learned point encoder:
+with fixed geometric features and a small learned point encoder. The features:
 
 * ``logit(score)`` of the head;
 * key-sweep and past-sweep point counts inside the box grown by each of ``margins``;
@@ -23,8 +23,10 @@ All of them look only at the points in the box's neighbourhood (its BEV rectangl
 ``ring[1]``), found through a BEV grid (:func:`neighbourhood_pairs`), so the cost scales
 with those points, not with points x boxes.
 
-Per class, ``ensemble`` MLPs (``features -> hidden -> hidden -> 1``, fitted with different
-seeds) map them to the refined score, the mean of their ``sigmoid``; classes not in
+With them goes a learned view of the raw points: the ``max_points`` points nearest the box
+centre (box-frame x / y, height over the ground, intensity, sweep) through a shared point MLP
+and a max-pool (PointNet's). Per class, ``ensemble`` networks (fitted with different seeds)
+map features and pooled points to the refined score, the mean of their ``sigmoid``; classes not in
 ``classes`` keep the head's score, and boxes never change. It is fitted after the detector
 (``scafusion refine``, :mod:`scafusion_core.training.refine`) on the training split's
 proposals, labelled by greedy centre-distance matching to the GT that has a key-sweep point
@@ -48,14 +50,19 @@ class PointRefineConfig:
     radii: Tuple[float, ...] = (0.25, 0.5, 0.8)
     ring: Tuple[float, float] = (0.2, 1.5)   # ground ring around the box (BEV margin, m)
     max_range: float = 25.6                   # bearing / range normalisation
-    hidden: int = 32
-    ensemble: int = 3                         # MLPs per class (seeds); scores averaged
+    hidden: Tuple[int, ...] = (64, 32)        # score MLP widths
+    ensemble: int = 3                         # networks per class (seeds); scores averaged
+    max_points: int = 48                      # neighbourhood points per box, nearest first
+    encoder_channels: Tuple[int, ...] = (32, 64)   # shared point MLP, then max-pool
 
     @property
     def num_features(self) -> int:
         """Length of the feature vector of one box."""
         return 1 + 2 * len(self.margins) + 6 + 2 * len(self.radii) + 1 + 8 * len(
             self.radii) + 1 + 5
+
+    #: Channels of one neighbourhood point (:func:`box_point_inputs`), its mask excluded.
+    point_channels = 7
 
 
 def neighbourhood_pairs(points: torch.Tensor, boxes: torch.Tensor, reach: float,
@@ -115,7 +122,13 @@ def neighbourhood_pairs(points: torch.Tensor, boxes: torch.Tensor, reach: float,
 
 def box_point_features(points: torch.Tensor, boxes: torch.Tensor, scores: torch.Tensor,
                        cfg: PointRefineConfig) -> torch.Tensor:
-    """Geometric features of each box from the points in its neighbourhood.
+    """Return the ``(N, cfg.num_features)`` geometric features of :func:`box_point_inputs`."""
+    return box_point_inputs(points, boxes, scores, cfg)[0]
+
+
+def box_point_inputs(points: torch.Tensor, boxes: torch.Tensor, scores: torch.Tensor,
+                     cfg: PointRefineConfig) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Geometric features and the nearest points of each box's neighbourhood.
 
     The neighbourhood is the box's BEV rectangle grown by ``cfg.ring[1]`` (every feature
     looks inside it); see the module docstring for the features, in their column order.
@@ -126,11 +139,15 @@ def box_point_features(points: torch.Tensor, boxes: torch.Tensor, scores: torch.
         scores: ``(N,)`` head scores in (0, 1].
 
     Returns:
-        ``(N, cfg.num_features)`` float32.
+        ``feats (N, cfg.num_features)`` and ``neighbours (N, cfg.max_points, 8)``: per box its
+        ``max_points`` points nearest the centre (BEV), each ``x, y`` in the box frame, height
+        over the local ground, ``log1p(intensity)``, key-sweep flag, ``|x| / (l / 2)``,
+        ``|y| / (w / 2)``, and last a validity mask (0 for padding).
     """
     n = boxes.shape[0]
     if n == 0:
-        return boxes.new_zeros((0, cfg.num_features))
+        return (boxes.new_zeros((0, cfg.num_features)),
+                boxes.new_zeros((0, cfg.max_points, cfg.point_channels + 1)))
     b = boxes.float()
     pts = points.to(b.device).float()
     ring_out = cfg.ring[1]
@@ -139,8 +156,8 @@ def box_point_features(points: torch.Tensor, boxes: torch.Tensor, scores: torch.
     cz = b[:, 2] + b[:, 5] / 2
     dx, dy, z = p[:, 0] - b[bi, 0], p[:, 1] - b[bi, 1], p[:, 2] - cz[bi]
     cos, sin = torch.cos(b[bi, 6]), torch.sin(b[bi, 6])
-    x = (dx * cos + dy * sin).abs()
-    y = (-dx * sin + dy * cos).abs()
+    x_signed, y_signed = dx * cos + dy * sin, -dx * sin + dy * cos
+    x, y = x_signed.abs(), y_signed.abs()
     hl, hw, hh = b[bi, 3] / 2, b[bi, 4] / 2, b[bi, 5] / 2
     key = p[:, 4] == 0
 
@@ -207,34 +224,72 @@ def box_point_features(points: torch.Tensor, boxes: torch.Tensor, scores: torch.
               torch.atan2(b[:, 1], b[:, 0]).abs() / torch.pi,
               torch.log(b[:, 3].clamp(min=1e-3)), torch.log(b[:, 4].clamp(min=1e-3)),
               torch.log(b[:, 5].clamp(min=1e-3))]
-    return torch.stack(feats, 1)
+    point_rows = torch.stack([x_signed, y_signed, elev, torch.log1p(inten.clamp(min=0)),
+                              key.float(), x / hl.clamp(min=1e-3), y / hw.clamp(min=1e-3)], 1)
+    return torch.stack(feats, 1), nearest_points(point_rows, bi, bev, n, cfg.max_points)
 
 
-class ScoreMLP(nn.Module):
-    """``(N, F)`` features -> ``(N,)`` logits, with the feature standardisation as buffers."""
+def nearest_points(rows: torch.Tensor, box_index: torch.Tensor, distance: torch.Tensor,
+                   n: int, k: int) -> torch.Tensor:
+    """Per box the ``k`` pair rows nearest its centre, padded: ``(n, k, C + 1)`` (+ mask)."""
+    out = rows.new_zeros((n, k, rows.shape[1] + 1))
+    if len(rows) == 0:
+        return out
+    # sort by box, then by distance (distances are < 1e3 m)
+    order = torch.argsort(box_index.double() * 1e4 + distance.double())
+    box_sorted = box_index[order]
+    first = torch.searchsorted(box_sorted, torch.arange(n, device=rows.device))
+    rank = torch.arange(len(order), device=rows.device) - first[box_sorted]
+    keep = rank < k
+    sel_box, sel_rank = box_sorted[keep], rank[keep]
+    out[sel_box, sel_rank, :-1] = rows[order][keep]
+    out[sel_box, sel_rank, -1] = 1.0
+    return out
 
-    def __init__(self, num_features: int, hidden: int):
+
+class ScoreNet(nn.Module):
+    """One scorer: a shared point MLP, max-pooled over the neighbourhood, then an MLP.
+
+    ``(feats (N, F), neighbours (N, K, C + 1)) -> (N,)`` logits. The standardisation of the
+    features and of the point channels are buffers (set when fitted).
+    """
+
+    def __init__(self, cfg: PointRefineConfig):
         super().__init__()
-        self.register_buffer('feature_mean', torch.zeros(num_features))
-        self.register_buffer('feature_std', torch.ones(num_features))
-        self.mlp = nn.Sequential(nn.Linear(num_features, hidden), nn.ReLU(inplace=True),
-                                 nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
-                                 nn.Linear(hidden, 1))
+        f, c = cfg.num_features, cfg.point_channels
+        self.register_buffer('feature_mean', torch.zeros(f))
+        self.register_buffer('feature_std', torch.ones(f))
+        self.register_buffer('point_mean', torch.zeros(c))
+        self.register_buffer('point_std', torch.ones(c))
+        layers: List[nn.Module] = []
+        for width in cfg.encoder_channels:
+            layers += [nn.Linear(c, width), nn.ReLU(inplace=True)]
+            c = width
+        self.point_encoder = nn.Sequential(*layers)
+        layers, width_in = [], f + c
+        for width in cfg.hidden:
+            layers += [nn.Linear(width_in, width), nn.ReLU(inplace=True)]
+            width_in = width
+        self.mlp = nn.Sequential(*layers, nn.Linear(width_in, 1))
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        return self.mlp((feats - self.feature_mean) / self.feature_std)[:, 0]
+    def forward(self, feats: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        pts = (neighbours[..., :-1] - self.point_mean) / self.point_std
+        enc = self.point_encoder(pts)                                 # (N, K, C')
+        enc = torch.where(neighbours[..., -1:] > 0, enc, torch.zeros_like(enc)).amax(1)
+        x = torch.cat([(feats - self.feature_mean) / self.feature_std, enc], 1)
+        return self.mlp(x)[:, 0]
 
 
 class ScoreEnsemble(nn.Module):
-    """``members`` :class:`ScoreMLP` s; the refined score is the mean of their sigmoids."""
+    """``members`` :class:`ScoreNet` s; the refined score is the mean of their sigmoids."""
 
-    def __init__(self, num_features: int, hidden: int, members: int):
+    def __init__(self, cfg: PointRefineConfig):
         super().__init__()
-        self.members = nn.ModuleList(ScoreMLP(num_features, hidden) for _ in range(members))
+        self.members = nn.ModuleList(ScoreNet(cfg) for _ in range(cfg.ensemble))
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        """``(N, F)`` features -> ``(N,)`` refined scores in (0, 1)."""
-        return torch.stack([torch.sigmoid(m(feats)) for m in self.members]).mean(0)
+    def forward(self, feats: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        """Return the ``(N,)`` refined scores in (0, 1)."""
+        return torch.stack([torch.sigmoid(m(feats, neighbours)) for m in self.members]).mean(0)
 
 
 class PointScoreRefiner(nn.Module):
@@ -255,8 +310,7 @@ class PointScoreRefiner(nn.Module):
         self.labels = [list(class_names).index(c) for c in cfg.classes]
         if cfg.ensemble < 1:
             raise ValueError(f'PointRefineConfig.ensemble must be >= 1, got {cfg.ensemble}')
-        self.score_mlps = nn.ModuleList(ScoreEnsemble(cfg.num_features, cfg.hidden,
-                                                      cfg.ensemble) for _ in cfg.classes)
+        self.score_mlps = nn.ModuleList(ScoreEnsemble(cfg) for _ in cfg.classes)
 
     def forward(self, points: List[torch.Tensor],
                 decoded: List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]):
@@ -273,7 +327,8 @@ class PointScoreRefiner(nn.Module):
             for label, mlp in zip(self.labels, self.score_mlps):
                 sel = labels == label
                 if bool(sel.any()):
-                    feats = box_point_features(pts, boxes[sel, :7], scores[sel], self.cfg)
-                    scores[sel] = mlp(feats).to(scores.dtype)
+                    feats, neighbours = box_point_inputs(pts, boxes[sel, :7], scores[sel],
+                                                         self.cfg)
+                    scores[sel] = mlp(feats, neighbours).to(scores.dtype)
             out.append((boxes, scores, labels))
         return out
