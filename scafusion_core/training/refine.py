@@ -4,9 +4,11 @@ The engine of ``scafusion refine``. After the detector is trained it stays froze
 runs it over a training split, computes the point features of every proposal of the
 refined classes, labels each proposal by greedy matching (by head score, as the devkit) to
 the GT boxes within ``match_distance`` metres (BEV centre distance; GT without a LiDAR
-point are already dropped by the reader, as in training), fits one MLP per class with
-binary cross-entropy and writes a deploy file holding the detector and the refiner.
+point are already dropped by the reader, as in training), fits the class's networks
+(``PointRefineConfig.ensemble`` of them, seeds ``seed``, ``seed + 1``, ...) with binary
+cross-entropy and writes a deploy file holding the detector and the refiner.
 """
+import copy
 import dataclasses
 from typing import Callable, Dict, Optional, Tuple
 
@@ -191,8 +193,7 @@ def refine_checkpoint(checkpoint: str, dataset_fn: Callable[[SCAFusionConfig], o
     dataset = dataset_fn(model.cfg)
     if len(dataset) == 0:
         raise ValueError('scafusion refine: the split has no samples')
-    fast, _ = read_detector(checkpoint)
-    fast.prepare_for_inference()
+    fast = copy.deepcopy(model).prepare_for_inference()   # BatchNorms folded, for speed
     data = collect_proposals(fast, dataset, cfg, fit.match_distance, progress=progress)
     refiner = fit_refiner(model.cfg, data, cfg, fit, log=log)
     model.cfg.point_refine = cfg
