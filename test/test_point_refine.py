@@ -9,12 +9,17 @@ import torch
 from scafusion_core.checkpoint import CheckpointError
 from scafusion_core.config import get_preset
 from scafusion_core.deploy import config_from_metadata, config_metadata, load_deploy
-from scafusion_core.models.heads.point_refine import (box_point_features, box_point_inputs,
-                                                      PointRefineConfig, PointScoreRefiner)
+from scafusion_core.models.heads.point_refine import (box_point_inputs, PointRefineConfig,
+                                                      PointScoreRefiner)
 from scafusion_core.training.refine import (fit_score_net, match_labels, refine_checkpoint,
                                             RefineFitConfig)
 
 CFG = PointRefineConfig()
+
+
+def box_point_features(points, boxes, scores, cfg):
+    """The fixed features of :func:`box_point_inputs` (its neighbour points dropped)."""
+    return box_point_inputs(points, boxes, scores, cfg)[0]
 
 
 def ground(cx, cy, half=2.0, step=0.1, lag=0.0, intensity=10.0):
@@ -86,9 +91,8 @@ def test_neighbours_are_the_nearest_points_in_the_box_frame():
     pts = torch.from_numpy(np.concatenate([flat, rock]))
     box = BOX.clone()
     box[0, 6] = np.pi / 2                       # turned: box-frame x is world y
-    feats, nb = box_point_inputs(pts, box, torch.tensor([0.3]), CFG)
+    _, nb = box_point_inputs(pts, box, torch.tensor([0.3]), CFG)
     assert nb.shape == (1, CFG.max_points, CFG.point_channels + 1)
-    assert torch.equal(feats, box_point_features(pts, box, torch.tensor([0.3]), CFG))
     assert int(nb[0, :, -1].sum()) == CFG.max_points          # plenty of ground around
     first = nb[0, 0]                                           # the nearest: the centre point
     assert first[0] == pytest.approx(0.0, abs=1e-5) and first[1] == pytest.approx(0.0, abs=1e-5)

@@ -204,9 +204,8 @@ def refine_checkpoint(checkpoint: str, dataset_fn: Callable[[SCAFusionConfig], o
                **{f'{c}_proposals': int(len(data[c][2])) for c in cfg.classes},
                **{f'{c}_matched': int(data[c][2].sum()) for c in cfg.classes}}
     extra = {'point_refine_fit': f'{provenance} {summary}'.strip()}
-    for key in ('precise_bn',):
-        if key in meta:
-            extra[key] = meta[key]
+    if 'precise_bn' in meta:
+        extra['precise_bn'] = meta['precise_bn']
     n = export_deploy(model, out, half=half, extra_metadata=extra)
     log(f'wrote {out}: {n} tensors (detector of {checkpoint} + point refiner for '
         f'{list(cfg.classes)})')

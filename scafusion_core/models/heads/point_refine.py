@@ -120,12 +120,6 @@ def neighbourhood_pairs(points: torch.Tensor, boxes: torch.Tensor, reach: float,
     return point_index[inside], box_index[inside]
 
 
-def box_point_features(points: torch.Tensor, boxes: torch.Tensor, scores: torch.Tensor,
-                       cfg: PointRefineConfig) -> torch.Tensor:
-    """Return the ``(N, cfg.num_features)`` geometric features of :func:`box_point_inputs`."""
-    return box_point_inputs(points, boxes, scores, cfg)[0]
-
-
 def box_point_inputs(points: torch.Tensor, boxes: torch.Tensor, scores: torch.Tensor,
                      cfg: PointRefineConfig) -> Tuple[torch.Tensor, torch.Tensor]:
     """Geometric features and the nearest points of each box's neighbourhood.
