@@ -26,6 +26,33 @@ pytest.importorskip('vision_msgs.msg',
 IDENTITY16 = [float(v) for v in np.eye(4).reshape(-1)]
 
 
+def steady(reasons):
+    """Frame reasons less those that depend on which image a node holds."""
+    return sorted(r for r in reasons if r.split(':')[0] not in ('stale_image', 'no_image'))
+
+
+def comparable(frames_a, frames_b):
+    """``[(frame_a, frame_b)]`` at the stamps where both nodes built from the same inputs.
+
+    Which image or past cloud a node holds when a cloud arrives depends on DDS delivery order,
+    which differs between two nodes under load (a lost best-effort message, a late image
+    that makes a frame wait for the next one); frames that differ there are not comparable.
+    Only frames with odometry and a camera count.
+    """
+    fa = {f.stamp_ns: f for f in frames_a}
+    fb = {f.stamp_ns: f for f in frames_b}
+    out = []
+    for s in sorted(set(fa) & set(fb)):
+        ra, rb = fa[s], fb[s]
+        if (ra.reasons != rb.reasons or list(ra.image_stamps) != list(rb.image_stamps)
+                or [p[0] for p in ra.past] != [p[0] for p in rb.past]):
+            continue
+        if 'no_odometry' in ra.reasons or ra.camera_mask[0] == 0:
+            continue
+        out.append((ra, rb))
+    return out
+
+
 class BoxModel:
     """Fake SCAFusion: three fixed boxes per frame."""
 
@@ -130,10 +157,11 @@ def test_tf_publisher_and_parameters_agree(ctx):
                         and pub_tf.get_subscription_count() >= 1)
         assert wait_for(lambda: a.tf.buffer.can_transform('base_link', 'camera'))
         # 10 Hz rig; under load best-effort clouds may be lost, so keep going (up to 60
-        # steps) until both nodes have 8 frames
+        # steps) until both nodes have 8 frames and 4 of them compare
 
         def enough():
-            return len(frames['a']) >= 8 and len(frames['b']) >= 8
+            return (len(frames['a']) >= 8 and len(frames['b']) >= 8
+                    and len(comparable(list(frames['a']), list(frames['b']))) >= 4)
         # Odometry runs one step ahead of the sensors: a node that got the cloud at t before
         # the odometry at t would hold the older pose (within pose_extrapolation_s) while the
         # other interpolates, and under load the two nodes' delivery orders differ.
@@ -168,26 +196,14 @@ def test_tf_publisher_and_parameters_agree(ctx):
     fb = {f.stamp_ns: f for f in frames['b']}
     both = sorted(set(fa) & set(fb))
     assert len(both) >= 6
-    # Which image or past cloud a node holds when a cloud arrives depends on DDS delivery
-    # order, which differs between the two nodes under load; such frames are not comparable.
-    # Every other reason must agree, and at least 4 frames must compare.
-
-    def steady(reasons):
-        return sorted(r for r in reasons if r.split(':')[0] not in ('stale_image', 'no_image'))
-
-    compared = 0
     for s in both:
-        ra, rb = fa[s], fb[s]
-        assert steady(ra.reasons) == steady(rb.reasons)
-        if ra.reasons != rb.reasons or [p[0] for p in ra.past] != [p[0] for p in rb.past]:
-            continue        # a node that lost a best-effort cloud holds another past sweep
-        if 'no_odometry' in ra.reasons or ra.camera_mask[0] == 0:
-            continue
-        compared += 1
+        assert steady(fa[s].reasons) == steady(fb[s].reasons)
+    pairs = comparable(frames['a'], frames['b'])
+    assert len(pairs) >= 4
+    for ra, rb in pairs:
         np.testing.assert_allclose(ra.camera2lidar[0], rb.camera2lidar[0], rtol=0, atol=1e-9)
         for (_, _, Ta), (_, _, Tb) in zip(ra.past, rb.past):
             np.testing.assert_allclose(Ta, Tb, rtol=0, atol=1e-9)
-    assert compared >= 4
     for t in (T0 + NS // 2, T0 + 9 * NS // 10):       # odometry from /tf == /odom
         np.testing.assert_allclose(a.pipeline.poses.lookup(t), b.pipeline.poses.lookup(t),
                                    rtol=0, atol=1e-9)
