@@ -17,13 +17,16 @@ def config_metadata(cfg: SCAFusionConfig) -> dict:
     """Metadata that rebuilds ``cfg``: the preset name, the four switches and the sweeps.
 
     ``data`` holds the input settings that change what the model reads (the number of past
-    LiDAR sweeps); a file without it (written before) takes the preset's. ``point_refine``
-    (only when the model has the second stage) holds its :class:`PointRefineConfig`.
+    LiDAR sweeps); ``head`` the decoder's query count (TransFusion ``num_proposals``, which
+    ``scafusion refine --num-proposals`` may change). A file without either (written before)
+    takes the preset's. ``point_refine`` (only when the model has the second stage) holds its
+    :class:`PointRefineConfig`.
     """
     meta = {'preset': cfg.name,
             'switches': json.dumps({k: bool(getattr(cfg, k)) for k in SWITCHES}),
             'class_names': json.dumps(list(cfg.class_names)),
             'data': json.dumps({'sweeps': int(cfg.data.sweeps)}),
+            'head': json.dumps({'num_proposals': int(cfg.head.num_proposals)}),
             'format': 'scafusion-deploy-1'}
     if cfg.point_refine is not None:
         meta['point_refine'] = json.dumps(dataclasses.asdict(cfg.point_refine))
@@ -61,6 +64,15 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
         raise CheckpointError(f'{source}: metadata "data" must hold a non-negative integer '
                               f'"sweeps", got {meta.get("data")!r}')
     cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps)
+    try:
+        head = json.loads(meta.get('head', '{}'))
+    except (TypeError, ValueError):
+        head = None
+    k = head.get('num_proposals', cfg.head.num_proposals) if isinstance(head, dict) else None
+    if type(k) is not int or k < 1:
+        raise CheckpointError(f'{source}: metadata "head" must hold a positive integer '
+                              f'"num_proposals", got {meta.get("head")!r}')
+    cfg.head = dataclasses.replace(cfg.head, num_proposals=k)
     if meta.get('point_refine'):
         cfg.point_refine = point_refine_from_metadata(meta['point_refine'], source)
         unknown = [c for c in cfg.point_refine.classes if c not in cfg.class_names]

@@ -150,6 +150,12 @@ def test_metadata_round_trip_and_errors():
     cfg.point_refine = PointRefineConfig(margins=(0.0, 0.3))
     meta = config_metadata(cfg)
     assert config_from_metadata(meta).point_refine == cfg.point_refine
+    cfg.head.num_proposals = 96
+    assert config_from_metadata(config_metadata(cfg)).head.num_proposals == 96
+    no_head = {k: v for k, v in meta.items() if k != 'head'}   # files written before
+    assert config_from_metadata(no_head).head.num_proposals == 64
+    with pytest.raises(CheckpointError, match='num_proposals'):
+        config_from_metadata(dict(meta, head='{"num_proposals": 0}'), 'x.safetensors')
     bad = dict(meta, point_refine='{"margin": [1]}')
     with pytest.raises(CheckpointError, match='point_refine'):
         config_from_metadata(bad, 'x.safetensors')
@@ -200,6 +206,26 @@ def test_refine_checkpoint_end_to_end(dataroot, tmp_path):
                       RefineFitConfig(match_distance=50.0, epochs=2), log=logs.append,
                       progress=False)
     assert load_deploy(again).point_refiner is not None
+
+
+def test_refine_cli_pools_dataroots_and_sets_num_proposals(dataroot, tmp_path, capsys):
+    from scafusion_core.testing.bags import model_checkpoint
+    from scafusion_core.tools import refine
+    src = model_checkpoint(tmp_path)
+    out = str(tmp_path / 'k32.safetensors')
+    common = [src, '--version', 'v1.0-lunar', '--classes', 'platform', '--epochs', '1',
+              '--ensemble', '1', '--match-distance', '50', '--quiet', '--out', out]
+    assert refine.main(common + ['--dataroot', str(dataroot), '--dataroot', str(dataroot),
+                                 '--num-proposals', '32']) == 0
+    printed = capsys.readouterr().out
+    assert "'samples': 6" in printed and "'num_proposals': 32" in printed
+    m = load_deploy(out)
+    assert m.head.num_proposals == 32 and m.cfg.head.num_proposals == 32
+    assert load_deploy(src).head.num_proposals != 32
+    with pytest.raises(SystemExit):   # three splits for two dataroots
+        refine.main(common + ['--dataroot', str(dataroot), '--dataroot', str(dataroot)]
+                    + ['--split', 'a', '--split', 'b', '--split', 'c'])
+    assert '--split given 3 times for 2 --dataroot' in capsys.readouterr().err
 
 
 def test_refined_file_without_refiner_weights_names_them(tmp_path):

@@ -6,6 +6,11 @@ key-sweep LiDAR point, and one MLP per ``--classes`` class learns the refined sc
 points around each box (:mod:`scafusion_core.models.heads.point_refine`). The output is a
 deploy checkpoint (detector + refiner) that eval, export, replay and the node load as any
 other.
+
+``--dataroot`` may be repeated (more simulated scenes than one conversion holds): the
+proposals of every dataroot are pooled. ``--split`` is then given once (for all) or once per
+dataroot. ``--num-proposals K`` changes the detector's query count (TransFusion
+``num_proposals``) before the proposals are collected; the output file keeps ``K``.
 """
 import argparse
 import sys
@@ -20,9 +25,14 @@ def main(argv=None) -> int:
     """Fit a refiner for ``CKPT`` on ``--dataroot`` / ``--split`` and write ``--out``."""
     ap = argparse.ArgumentParser(prog='scafusion refine', description=__doc__)
     ap.add_argument('checkpoint', help='detector: deploy (.safetensors) or training (.pt) file')
-    ap.add_argument('--dataroot', required=True, help='nuScenes-format training dataroot')
+    ap.add_argument('--dataroot', required=True, action='append',
+                    help='nuScenes-format training dataroot (repeat to pool several)')
     ap.add_argument('--version', required=True, help='table folder of --dataroot')
-    ap.add_argument('--split', help='split of --dataroot (default: every sample)')
+    ap.add_argument('--split', action='append',
+                    help='split of --dataroot (default: every sample); once, or once per '
+                         '--dataroot')
+    ap.add_argument('--num-proposals', type=int,
+                    help="detector queries (default: the checkpoint's); kept in --out")
     ap.add_argument('--out', required=True, help='output deploy file (.safetensors)')
     ap.add_argument('--classes', default='meteor',
                     help='comma list of classes to rescore (default: meteor)')
@@ -47,6 +57,14 @@ def main(argv=None) -> int:
         ap.error('--classes is empty')
     if args.epochs < 1 or args.ensemble < 1 or args.match_distance <= 0:
         ap.error('--epochs and --ensemble must be >= 1 and --match-distance > 0')
+    if args.num_proposals is not None and args.num_proposals < 1:
+        ap.error('--num-proposals must be >= 1')
+    splits = args.split or [None]
+    if len(splits) == 1:
+        splits = splits * len(args.dataroot)
+    elif len(splits) != len(args.dataroot):
+        ap.error(f'--split given {len(splits)} times for {len(args.dataroot)} --dataroot: '
+                 'give it once or once per --dataroot')
     import torch
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -54,7 +72,9 @@ def main(argv=None) -> int:
     from scafusion_core.training.inference import build_dataset
 
     def dataset_fn(cfg):
-        return build_dataset(cfg, args.dataroot, args.version, args.split)
+        parts = [build_dataset(cfg, root, args.version, split)
+                 for root, split in zip(args.dataroot, splits)]
+        return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
 
     t0 = time.perf_counter()
     try:
@@ -63,9 +83,10 @@ def main(argv=None) -> int:
             PointRefineConfig(classes=classes, ensemble=args.ensemble),
             RefineFitConfig(match_distance=args.match_distance, epochs=args.epochs,
                             seed=args.seed),
-            half=args.half, progress=not args.quiet,
-            provenance=f'{args.dataroot} {args.version} {args.split or "all"}, '
-                       f'seed {args.seed}, {args.epochs} epochs')
+            half=args.half, progress=not args.quiet, num_proposals=args.num_proposals,
+            provenance=', '.join(f'{root} {args.version} {split or "all"}'
+                                 for root, split in zip(args.dataroot, splits))
+            + f'; seed {args.seed}, {args.epochs} epochs')
     except (CheckpointError, OSError, KeyError, ValueError) as exc:
         print(f'scafusion refine: {exc}', file=sys.stderr)
         return 2

@@ -184,12 +184,17 @@ def fit_refiner(model_cfg: SCAFusionConfig, data: Proposals,
 def refine_checkpoint(checkpoint: str, dataset_fn: Callable[[SCAFusionConfig], object],
                       out: str, cfg: PointRefineConfig, fit: RefineFitConfig,
                       half: Optional[bool] = None, provenance: str = '',
-                      log: Callable[[str], None] = print, progress: bool = True) -> dict:
+                      log: Callable[[str], None] = print, progress: bool = True,
+                      num_proposals: Optional[int] = None) -> dict:
     """Fit a refiner for ``checkpoint`` on ``dataset_fn(model.cfg)`` and write ``out``.
 
-    ``half``: store float16 (default: as the input file was stored). Returns a summary dict.
+    ``half``: store float16 (default: as the input file was stored). ``num_proposals``:
+    the detector's query count (default: the file's), used for the proposals and written to
+    ``out``. Returns a summary dict.
     """
     model, meta = read_detector(checkpoint)
+    if num_proposals is not None:
+        model.cfg.head.num_proposals = model.head.num_proposals = int(num_proposals)
     dataset = dataset_fn(model.cfg)
     if len(dataset) == 0:
         raise ValueError('scafusion refine: the split has no samples')
@@ -200,7 +205,7 @@ def refine_checkpoint(checkpoint: str, dataset_fn: Callable[[SCAFusionConfig], o
     model.point_refiner = refiner
     if half is None:
         half = meta.get('stored_dtype') == 'float16'
-    summary = {'samples': len(dataset),
+    summary = {'samples': len(dataset), 'num_proposals': int(model.head.num_proposals),
                **{f'{c}_proposals': int(len(data[c][2])) for c in cfg.classes},
                **{f'{c}_matched': int(data[c][2].sum()) for c in cfg.classes}}
     extra = {'point_refine_fit': f'{provenance} {summary}'.strip()}
