@@ -226,6 +226,9 @@ def test_refine_cli_pools_dataroots_and_sets_num_proposals(dataroot, tmp_path, c
         refine.main(common + ['--dataroot', str(dataroot), '--dataroot', str(dataroot)]
                     + ['--split', 'a', '--split', 'b', '--split', 'c'])
     assert '--split given 3 times for 2 --dataroot' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        refine.main(common + ['--dataroot', str(dataroot), '--split', 'lunar_check'])
+    assert "'lunar_check' is held out" in capsys.readouterr().err
 
 
 def test_refined_file_without_refiner_weights_names_them(tmp_path):

@@ -66,6 +66,7 @@ def test_train_cli_and_eval_checkpoint(root, tmp_path, tiny_preset):  # noqa: F8
 
 def test_train_refuses_bad_input(root, tmp_path, tiny_preset):  # noqa: F811
     assert cli.main(_argv(root, tmp_path / 'a', '--split', 'lunar_benchmark')) == 1
+    assert cli.main(_argv(root, tmp_path / 'a2', '--split', 'lunar_check')) == 1
     assert cli.main(_argv(root, tmp_path / 'b', '--row', '01', '--no-sca')) == 1
     assert cli.main(_argv(root, tmp_path / 'c', '--stage', 'full')) == 1
 

@@ -103,6 +103,8 @@ def _scene_seed(bag_name, gt):
 def _default_split(scene_name, seed, prefix='lunar'):
     if seed is not None and benchmark.is_benchmark_seed(seed):
         return benchmark.BENCHMARK_SPLIT
+    if seed is not None and int(seed) in benchmark.CHECK_SEEDS:
+        return benchmark.CHECK_SPLIT
     h = int(hashlib.sha1(scene_name.encode()).hexdigest(), 16)
     return f'{prefix}_val' if h % 5 == 0 else f'{prefix}_train'
 

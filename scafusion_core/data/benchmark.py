@@ -11,16 +11,32 @@ start inclusive, stop exclusive), which does not overlap the benchmark seeds.
 #: 24 scenes of 10 s give 480 key frames; results resample whole scenes (block bootstrap).
 BENCHMARK_SEEDS = tuple(range(9001, 9025))
 
+#: The confirmation scenes (20 seeds, 9101-9120; 400 key frames), recorded after every design
+#: choice of the point refiner had been made on the benchmark: a model's figures on them are
+#: the untouched ones. Never train, tune or choose on these either.
+CHECK_SEEDS = tuple(range(9101, 9121))
+
+#: Name of the confirmation split (``scafusion bag2nus`` default for the seeds above).
+CHECK_SPLIT = 'lunar_check'
+
 #: Seeds for training / validation scenes: ``range(*TRAIN_SEED_RANGE)`` = 1 .. 8999.
 TRAIN_SEED_RANGE = (1, 9000)
 
 #: Name of the benchmark split written by ``scafusion bag2nus`` into ``splits.json``.
 BENCHMARK_SPLIT = 'lunar_benchmark'
 
+#: Splits that training, ablation and ``scafusion refine`` refuse.
+HELD_OUT_SPLITS = (BENCHMARK_SPLIT, CHECK_SPLIT)
+
 
 def is_benchmark_seed(seed) -> bool:
     """Return True if ``seed`` belongs to the held-out benchmark."""
     return int(seed) in BENCHMARK_SEEDS
+
+
+def is_held_out_seed(seed) -> bool:
+    """Return True if ``seed`` belongs to the benchmark or the confirmation scenes."""
+    return int(seed) in BENCHMARK_SEEDS or int(seed) in CHECK_SEEDS
 
 
 def training_seeds(count, start=None):

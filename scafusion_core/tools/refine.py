@@ -17,6 +17,7 @@ import sys
 import time
 
 from scafusion_core.checkpoint import CheckpointError
+from scafusion_core.data.benchmark import HELD_OUT_SPLITS
 from scafusion_core.models.heads.point_refine import PointRefineConfig
 from scafusion_core.training.refine import refine_checkpoint, RefineFitConfig
 
@@ -65,6 +66,10 @@ def main(argv=None) -> int:
     elif len(splits) != len(args.dataroot):
         ap.error(f'--split given {len(splits)} times for {len(args.dataroot)} --dataroot: '
                  'give it once or once per --dataroot')
+    held = sorted(set(splits) & set(HELD_OUT_SPLITS))
+    if held:
+        ap.error(f'{held[0]!r} is held out (benchmark / confirmation scenes); fit on a '
+                 'training split')
     import torch
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -58,7 +58,7 @@ import torch
 from scafusion_core import checkpoint as ckpt_io
 from scafusion_core import config as config_mod
 from scafusion_core.allocator import retain_freed_memory
-from scafusion_core.data.benchmark import BENCHMARK_SPLIT
+from scafusion_core.data.benchmark import HELD_OUT_SPLITS
 from scafusion_core.data.collate import collate
 from scafusion_core.deploy import config_from_metadata, config_metadata, SWITCHES
 from scafusion_core.model import SCAFusion
@@ -324,8 +324,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     retain_freed_memory()
-    if args.split == BENCHMARK_SPLIT:
-        raise ValueError(f'{BENCHMARK_SPLIT!r} is the held-out benchmark; do not train on it')
+    if args.split in HELD_OUT_SPLITS:
+        raise ValueError(f'{args.split!r} is held out (benchmark / confirmation scenes); do not '
+                         'train on it')
     if args.amp and args.device != 'cuda':
         raise ValueError('--amp needs --device cuda')
     cfg = config_from_args(args)

@@ -1,0 +1,24 @@
+"""Held-out scene seeds: the benchmark and the confirmation scenes stay out of training."""
+import pytest
+
+from scafusion_core.data import bag2nus, benchmark
+
+
+def test_held_out_seed_sets_are_disjoint_from_training():
+    lo, hi = benchmark.TRAIN_SEED_RANGE
+    held = set(benchmark.BENCHMARK_SEEDS) | set(benchmark.CHECK_SEEDS)
+    assert len(benchmark.BENCHMARK_SEEDS) == 24 and len(benchmark.CHECK_SEEDS) == 20
+    assert not set(benchmark.BENCHMARK_SEEDS) & set(benchmark.CHECK_SEEDS)
+    assert all(not lo <= s < hi for s in held)
+    assert benchmark.is_held_out_seed(9001) and benchmark.is_held_out_seed(9120)
+    assert not benchmark.is_held_out_seed(33) and not benchmark.is_held_out_seed(9121)
+    with pytest.raises(ValueError):
+        benchmark.training_seeds(3, start=8998)
+
+
+def test_bag2nus_default_split_by_seed():
+    assert bag2nus._default_split('scene_a', 9003) == benchmark.BENCHMARK_SPLIT
+    assert bag2nus._default_split('scene_a', 9105) == benchmark.CHECK_SPLIT
+    assert bag2nus._default_split('scene_a', 12) in ('lunar_train', 'lunar_val')
+    assert bag2nus._default_split('scene_a', None) in ('lunar_train', 'lunar_val')
+    assert set(benchmark.HELD_OUT_SPLITS) == {'lunar_benchmark', 'lunar_check'}
