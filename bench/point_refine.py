@@ -1,11 +1,14 @@
 """Cost of the point score refiner in the deployed model; prints a JSON line.
 
-Usage: python bench/point_refine.py [--checkpoint CKPT] [--frames N] [--threads T]
+Usage: python bench/point_refine.py [--checkpoint CKPT] [--against OTHER] [--frames N]
+                                    [--threads T]
 
 A simulated lunar scan (key + one past sweep, the lunar-lite input) goes through the frozen
 model with and without its refiner, interleaved, on the same batch; the ratio
 ``refined_over_detector`` is the whole model's time with the refiner over without it, and
 ``refiner_ms`` the refiner's own median time (features + MLPs) on the model's proposals.
+``--against OTHER`` times a second deploy file (e.g. the previously shipped one, with its own
+query count) in the same interleaved loop: ``refined_over_against``.
 """
 import argparse
 import json
@@ -37,6 +40,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--checkpoint', default='', help='deploy file with a refiner (default: '
                     'the shipped one)')
+    ap.add_argument('--against', default='', help='a second deploy file timed in the same loop')
     ap.add_argument('--frames', type=int, default=10)
     ap.add_argument('--threads', type=int, default=2)
     args = ap.parse_args(argv)
@@ -52,11 +56,18 @@ def main(argv=None):
     batch = synthetic_batch(model.cfg, seed=0)
     batch['points'] = [lunar_points()]
     timed = Timed(refiner)
+    other = load_deploy(args.against) if args.against else None
     with torch.inference_mode():
         for _ in range(2):
             model(batch)
-        full, bare = [], []
+            if other is not None:
+                other(batch)
+        full, bare, against = [], [], []
         for _ in range(args.frames):
+            if other is not None:
+                t0 = time.perf_counter()
+                other(batch)
+                against.append(time.perf_counter() - t0)
             model.point_refiner = timed
             t0 = time.perf_counter()
             model(batch)
@@ -68,12 +79,19 @@ def main(argv=None):
     own = timed.times
     model.point_refiner = refiner
     med = statistics.median
-    print(json.dumps({'checkpoint': path, 'points': int(len(batch['points'][0])),
-                      'threads': args.threads, 'frames': args.frames,
-                      'detector_ms': round(1e3 * med(bare), 1),
-                      'refined_ms': round(1e3 * med(full), 1),
-                      'refiner_ms': round(1e3 * med(own), 2),
-                      'refined_over_detector': round(med(full) / med(bare), 3)}))
+    out = {'checkpoint': path, 'points': int(len(batch['points'][0])),
+           'num_proposals': int(model.head.num_proposals),
+           'threads': args.threads, 'frames': args.frames,
+           'detector_ms': round(1e3 * med(bare), 1),
+           'refined_ms': round(1e3 * med(full), 1),
+           'refiner_ms': round(1e3 * med(own), 2),
+           'refined_over_detector': round(med(full) / med(bare), 3)}
+    if other is not None:
+        out.update({'against': args.against,
+                    'against_num_proposals': int(other.head.num_proposals),
+                    'against_ms': round(1e3 * med(against), 1),
+                    'refined_over_against': round(med(full) / med(against), 3)})
+    print(json.dumps(out))
 
 
 class Timed(torch.nn.Module):
