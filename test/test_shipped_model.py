@@ -14,13 +14,15 @@ from scafusion_core.data.benchmark import BENCHMARK_SEEDS
 pytestmark = pytest.mark.slow
 
 SEEDS = (9007, 9008)
-#: The shipped model (stage 5 + point refiner) measured 0.600 on exactly these two scenes
-#: (the refiner without its point encoder also 0.600; the stage-5 detector alone 0.560; the
-#: models before it 0.542, 0.555 and 0.529), and 0.738 on the 24-scene benchmark of the model
-#: card (scafusion_core/weights/MODEL_CARD.md).
+#: The shipped model (stage 5 with 128 queries + the point refiner fitted on 56 training
+#: scenes, stop 17) measured 0.634 on exactly these two scenes (the same refiner recipe at the
+#: detector's 64 queries 0.616; the stop-16 refiner fitted on 32 scenes 0.600, its version
+#: without the point encoder also 0.600; the stage-5 detector alone 0.560; the models before
+#: it 0.542, 0.555 and 0.529), and 0.751 on the 24-scene benchmark of the model card
+#: (scafusion_core/weights/MODEL_CARD.md).
 #: Two 4 s scenes are 16 key frames, so the floor leaves about 0.1 for noise: a model that
 #: lost a sixth of its mAP fails here.
-MAP_FLOOR = 0.50
+MAP_FLOOR = 0.53
 
 
 def test_shipped_checkpoint_exists_and_is_deployable():
@@ -32,6 +34,7 @@ def test_shipped_checkpoint_exists_and_is_deployable():
     assert model.training_branches is None
     assert model.point_refiner is not None, 'the shipped file lost its point score refiner'
     assert model.cfg.point_refine.classes == ('meteor',)
+    assert model.head.num_proposals == 128
     assert not any(p.requires_grad for p in model.parameters())
 
 
