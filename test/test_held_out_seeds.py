@@ -10,8 +10,7 @@ def test_held_out_seed_sets_are_disjoint_from_training():
     assert len(benchmark.BENCHMARK_SEEDS) == 24 and len(benchmark.CHECK_SEEDS) == 20
     assert not set(benchmark.BENCHMARK_SEEDS) & set(benchmark.CHECK_SEEDS)
     assert all(not lo <= s < hi for s in held)
-    assert benchmark.is_held_out_seed(9001) and benchmark.is_held_out_seed(9120)
-    assert not benchmark.is_held_out_seed(33) and not benchmark.is_held_out_seed(9121)
+    assert 9120 in benchmark.CHECK_SEEDS and 9121 not in held and 33 not in held
     with pytest.raises(ValueError):
         benchmark.training_seeds(3, start=8998)
 

@@ -34,11 +34,6 @@ def is_benchmark_seed(seed) -> bool:
     return int(seed) in BENCHMARK_SEEDS
 
 
-def is_held_out_seed(seed) -> bool:
-    """Return True if ``seed`` belongs to the benchmark or the confirmation scenes."""
-    return int(seed) in BENCHMARK_SEEDS or int(seed) in CHECK_SEEDS
-
-
 def training_seeds(count, start=None):
     """Return ``count`` consecutive training seeds (never benchmark seeds).
 
