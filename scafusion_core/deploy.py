@@ -48,6 +48,21 @@ def point_refine_from_metadata(text, source: str) -> PointRefineConfig:
                               f'{text!r}') from exc
 
 
+def _int_metadata(meta: dict, entry: str, key: str, default: int, minimum: int,
+                  source: str) -> int:
+    """``meta[entry]`` (a JSON object) ``[key]``: an int >= ``minimum`` (absent: ``default``)."""
+    try:
+        obj = json.loads(meta.get(entry, '{}'))
+    except (TypeError, ValueError):
+        obj = None
+    value = obj.get(key, default) if isinstance(obj, dict) else None
+    if type(value) is not int or value < minimum:
+        kind = {0: 'non-negative', 1: 'positive'}.get(minimum, f'>= {minimum}')
+        raise CheckpointError(f'{source}: metadata "{entry}" must hold a {kind} integer '
+                              f'"{key}", got {meta.get(entry)!r}')
+    return value
+
+
 def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionConfig:
     """Inverse of :func:`config_metadata`."""
     if 'preset' not in meta:
@@ -55,23 +70,9 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
     switches = json.loads(meta.get('switches', '{}'))
     cfg = get_preset(meta['preset'], **{k: bool(v) for k, v in switches.items()
                                         if k in SWITCHES})
-    try:
-        data = json.loads(meta.get('data', '{}'))
-    except (TypeError, ValueError):
-        data = None
-    sweeps = data.get('sweeps', cfg.data.sweeps) if isinstance(data, dict) else None
-    if type(sweeps) is not int or sweeps < 0:
-        raise CheckpointError(f'{source}: metadata "data" must hold a non-negative integer '
-                              f'"sweeps", got {meta.get("data")!r}')
+    sweeps = _int_metadata(meta, 'data', 'sweeps', cfg.data.sweeps, 0, source)
     cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps)
-    try:
-        head = json.loads(meta.get('head', '{}'))
-    except (TypeError, ValueError):
-        head = None
-    k = head.get('num_proposals', cfg.head.num_proposals) if isinstance(head, dict) else None
-    if type(k) is not int or k < 1:
-        raise CheckpointError(f'{source}: metadata "head" must hold a positive integer '
-                              f'"num_proposals", got {meta.get("head")!r}')
+    k = _int_metadata(meta, 'head', 'num_proposals', cfg.head.num_proposals, 1, source)
     cfg.head = dataclasses.replace(cfg.head, num_proposals=k)
     if meta.get('point_refine'):
         cfg.point_refine = point_refine_from_metadata(meta['point_refine'], source)
