@@ -24,3 +24,16 @@ def test_boulder_fields_add_rocks_near_the_path_only_when_asked():
     far = cfg.boulder_offset[1] + (1 + cfg.boulder_annulus) * cfg.boulder_crater_radius[1]
     assert (d >= cfg.path_clear).all() and (d <= far + 1.0).all()
     assert dense.params()['boulder_fields'] == 3
+
+
+def test_path_clear_brings_rocks_closer_to_the_path():
+    wide = Scene(3, 12.0, SceneConfig(objects=ObjectConfig(boulder_fields=3)))
+    narrow = Scene(3, 12.0, SceneConfig(objects=ObjectConfig(boulder_fields=3, path_clear=1.0)))
+    path = narrow.rover.pose(np.linspace(0, 12.0, 121))[1][:, :2]
+
+    def gap(scene):
+        rocks = _rocks(scene)
+        return np.min(np.linalg.norm(rocks[:, None] - path[None], axis=-1), axis=1)
+    assert gap(wide).min() >= 3.0
+    assert 1.0 <= gap(narrow).min() < 3.0
+    assert narrow.params()['path_clear_m'] == 1.0 and wide.params()['path_clear_m'] == 3.0

@@ -184,6 +184,8 @@ def _default_split(scene_name, seed, prefix='lunar'):
         return benchmark.HAZARD_SPLIT
     if seed is not None and int(seed) in benchmark.HAZARD_CHECK_SEEDS:
         return benchmark.HAZARD_CHECK_SPLIT
+    if seed is not None and int(seed) in benchmark.PLANNER_SEEDS:
+        return benchmark.PLANNER_SPLIT
     h = int(hashlib.sha1(scene_name.encode()).hexdigest(), 16)
     return f'{prefix}_val' if h % 5 == 0 else f'{prefix}_train'
 

@@ -34,6 +34,16 @@ HAZARD_CHECK_SEEDS = tuple(range(9301, 9309))
 #: Name of the hazard confirmation split.
 HAZARD_CHECK_SPLIT = 'lunar_hazard_check'
 
+#: The held-out planner scenes (8 seeds, 9401-9408): boulder-field scenes recorded with a
+#: narrow rock-free corridor (``scafusion sim --boulder-fields 3 --path-clear 1``, 12 s each)
+#: so that rocks pass within the 3 m stopping distance and the hazard map's
+#: ``near_rocks_lethal`` (``bench/hazard_map_planner.py``) can be counted. Never tune on
+#: these; the map's rules are chosen on validation seeds 5201-5204 recorded the same way.
+PLANNER_SEEDS = tuple(range(9401, 9409))
+
+#: Name of the planner split.
+PLANNER_SPLIT = 'lunar_planner'
+
 #: Seeds for training / validation scenes: ``range(*TRAIN_SEED_RANGE)`` = 1 .. 8999.
 TRAIN_SEED_RANGE = (1, 9000)
 
@@ -41,12 +51,14 @@ TRAIN_SEED_RANGE = (1, 9000)
 BENCHMARK_SPLIT = 'lunar_benchmark'
 
 #: Splits that training, ablation and ``scafusion refine`` refuse.
-HELD_OUT_SPLITS = (BENCHMARK_SPLIT, CHECK_SPLIT, HAZARD_SPLIT, HAZARD_CHECK_SPLIT)
+HELD_OUT_SPLITS = (BENCHMARK_SPLIT, CHECK_SPLIT, HAZARD_SPLIT, HAZARD_CHECK_SPLIT,
+                   PLANNER_SPLIT)
 
 
-#: Every held-out seed (benchmark, confirmation, hazard benchmark and its confirmation).
+#: Every held-out seed (benchmark, confirmation, hazard benchmark and its confirmation,
+#: planner scenes).
 HELD_OUT_SEEDS = frozenset(BENCHMARK_SEEDS) | frozenset(CHECK_SEEDS) | frozenset(
-    HAZARD_SEEDS) | frozenset(HAZARD_CHECK_SEEDS)
+    HAZARD_SEEDS) | frozenset(HAZARD_CHECK_SEEDS) | frozenset(PLANNER_SEEDS)
 
 #: Validation split: thresholds and model choices are made on it, so fitting
 #: (``train``, ``ablate``, ``refine``) refuses it as well.

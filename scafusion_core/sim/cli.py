@@ -28,6 +28,10 @@ def build_parser():
     p.add_argument('--boulder-fields', type=int, default=0, metavar='N',
                    help='N dense boulder fields (fresh-crater ejecta) beside the path per scene '
                         '(docs/simulator.md); 0 = the uniform rock field only')
+    p.add_argument('--path-clear', type=float, default=3.0, metavar='M',
+                   help='half-width (m) of the rock-free corridor along the rover path (default 3; '
+                        'smaller values bring rocks within the stopping distance, as the planner '
+                        'benchmark needs: docs/simulator.md)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
 
@@ -38,14 +42,16 @@ def main(argv=None) -> int:
     if os.path.exists(args.out):
         print(f'scafusion sim: output exists, refusing to overwrite: {args.out}', file=sys.stderr)
         return 1
-    if args.duration <= 0 or args.scenes < 1 or args.camera_hz < 0 or args.boulder_fields < 0:
-        print('scafusion sim: --duration, --scenes, --camera-hz and --boulder-fields must be '
-              'positive', file=sys.stderr)
+    if (args.duration <= 0 or args.scenes < 1 or args.camera_hz < 0 or args.boulder_fields < 0
+            or args.path_clear < 0):
+        print('scafusion sim: --duration, --scenes, --camera-hz, --boulder-fields and '
+              '--path-clear must be positive', file=sys.stderr)
         return 2
     from scafusion_core.sim.objects import ObjectConfig
     from scafusion_core.sim.record import record
     from scafusion_core.sim.scene import SceneConfig
-    scene_cfg = SceneConfig(objects=ObjectConfig(boulder_fields=args.boulder_fields))
+    scene_cfg = SceneConfig(objects=ObjectConfig(boulder_fields=args.boulder_fields,
+                                                path_clear=args.path_clear))
     outs = [args.out]
     if args.scenes > 1:
         os.makedirs(args.out)

@@ -87,6 +87,7 @@ class Scene:
                         'n_craters': len(t.craters), 'n_mounds': int(t.n_mounds)},
             'n_meteor': int(n_m), 'n_platform': int(len(self.objects) - n_m),
             'boulder_fields': int(self.cfg.objects.boulder_fields),
+            'path_clear_m': float(self.cfg.objects.path_clear),
             'rover_speed_mps': self.cfg.rover.speed, 'duration_s': self.duration,
             'gt_range_m': self.cfg.gt_range,
         }
