@@ -29,9 +29,9 @@ def build_parser():
                    help='N dense boulder fields (fresh-crater ejecta) beside the path per scene '
                         '(docs/simulator.md); 0 = the uniform rock field only')
     p.add_argument('--path-clear', type=float, default=3.0, metavar='M',
-                   help='half-width (m) of the rock-free corridor along the rover path (default 3; '
-                        'smaller values bring rocks within the stopping distance, as the planner '
-                        'benchmark needs: docs/simulator.md)')
+                   help='half-width (m) of the rock-free corridor along the rover path '
+                        '(default 3; smaller values bring rocks within the stopping distance, '
+                        'as the planner benchmark needs: docs/simulator.md)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
 
@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     from scafusion_core.sim.objects import ObjectConfig
     from scafusion_core.sim.record import record
     from scafusion_core.sim.scene import SceneConfig
-    scene_cfg = SceneConfig(objects=ObjectConfig(boulder_fields=args.boulder_fields,
-                                                path_clear=args.path_clear))
+    objects = ObjectConfig(boulder_fields=args.boulder_fields, path_clear=args.path_clear)
+    scene_cfg = SceneConfig(objects=objects)
     outs = [args.out]
     if args.scenes > 1:
         os.makedirs(args.out)
