@@ -133,6 +133,11 @@ class DataConfig:
     # ``gt_min_visible_pixels`` camera pixels show it) or 'all'.
     gt_filter: str = 'lidar'
     gt_min_visible_pixels: int = 16
+    # Training only (per-object modality dropout): the probability that a GT box which a
+    # camera shows (>= ``gt_min_visible_pixels`` pixels) loses every LiDAR point inside it
+    # (box grown by 0.15 m) in all merged sweeps, so that the head learns camera-only
+    # objects; the box stays a target. 0 = off (the test-time reader never drops).
+    object_point_dropout: float = 0.0
 
 
 @dataclass

@@ -17,6 +17,7 @@ from scafusion_core.data.transforms import (  # noqa: F401  (re-exported for the
     augment_image, canonical_yaw, IMAGENET_MEAN, IMAGENET_STD, image_aug_matrix,
     image_aug_params, ImageAugConfig, normalize_image, range_mask_boxes, range_mask_points,
     transform_boxes)
+from scafusion_core.geometry import points_in_box
 
 
 @dataclass
@@ -57,3 +58,37 @@ def augment_lidar(points, boxes, cfg: LidarAugConfig, rng):
     pts[:, :3] = (pts[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
     perm = rng.permutation(len(pts)) if cfg.shuffle else np.arange(len(pts))
     return pts[perm], transform_boxes(boxes, m), m, perm
+
+
+#: Margin (m) added to each side of a box whose points :func:`drop_object_points` removes.
+OBJECT_DROPOUT_MARGIN = 0.15
+
+
+def drop_object_points(points, boxes, camera_seen, prob: float, rng,
+                       margin: float = OBJECT_DROPOUT_MARGIN):
+    """Remove the LiDAR points of some camera-seen boxes (per-object modality dropout).
+
+    Each box with ``camera_seen`` loses, with probability ``prob``, every point inside it
+    grown by ``margin`` on each side, in all merged sweeps: the head then sees objects that
+    only the camera shows, as near the rover, where the lowest beams pass over small rocks.
+
+    Args:
+        points: ``(P, >= 3)`` in the LiDAR frame.
+        boxes: ``(M, >= 7)`` ``[x, y, z, l, w, h, yaw, ...]``, gravity centre, same frame.
+        camera_seen: ``(M,)`` bool.
+        prob: in ``[0, 1]``.
+        rng: ``numpy.random.Generator``.
+
+    Returns:
+        ``(P', C)`` the kept points (a new array when any box dropped, else ``points``).
+    """
+    if prob <= 0 or len(boxes) == 0:
+        return points
+    boxes = np.asarray(boxes, dtype=np.float64)
+    chosen = np.asarray(camera_seen, bool) & (rng.random(len(boxes)) < prob)
+    if not chosen.any():
+        return points
+    drop = np.zeros(len(points), bool)
+    for b in boxes[chosen]:
+        drop |= points_in_box(points, b[:3], np.asarray(b[3:6]) + 2 * margin, float(b[6]))
+    return points[~drop]

@@ -65,7 +65,8 @@ def _build_dataset(cfg, spec: InputSpec, dataroot, version, split, train, seed
                            image_aug=image_aug, lidar_aug=lidar_aug,
                            point_cloud_range=spec.point_cloud_range, seed=seed,
                            yaw_period_pi=tuple(d.yaw_period_pi), gt_filter=gt_filter_of(cfg),
-                           remove_close=spec.remove_close, max_sweep_age=spec.max_sweep_age)
+                           remove_close=spec.remove_close, max_sweep_age=spec.max_sweep_age,
+                           object_point_dropout=d.object_point_dropout if train else 0.0)
 
 
 def gt_filter_of(cfg) -> GTFilter:

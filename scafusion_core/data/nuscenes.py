@@ -66,12 +66,15 @@ class NuScenesDataset(torch.utils.data.Dataset):
     centre). ``image_aug`` / ``lidar_aug``: :class:`augment.ImageAugConfig` /
     :class:`augment.LidarAugConfig`. ``load_images=False`` skips decoding images.
     ``remove_close`` (m) and ``max_sweep_age`` (s, None = no limit): the past-sweep rules.
+    ``object_point_dropout``: training only, the probability that a camera-seen GT box loses
+    its LiDAR points (:func:`~scafusion_core.data.augment.drop_object_points`).
     """
 
     def __init__(self, dataroot, version, split=None, cameras=None, sweeps=0, train=False,
                  class_names=None, image_aug=None, lidar_aug=None, point_cloud_range=None,
                  load_images=True, seed=0, filter_empty_gt=True, remove_close=1.0,
-                 yaw_period_pi=(), gt_filter=None, max_sweep_age=None):
+                 yaw_period_pi=(), gt_filter=None, max_sweep_age=None,
+                 object_point_dropout=0.0):
         self.root = Path(dataroot)
         vdir = self.root / version
         self.version = version
@@ -90,6 +93,9 @@ class NuScenesDataset(torch.utils.data.Dataset):
         self.remove_close = remove_close
         self.max_sweep_age = None if max_sweep_age is None else float(max_sweep_age)
         self.yaw_period_pi = tuple(yaw_period_pi)
+        if not 0.0 <= float(object_point_dropout) <= 1.0:
+            raise ValueError(f'object_point_dropout must be in [0, 1], got {object_point_dropout}')
+        self.object_point_dropout = float(object_point_dropout)
         tab = {n: _load_table(vdir, n) for n in (
             'sample', 'sample_data', 'ego_pose', 'calibrated_sensor', 'sensor', 'scene',
             'sample_annotation', 'instance', 'category')}
@@ -225,15 +231,20 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return (np.asarray(last['translation']) - np.asarray(first['translation'])) / dt
 
     def load_boxes(self, sample_token, lidar_sd):
-        """GT ``(M, 9)`` in the LiDAR frame, names, labels, for ``self.class_names``."""
+        """GT ``(M, 9)`` in the LiDAR frame, names, labels, camera-seen flags ``(M,)``.
+
+        The flags (:meth:`GTFilter.camera_seen`) say which boxes some camera shows; the
+        training reader's object point dropout reads them.
+        """
         glob2lidar = geo.inv_transform(self._sensor2global(lidar_sd))
-        boxes, names = [], []
+        boxes, names, camera_seen = [], [], []
         for a in self.sample_anns.get(sample_token, []):
             name = detection_name(self._category_name(a))
             if name not in self.class_names:
                 continue
             if not self.gt_filter.keep(a):
                 continue
+            camera_seen.append(self.gt_filter.camera_seen(a))
             c = glob2lidar[:3, :3] @ np.asarray(a['translation']) + glob2lidar[:3, 3]
             r = glob2lidar[:3, :3] @ geo.quat_to_rot(a['rotation'])
             v = glob2lidar[:3, :3] @ np.nan_to_num(self.box_velocity(a), nan=0.0)
@@ -242,7 +253,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             names.append(name)
         boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 9)
         labels = np.array([self.class_names.index(n) for n in names], dtype=np.int64)
-        return boxes, names, labels
+        return boxes, names, labels, np.asarray(camera_seen, bool)
 
     # ----------------------------------------------------------------- item
     def _rng(self, index):
@@ -276,7 +287,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             mats['camera2ego'].append(self._sensor2ego(sd))
             for k in frames.CAMERA_MATRIX_KEYS:
                 mats[k].append(m[k])
-        boxes, names, labels = self.load_boxes(tok, lidar_sd)
+        boxes, names, labels, camera_seen = self.load_boxes(tok, lidar_sd)
         scene = self.scene.get(sample['scene_token'], {})
         item = {'sample_token': tok, 'timestamp': sample['timestamp'],
                 'scene_name': scene.get('name', ''), 'lidar_path': str(
@@ -284,7 +295,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
                 'image_paths': [str(self.root / sd['filename']) for sd in cam_sds],
                 'cameras': cams, 'lidar2ego': lidar2ego, 'ego2global': ego2global,
                 'gt_boxes': boxes, 'gt_names': names, 'gt_labels': labels,
-                '_lidar_sd': lidar_sd}
+                'gt_camera_seen': camera_seen, '_lidar_sd': lidar_sd}
         for k, v in mats.items():
             item[k] = np.asarray(v, dtype=np.float64).reshape(-1, 4, 4)
         return item
@@ -293,6 +304,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         item = self.get_raw(index)
         rng = self._rng(index) if self.train else None
         points = self.load_points(item.pop('_lidar_sd'))
+        camera_seen = item.pop('gt_camera_seen')
         aug_m = []
         imgs = []
         for path in item['image_paths']:
@@ -312,6 +324,9 @@ class NuScenesDataset(torch.utils.data.Dataset):
         item['images'] = torch.stack(imgs) if imgs else torch.zeros(0, 3, fh, fw)
         boxes = item['gt_boxes']
         lidar_m = np.eye(4)
+        if self.train and self.object_point_dropout > 0:
+            points = augment.drop_object_points(points, boxes, camera_seen,
+                                                self.object_point_dropout, rng)
         if self.train:
             points, boxes, lidar_m, _ = augment.augment_lidar(points, boxes, self.lidar_aug, rng)
         keep = np.ones(len(boxes), bool)

@@ -131,6 +131,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="the paper's Table II row (switch set)")
     for name in ('mona', 'cam', 'catb', 'sca'):
         p.add_argument(f'--no-{name}', action='store_true', help=f'switch {name.upper()} off')
+    p.add_argument('--object-point-dropout', type=float, default=None, metavar='P',
+                   help='probability that a camera-seen GT box loses its LiDAR points in a '
+                        'training sample (per-object modality dropout; default: the preset, 0)')
     p.add_argument('--sweeps', type=int, default=None,
                    help='past LiDAR sweeps fused with each key frame (default: the preset); '
                    'stored in the checkpoint, so eval and export read the same')
@@ -186,6 +189,11 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
     over = {k: v for k, v in (('lr', args.lr), ('epochs', args.epochs),
                               ('batch_size', args.batch_size)) if v is not None}
     cfg.train = dataclasses.replace(cfg.train, **over)
+    if args.object_point_dropout is not None:
+        if not 0.0 <= args.object_point_dropout <= 1.0:
+            raise ValueError(f'--object-point-dropout must be in [0, 1], got '
+                             f'{args.object_point_dropout}')
+        cfg.data = dataclasses.replace(cfg.data, object_point_dropout=args.object_point_dropout)
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
