@@ -21,6 +21,9 @@
  */
 #include <stdint.h>
 #include <string.h>
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 
 /*
  * The decoder has no intrinsics: its block loops are written for the compiler's
@@ -454,6 +457,263 @@ DEFINE_ROWS(rows_f64, double, uint64_t, op_f64, bad_f64, pattern_f64, copy_check
 DEFINE_ROWS(rows_f64_swap, double, uint64_t, op_f64_swap, bad_f64, pattern_f64, copy_check_f64, 0)
 
 /*
+ * Point-vector path (float32 output, no byte swap, k <= 8): the first op copies the point's k
+ * consecutive 4-byte words (from byte op[1], any point_step) and every later op converts one
+ * integer field of at most 2 bytes, or an int32, inside its own output column's word. Each
+ * point is one 8-lane vector of 32-bit words: loaded at once (lanes k..7 read the bytes after
+ * the words, ignored), its integer words converted in the register, its checked words tested
+ * (exponent bits all ones), and stored whole at the next free output row, which advances only
+ * past a kept point: NaN rows are dropped in the same pass, without a second one. The store
+ * writes lanes k..7 over the first words of the next row, which the next kept point overwrites
+ * (or which lie past the kept rows). Points whose 32-byte load or store would leave the buffers
+ * (the last few) go through a 32-byte copy on the stack, the same vector code in between.
+ * Written with GCC vector types: AVX2 / AVX-512VL ymm, two q registers on NEON, SSE2 pairs.
+ */
+typedef uint32_t v8u __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+typedef float v8f __attribute__((vector_size(32)));
+
+typedef struct {
+    v8u pm;       /* exponent mask on checked words, 0 elsewhere */
+    v8u ls, rs;   /* (w << ls) >> rs (arithmetic) brings a field's bytes down, sign-extended */
+    v8u um;       /* then & um: all ones (signed), the field's low bits (unsigned) */
+    v8i keep;     /* -1: bit copy, 0: converted */
+    int conv;     /* any converted word */
+} pv_tables;
+
+static int pv_fusable(const int32_t *ops, int32_t nops, int64_t k)
+{
+    static const int size[] = {0, 1, 1, 2, 2, 4, 4};
+    if (nops < 1 || k > 8 || ops[0] != K_COPY4 || ops[2] != 0 || ops[3] != k)
+        return 0;
+    for (int32_t j = 1; j < nops; j++) {
+        const int32_t *op = ops + 4 * j;
+        int32_t b = op[1] - ops[1] - 4 * op[2];
+        /* uint32 needs an unsigned conversion: the general path */
+        if (op[0] < K_INT8 || op[0] > K_INT32 || op[3] != 1 || op[2] < 1 || op[2] >= k ||
+                b < 0 || b + size[op[0]] > 4)
+            return 0;
+    }
+    return 1;
+}
+
+static void pv_make_tables(const int32_t *ops, int32_t nops, const int32_t *check,
+                           int32_t ncheck, pv_tables *t)
+{
+    static const int size[] = {0, 1, 1, 2, 2, 4, 4};
+    uint32_t pm[8] = {0}, ls[8] = {0}, rs[8] = {0}, um[8], keep[8];
+    for (int j = 0; j < 8; j++)
+        um[j] = keep[j] = ~0u;
+    for (int32_t c = 0; c < ncheck; c++)
+        if (check[c] >= 0 && check[c] < 8)
+            pm[check[c]] = 0x7f800000u;
+    t->conv = nops > 1;
+    for (int32_t j = 1; j < nops; j++) {
+        const int32_t *op = ops + 4 * j;
+        int32_t c = op[2], sz = size[op[0]], b = op[1] - ops[1] - 4 * c;
+        int sgn = op[0] == K_INT8 || op[0] == K_INT16 || op[0] == K_INT32;
+        ls[c] = (uint32_t)(32 - 8 * (b + sz));
+        rs[c] = (uint32_t)(32 - 8 * sz);
+        um[c] = sgn || sz == 4 ? ~0u : (1u << (8 * sz)) - 1;
+        keep[c] = 0;
+    }
+    memcpy(&t->pm, pm, 32);
+    memcpy(&t->ls, ls, 32);
+    memcpy(&t->rs, rs, 32);
+    memcpy(&t->um, um, 32);
+    memcpy(&t->keep, keep, 32);
+}
+
+static inline __attribute__((always_inline)) int pv_any(v8i m)
+{
+#if defined(__AVX2__)
+    __m256i x;
+    memcpy(&x, &m, 32);
+    return !_mm256_testz_si256(x, x);
+#else
+    uint32_t a[8];
+    memcpy(a, &m, 32);
+    return ((a[0] | a[1] | a[2] | a[3]) | (a[4] | a[5] | a[6] | a[7])) != 0;
+#endif
+}
+
+/* one point: src -> dst (32 bytes each); return whether a checked word is not finite */
+static inline __attribute__((always_inline)) int pv_point(const uint8_t *src, uint8_t *dst,
+                                                          const pv_tables *t, int conv,
+                                                          int checked)
+{
+    v8u u;
+    memcpy(&u, src, 32);
+    if (conv) {
+        v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
+        v8f f = __builtin_convertvector(s, v8f);
+        u = (u & (v8u)t->keep) | ((v8u)f & ~(v8u)t->keep);
+    }
+    int bad = checked ? pv_any((v8i)((u & t->pm) == 0x7f800000u)) : 0;
+    memcpy(dst, &u, 32);
+    return bad;
+}
+
+/*
+ * Whole points back to back (point_step = 4k, so the words start at byte 0): groups of G
+ * points fill V = G * k / 8 vectors exactly (k 6: 4 points in 3 vectors), converted and
+ * tested word by word with the lane tables of the group (the point's tables repeated) and
+ * stored contiguously at the next free row. A group with a non-finite checked word is done
+ * again point by point over its own rows (the kept ones move down). Same bits either way.
+ */
+#define PV_MAXV 7
+#define PV_BLOCK 64   /* a multiple of every group size (1, 2, 4, 8 points) */
+
+typedef struct {
+    v8u pm[PV_MAXV], ls[PV_MAXV], rs[PV_MAXV], um[PV_MAXV];
+    v8i keep[PV_MAXV];
+} pv_group_tables;
+
+static void pv_make_group(const pv_tables *t, int64_t k, int V, pv_group_tables *g)
+{
+    uint32_t pm[8], ls[8], rs[8], um[8], keep[8], w[5][8 * PV_MAXV];
+    memcpy(pm, &t->pm, 32);
+    memcpy(ls, &t->ls, 32);
+    memcpy(rs, &t->rs, 32);
+    memcpy(um, &t->um, 32);
+    memcpy(keep, &t->keep, 32);
+    for (int i = 0; i < 8 * V; i++) {
+        int64_t j = i % k;
+        w[0][i] = pm[j];
+        w[1][i] = ls[j];
+        w[2][i] = rs[j];
+        w[3][i] = um[j];
+        w[4][i] = keep[j];
+    }
+    for (int v = 0; v < V; v++) {
+        memcpy(&g->pm[v], w[0] + 8 * v, 32);
+        memcpy(&g->ls[v], w[1] + 8 * v, 32);
+        memcpy(&g->rs[v], w[2] + 8 * v, 32);
+        memcpy(&g->um[v], w[3] + 8 * v, 32);
+        memcpy(&g->keep[v], w[4] + 8 * v, 32);
+    }
+}
+
+/* G points of V vectors from src to dst; return whether a checked word is not finite */
+static inline __attribute__((always_inline)) int pv_group(const uint8_t *src, uint8_t *dst,
+                                                          const pv_group_tables *g, int V,
+                                                          int conv, int checked)
+{
+    v8i any = {0, 0, 0, 0, 0, 0, 0, 0};
+    for (int v = 0; v < V; v++) {
+        v8u u;
+        memcpy(&u, src + 32 * v, 32);
+        if (conv) {
+            v8i s = ((v8i)(u << g->ls[v]) >> (v8i)g->rs[v]) & (v8i)g->um[v];
+            v8f f = __builtin_convertvector(s, v8f);
+            u = (u & (v8u)g->keep[v]) | ((v8u)f & ~(v8u)g->keep[v]);
+        }
+        if (checked)
+            any |= (v8i)((u & g->pm[v]) == 0x7f800000u);
+        memcpy(dst + 32 * v, &u, 32);
+    }
+    return checked ? pv_any(any) : 0;
+}
+
+static inline __attribute__((always_inline)) int64_t pv_rows_impl(
+        const uint8_t *data, int64_t height, int64_t width, int64_t ps, int64_t row_step,
+        int64_t off, int64_t k, const pv_tables *t, const pv_group_tables *g, int G, int V,
+        float *out, int conv, int checked)
+{
+    int64_t n = height * width, m = 0;
+    int64_t in_end = height * row_step;
+    int64_t out_end = n * k;   /* floats */
+    int per_point = 0;
+    for (int64_t r = 0; r < height; r++) {
+        const uint8_t *row = data + r * row_step + off;
+        int64_t c = 0;
+        /* points whose 32-byte load and store stay inside the buffers */
+        int64_t safe = width;
+        int64_t last_in = in_end - (r * row_step + off) - 32;   /* largest safe c * ps */
+        if (last_in < 0)
+            safe = 0;
+        else if (last_in / ps + 1 < safe)
+            safe = last_in / ps + 1;
+        int64_t out_safe = out_end < 8 ? 0 : (out_end - 8) / k + 1 - r * width;
+        if (out_safe < safe)
+            safe = out_safe < 0 ? 0 : out_safe;
+        if (V > 0) {
+            /* blocks of PV_BLOCK points: grouped while the previous block had no dropped
+               point, else point by point (a block that keeps every point switches back) */
+            while (c + PV_BLOCK <= safe) {
+                const uint8_t *p = row + c * ps;
+                int64_t m0 = m;
+                if (per_point) {
+                    for (int i = 0; i < PV_BLOCK; i++) {
+                        int bad = pv_point(p + i * ps, (uint8_t *)(out + m * k), t, conv,
+                                           checked);
+                        m += !bad;
+                    }
+                } else {
+                    for (int i = 0; i < PV_BLOCK; i += G) {
+                        const uint8_t *q = p + i * ps;
+                        if (!pv_group(q, (uint8_t *)(out + m * k), g, V, conv, checked)) {
+                            m += G;
+                            continue;
+                        }
+                        for (int j = 0; j < G; j++) {
+                            int bad = pv_point(q + j * ps, (uint8_t *)(out + m * k), t, conv,
+                                               checked);
+                            m += !bad;
+                        }
+                    }
+                }
+                per_point = m - m0 != PV_BLOCK;
+                c += PV_BLOCK;
+            }
+        }
+        for (; c < safe; c++) {
+            int bad = pv_point(row + c * ps, (uint8_t *)(out + m * k), t, conv, checked);
+            m += !bad;
+        }
+        for (; c < width; c++) {
+            uint8_t a[32] = {0}, b[32];
+            int64_t avail = in_end - (r * row_step + off + c * ps);
+            memcpy(a, row + c * ps, (size_t)(avail < 32 ? avail : 32));
+            int bad = pv_point(a, b, t, conv, checked);
+            memcpy(out + m * k, b, (size_t)(4 * k));
+            m += !bad;
+        }
+    }
+    return m;
+}
+
+#define PV_CALL(G, V, CONV, CHECKED) \
+    pv_rows_impl(data, height, width, ps, row_step, off, k, &t, &g, G, V, out, CONV, CHECKED)
+#define PV_CHECKED(G, V, CONV) (ncheck ? PV_CALL(G, V, CONV, 1) : PV_CALL(G, V, CONV, 0))
+#define PV_CONV(G, V) (t.conv ? PV_CHECKED(G, V, 1) : PV_CHECKED(G, V, 0))
+
+static int64_t pv_rows(const uint8_t *data, int64_t height, int64_t width, int64_t ps,
+                       int64_t row_step, const int32_t *ops, int32_t nops,
+                       const int32_t *check, int32_t ncheck, int64_t k, float *out)
+{
+    pv_tables t;
+    pv_group_tables g;
+    pv_make_tables(ops, nops, check, ncheck, &t);
+    int64_t off = ops[1];
+    int V = 0;
+    if (ps == 4 * k) {   /* whole points back to back: groups of whole vectors */
+        V = (int)k;
+        while (V % 2 == 0)
+            V /= 2;      /* V = k / gcd(k, 8): 1, 3, 5, 7 */
+        pv_make_group(&t, k, V, &g);
+    }
+    int G = V ? 8 * V / (int)k : 0;
+    switch (V) {
+    case 1: return PV_CONV(G, 1);
+    case 3: return PV_CONV(G, 3);
+    case 5: return PV_CONV(G, 5);
+    case 7: return PV_CONV(G, 7);
+    default: return PV_CONV(0, 0);
+    }
+}
+
+/*
  * Decode height x width points into out ((height * width, k), row-major). prog (int32):
  * [k, out_f64, swap, nops, ncheck, check[ncheck], ops[4 * nops]]: out_f64 1 for float64
  * output (else float32), swap 1 when the cloud's byte order is not the host's, check the
@@ -468,6 +728,9 @@ int64_t scaf_pc2_decode(const uint8_t *data, int64_t height, int64_t width, int6
     if (height < 0 || width < 0 || point_step < 0 || row_step < width * point_step ||
             nops < 0 || ncheck < 0 || k <= 0)
         return -1;
+    if (!out_f64 && !swap && pv_fusable(ops, nops, k))
+        return pv_rows(data, height, width, point_step, row_step, ops, nops, check, ncheck, k,
+                       (float *)out);
     if (out_f64)
         return swap ? rows_f64_swap(data, height, width, point_step, row_step, ops, nops,
                                     check, ncheck, k, (double *)out)
