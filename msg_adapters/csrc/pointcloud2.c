@@ -23,6 +23,8 @@
 #include <string.h>
 #if defined(__AVX2__)
 #include <immintrin.h>
+#elif defined(__ARM_NEON)
+#include <arm_neon.h>
 #endif
 
 /*
@@ -524,12 +526,21 @@ static void pv_make_tables(const int32_t *ops, int32_t nops, const int32_t *chec
     memcpy(&t->keep, keep, 32);
 }
 
-static inline __attribute__((always_inline)) int pv_any(v8i m)
+#define PV_INLINE static inline __attribute__((always_inline))
+#define PV_EXP 0x7f800000u
+
+/* whether any lane is not zero */
+PV_INLINE int pv_any8(v8u m)
 {
 #if defined(__AVX2__)
     __m256i x;
     memcpy(&x, &m, 32);
     return !_mm256_testz_si256(x, x);
+#elif defined(__ARM_NEON)
+    uint32x4_t lo, hi;
+    memcpy(&lo, &m, 16);
+    memcpy(&hi, (const uint8_t *)&m + 16, 16);
+    return vmaxvq_u32(vorrq_u32(lo, hi)) != 0;
 #else
     uint32_t a[8];
     memcpy(a, &m, 32);
@@ -537,19 +548,63 @@ static inline __attribute__((always_inline)) int pv_any(v8i m)
 #endif
 }
 
+/* per lane: keep (all ones) ? u : f (keep is all ones or zero) */
+PV_INLINE v8u pv_sel8(v8u keep, v8u u, v8u f)
+{
+#if defined(__AVX2__)
+    __m256i k, x, y;
+    memcpy(&k, &keep, 32);
+    memcpy(&x, &u, 32);
+    memcpy(&y, &f, 32);
+    x = _mm256_blendv_epi8(y, x, k);
+    memcpy(&u, &x, 32);
+    return u;
+#else
+    return (u & keep) | (f & ~keep);
+#endif
+}
+
+/*
+ * Check accumulator of a group (words masked by their exponent mask, 0 when unchecked): a
+ * word is bad when it equals the mask. AVX2 keeps the lanes' unsigned maximum (one op per
+ * vector; a masked word never exceeds PV_EXP) and compares once; elsewhere each vector's
+ * comparison is or-ed in. Both say whether some word equals PV_EXP.
+ */
+PV_INLINE v8u pv_acc8(v8u acc, v8u masked)
+{
+#if defined(__AVX2__)
+    __m256i a, x;
+    memcpy(&a, &acc, 32);
+    memcpy(&x, &masked, 32);
+    a = _mm256_max_epu32(a, x);
+    memcpy(&acc, &a, 32);
+    return acc;
+#else
+    return acc | (v8u)(masked == PV_EXP);
+#endif
+}
+
+PV_INLINE int pv_accbad8(v8u acc)
+{
+#if defined(__AVX2__)
+    return pv_any8((v8u)(acc == PV_EXP));
+#else
+    return pv_any8(acc);
+#endif
+}
+
 /* one point: src -> dst (32 bytes each); return whether a checked word is not finite */
-static inline __attribute__((always_inline)) int pv_point(const uint8_t *src, uint8_t *dst,
-                                                          const pv_tables *t, int conv,
-                                                          int checked)
+PV_INLINE int pv_point(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
+                       int checked)
 {
     v8u u;
     memcpy(&u, src, 32);
     if (conv) {
         v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
         v8f f = __builtin_convertvector(s, v8f);
-        u = (u & (v8u)t->keep) | ((v8u)f & ~(v8u)t->keep);
+        u = pv_sel8((v8u)t->keep, u, (v8u)f);
     }
-    int bad = checked ? pv_any((v8i)((u & t->pm) == 0x7f800000u)) : 0;
+    int bad = checked ? pv_any8((v8u)((u & t->pm) == PV_EXP)) : 0;
     memcpy(dst, &u, 32);
     return bad;
 }
@@ -599,20 +654,20 @@ static inline __attribute__((always_inline)) int pv_group(const uint8_t *src, ui
                                                           const pv_group_tables *g, int V,
                                                           int conv, int checked)
 {
-    v8i any = {0, 0, 0, 0, 0, 0, 0, 0};
+    v8u acc = {0, 0, 0, 0, 0, 0, 0, 0};
     for (int v = 0; v < V; v++) {
         v8u u;
         memcpy(&u, src + 32 * v, 32);
         if (conv) {
             v8i s = ((v8i)(u << g->ls[v]) >> (v8i)g->rs[v]) & (v8i)g->um[v];
             v8f f = __builtin_convertvector(s, v8f);
-            u = (u & (v8u)g->keep[v]) | ((v8u)f & ~(v8u)g->keep[v]);
+            u = pv_sel8((v8u)g->keep[v], u, (v8u)f);
         }
         if (checked)
-            any |= (v8i)((u & g->pm[v]) == 0x7f800000u);
+            acc = pv_acc8(acc, u & g->pm[v]);
         memcpy(dst + 32 * v, &u, 32);
     }
-    return checked ? pv_any(any) : 0;
+    return checked ? pv_accbad8(acc) : 0;
 }
 
 static inline __attribute__((always_inline)) int64_t pv_rows_impl(
