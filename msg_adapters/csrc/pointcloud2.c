@@ -28,11 +28,15 @@
 #endif
 
 /*
- * The decoder has no intrinsics: its block loops are written for the compiler's
- * auto-vectoriser, which uses what the build's target (-march=native on the host that builds
- * it) has. scaf_pc2_vector_path says which: "avx512", "avx2", "neon" (AArch64) or "generic"
- * (plain x86-64 SSE2, or scalar code elsewhere). The results do not depend on it (bit copies,
- * integer shifts and C conversions only).
+ * Two kinds of loops, both built for the target the build has (-march=native on the host that
+ * builds it). The point-vector path (float32 word layouts of up to 8 columns, see pv_rows: the
+ * common sensor layouts) is written with GCC's 8-lane vector types: ymm registers on AVX2 and
+ * AVX-512 (a few AVX2 intrinsics for the any-lane test, the blend and the check accumulator),
+ * q-register pairs on NEON (vmaxvq for the any-lane test), SSE2 pairs on plain x86-64. The
+ * other layouts go through block loops written for the compiler's auto-vectoriser.
+ * scaf_pc2_vector_path says which target the build had: "avx512", "avx2", "neon" (AArch64) or
+ * "generic" (plain x86-64 SSE2, or scalar code elsewhere). The results do not depend on it
+ * (bit copies, integer shifts and C conversions only).
  */
 #if defined(__AVX512F__)
 #define SCAF_PC2_VECTOR_PATH "avx512"
@@ -327,7 +331,8 @@ static int fusable(const int32_t *ops, int32_t nops, const int32_t *check, int32
 }
 
 /*
- * Word layouts into float32 (no byte swap): the first op copies all k 4-byte words of a point
+ * Word layouts into float32 (no byte swap) of 9..16 columns (up to 8 take the point-vector
+ * path, pv_rows): the first op copies all k 4-byte words of a point
  * (point_step = 4k) and every later op converts one integer field that lies inside its own
  * output column's word. Then one vectorisable loop per block copies, converts and checks:
  * each word of the block's pattern has a mode (0: bit copy, 1: signed, 2: unsigned integer)
@@ -529,29 +534,25 @@ static void pv_make_tables(const int32_t *ops, int32_t nops, const int32_t *chec
 #define PV_INLINE static inline __attribute__((always_inline))
 #define PV_EXP 0x7f800000u
 
-/* whether any lane is not zero */
+/*
+ * Lane helpers: pv_any8 (whether any lane is not zero), pv_sel8 (per lane keep ? u : f, keep
+ * all ones or zero) and the check accumulator of a group, pv_acc8 / pv_accbad8 (the words
+ * masked by their exponent mask, 0 when unchecked; a word is bad when it equals the mask).
+ * AVX2 keeps the lanes' unsigned maximum (one op per vector: a masked word never exceeds
+ * PV_EXP) and compares once per group; elsewhere each vector's comparison is or-ed in. Both
+ * say whether some word equals PV_EXP. Without AVX2 they are macros: x86-64 without AVX
+ * would pass 32-byte vectors to functions in a changed ABI (GCC says so at every build).
+ */
+#if defined(__AVX2__)
 PV_INLINE int pv_any8(v8u m)
 {
-#if defined(__AVX2__)
     __m256i x;
     memcpy(&x, &m, 32);
     return !_mm256_testz_si256(x, x);
-#elif defined(__ARM_NEON)
-    uint32x4_t lo, hi;
-    memcpy(&lo, &m, 16);
-    memcpy(&hi, (const uint8_t *)&m + 16, 16);
-    return vmaxvq_u32(vorrq_u32(lo, hi)) != 0;
-#else
-    uint32_t a[8];
-    memcpy(a, &m, 32);
-    return ((a[0] | a[1] | a[2] | a[3]) | (a[4] | a[5] | a[6] | a[7])) != 0;
-#endif
 }
 
-/* per lane: keep (all ones) ? u : f (keep is all ones or zero) */
 PV_INLINE v8u pv_sel8(v8u keep, v8u u, v8u f)
 {
-#if defined(__AVX2__)
     __m256i k, x, y;
     memcpy(&k, &keep, 32);
     memcpy(&x, &u, 32);
@@ -559,39 +560,38 @@ PV_INLINE v8u pv_sel8(v8u keep, v8u u, v8u f)
     x = _mm256_blendv_epi8(y, x, k);
     memcpy(&u, &x, 32);
     return u;
-#else
-    return (u & keep) | (f & ~keep);
-#endif
 }
 
-/*
- * Check accumulator of a group (words masked by their exponent mask, 0 when unchecked): a
- * word is bad when it equals the mask. AVX2 keeps the lanes' unsigned maximum (one op per
- * vector; a masked word never exceeds PV_EXP) and compares once; elsewhere each vector's
- * comparison is or-ed in. Both say whether some word equals PV_EXP.
- */
 PV_INLINE v8u pv_acc8(v8u acc, v8u masked)
 {
-#if defined(__AVX2__)
     __m256i a, x;
     memcpy(&a, &acc, 32);
     memcpy(&x, &masked, 32);
     a = _mm256_max_epu32(a, x);
     memcpy(&acc, &a, 32);
     return acc;
-#else
-    return acc | (v8u)(masked == PV_EXP);
-#endif
 }
 
-PV_INLINE int pv_accbad8(v8u acc)
-{
-#if defined(__AVX2__)
-    return pv_any8((v8u)(acc == PV_EXP));
+#define pv_accbad8(acc) pv_any8((v8u)((acc) == PV_EXP))
 #else
-    return pv_any8(acc);
+#if defined(__ARM_NEON)
+#define pv_any8(m) __extension__({                                                         \
+        v8u m_ = (m);                                                                      \
+        uint32x4_t lo_, hi_;                                                               \
+        memcpy(&lo_, &m_, 16);                                                             \
+        memcpy(&hi_, (const uint8_t *)&m_ + 16, 16);                                       \
+        vmaxvq_u32(vorrq_u32(lo_, hi_)) != 0; })
+#else
+#define pv_any8(m) __extension__({                                                         \
+        v8u m_ = (m);                                                                      \
+        uint32_t a_[8];                                                                    \
+        memcpy(a_, &m_, 32);                                                               \
+        ((a_[0] | a_[1] | a_[2] | a_[3]) | (a_[4] | a_[5] | a_[6] | a_[7])) != 0; })
 #endif
-}
+#define pv_sel8(keep, u, f) (((u) & (keep)) | ((f) & ~(keep)))
+#define pv_acc8(acc, masked) ((acc) | (v8u)((masked) == PV_EXP))
+#define pv_accbad8(acc) pv_any8(acc)
+#endif
 
 /* one point: src -> dst (32 bytes each); return whether a checked word is not finite */
 PV_INLINE int pv_point(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
