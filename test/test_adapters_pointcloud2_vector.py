@@ -106,7 +106,9 @@ def test_point_vector_layouts_bit_identical(k):
 @needs_native
 def test_long_whole_word_cloud_switches_block_modes():
     """A 32-beam-sized cloud of the bench's layout (x y z intensity f4, ring u2, time f4):
-    clean stretches (grouped blocks), a stretch with 10 % NaN (per-point blocks), clean again."""
+    clean stretches (streamed blocks), a stretch with 10 % NaN (per-point blocks), single NaN
+    points at each place of a block between clean ones; all six fields (whole words, groups of
+    4 points), x y z intensity (padded: one point per vector) and x y z."""
     rng = np.random.default_rng(9)
     n = 57600
     arrays = {c: rng.normal(size=n).astype(np.float32) for c in ('x', 'y', 'z', 'intensity')}
@@ -115,6 +117,7 @@ def test_long_whole_word_cloud_switches_block_modes():
     x = arrays['x']
     x[20000:30000][rng.random(10000) < 0.1] = np.nan
     x[[0, 63, 64, 40000, n - 1]] = np.nan
+    x[30080 + 64 * 5 * np.arange(64) + np.arange(64)] = np.nan   # one at each place of a block
     msg = P.to_pointcloud2(arrays, 'lidar', 1)
     assert msg.point_step == 24
     names = ('x', 'y', 'z', 'intensity', 'ring', 'time')

@@ -650,11 +650,10 @@ static void pv_make_group(const pv_tables *t, int64_t k, int V, pv_group_tables 
 }
 
 /* G points of V vectors from src to dst; return whether a checked word is not finite */
-static inline __attribute__((always_inline)) int pv_group(const uint8_t *src, uint8_t *dst,
-                                                          const pv_group_tables *g, int V,
-                                                          int conv, int checked)
+/* G points of V vectors from src to dst; their masked checked words go into acc */
+PV_INLINE v8u pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables *g, int V,
+                       int conv, int checked, v8u acc)
 {
-    v8u acc = {0, 0, 0, 0, 0, 0, 0, 0};
     for (int v = 0; v < V; v++) {
         v8u u;
         memcpy(&u, src + 32 * v, 32);
@@ -667,7 +666,24 @@ static inline __attribute__((always_inline)) int pv_group(const uint8_t *src, ui
             acc = pv_acc8(acc, u & g->pm[v]);
         memcpy(dst + 32 * v, &u, 32);
     }
-    return checked ? pv_accbad8(acc) : 0;
+    return acc;
+}
+
+/* one point from src to dst, its masked checked words into acc (no test of its own) */
+PV_INLINE v8u pv_point_acc(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
+                           int checked, v8u acc)
+{
+    v8u u;
+    memcpy(&u, src, 32);
+    if (conv) {
+        v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
+        v8f f = __builtin_convertvector(s, v8f);
+        u = pv_sel8((v8u)t->keep, u, (v8u)f);
+    }
+    if (checked)
+        acc = pv_acc8(acc, u & t->pm);
+    memcpy(dst, &u, 32);
+    return acc;
 }
 
 static inline __attribute__((always_inline)) int64_t pv_rows_impl(
@@ -692,35 +708,33 @@ static inline __attribute__((always_inline)) int64_t pv_rows_impl(
         int64_t out_safe = out_end < 8 ? 0 : (out_end - 8) / k + 1 - r * width;
         if (out_safe < safe)
             safe = out_safe < 0 ? 0 : out_safe;
-        if (V > 0) {
-            /* blocks of PV_BLOCK points: grouped while the previous block had no dropped
-               point, else point by point (a block that keeps every point switches back) */
-            while (c + PV_BLOCK <= safe) {
-                const uint8_t *p = row + c * ps;
-                int64_t m0 = m;
-                if (per_point) {
-                    for (int i = 0; i < PV_BLOCK; i++) {
-                        int bad = pv_point(p + i * ps, (uint8_t *)(out + m * k), t, conv,
-                                           checked);
-                        m += !bad;
-                    }
-                } else {
-                    for (int i = 0; i < PV_BLOCK; i += G) {
-                        const uint8_t *q = p + i * ps;
-                        if (!pv_group(q, (uint8_t *)(out + m * k), g, V, conv, checked)) {
-                            m += G;
-                            continue;
-                        }
-                        for (int j = 0; j < G; j++) {
-                            int bad = pv_point(q + j * ps, (uint8_t *)(out + m * k), t, conv,
-                                               checked);
-                            m += !bad;
-                        }
-                    }
+        /* blocks of PV_BLOCK points. While the previous block kept every point, a block is
+           streamed to rows m.. (no store waits for a check) and tested once at its end; a
+           block with a dropped point is done again point by point (its input is in L1), and
+           so is the next one, until a block keeps every point again. */
+        while (c + PV_BLOCK <= safe) {
+            const uint8_t *p = row + c * ps;
+            int64_t m0 = m;
+            c += PV_BLOCK;
+            if (!per_point) {
+                v8u acc = {0, 0, 0, 0, 0, 0, 0, 0};
+                uint8_t *o = (uint8_t *)(out + m * k);
+                if (V > 0)
+                    for (int i = 0; i < PV_BLOCK; i += G)
+                        acc = pv_group(p + i * ps, o + 4 * k * i, g, V, conv, checked, acc);
+                else
+                    for (int i = 0; i < PV_BLOCK; i++)
+                        acc = pv_point_acc(p + i * ps, o + 4 * k * i, t, conv, checked, acc);
+                if (!checked || !pv_accbad8(acc)) {
+                    m += PV_BLOCK;
+                    continue;
                 }
-                per_point = m - m0 != PV_BLOCK;
-                c += PV_BLOCK;
             }
+            for (int i = 0; i < PV_BLOCK; i++) {
+                int bad = pv_point(p + i * ps, (uint8_t *)(out + m * k), t, conv, checked);
+                m += !bad;
+            }
+            per_point = m - m0 != PV_BLOCK;
         }
         for (; c < safe; c++) {
             int bad = pv_point(row + c * ps, (uint8_t *)(out + m * k), t, conv, checked);
