@@ -2,9 +2,10 @@
 
 PointCloud2: a 32-beam cloud (57,600 points, x y z intensity f4, ring u2, time f4; 24 B
 per point); every ratio divides by a memcpy of the cloud's bytes (``np.copy``), timed
-interleaved with that decode alone, 300 times each, medians. Targets (issue 12):
-``pointcloud_decode_over_memcpy`` <= 1.5 (all six fields, dense) and
-``pointcloud_decode_nan_over_memcpy`` <= 4 (10 % of the points NaN, removed).
+interleaved with that decode alone, 300 times each, medians. Targets (issue 12; issue 27:
+on AVX2 hosts as well): ``pointcloud_decode_over_memcpy`` <= 1.5 (all six fields, dense) and
+``pointcloud_decode_nan_over_memcpy`` <= 4 (10 % of the points NaN, removed). The memcpy copies
+the cloud's bytes (57,600 x 24 B), as many as the dense decode writes (57,600 x 6 float32).
 ``pointcloud_decoder`` says which decoder ran: ``c`` (msg_adapters/csrc/pointcloud2.c) or
 ``numpy (<why the C decoder is not used>)``; ``pointcloud_decoder_vector_path`` the vector ISA
 the C decoder was built for (``avx512``, ``avx2``, ``neon``, ``generic``; null with numpy).

@@ -66,8 +66,8 @@ def _cloud(rng, fields, point_step, height, width, row_pad, nan):
                     v[:] = -np.inf
         raw = np.frombuffer(v.tobytes(), np.uint8).reshape(n, t.itemsize)
         for r in range(height):
-            rows = buf[r * row_step:r * row_step + width * point_step].reshape(width,
-                                                                              point_step)
+            start = r * row_step
+            rows = buf[start:start + width * point_step].reshape(width, point_step)
             rows[:, off:off + t.itemsize] = raw[r * width:(r + 1) * width]
     return PointCloud2(height=height, width=width, is_bigendian=False, point_step=point_step,
                        row_step=row_step, data=buf.tobytes(), is_dense=bool(rng.random() < .5),
