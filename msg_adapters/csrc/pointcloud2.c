@@ -650,9 +650,10 @@ static void pv_make_group(const pv_tables *t, int64_t k, int V, pv_group_tables 
 }
 
 /* G points of V vectors from src to dst; return whether a checked word is not finite */
-/* G points of V vectors from src to dst; their masked checked words go into acc */
-PV_INLINE v8u pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables *g, int V,
-                       int conv, int checked, v8u acc)
+/* G points of V vectors from src to dst; their masked checked words go into *acc (vectors
+   by pointer: no 32-byte vector crosses a function boundary on x86-64 without AVX) */
+PV_INLINE void pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables *g, int V,
+                        int conv, int checked, v8u *acc)
 {
     for (int v = 0; v < V; v++) {
         v8u u;
@@ -663,15 +664,14 @@ PV_INLINE v8u pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables *
             u = pv_sel8((v8u)g->keep[v], u, (v8u)f);
         }
         if (checked)
-            acc = pv_acc8(acc, u & g->pm[v]);
+            *acc = pv_acc8(*acc, u & g->pm[v]);
         memcpy(dst + 32 * v, &u, 32);
     }
-    return acc;
 }
 
-/* one point from src to dst, its masked checked words into acc (no test of its own) */
-PV_INLINE v8u pv_point_acc(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
-                           int checked, v8u acc)
+/* one point from src to dst, its masked checked words into *acc (no test of its own) */
+PV_INLINE void pv_point_acc(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
+                            int checked, v8u *acc)
 {
     v8u u;
     memcpy(&u, src, 32);
@@ -681,9 +681,8 @@ PV_INLINE v8u pv_point_acc(const uint8_t *src, uint8_t *dst, const pv_tables *t,
         u = pv_sel8((v8u)t->keep, u, (v8u)f);
     }
     if (checked)
-        acc = pv_acc8(acc, u & t->pm);
+        *acc = pv_acc8(*acc, u & t->pm);
     memcpy(dst, &u, 32);
-    return acc;
 }
 
 static inline __attribute__((always_inline)) int64_t pv_rows_impl(
@@ -721,10 +720,10 @@ static inline __attribute__((always_inline)) int64_t pv_rows_impl(
                 uint8_t *o = (uint8_t *)(out + m * k);
                 if (V > 0)
                     for (int i = 0; i < PV_BLOCK; i += G)
-                        acc = pv_group(p + i * ps, o + 4 * k * i, g, V, conv, checked, acc);
+                        pv_group(p + i * ps, o + 4 * k * i, g, V, conv, checked, &acc);
                 else
                     for (int i = 0; i < PV_BLOCK; i++)
-                        acc = pv_point_acc(p + i * ps, o + 4 * k * i, t, conv, checked, acc);
+                        pv_point_acc(p + i * ps, o + 4 * k * i, t, conv, checked, &acc);
                 if (!checked || !pv_accbad8(acc)) {
                     m += PV_BLOCK;
                     continue;
