@@ -21,13 +21,22 @@
  */
 #include <stdint.h>
 #include <string.h>
+#if defined(__AVX2__)
+#include <immintrin.h>
+#elif defined(__ARM_NEON)
+#include <arm_neon.h>
+#endif
 
 /*
- * The decoder has no intrinsics: its block loops are written for the compiler's
- * auto-vectoriser, which uses what the build's target (-march=native on the host that builds
- * it) has. scaf_pc2_vector_path says which: "avx512", "avx2", "neon" (AArch64) or "generic"
- * (plain x86-64 SSE2, or scalar code elsewhere). The results do not depend on it (bit copies,
- * integer shifts and C conversions only).
+ * Two kinds of loops, both built for the target the build has (-march=native on the host that
+ * builds it). The point-vector path (float32 word layouts of up to 8 columns, see pv_rows: the
+ * common sensor layouts) is written with GCC's 8-lane vector types: ymm registers on AVX2 and
+ * AVX-512 (a few AVX2 intrinsics for the any-lane test, the blend and the check accumulator),
+ * q-register pairs on NEON (vmaxvq for the any-lane test), SSE2 pairs on plain x86-64. The
+ * other layouts go through block loops written for the compiler's auto-vectoriser.
+ * scaf_pc2_vector_path says which target the build had: "avx512", "avx2", "neon" (AArch64) or
+ * "generic" (plain x86-64 SSE2, or scalar code elsewhere). The results do not depend on it
+ * (bit copies, integer shifts and C conversions only).
  */
 #if defined(__AVX512F__)
 #define SCAF_PC2_VECTOR_PATH "avx512"
@@ -322,7 +331,8 @@ static int fusable(const int32_t *ops, int32_t nops, const int32_t *check, int32
 }
 
 /*
- * Word layouts into float32 (no byte swap): the first op copies all k 4-byte words of a point
+ * Word layouts into float32 (no byte swap) of 9..16 columns (up to 8 take the point-vector
+ * path, pv_rows): the first op copies all k 4-byte words of a point
  * (point_step = 4k) and every later op converts one integer field that lies inside its own
  * output column's word. Then one vectorisable loop per block copies, converts and checks:
  * each word of the block's pattern has a mode (0: bit copy, 1: signed, 2: unsigned integer)
@@ -454,6 +464,324 @@ DEFINE_ROWS(rows_f64, double, uint64_t, op_f64, bad_f64, pattern_f64, copy_check
 DEFINE_ROWS(rows_f64_swap, double, uint64_t, op_f64_swap, bad_f64, pattern_f64, copy_check_f64, 0)
 
 /*
+ * Point-vector path (float32 output, no byte swap, k <= 8): the first op copies the point's k
+ * consecutive 4-byte words (from byte op[1], any point_step) and every later op converts one
+ * integer field of at most 2 bytes, or an int32, inside its own output column's word. Each
+ * point is one 8-lane vector of 32-bit words: loaded at once (lanes k..7 read the bytes after
+ * the words, ignored), its integer words converted in the register, its checked words tested
+ * (exponent bits all ones), and stored whole at the next free output row, which advances only
+ * past a kept point: NaN rows are dropped in the same pass, without a second one. The store
+ * writes lanes k..7 over the first words of the next row, which the next kept point overwrites
+ * (or which lie past the kept rows). Points whose 32-byte load or store would leave the buffers
+ * (the last few) go through a 32-byte copy on the stack, the same vector code in between.
+ * Written with GCC vector types: AVX2 / AVX-512VL ymm, two q registers on NEON, SSE2 pairs.
+ */
+typedef uint32_t v8u __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+typedef float v8f __attribute__((vector_size(32)));
+
+typedef struct {
+    v8u pm;       /* exponent mask on checked words, 0 elsewhere */
+    v8u ls, rs;   /* (w << ls) >> rs (arithmetic) brings a field's bytes down, sign-extended */
+    v8u um;       /* then & um: all ones (signed), the field's low bits (unsigned) */
+    v8i keep;     /* -1: bit copy, 0: converted */
+    int conv;     /* any converted word */
+} pv_tables;
+
+static int pv_fusable(const int32_t *ops, int32_t nops, int64_t k)
+{
+    static const int size[] = {0, 1, 1, 2, 2, 4, 4};
+    if (nops < 1 || k > 8 || ops[0] != K_COPY4 || ops[2] != 0 || ops[3] != k)
+        return 0;
+    for (int32_t j = 1; j < nops; j++) {
+        const int32_t *op = ops + 4 * j;
+        int32_t b = op[1] - ops[1] - 4 * op[2];
+        /* uint32 needs an unsigned conversion: the general path */
+        if (op[0] < K_INT8 || op[0] > K_INT32 || op[3] != 1 || op[2] < 1 || op[2] >= k ||
+                b < 0 || b + size[op[0]] > 4)
+            return 0;
+    }
+    return 1;
+}
+
+static void pv_make_tables(const int32_t *ops, int32_t nops, const int32_t *check,
+                           int32_t ncheck, pv_tables *t)
+{
+    static const int size[] = {0, 1, 1, 2, 2, 4, 4};
+    uint32_t pm[8] = {0}, ls[8] = {0}, rs[8] = {0}, um[8], keep[8];
+    for (int j = 0; j < 8; j++)
+        um[j] = keep[j] = ~0u;
+    for (int32_t c = 0; c < ncheck; c++)
+        if (check[c] >= 0 && check[c] < 8)
+            pm[check[c]] = 0x7f800000u;
+    t->conv = nops > 1;
+    for (int32_t j = 1; j < nops; j++) {
+        const int32_t *op = ops + 4 * j;
+        int32_t c = op[2], sz = size[op[0]], b = op[1] - ops[1] - 4 * c;
+        int sgn = op[0] == K_INT8 || op[0] == K_INT16 || op[0] == K_INT32;
+        ls[c] = (uint32_t)(32 - 8 * (b + sz));
+        rs[c] = (uint32_t)(32 - 8 * sz);
+        um[c] = sgn || sz == 4 ? ~0u : (1u << (8 * sz)) - 1;
+        keep[c] = 0;
+    }
+    memcpy(&t->pm, pm, 32);
+    memcpy(&t->ls, ls, 32);
+    memcpy(&t->rs, rs, 32);
+    memcpy(&t->um, um, 32);
+    memcpy(&t->keep, keep, 32);
+}
+
+#define PV_INLINE static inline __attribute__((always_inline))
+#define PV_EXP 0x7f800000u
+
+/*
+ * Lane helpers: pv_any8 (whether any lane is not zero), pv_sel8 (per lane keep ? u : f, keep
+ * all ones or zero) and the check accumulator of a group, pv_acc8 / pv_accbad8 (the words
+ * masked by their exponent mask, 0 when unchecked; a word is bad when it equals the mask).
+ * AVX2 keeps the lanes' unsigned maximum (one op per vector: a masked word never exceeds
+ * PV_EXP) and compares once per group; elsewhere each vector's comparison is or-ed in. Both
+ * say whether some word equals PV_EXP. Without AVX2 they are macros: x86-64 without AVX
+ * would pass 32-byte vectors to functions in a changed ABI (GCC says so at every build).
+ */
+#if defined(__AVX2__)
+PV_INLINE int pv_any8(v8u m)
+{
+    __m256i x;
+    memcpy(&x, &m, 32);
+    return !_mm256_testz_si256(x, x);
+}
+
+PV_INLINE v8u pv_sel8(v8u keep, v8u u, v8u f)
+{
+    __m256i k, x, y;
+    memcpy(&k, &keep, 32);
+    memcpy(&x, &u, 32);
+    memcpy(&y, &f, 32);
+    x = _mm256_blendv_epi8(y, x, k);
+    memcpy(&u, &x, 32);
+    return u;
+}
+
+PV_INLINE v8u pv_acc8(v8u acc, v8u masked)
+{
+    __m256i a, x;
+    memcpy(&a, &acc, 32);
+    memcpy(&x, &masked, 32);
+    a = _mm256_max_epu32(a, x);
+    memcpy(&acc, &a, 32);
+    return acc;
+}
+
+#define pv_accbad8(acc) pv_any8((v8u)((acc) == PV_EXP))
+#else
+#if defined(__ARM_NEON)
+#define pv_any8(m) __extension__({                                                         \
+        v8u m_ = (m);                                                                      \
+        uint32x4_t lo_, hi_;                                                               \
+        memcpy(&lo_, &m_, 16);                                                             \
+        memcpy(&hi_, (const uint8_t *)&m_ + 16, 16);                                       \
+        vmaxvq_u32(vorrq_u32(lo_, hi_)) != 0; })
+#else
+#define pv_any8(m) __extension__({                                                         \
+        v8u m_ = (m);                                                                      \
+        uint32_t a_[8];                                                                    \
+        memcpy(a_, &m_, 32);                                                               \
+        ((a_[0] | a_[1] | a_[2] | a_[3]) | (a_[4] | a_[5] | a_[6] | a_[7])) != 0; })
+#endif
+#define pv_sel8(keep, u, f) (((u) & (keep)) | ((f) & ~(keep)))
+#define pv_acc8(acc, masked) ((acc) | (v8u)((masked) == PV_EXP))
+#define pv_accbad8(acc) pv_any8(acc)
+#endif
+
+/* one point: src -> dst (32 bytes each); return whether a checked word is not finite */
+PV_INLINE int pv_point(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
+                       int checked)
+{
+    v8u u;
+    memcpy(&u, src, 32);
+    if (conv) {
+        v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
+        v8f f = __builtin_convertvector(s, v8f);
+        u = pv_sel8((v8u)t->keep, u, (v8u)f);
+    }
+    int bad = checked ? pv_any8((v8u)((u & t->pm) == PV_EXP)) : 0;
+    memcpy(dst, &u, 32);
+    return bad;
+}
+
+/*
+ * Whole points back to back (point_step = 4k, so the words start at byte 0): groups of G
+ * points fill V = G * k / 8 vectors exactly (k 6: 4 points in 3 vectors), converted and
+ * tested word by word with the lane tables of the group (the point's tables repeated) and
+ * stored contiguously at the next free row. A group with a non-finite checked word is done
+ * again point by point over its own rows (the kept ones move down). Same bits either way.
+ */
+#define PV_MAXV 7
+#define PV_BLOCK 64   /* a multiple of every group size (1, 2, 4, 8 points) */
+
+typedef struct {
+    v8u pm[PV_MAXV], ls[PV_MAXV], rs[PV_MAXV], um[PV_MAXV];
+    v8i keep[PV_MAXV];
+} pv_group_tables;
+
+static void pv_make_group(const pv_tables *t, int64_t k, int V, pv_group_tables *g)
+{
+    uint32_t pm[8], ls[8], rs[8], um[8], keep[8], w[5][8 * PV_MAXV];
+    memcpy(pm, &t->pm, 32);
+    memcpy(ls, &t->ls, 32);
+    memcpy(rs, &t->rs, 32);
+    memcpy(um, &t->um, 32);
+    memcpy(keep, &t->keep, 32);
+    for (int i = 0; i < 8 * V; i++) {
+        int64_t j = i % k;
+        w[0][i] = pm[j];
+        w[1][i] = ls[j];
+        w[2][i] = rs[j];
+        w[3][i] = um[j];
+        w[4][i] = keep[j];
+    }
+    for (int v = 0; v < V; v++) {
+        memcpy(&g->pm[v], w[0] + 8 * v, 32);
+        memcpy(&g->ls[v], w[1] + 8 * v, 32);
+        memcpy(&g->rs[v], w[2] + 8 * v, 32);
+        memcpy(&g->um[v], w[3] + 8 * v, 32);
+        memcpy(&g->keep[v], w[4] + 8 * v, 32);
+    }
+}
+
+/* G points of V vectors from src to dst; return whether a checked word is not finite */
+/* G points of V vectors from src to dst; their masked checked words go into *acc (vectors
+   by pointer: no 32-byte vector crosses a function boundary on x86-64 without AVX) */
+PV_INLINE void pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables *g, int V,
+                        int conv, int checked, v8u *acc)
+{
+    for (int v = 0; v < V; v++) {
+        v8u u;
+        memcpy(&u, src + 32 * v, 32);
+        if (conv) {
+            v8i s = ((v8i)(u << g->ls[v]) >> (v8i)g->rs[v]) & (v8i)g->um[v];
+            v8f f = __builtin_convertvector(s, v8f);
+            u = pv_sel8((v8u)g->keep[v], u, (v8u)f);
+        }
+        if (checked)
+            *acc = pv_acc8(*acc, u & g->pm[v]);
+        memcpy(dst + 32 * v, &u, 32);
+    }
+}
+
+/* one point from src to dst, its masked checked words into *acc (no test of its own) */
+PV_INLINE void pv_point_acc(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
+                            int checked, v8u *acc)
+{
+    v8u u;
+    memcpy(&u, src, 32);
+    if (conv) {
+        v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
+        v8f f = __builtin_convertvector(s, v8f);
+        u = pv_sel8((v8u)t->keep, u, (v8u)f);
+    }
+    if (checked)
+        *acc = pv_acc8(*acc, u & t->pm);
+    memcpy(dst, &u, 32);
+}
+
+static inline __attribute__((always_inline)) int64_t pv_rows_impl(
+        const uint8_t *data, int64_t height, int64_t width, int64_t ps, int64_t row_step,
+        int64_t off, int64_t k, const pv_tables *t, const pv_group_tables *g, int G, int V,
+        float *out, int conv, int checked)
+{
+    int64_t n = height * width, m = 0;
+    int64_t in_end = height * row_step;
+    int64_t out_end = n * k;   /* floats */
+    int per_point = 0;
+    for (int64_t r = 0; r < height; r++) {
+        const uint8_t *row = data + r * row_step + off;
+        int64_t c = 0;
+        /* points whose 32-byte load and store stay inside the buffers */
+        int64_t safe = width;
+        int64_t last_in = in_end - (r * row_step + off) - 32;   /* largest safe c * ps */
+        if (last_in < 0)
+            safe = 0;
+        else if (last_in / ps + 1 < safe)
+            safe = last_in / ps + 1;
+        int64_t out_safe = out_end < 8 ? 0 : (out_end - 8) / k + 1 - r * width;
+        if (out_safe < safe)
+            safe = out_safe < 0 ? 0 : out_safe;
+        /* blocks of PV_BLOCK points. While the previous block kept every point, a block is
+           streamed to rows m.. (no store waits for a check) and tested once at its end; a
+           block with a dropped point is done again point by point (its input is in L1), and
+           so is the next one, until a block keeps every point again. */
+        while (c + PV_BLOCK <= safe) {
+            const uint8_t *p = row + c * ps;
+            int64_t m0 = m;
+            c += PV_BLOCK;
+            if (!per_point) {
+                v8u acc = {0, 0, 0, 0, 0, 0, 0, 0};
+                uint8_t *o = (uint8_t *)(out + m * k);
+                if (V > 0)
+                    for (int i = 0; i < PV_BLOCK; i += G)
+                        pv_group(p + i * ps, o + 4 * k * i, g, V, conv, checked, &acc);
+                else
+                    for (int i = 0; i < PV_BLOCK; i++)
+                        pv_point_acc(p + i * ps, o + 4 * k * i, t, conv, checked, &acc);
+                if (!checked || !pv_accbad8(acc)) {
+                    m += PV_BLOCK;
+                    continue;
+                }
+            }
+            for (int i = 0; i < PV_BLOCK; i++) {
+                int bad = pv_point(p + i * ps, (uint8_t *)(out + m * k), t, conv, checked);
+                m += !bad;
+            }
+            per_point = m - m0 != PV_BLOCK;
+        }
+        for (; c < safe; c++) {
+            int bad = pv_point(row + c * ps, (uint8_t *)(out + m * k), t, conv, checked);
+            m += !bad;
+        }
+        for (; c < width; c++) {
+            uint8_t a[32] = {0}, b[32];
+            int64_t avail = in_end - (r * row_step + off + c * ps);
+            memcpy(a, row + c * ps, (size_t)(avail < 32 ? avail : 32));
+            int bad = pv_point(a, b, t, conv, checked);
+            memcpy(out + m * k, b, (size_t)(4 * k));
+            m += !bad;
+        }
+    }
+    return m;
+}
+
+#define PV_CALL(G, V, CONV, CHECKED) \
+    pv_rows_impl(data, height, width, ps, row_step, off, k, &t, &g, G, V, out, CONV, CHECKED)
+#define PV_CHECKED(G, V, CONV) (ncheck ? PV_CALL(G, V, CONV, 1) : PV_CALL(G, V, CONV, 0))
+#define PV_CONV(G, V) (t.conv ? PV_CHECKED(G, V, 1) : PV_CHECKED(G, V, 0))
+
+static int64_t pv_rows(const uint8_t *data, int64_t height, int64_t width, int64_t ps,
+                       int64_t row_step, const int32_t *ops, int32_t nops,
+                       const int32_t *check, int32_t ncheck, int64_t k, float *out)
+{
+    pv_tables t;
+    pv_group_tables g;
+    pv_make_tables(ops, nops, check, ncheck, &t);
+    int64_t off = ops[1];
+    int V = 0;
+    if (ps == 4 * k) {   /* whole points back to back: groups of whole vectors */
+        V = (int)k;
+        while (V % 2 == 0)
+            V /= 2;      /* V = k / gcd(k, 8): 1, 3, 5, 7 */
+        pv_make_group(&t, k, V, &g);
+    }
+    int G = V ? 8 * V / (int)k : 0;
+    switch (V) {
+    case 1: return PV_CONV(G, 1);
+    case 3: return PV_CONV(G, 3);
+    case 5: return PV_CONV(G, 5);
+    case 7: return PV_CONV(G, 7);
+    default: return PV_CONV(0, 0);
+    }
+}
+
+/*
  * Decode height x width points into out ((height * width, k), row-major). prog (int32):
  * [k, out_f64, swap, nops, ncheck, check[ncheck], ops[4 * nops]]: out_f64 1 for float64
  * output (else float32), swap 1 when the cloud's byte order is not the host's, check the
@@ -468,6 +796,9 @@ int64_t scaf_pc2_decode(const uint8_t *data, int64_t height, int64_t width, int6
     if (height < 0 || width < 0 || point_step < 0 || row_step < width * point_step ||
             nops < 0 || ncheck < 0 || k <= 0)
         return -1;
+    if (!out_f64 && !swap && pv_fusable(ops, nops, k))
+        return pv_rows(data, height, width, point_step, row_step, ops, nops, check, ncheck, k,
+                       (float *)out);
     if (out_f64)
         return swap ? rows_f64_swap(data, height, width, point_step, row_step, ops, nops,
                                     check, ncheck, k, (double *)out)
