@@ -9,7 +9,7 @@ normalised with :func:`~scafusion_core.data.frames.camera_image`; the item is as
 :func:`scafusion_core.data.collate.collate`, exactly as the dataset reader's.
 :class:`BatchBuilder` owns the per-image-size cache of the resize plans.
 """
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 
@@ -64,16 +64,26 @@ class BatchBuilder:
                  f'resize:{key}')
         return plan
 
-    def item(self, fr: FrameInput) -> dict:
+    def merged(self, fr: FrameInput) -> np.ndarray:
+        """The frame's sweeps merged (``(P, 5)`` float32, cloud frame), before the range mask.
+
+        :func:`~scafusion_core.data.frames.merge_sweeps` with ``remove_close``: the model's
+        points before :meth:`item` keeps those inside ``point_cloud_range``; the hazard map
+        takes them all (:class:`~scafusion_ros.records.Result` ``points_merged``).
+        """
+        return frames.merge_sweeps(fr.points, fr.past, self.cfg.remove_close)
+
+    def item(self, fr: FrameInput, merged: Optional[np.ndarray] = None) -> dict:
         """Return the frame as a dataset-style sample, the input of the one assembler.
 
-        A bad image masks its camera only (``stats.last_error``).
+        ``merged``: :meth:`merged` of ``fr`` when the caller has it already. A bad image
+        masks its camera only (``stats.last_error``).
         """
         import torch
 
         from scafusion_core.data import transforms
         cfg = self.cfg
-        points = frames.merge_sweeps(fr.points, fr.past, cfg.remove_close)
+        points = self.merged(fr) if merged is None else merged
         points = points[transforms.range_mask_points(points, cfg.point_cloud_range)]
         fh, fw = cfg.image_size
         n = len(cfg.cameras)
@@ -114,11 +124,13 @@ class BatchBuilder:
                     camera_mask=mask, points=points, frame_id=fr.frame_id,
                     stamp_ns=fr.stamp_ns, timestamp=fr.stamp_ns // 1000)
 
-    def build(self, fr: FrameInput, device: str = 'cpu') -> dict:
+    def build(self, fr: FrameInput, device: str = 'cpu',
+              merged: Optional[np.ndarray] = None) -> dict:
         """Build the model batch of docs/INTERFACES.md (B = 1) for a frame.
 
         Points ``(P, 5)`` (x, y, z, intensity, time lag), ``img`` ``(1, N, 3, H, W)``, the
         camera matrices ``(1, N, 4, 4)`` and ``camera_mask`` ``(1, N)``: :meth:`item`
-        assembled by :func:`scafusion_core.data.collate.collate`, the dataset's assembler.
+        assembled by :func:`scafusion_core.data.collate.collate`, the dataset's assembler;
+        ``merged`` as for :meth:`item`.
         """
-        return to_device(collate([self.item(fr)]), device)
+        return to_device(collate([self.item(fr, merged)]), device)

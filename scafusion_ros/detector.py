@@ -30,9 +30,13 @@ class Detector:
         self.model, self.cfg, self.device, self.stats = model, cfg, device, stats
         self.batches = BatchBuilder(cfg, stats, say)
 
-    def build_batch(self, fr: FrameInput) -> dict:
-        """Build the model batch of docs/INTERFACES.md (B = 1) (:mod:`scafusion_ros.batch`)."""
-        return self.batches.build(fr, self.device)
+    def build_batch(self, fr: FrameInput, merged=None) -> dict:
+        """Build the model batch of docs/INTERFACES.md (B = 1) (:mod:`scafusion_ros.batch`).
+
+        ``merged``: the frame's merged sweeps when already made
+        (:meth:`~scafusion_ros.batch.BatchBuilder.merged`).
+        """
+        return self.batches.build(fr, self.device, merged)
 
     def thresholds(self, class_names) -> dict:
         """Score threshold per class (``score_threshold.<class>``, else the default)."""
@@ -56,7 +60,8 @@ class Detector:
             zero['pipeline_latency'] = (time.perf_counter() - fr.arrival_wall) * 1e3
             return Result(fr, self.to_output_frame(empty), empty, zero, empty, blind=True)
         try:
-            batch = self.build_batch(fr)
+            merged = self.batches.merged(fr)     # the model's and the hazard map's points
+            batch = self.build_batch(fr, merged)
             t1 = time.perf_counter()
             with torch.inference_mode():
                 dets = self.model(batch)[0]
@@ -80,7 +85,7 @@ class Detector:
         timings = {'preprocess': (t1 - t0) * 1e3, 'inference': (t2 - t1) * 1e3,
                    'postprocess': (t3 - t2) * 1e3, 'total': (t3 - t0) * 1e3,
                    'pipeline_latency': (t3 - fr.arrival_wall) * 1e3}
-        return Result(fr, out, dets, timings, dets_all, bad_images=masked)
+        return Result(fr, out, dets, timings, dets_all, bad_images=masked, points_merged=merged)
 
     def to_output_frame(self, dets: Detections) -> Detections:
         """Move lidar-frame detections into ``output_frame`` (the cloud frame or the base)."""

@@ -59,8 +59,10 @@ class ProcessedFrame:
     ``points`` (P, 4) is the current sweep in the cloud frame (``frame.past`` holds the
     past sweeps with their transforms), ``pose`` the ego pose ``odom <- base`` (4, 4) at
     ``stamp_ns`` (None without odometry), ``detections`` the thresholded boxes in the cloud
-    frame. A consumer may replace ``detections`` (same boxes, e.g. with track ids in
-    ``extras``); the published messages are built from it.
+    frame. ``points_merged`` (P, 5) float32 is the merged sweeps of the model's batch before
+    its range mask (:meth:`~scafusion_ros.batch.BatchBuilder.merged`; None for a blind frame
+    or when not made). A consumer may replace ``detections`` (same boxes, e.g. with track ids
+    in ``extras``); the published messages are built from it.
     """
 
     stamp_ns: int
@@ -71,6 +73,7 @@ class ProcessedFrame:
     detections: Detections
     blind: bool
     frame: FrameInput
+    points_merged: Optional[np.ndarray] = None
 
 
 class FrameConsumer(Protocol):
@@ -202,7 +205,7 @@ class PipelineDriver:
         fr = res.frame
         pf = ProcessedFrame(fr.stamp_ns, fr.frame_id, fr.points, fr.pose,
                             np.array(self.cfg.T_base_lidar), res.detections_lidar,
-                            res.blind, fr)
+                            res.blind, fr, res.points_merged)
         for c in self.consumers:
             extra.update(c.on_frame(pf) or {})
         if pf.detections is not res.detections_lidar:

@@ -20,9 +20,10 @@ clear. A reset (time jump) drops the memory; :meth:`status` says so in ``/diagno
 frame the map fails on (counted, ``hazard_map_errors``) drops the memory and publishes an
 all-unknown LiDAR-frame map, never the one-frame map's free cells.
 """
+from collections import deque
 from dataclasses import replace
 import time
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Deque, Dict, List, Optional
 
 import numpy as np
 
@@ -59,7 +60,7 @@ class HazardConsumer:
         self.map = HazardMap(map_cfg)
         self.backend = get_backend(backend)
         self.clock = clock
-        self.times_ms: List[float] = []     # on_frame cost per frame (bounded)
+        self.times_ms: Deque[float] = deque(maxlen=1000)   # on_frame cost per frame
         self.last_output = None             # the last frame's HazardMapOutput
         self.errors, self.last_error = 0, ''
         self._posed = False                 # the memory was placed with odometry
@@ -76,7 +77,10 @@ class HazardConsumer:
         self._posed = posed
         pose = np.asarray(frame.pose, np.float64) if posed else np.eye(4)
         T = pose @ np.asarray(frame.T_base_lidar, np.float64)
-        pts = merge_sweeps(frame.points, frame.frame.past, self.cfg.remove_close)[:, :3]
+        pts = frame.points_merged      # the model's merge, made once (batch.py)
+        if pts is None:
+            pts = merge_sweeps(frame.points, frame.frame.past, self.cfg.remove_close)
+        pts = pts[:, :3]
         try:
             out = self.last_output = self.map.on_frame(frame.stamp_ns, T, pts,
                                                        frame.detections, _cameras(frame.frame))
@@ -95,7 +99,7 @@ class HazardConsumer:
         msgs = {'hazard_map': self._lidar_msg(out, frame, pose)}
         if posed:
             msgs.update(self._odom_msg(out))
-        self.times_ms = (self.times_ms + [(time.perf_counter() - t0) * 1e3])[-1000:]
+        self.times_ms.append((time.perf_counter() - t0) * 1e3)
         return msgs
 
     def on_timeout(self, now_ns: int) -> Optional[Dict[str, object]]:

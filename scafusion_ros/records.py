@@ -76,6 +76,10 @@ class Result:
     detections_all: Optional[Detections] = None
     blind: bool = False
     bad_images: List[str] = field(default_factory=list)   # cameras masked by a bad image
+    # the merged sweeps (P, 5) float32 in the cloud frame before the range mask, made once for
+    # the model's batch (batch.BatchBuilder.merged) and reused by the frame consumers; None
+    # for a blind frame (no model call)
+    points_merged: Optional[np.ndarray] = None
 
     @property
     def reasons(self) -> List[str]:

@@ -197,3 +197,31 @@ def test_output_frame_base_puts_the_lidar_map_in_the_base_frame(bag):
     assert _cell(m['hazard_map'], rock_base[0], rock_base[1]) == LETHAL
     assert m['objects'].header.frame_id == 'base_link'
     assert len(read_points(m['objects'], ('track_id',))) == 1
+
+
+def test_the_map_takes_the_model_batchs_merged_sweeps(bag, monkeypatch):
+    """The sweeps are merged once per frame (for the model) and the map reuses that array."""
+    import scafusion_ros.hazard_consumer as hc_mod
+    from scafusion_core.data.frames import merge_sweeps
+    msgs, t_bl = _messages(bag)
+    drv, model, clock, hc = _driver(t_bl)
+    seen, inner = [], hc.map.on_frame
+
+    def spy(stamp, T, pts, dets, cams):
+        seen.append(pts)
+        return inner(stamp, T, pts, dets, cams)
+
+    def no_merge(*a, **k):
+        raise AssertionError('the consumer merged the sweeps again')
+    hc.map.on_frame = spy
+    monkeypatch.setattr(hc_mod, 'merge_sweeps', no_merge)
+    got = []
+    orig = hc.on_frame
+    monkeypatch.setattr(hc, 'on_frame', lambda pf: (got.append(pf), orig(pf))[1])
+    outs = [o for o in _feed(drv, model, clock, msgs[:60], t_bl) if o.kind == 'frame']
+    assert outs and len(seen) == len(outs) == len(got)
+    assert any(len(pf.frame.past) for pf in got)          # past sweeps were merged
+    for pf, pts in zip(got, seen):
+        full = merge_sweeps(pf.points, pf.frame.past, drv.cfg.remove_close)
+        assert np.array_equal(pf.points_merged, full)
+        assert np.shares_memory(pts, pf.points_merged) and np.array_equal(pts, full[:, :3])
