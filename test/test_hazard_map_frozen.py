@@ -2,8 +2,8 @@
 
 A rover drives through a rock field (``scafusion_core.testing.lunar_scan``: 32-beam scans,
 three merged sweeps, one front camera) with jittered detections, a false positive that the
-LiDAR clears, missed detections, a platform, a LiDAR timeout and a ``range``-mode map beside
-it. Every output of every frame (odom and LiDAR-frame grids, track ids / numbers /
+LiDAR clears, missed detections, a platform, NaN / inf returns, a LiDAR timeout and a
+``range``-mode map beside it. Every output of every frame (odom and LiDAR-frame grids, track ids / numbers /
 confidence, the tracks) is compared with ``test/data/hazard_map_frozen.npz``, recorded from
 the implementation before the per-frame cost work: a faster map must give the same maps.
 
@@ -67,7 +67,11 @@ def scene():
         boxes = _q(np.array(boxes))
         scores = _q(rng.uniform(0.25, 0.95, len(boxes)))
         dets = Detections(boxes, scores, [CLASSES.index(n) for n in names], CLASSES)
-        frames.append((k * 100_000_000, T, pts.astype(np.float32), dets))
+        pts = pts.astype(np.float32)
+        if k % 4 == 0:                   # a driver's NaN / inf returns
+            pts[rng.integers(0, len(pts), 50), rng.integers(0, 3, 50)] = np.nan
+            pts[rng.integers(0, len(pts), 5), 2] = np.inf
+        frames.append((k * 100_000_000, T, pts, dets))
     return frames, CameraView(*front_camera())
 
 
