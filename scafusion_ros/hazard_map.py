@@ -161,9 +161,7 @@ class HazardMap:
         win.recentre(T[0, 3], T[1, 3])
         geom = win.geometry()
         self._drop_outside(geom)
-        pts = np.asarray(points, np.float64).reshape(len(points), -1)[:, :3] \
-            if len(points) else np.zeros((0, 3))
-        pts = transform_points(pts[np.isfinite(pts).all(axis=1)], T)
+        pts = transform_points(_finite_xyz(points), T)
         observed, camera_seen, counts = self._coverage(pts, T, cameras, geom)
         free = win.layer('free_ns')
         free[observed] = np.maximum(free[observed], stamp_ns)
@@ -344,6 +342,23 @@ class HazardMap:
                                np.full(self.cfg.grid.shape(), UNKNOWN, np.int8),
                                (self.cfg.grid.x_min, self.cfg.grid.y_min), (),
                                np.zeros(0, np.uint32), np.zeros(0, np.float32), ts, reason)
+
+
+def _finite_xyz(points) -> np.ndarray:
+    """The ``x, y, z`` columns ``(N, 3)`` of ``points (N, 3+)``, rows with a NaN / inf dropped.
+
+    Only x, y, z are converted (to float64; the other columns are not copied), and a cloud
+    without a non-finite value (the usual one) is not masked: ``all(axis=1)`` over three
+    columns costs several times the transform.
+    """
+    if not len(points):
+        return np.zeros((0, 3))
+    pts = np.asarray(points)
+    pts = pts.reshape(len(pts), -1)[:, :3].astype(np.float64)
+    fin = np.isfinite(pts)
+    if fin.all():
+        return pts
+    return pts[fin[:, 0] & fin[:, 1] & fin[:, 2]]
 
 
 def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
