@@ -3,9 +3,10 @@
 A rover drives through a rock field (``scafusion_core.testing.lunar_scan``: 32-beam scans,
 three merged sweeps, one front camera) with jittered detections, a false positive that the
 LiDAR clears, missed detections, a platform, NaN / inf returns, a LiDAR timeout and a
-``range``-mode map beside it. Every output of every frame (odom and LiDAR-frame grids, track ids / numbers /
-confidence, the tracks) is compared with ``test/data/hazard_map_frozen.npz``, recorded from
-the implementation before the per-frame cost work: a faster map must give the same maps.
+``range``-mode map beside it. Every output of every frame (odom and LiDAR-frame grids, track
+ids / numbers / confidence, the tracks) is compared with ``test/data/hazard_map_frozen.npz``,
+recorded from the implementation before the per-frame cost work: a faster map must give the
+same maps.
 
 The scene's points are rounded to 1/1024 m so that the inputs are the same bits on any host.
 A deliberate change of the map's rules re-records the file (say so in the commit)::
