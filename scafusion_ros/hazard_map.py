@@ -27,7 +27,8 @@ from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_gr
                                     fill_ground, GroundConfig, lidar_coverage, occluders)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
-from scafusion_ros.rolling_grid import box_cells, GridGeometry, RollingWindow, transform_points
+from scafusion_ros.rolling_grid import (box_cells_scaled, GridGeometry, RollingWindow,
+                                        transform_points)
 from scafusion_ros.tracker import HazardTracker, TrackerConfig, TrackSet
 
 NEVER = np.iinfo(np.int64).min
@@ -303,11 +304,10 @@ class HazardMap:
             if counts is None:
                 visible[t] = far and dist <= float(self.cfg.grid.sensor_range)
                 continue
-            j, i = box_cells(box, geom)
+            (j, i), (jc, ic) = box_cells_scaled(box, geom, (1.0, self.cfg.clear_core))
             if not len(j):
                 continue
             visible[t] = far and bool(camera_seen[j, i].all())
-            jc, ic = box_cells(box, geom, self.cfg.clear_core)
             crossings = counts[0][jc * geom.cols + ic].sum()
             obstacle = counts[1][j * geom.cols + i].sum()
             contradicted[t] = crossings >= self.cfg.clear_rays and obstacle == 0

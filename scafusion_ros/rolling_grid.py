@@ -5,7 +5,8 @@ index and column ``i`` the x index; cell ``(j, i)`` has its centre at
 ``(x0 + (i + 0.5) * resolution, y0 + (j + 0.5) * resolution)``.
 """
 from dataclasses import dataclass
-from typing import Dict, Tuple
+import math
+from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
@@ -69,27 +70,44 @@ def box_cells(box: np.ndarray, geom: GridGeometry, scale: float = 1.0
     ``box`` is ``(7+,)`` ``x, y, z, l, w, h, yaw`` in the grid's frame. The cell holding the
     box centre is always included when it lies in the grid (a box smaller than a cell).
     """
+    return box_cells_scaled(box, geom, (scale,))[0]
+
+
+def box_cells_scaled(box: np.ndarray, geom: GridGeometry, scales: Sequence[float]
+                     ) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """:func:`box_cells` of one box at several ``scales`` (its heading and centre cell once).
+
+    The bounds are scalar arithmetic (the same operations on doubles as numpy's scalars).
+    """
     x, y = float(box[0]), float(box[1])
-    hl, hw = 0.5 * float(box[3]) * scale, 0.5 * float(box[4]) * scale
-    c, s = np.cos(float(box[6])), np.sin(float(box[6]))
-    ex, ey = abs(c) * hl + abs(s) * hw, abs(s) * hl + abs(c) * hw
+    c, s = float(np.cos(float(box[6]))), float(np.sin(float(box[6])))
     r = geom.resolution
-    i0 = max(int(np.floor((x - ex - geom.x0) / r)), 0)
-    i1 = min(int(np.ceil((x + ex - geom.x0) / r)), geom.cols)
-    j0 = max(int(np.floor((y - ey - geom.y0) / r)), 0)
-    j1 = min(int(np.ceil((y + ey - geom.y0) / r)), geom.rows)
-    jj, ii = np.zeros(0, np.int64), np.zeros(0, np.int64)
-    if i0 < i1 and j0 < j1:
-        xs = geom.x0 + (np.arange(i0, i1) + 0.5) * r - x
-        ys = geom.y0 + (np.arange(j0, j1) + 0.5) * r - y
-        u = np.abs(c * xs[None, :] + s * ys[:, None])
-        v = np.abs(-s * xs[None, :] + c * ys[:, None])
-        jj, ii = np.nonzero((u <= hl) & (v <= hw))
-        jj, ii = jj + j0, ii + i0
-    cj, ci, inside = geom.cell_of(np.array([x]), np.array([y]))
-    if inside[0]:
-        jj, ii = np.append(jj, cj), np.append(ii, ci)
-    return jj, ii
+    ci = math.floor((x - geom.x0) / r)
+    cj = math.floor((y - geom.y0) / r)
+    centre = 0 <= ci < geom.cols and 0 <= cj < geom.rows
+    out = []
+    for scale in scales:
+        hl, hw = 0.5 * float(box[3]) * scale, 0.5 * float(box[4]) * scale
+        ex, ey = abs(c) * hl + abs(s) * hw, abs(s) * hl + abs(c) * hw
+        i0 = max(math.floor((x - ex - geom.x0) / r), 0)
+        i1 = min(math.ceil((x + ex - geom.x0) / r), geom.cols)
+        j0 = max(math.floor((y - ey - geom.y0) / r), 0)
+        j1 = min(math.ceil((y + ey - geom.y0) / r), geom.rows)
+        if i0 < i1 and j0 < j1:
+            xs = geom.x0 + (np.arange(i0, i1) + 0.5) * r - x
+            ys = geom.y0 + (np.arange(j0, j1) + 0.5) * r - y
+            u = np.abs(c * xs[None, :] + s * ys[:, None])
+            v = np.abs(-s * xs[None, :] + c * ys[:, None])
+            jj, ii = np.nonzero((u <= hl) & (v <= hw))
+            jj, ii = jj + j0, ii + i0
+            if centre:
+                jj, ii = np.append(jj, cj), np.append(ii, ci)
+        elif centre:
+            jj, ii = np.array([cj], np.int64), np.array([ci], np.int64)
+        else:
+            jj, ii = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        out.append((jj, ii))
+    return out
 
 
 class RollingWindow:
