@@ -136,24 +136,43 @@ def sample_ground(height: np.ndarray, geom: GridGeometry, x: np.ndarray, y: np.n
         out = height[j, i].astype(np.float64)
         out[~inside] = np.nan
         return out
-    fx = (np.asarray(x, np.float64) - geom.x0) / geom.resolution - 0.5
-    fy = (np.asarray(y, np.float64) - geom.y0) / geom.resolution - 0.5
-    # a NaN border makes every neighbour index valid (clipped far outside the grid)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    # a NaN border makes every neighbour index valid (clipped far outside the grid); the
+    # known heights with 0 for NaN and their 0 / 1 weights: w * v where known, else 0
     hp = np.pad(np.asarray(height, np.float64), 1, constant_values=np.nan).reshape(-1)
+    known = np.isfinite(hp)
+    table = (np.where(known, hp, 0.0), known.astype(np.float64))
+    out = np.empty(len(x))
+    for a in range(0, len(x), _CHUNK):   # chunks: the temporaries stay in the cache
+        out[a:a + _CHUNK] = _bilinear(table, geom, x[a:a + _CHUNK], y[a:a + _CHUNK])
+    return out
+
+
+_CHUNK = 16384
+
+
+def _bilinear(table, geom: GridGeometry, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`sample_ground`'s bilinear case on one chunk (``table``: padded values, known)."""
+    fx = (x - geom.x0) / geom.resolution - 0.5
+    fy = (y - geom.y0) / geom.resolution - 0.5
     w_p = geom.cols + 2
-    i0 = np.clip(np.floor(fx), -1, geom.cols - 1).astype(np.int64) + 1
-    j0 = np.clip(np.floor(fy), -1, geom.rows - 1).astype(np.int64) + 1
-    tx = np.clip(fx - (i0 - 1), 0.0, 1.0)
-    ty = np.clip(fy - (j0 - 1), 0.0, 1.0)
-    base = j0 * w_p + i0
-    num = np.zeros(len(fx))
-    den = np.zeros(len(fx))
-    for off, w in ((0, (1 - tx) * (1 - ty)), (1, tx * (1 - ty)), (w_p, (1 - tx) * ty),
-                   (w_p + 1, tx * ty)):
-        v = hp[base + off]
-        known = np.isfinite(v)
-        num += np.where(known, w * v, 0.0)
-        den += np.where(known, w, 0.0)
+    i0 = np.clip(np.floor(fx), -1, geom.cols - 1)
+    j0 = np.clip(np.floor(fy), -1, geom.rows - 1)
+    tx = np.clip(fx - i0, 0.0, 1.0)
+    ty = np.clip(fy - j0, 0.0, 1.0)
+    base = (j0 * w_p + i0).astype(np.int64)
+    base += w_p + 1
+    ux, uy = 1 - tx, 1 - ty
+    n = len(fx)
+    num, den = np.zeros(n), np.zeros(n)
+    w, g = np.empty(n), np.empty(n)
+    for off, a, b in ((0, ux, uy), (1, tx, uy), (w_p, ux, ty), (w_p + 1, tx, ty)):
+        np.multiply(a, b, out=w)
+        ix = base + off
+        for acc, tab in zip((num, den), table):
+            np.take(tab, ix, out=g)
+            g *= w
+            acc += g
     far = (fx < -1) | (fx > geom.cols) | (fy < -1) | (fy > geom.rows)
     with np.errstate(invalid='ignore', divide='ignore'):
         return np.where((den > 1e-9) & ~far, num / np.maximum(den, 1e-12), np.nan)
