@@ -162,8 +162,7 @@ class HazardMap:
         win.recentre(T[0, 3], T[1, 3])
         geom = win.geometry()
         self._drop_outside(geom)
-        pts = transform_points(_finite_xyz(points), T)
-        observed, camera_seen, counts = self._coverage(pts, T, cameras, geom)
+        observed, camera_seen, counts = self._coverage(points, T, cameras, geom)
         free = win.layer('free_ns')
         free[observed] = np.maximum(free[observed], stamp_ns)
         if counts is not None:
@@ -247,11 +246,12 @@ class HazardMap:
             _, _, inside = geom.cell_of(ts.boxes[:, 0], ts.boxes[:, 1])
             self.tracker.drop(~inside)
 
-    def _coverage(self, pts: np.ndarray, T: np.ndarray, cameras, geom: GridGeometry):
+    def _coverage(self, points, T: np.ndarray, cameras, geom: GridGeometry):
         """``observed (rows, cols)``, ``camera_seen (rows, cols)``, ``counts``.
 
-        ``counts``: per flat cell ``(crossed, obstacle)``: low rays to a ground return beyond
-        it, obstacle returns (None in ``range`` mode).
+        ``points (N, 3+)``: the frame's returns in the LiDAR frame (``range`` mode does not
+        look at them). ``counts``: per flat cell ``(crossed, obstacle)``: low rays to a ground
+        return beyond it, obstacle returns (None in ``range`` mode).
         """
         c = self.cfg
         if c.coverage.mode == 'range':
@@ -260,12 +260,12 @@ class HazardMap:
                 float(c.grid.sensor_range)
             return near, near, None
         k = int(c.ground.cell_factor)
-        # without this frame's returns the camera's line of sight cannot be checked
-        cameras = cameras if len(pts) else ()
         # returns that cannot lie in the window (the LiDAR is within a step of its centre)
-        # take part in nothing below: drop them first
+        # take part in nothing below: dropped as they are moved into the odom frame
         reach = np.sqrt(2.0) * (geom.cols / 2 + self._window.step + 1) * geom.resolution
-        pts = pts[(pts[:, 0] - T[0, 3]) ** 2 + (pts[:, 1] - T[1, 3]) ** 2 <= reach ** 2]
+        pts, n_finite = _odom_points(points, T, reach)
+        # without this frame's returns the camera's line of sight cannot be checked
+        cameras = cameras if n_finite else ()
         mem = self._window.layer('ground')
         est = estimate_ground(pts, geom, c.ground, mem)
         known = np.isfinite(est.height)
@@ -344,21 +344,31 @@ class HazardMap:
                                np.zeros(0, np.uint32), np.zeros(0, np.float32), ts, reason)
 
 
-def _finite_xyz(points) -> np.ndarray:
-    """The ``x, y, z`` columns ``(N, 3)`` of ``points (N, 3+)``, rows with a NaN / inf dropped.
+_CHUNK = 16384     # points per step of _odom_points: its temporaries stay in the cache
 
-    Only x, y, z are converted (to float64; the other columns are not copied), and a cloud
-    without a non-finite value (the usual one) is not masked: ``all(axis=1)`` over three
-    columns costs several times the transform.
+
+def _odom_points(points, T: np.ndarray, reach: float) -> Tuple[np.ndarray, int]:
+    """The finite returns of ``points (N, 3+)`` moved by ``T``, within ``reach`` of its origin.
+
+    Returns ``(M, 3)`` float64 odom points whose x, y lie within ``reach`` of ``T``'s
+    translation, and how many returns were finite (x, y, z). Only x, y, z are converted, a
+    chunk without a non-finite value is not masked (``all(axis=1)`` over three columns costs
+    several times the transform), and the points go through in chunks.
     """
     if not len(points):
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), 0
     pts = np.asarray(points)
-    pts = pts.reshape(len(pts), -1)[:, :3].astype(np.float64)
-    fin = np.isfinite(pts)
-    if fin.all():
-        return pts
-    return pts[fin[:, 0] & fin[:, 1] & fin[:, 2]]
+    pts = pts.reshape(len(pts), -1)
+    parts, n_finite = [], 0
+    for a in range(0, len(pts), _CHUNK):
+        p = pts[a:a + _CHUNK, :3].astype(np.float64)
+        fin = np.isfinite(p)
+        if not fin.all():
+            p = p[fin[:, 0] & fin[:, 1] & fin[:, 2]]
+        n_finite += len(p)
+        q = transform_points(p, T)
+        parts.append(q[(q[:, 0] - T[0, 3]) ** 2 + (q[:, 1] - T[1, 3]) ** 2 <= reach ** 2])
+    return np.concatenate(parts), n_finite
 
 
 def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
