@@ -14,13 +14,27 @@ the shipped lunar-lite checkpoint (``scafusion_core/weights/lunar_lite.safetenso
   median forward time of that phase: max (and ``_p50``). Goal <= 2; drops counted;
   ``overload_arrival_over_service`` says how much overload was achieved (2 when the forward
   time stayed as timed just before the phase).
+- ``latency_10hz_ms_p50`` / ``latency_10hz_ms_p99``: the stamp-to-publish latency at 10 Hz
+  input (issue 27: p99 <= 150 ms on the shipped lite model). The bag is played in real time,
+  looped with shifted stamps for ``--latency-seconds`` (10 Hz clouds and camera, 20 Hz
+  odometry), through the node's two halves: ``ingest`` on the feeding thread, ``run`` on the
+  inference worker (queue of one, newest wins), the hazard map and tracker included (the
+  node's default consumers, ``hazard.memory``). Latency: from the moment the cloud's stamp
+  comes round on the playback clock to its outputs built, of the published frames; median
+  and 99th percentile (ms). ``dropped_10hz``: clouds fed that were never published (replaced
+  in the worker's queue while it was busy, refused, failed); ``published_10hz`` and
+  ``clouds_10hz`` the counts, ``forward_10hz_ms_p50`` the forward's median in that phase.
 - ``replay_over_forward``: offline replay wall time / sum of forward times (goal <= 1.10).
 - ``soak_rss_growth``: ``--soak-minutes`` of bag time (the bag looped with shifted stamps:
   10 Hz cloud + camera, 20 Hz odometry) through deserialisation, the pipeline with the real
   model on every frame, output and diagnostics messages, as fast as possible; RSS growth
   after warm-up (goal < 5 %). About ``forward x 600`` s of wall time per bag minute.
 
-Usage: ``python bench/node.py [--frames 3] [--soak-minutes 5]`` (CPU by default).
+Every phase runs the node's default frame consumers (the hazard map and tracker, unless
+``hazard.memory`` is false). About three minutes with the defaults on a 2-core CPU.
+
+Usage: ``python bench/node.py [--frames 3] [--latency-seconds 10] [--soak-minutes 1]`` (CPU by
+default).
 """
 import argparse
 import json
@@ -39,10 +53,62 @@ def rss_mb():
         return int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20
 
 
+def stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * NS + int(msg.header.stamp.nanosec)
+
+
+def latency_10hz(seconds, raw_msgs, types, sources, new_driver, clock, deserialize):
+    """The 10 Hz phase (see the module docstring): its keys."""
+    from scafusion_ros.worker import InferenceWorker
+    drv = new_driver()
+    t_first, t_last = raw_msgs[0][1], raw_msgs[-1][1]
+    loop_ns = (t_last - t_first) + NS // 10
+    n_loops = max(1, int(round(seconds * NS / loop_ns)))
+    start = None
+    lat, fwd = [], []
+
+    def work(fr):
+        """The node's worker job: the driver's output half (outputs built)."""
+        o = drv.run(fr)
+        if o is None:
+            return None
+        due = start + (fr.stamp_ns - t_first) / NS     # the stamp on the playback clock
+        return time.perf_counter() - due, o.result.timings_ms['inference']
+    w = InferenceWorker(work, lambda x: x is not None and (lat.append(x[0] * 1e3),
+                                                           fwd.append(x[1])))
+    clouds = 0
+    start = time.perf_counter()
+    for loop in range(n_loops):
+        shift = loop * loop_ns
+        for topic, t, raw in raw_msgs:
+            # each message when its bag time comes round (real time, no faster)
+            time.sleep(max(0.0, start + (t + shift - t_first) / NS - time.perf_counter()))
+            m = deserialize(raw, types[topic])
+            st = stamp_ns(m) + shift
+            m.header.stamp.sec, m.header.stamp.nanosec = st // NS, st % NS
+            clock['now'] = t + shift
+            clouds += topic == '/pc_scan'
+            for f in drv.ingest(sources[topic], m):
+                w.submit(f)
+    for f in drv.inputs.flush():
+        w.submit(f)
+    w.wait_idle(600)
+    w.stop()
+    q = statistics.quantiles(lat, n=100, method='inclusive') if len(lat) > 1 else lat * 99
+    return {'latency_10hz_ms_p50': round(statistics.median(lat), 1) if lat else None,
+            'latency_10hz_ms_p99': round(q[98], 1) if lat else None,
+            'dropped_10hz': clouds - len(lat), 'published_10hz': len(lat),
+            'clouds_10hz': clouds,
+            'forward_10hz_ms_p50': round(statistics.median(fwd), 1) if fwd else None,
+            'input_seconds_10hz': round(n_loops * loop_ns / NS, 1)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument('--frames', type=int, default=3)
-    ap.add_argument('--soak-minutes', type=float, default=5.0)
+    ap.add_argument('--latency-seconds', type=float, default=10.0,
+                    help='input seconds of the 10 Hz latency phase (0: skip it)')
+    ap.add_argument('--soak-minutes', type=float, default=1.0)
     ap.add_argument('--device', default='cpu')
     args = ap.parse_args(argv)
     from nav_msgs.msg import Odometry
@@ -53,6 +119,7 @@ def main(argv=None):
     from scafusion_core.testing.bags import sim_bag
     from scafusion_ros import params as P
     from scafusion_ros.driver import CLOUD, ODOM, PipelineDriver, Source
+    from scafusion_ros.hazard_consumer import hazard_consumers
     from scafusion_ros.pipeline_config import PipelineConfig
     from scafusion_ros.replay import replay
     from scafusion_ros.runtime import default_checkpoint, load_model
@@ -77,8 +144,13 @@ def main(argv=None):
                '/rgb_data/camera_info': Source('camera_info', 0)}
 
     def new_driver():
-        """The node's driver (outputs built for rclpy, as the node publishes them)."""
-        return PipelineDriver(model, cfg, args.device, clock=lambda: clock['now'])
+        """The node's driver (outputs built for rclpy, as the node publishes them).
+
+        With the node's default frame consumers: the hazard map and tracker.
+        """
+        return PipelineDriver(model, cfg, args.device, clock=lambda: clock['now'],
+                              consumers=hazard_consumers(p, cfg, clock=lambda: clock['now']))
+    out['hazard_map_consumers'] = len(hazard_consumers(p, cfg))
 
     # ------------------------------------------------------------- overhead
     # Every step is timed (deserialise, feed: handler, poll, process, outputs built); a
@@ -156,6 +228,11 @@ def main(argv=None):
     out['overload_dropped'] = w.dropped
 
     print(f'overload: {out}', file=sys.stderr, flush=True)
+    # ------------------------------------------------------------- 10 Hz input latency
+    if args.latency_seconds > 0:
+        out.update(latency_10hz(args.latency_seconds, raw_msgs, types, sources, new_driver,
+                                clock, deserialize_message))
+        print(f'latency: {out}', file=sys.stderr, flush=True)
     # ------------------------------------------------------------- offline replay
     s = replay(bag, out=str(tmp / 'replay'), model=model, max_frames=args.frames,
                progress=False, evaluate=False, verbose=False)
