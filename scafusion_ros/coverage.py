@@ -369,11 +369,20 @@ def _not_occluded(c: np.ndarray, tx, ty, tz, r_t, points: np.ndarray, cfg: Cover
     r_o = np.hypot(d[:, 0], d[:, 1])
     near = np.nonzero((r_o > 0.3) & (r_o < r_t.max()))[0]
     b_t = np.floor((az_t + np.pi) / bin_w).astype(np.int64)
-    b_o = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / bin_w).astype(np.int64)
     lo, hi = b_t.min(), b_t.max()
     if hi - lo < np.pi / bin_w:            # a camera's field of view: its bins only
+        # an occluder more than a bin outside the bins' azimuths cannot fall in them (its
+        # cosine to their middle is below that bound by >= 1 - cos(bin_w), far above any
+        # rounding): the arctan2 and the bin test below see the others only
+        mid = (lo + hi + 1) / 2 * bin_w - np.pi
+        bound = np.cos((hi - lo + 1) / 2 * bin_w + bin_w)
+        dn = d[near]
+        near = near[dn[:, 0] * np.cos(mid) + dn[:, 1] * np.sin(mid) >= r_o[near] * bound]
+        b_o = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / bin_w).astype(np.int64)
         span = (b_o >= lo) & (b_o <= hi)
         b_o, near = b_o[span], near[span]
+    else:
+        b_o = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / bin_w).astype(np.int64)
     r_o = r_o[near]
     el_o = np.arctan2(points[near, 2] - c[2], r_o)
     # one sorted march: occluders carry their elevation, targets -inf; the bin index is added
