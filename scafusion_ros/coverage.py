@@ -25,7 +25,7 @@ from typing import Tuple
 
 import numpy as np
 
-from scafusion_ros.rolling_grid import GridGeometry, transform_points
+from scafusion_ros.rolling_grid import GridGeometry
 
 
 @dataclass
@@ -340,13 +340,15 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
     if not len(jj):
         return out
     tx, ty, tz, r_t = gx[jj, ii], gy[jj, ii], gz[jj, ii].astype(np.float64), r_t[jj, ii]
-    q = transform_points(np.stack([tx, ty, tz], 1), inv)
+    # the camera-frame point (transform_points' sums; its depth is ``depth`` above)
+    qx, qy = (inv[r, 0] * tx + inv[r, 1] * ty + inv[r, 2] * tz + inv[r, 3] for r in (0, 1))
+    qz = depth[jj, ii]
     w, h = size
     m = float(cfg.camera_margin_px)
     with np.errstate(divide='ignore', invalid='ignore'):
-        u = K[0, 0] * q[:, 0] / q[:, 2] + K[0, 1] * q[:, 1] / q[:, 2] + K[0, 2]
-        v = K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]
-    seen = (q[:, 2] > 0.1) & (u >= m) & (u < w - m) & (v >= m) & (v < h - m)
+        u = K[0, 0] * qx / qz + K[0, 1] * qy / qz + K[0, 2]
+        v = K[1, 1] * qy / qz + K[1, 2]
+    seen = (qz > 0.1) & (u >= m) & (u < w - m) & (v >= m) & (v < h - m)
     jj, ii, tx, ty, tz, r_t = (a[seen] for a in (jj, ii, tx, ty, tz, r_t))
     if not len(jj):
         return out
@@ -365,24 +367,24 @@ def _not_occluded(c: np.ndarray, tx, ty, tz, r_t, points: np.ndarray, cfg: Cover
     bin_w = np.deg2rad(cfg.azimuth_bin_deg)
     az_t = np.arctan2(ty - c[1], tx - c[0])
     el_t = np.arctan2(tz - c[2], r_t)
-    d = points[:, :2] - c[None, :2]
-    r_o = np.hypot(d[:, 0], d[:, 1])
-    near = np.nonzero((r_o > 0.3) & (r_o < r_t.max()))[0]
+    dx, dy = points[:, 0] - c[0], points[:, 1] - c[1]
+    r_o = np.hypot(dx, dy)
+    near = (r_o > 0.3) & (r_o < r_t.max())
     b_t = np.floor((az_t + np.pi) / bin_w).astype(np.int64)
     lo, hi = b_t.min(), b_t.max()
-    if hi - lo < np.pi / bin_w:            # a camera's field of view: its bins only
+    span = hi - lo < np.pi / bin_w         # a camera's field of view: its bins only
+    if span:
         # an occluder more than a bin outside the bins' azimuths cannot fall in them (its
         # cosine to their middle is below that bound by >= 1 - cos(bin_w), far above any
         # rounding): the arctan2 and the bin test below see the others only
         mid = (lo + hi + 1) / 2 * bin_w - np.pi
-        bound = np.cos((hi - lo + 1) / 2 * bin_w + bin_w)
-        dn = d[near]
-        near = near[dn[:, 0] * np.cos(mid) + dn[:, 1] * np.sin(mid) >= r_o[near] * bound]
-        b_o = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / bin_w).astype(np.int64)
+        near &= dx * np.cos(mid) + dy * np.sin(mid) >= r_o * np.cos(
+            (hi - lo + 1) / 2 * bin_w + bin_w)
+    near = np.nonzero(near)[0]
+    b_o = np.floor((np.arctan2(dy[near], dx[near]) + np.pi) / bin_w).astype(np.int64)
+    if span:
         span = (b_o >= lo) & (b_o <= hi)
         b_o, near = b_o[span], near[span]
-    else:
-        b_o = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / bin_w).astype(np.int64)
     r_o = r_o[near]
     el_o = np.arctan2(points[near, 2] - c[2], r_o)
     # one sorted march: occluders carry their elevation, targets -inf; the bin index is added
