@@ -61,12 +61,17 @@ def lidar_frame_grid(odom_grid: np.ndarray, geom: GridGeometry, T_odom_lidar: np
     rows, cols = grid.shape()
     xs = grid.x_min + (np.arange(cols) + 0.5) * grid.resolution
     ys = grid.y_min + (np.arange(rows) + 0.5) * grid.resolution
-    X, Y = np.meshgrid(xs, ys)
     T = T_odom_lidar
-    j, i, inside = geom.cell_of((T[0, 0] * X + T[0, 1] * Y + T[0, 3]).reshape(-1),
-                                (T[1, 0] * X + T[1, 1] * Y + T[1, 3]).reshape(-1))
-    out = np.where(inside & (odom_grid[j, i] == FREE), FREE, UNKNOWN).astype(np.int8)
-    out = out.reshape(rows, cols)
+    # T[r, 0] * X + T[r, 1] * Y + T[r, 3] over the meshgrid, its products taken per row and
+    # column (the same products, broadcast); then the nearest odom cell, as geom.cell_of
+    fi = np.floor(((T[0, 0] * xs[None, :] + T[0, 1] * ys[:, None]) + T[0, 3] - geom.x0)
+                  / geom.resolution)
+    fj = np.floor(((T[1, 0] * xs[None, :] + T[1, 1] * ys[:, None]) + T[1, 3] - geom.y0)
+                  / geom.resolution)
+    inside = (fi >= 0) & (fi < geom.cols) & (fj >= 0) & (fj < geom.rows)
+    flat = np.where(inside, fj * geom.cols + fi, 0).astype(np.int64)
+    out = np.full((rows, cols), UNKNOWN, np.int8)
+    out[inside & (odom_grid.reshape(-1)[flat] == FREE)] = FREE
     lidar_geom = GridGeometry(grid.x_min, grid.y_min, grid.resolution, rows, cols)
     draw_lethal(out, lidar_geom, lethal_detections(ts, np.linalg.inv(T), grid),
                 grid.inflation_radius)
