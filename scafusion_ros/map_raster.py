@@ -45,6 +45,8 @@ def lethal_detections(ts: TrackSet, T_to: np.ndarray, grid: HazardGridConfig,
 def draw_lethal(grid: np.ndarray, geom: GridGeometry, dets: Detections,
                 inflation_radius: float) -> None:
     """Set ``grid (rows, cols)`` to 100 under each footprint of ``dets`` (in ``geom``'s frame)."""
+    if not len(dets):
+        return
     cfg = HazardGridConfig(resolution=geom.resolution, size_x=geom.cols * geom.resolution,
                            size_y=geom.rows * geom.resolution, x_min=geom.x0, y_min=geom.y0,
                            inflation_radius=inflation_radius, sensor_range=None)
