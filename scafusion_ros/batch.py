@@ -65,7 +65,7 @@ class BatchBuilder:
         return plan
 
     def merged(self, fr: FrameInput) -> np.ndarray:
-        """The frame's sweeps merged (``(P, 5)`` float32, cloud frame), before the range mask.
+        """Return the frame's sweeps merged: ``(P, 5)`` float32, cloud frame, range not masked.
 
         :func:`~scafusion_core.data.frames.merge_sweeps` with ``remove_close``: the model's
         points before :meth:`item` keeps those inside ``point_cloud_range``; the hazard map

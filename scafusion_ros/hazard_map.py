@@ -348,7 +348,7 @@ _CHUNK = 16384     # points per step of _odom_points: its temporaries stay in th
 
 
 def _odom_points(points, T: np.ndarray, reach: float) -> Tuple[np.ndarray, int]:
-    """The finite returns of ``points (N, 3+)`` moved by ``T``, within ``reach`` of its origin.
+    """Move the finite returns of ``points (N, 3+)`` by ``T``; keep those within ``reach``.
 
     Returns ``(M, 3)`` float64 odom points whose x, y lie within ``reach`` of ``T``'s
     translation, and how many returns were finite (x, y, z). Only x, y, z are converted, a
