@@ -25,7 +25,7 @@ from typing import Tuple
 
 import numpy as np
 
-from scafusion_ros.rolling_grid import GridGeometry, transform_points
+from scafusion_ros.rolling_grid import GridGeometry
 
 
 @dataclass
@@ -136,24 +136,43 @@ def sample_ground(height: np.ndarray, geom: GridGeometry, x: np.ndarray, y: np.n
         out = height[j, i].astype(np.float64)
         out[~inside] = np.nan
         return out
-    fx = (np.asarray(x, np.float64) - geom.x0) / geom.resolution - 0.5
-    fy = (np.asarray(y, np.float64) - geom.y0) / geom.resolution - 0.5
-    # a NaN border makes every neighbour index valid (clipped far outside the grid)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    # a NaN border makes every neighbour index valid (clipped far outside the grid); the
+    # known heights with 0 for NaN and their 0 / 1 weights: w * v where known, else 0
     hp = np.pad(np.asarray(height, np.float64), 1, constant_values=np.nan).reshape(-1)
+    known = np.isfinite(hp)
+    table = (np.where(known, hp, 0.0), known.astype(np.float64))
+    out = np.empty(len(x))
+    for a in range(0, len(x), _CHUNK):   # chunks: the temporaries stay in the cache
+        out[a:a + _CHUNK] = _bilinear(table, geom, x[a:a + _CHUNK], y[a:a + _CHUNK])
+    return out
+
+
+_CHUNK = 16384
+
+
+def _bilinear(table, geom: GridGeometry, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`sample_ground`'s bilinear case on one chunk (``table``: padded values, known)."""
+    fx = (x - geom.x0) / geom.resolution - 0.5
+    fy = (y - geom.y0) / geom.resolution - 0.5
     w_p = geom.cols + 2
-    i0 = np.clip(np.floor(fx), -1, geom.cols - 1).astype(np.int64) + 1
-    j0 = np.clip(np.floor(fy), -1, geom.rows - 1).astype(np.int64) + 1
-    tx = np.clip(fx - (i0 - 1), 0.0, 1.0)
-    ty = np.clip(fy - (j0 - 1), 0.0, 1.0)
-    base = j0 * w_p + i0
-    num = np.zeros(len(fx))
-    den = np.zeros(len(fx))
-    for off, w in ((0, (1 - tx) * (1 - ty)), (1, tx * (1 - ty)), (w_p, (1 - tx) * ty),
-                   (w_p + 1, tx * ty)):
-        v = hp[base + off]
-        known = np.isfinite(v)
-        num += np.where(known, w * v, 0.0)
-        den += np.where(known, w, 0.0)
+    i0 = np.clip(np.floor(fx), -1, geom.cols - 1)
+    j0 = np.clip(np.floor(fy), -1, geom.rows - 1)
+    tx = np.clip(fx - i0, 0.0, 1.0)
+    ty = np.clip(fy - j0, 0.0, 1.0)
+    base = (j0 * w_p + i0).astype(np.int64)
+    base += w_p + 1
+    ux, uy = 1 - tx, 1 - ty
+    n = len(fx)
+    num, den = np.zeros(n), np.zeros(n)
+    w, g = np.empty(n), np.empty(n)
+    for off, a, b in ((0, ux, uy), (1, tx, uy), (w_p, ux, ty), (w_p + 1, tx, ty)):
+        np.multiply(a, b, out=w)
+        ix = base + off
+        for acc, tab in zip((num, den), table):
+            np.take(tab, ix, out=g)
+            g *= w
+            acc += g
     far = (fx < -1) | (fx > geom.cols) | (fy < -1) | (fy > geom.rows)
     with np.errstate(invalid='ignore', divide='ignore'):
         return np.where((den > 1e-9) & ~far, num / np.maximum(den, 1e-12), np.nan)
@@ -321,13 +340,15 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
     if not len(jj):
         return out
     tx, ty, tz, r_t = gx[jj, ii], gy[jj, ii], gz[jj, ii].astype(np.float64), r_t[jj, ii]
-    q = transform_points(np.stack([tx, ty, tz], 1), inv)
+    # the camera-frame point (transform_points' sums; its depth is ``depth`` above)
+    qx, qy = (inv[r, 0] * tx + inv[r, 1] * ty + inv[r, 2] * tz + inv[r, 3] for r in (0, 1))
+    qz = depth[jj, ii]
     w, h = size
     m = float(cfg.camera_margin_px)
     with np.errstate(divide='ignore', invalid='ignore'):
-        u = K[0, 0] * q[:, 0] / q[:, 2] + K[0, 1] * q[:, 1] / q[:, 2] + K[0, 2]
-        v = K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]
-    seen = (q[:, 2] > 0.1) & (u >= m) & (u < w - m) & (v >= m) & (v < h - m)
+        u = K[0, 0] * qx / qz + K[0, 1] * qy / qz + K[0, 2]
+        v = K[1, 1] * qy / qz + K[1, 2]
+    seen = (qz > 0.1) & (u >= m) & (u < w - m) & (v >= m) & (v < h - m)
     jj, ii, tx, ty, tz, r_t = (a[seen] for a in (jj, ii, tx, ty, tz, r_t))
     if not len(jj):
         return out
@@ -346,13 +367,22 @@ def _not_occluded(c: np.ndarray, tx, ty, tz, r_t, points: np.ndarray, cfg: Cover
     bin_w = np.deg2rad(cfg.azimuth_bin_deg)
     az_t = np.arctan2(ty - c[1], tx - c[0])
     el_t = np.arctan2(tz - c[2], r_t)
-    d = points[:, :2] - c[None, :2]
-    r_o = np.hypot(d[:, 0], d[:, 1])
-    near = np.nonzero((r_o > 0.3) & (r_o < r_t.max()))[0]
+    dx, dy = points[:, 0] - c[0], points[:, 1] - c[1]
+    r_o = np.hypot(dx, dy)
+    near = (r_o > 0.3) & (r_o < r_t.max())
     b_t = np.floor((az_t + np.pi) / bin_w).astype(np.int64)
-    b_o = np.floor((np.arctan2(d[near, 1], d[near, 0]) + np.pi) / bin_w).astype(np.int64)
     lo, hi = b_t.min(), b_t.max()
-    if hi - lo < np.pi / bin_w:            # a camera's field of view: its bins only
+    span = hi - lo < np.pi / bin_w         # a camera's field of view: its bins only
+    if span:
+        # an occluder more than a bin outside the bins' azimuths cannot fall in them (its
+        # cosine to their middle is below that bound by >= 1 - cos(bin_w), far above any
+        # rounding): the arctan2 and the bin test below see the others only
+        mid = (lo + hi + 1) / 2 * bin_w - np.pi
+        near &= dx * np.cos(mid) + dy * np.sin(mid) >= r_o * np.cos(
+            (hi - lo + 1) / 2 * bin_w + bin_w)
+    near = np.nonzero(near)[0]
+    b_o = np.floor((np.arctan2(dy[near], dx[near]) + np.pi) / bin_w).astype(np.int64)
+    if span:
         span = (b_o >= lo) & (b_o <= hi)
         b_o, near = b_o[span], near[span]
     r_o = r_o[near]
