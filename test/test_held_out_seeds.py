@@ -28,8 +28,8 @@ def test_bag2nus_default_split_by_seed():
     assert bag2nus._default_split('scene_a', 12) == 'lunar_train'       # sha1 % 5 == 2
     assert bag2nus._default_split('scene_007', 12) == 'lunar_val'       # sha1 % 5 == 0
     assert bag2nus._default_split('scene_007', None) == 'lunar_val'
-    assert set(benchmark.HELD_OUT_SPLITS) == {'lunar_benchmark', 'lunar_check',
-                                              'lunar_hazard', 'lunar_hazard_check', 'lunar_planner'}
+    assert set(benchmark.HELD_OUT_SPLITS) == {
+        'lunar_benchmark', 'lunar_check', 'lunar_hazard', 'lunar_hazard_check', 'lunar_planner'}
 
 
 def test_bag2nus_explicit_split_cannot_move_a_held_out_seed():
