@@ -28,7 +28,8 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'bench']),
     package_data={
-        'scafusion_ros': ['config/*.yaml', 'config/*.xml'],
+        'scafusion_ros': ['config/*.yaml', 'config/*.xml',
+                          'csrc/*.c'],    # the hazard map's point passes, compiled on first use
         'msg_adapters': ['csrc/*.c'],   # the PointCloud2 decoder, compiled on first use
         'scafusion_core': ['weights/*.safetensors', 'weights/*.json', 'weights/*.md',
                            'models/csrc/*.c'],

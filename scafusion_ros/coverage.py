@@ -20,12 +20,45 @@ All inputs are in the odom frame (z up). The rules, documented in
   not hidden: per azimuth bin (a few image columns) the terrain and rocks sampled by the LiDAR
   nearer to the camera must stay below the line of sight (a horizon ray-march).
 """
+import ctypes
 from dataclasses import dataclass
-from typing import Tuple
+import os
+from typing import Optional, Tuple
 
 import numpy as np
 
+from scafusion_core.native_build import NativeLibrary
 from scafusion_ros.rolling_grid import GridGeometry
+
+# The per-point passes of the ground model and the LiDAR ray march in C (csrc/coverage.c),
+# built on first use; the numpy code below otherwise (the same results, bit for bit: no fused
+# multiply-adds, the same operations in the same order).
+_NATIVE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'csrc',
+                              'coverage.c')
+_NATIVE_FLAGS = ('-O3', '-march=native', '-fPIC', '-shared', '-std=gnu99',
+                 '-fno-strict-aliasing', '-ffp-contract=off', '-Wl,--no-as-needed', '-lm')
+_P, _I64, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+_NATIVE = NativeLibrary(_NATIVE_SOURCE, 'coverage', _NATIVE_FLAGS, {
+    'scaf_cov_bin': ([_P, _I64, _F64, _F64, _F64, _I64, _I64, _I64, _P, _P, _P], _I64),
+    'scaf_cov_classify': ([_P, _I64, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _P, _P],
+                          _I64),
+    'scaf_cov_rays': ([_P, _I64, _P, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _I64, _I64,
+                       _P, _F64, _F64, _F64, _P, _P, _P], _I64)})
+
+
+def native_coverage_available() -> bool:
+    """Tell whether the ground model and the LiDAR coverage run in C (built on first call)."""
+    return _NATIVE.available()
+
+
+def native_coverage_error() -> Optional[str]:
+    """Why the C passes are not used (no compiler, build error, ``SCAFUSION_NATIVE=0``)."""
+    return _NATIVE.load_error()
+
+
+def _points64(points: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` C-contiguous float64 x, y, z of ``points (N, 3+)`` (no copy when it is)."""
+    return np.ascontiguousarray(np.asarray(points)[:, :3], np.float64)
 
 
 @dataclass
@@ -189,13 +222,22 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
     """
     coarse = geom.coarse(cfg.cell_factor)
     n = len(points)
-    j, i, inside = geom.cell_of(points[:, 0], points[:, 1])
-    flat = np.where(inside, j * geom.cols + i, -1)
-    cflat = (j // cfg.cell_factor) * coarse.cols + i // cfg.cell_factor
     zmin = np.full(coarse.rows * coarse.cols, np.inf)
     zmax = np.full(coarse.rows * coarse.cols, -np.inf)
-    np.minimum.at(zmin, cflat[inside], points[inside, 2])
-    np.maximum.at(zmax, cflat[inside], points[inside, 2])
+    # the C passes compute in float64, as numpy does for float64 points only
+    lib = _NATIVE.load() if n and np.asarray(points).dtype == np.float64 else None
+    if lib is not None:
+        pts = _points64(points)
+        flat = np.empty(n, np.int64)
+        lib.scaf_cov_bin(pts.ctypes.data, n, float(geom.x0), float(geom.y0),
+                         float(geom.resolution), geom.rows, geom.cols, int(cfg.cell_factor),
+                         flat.ctypes.data, zmin.ctypes.data, zmax.ctypes.data)
+    else:
+        j, i, inside = geom.cell_of(points[:, 0], points[:, 1])
+        flat = np.where(inside, j * geom.cols + i, -1)
+        cflat = (j // cfg.cell_factor) * coarse.cols + i // cfg.cell_factor
+        np.minimum.at(zmin, cflat[inside], points[inside, 2])
+        np.maximum.at(zmax, cflat[inside], points[inside, 2])
     # the lowest return of every cell bounds the ground from above; the slope limit carries
     # that bound across cells (known or not): g <= zmin_k + step * (cells from k)
     step = np.tan(np.deg2rad(cfg.max_slope_deg)) * coarse.resolution
@@ -212,6 +254,14 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
     g = np.where((zmax - zmin <= cfg.max_spread).reshape(coarse.shape), g, np.inf)
     g[~np.isfinite(zmin.reshape(coarse.shape))] = np.inf
     g = np.where(np.isfinite(g), g, np.nan).astype(np.float32)
+    if lib is not None:
+        is_ground, is_obstacle = np.empty(n, bool), np.empty(n, bool)
+        g64 = np.ascontiguousarray(g, np.float64)       # held: the call gets an address only
+        lib.scaf_cov_classify(pts.ctypes.data, n, flat.ctypes.data, g64.ctypes.data,
+                              float(coarse.x0), float(coarse.y0), float(coarse.resolution),
+                              coarse.rows, coarse.cols, float(cfg.tolerance),
+                              is_ground.ctypes.data, is_obstacle.ctypes.data)
+        return GroundEstimate(g, is_ground, is_obstacle, flat)
     is_ground = np.zeros(n, bool)
     is_obstacle = np.zeros(n, bool)
     if inside.any():
@@ -239,6 +289,22 @@ def lidar_coverage(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
     n = geom.rows * geom.cols
     obs = np.zeros(n, bool)
     crossed = np.zeros(n, np.int64)
+    lib = _NATIVE.load() if np.asarray(points).dtype == np.float64 else None
+    if lib is not None and len(points):
+        c = geom.coarse(factor)
+        # every buffer held by a name while the call runs (it gets their addresses only)
+        bufs = (_points64(points), np.ascontiguousarray(est.flat_cell, np.int64),
+                np.ascontiguousarray(est.is_ground, bool),
+                np.ascontiguousarray(ground, np.float64),
+                np.ascontiguousarray(np.asarray(origin)[:3], np.float64), np.empty(n, np.int64))
+        pts, flat, is_ground, g64, o, last = bufs
+        lib.scaf_cov_rays(
+            pts.ctypes.data, len(pts), flat.ctypes.data, is_ground.ctypes.data, g64.ctypes.data,
+            float(geom.x0), float(geom.y0), float(geom.resolution), geom.rows, geom.cols,
+            float(c.resolution), c.rows, c.cols, o.ctypes.data, float(cfg.hazard_height),
+            float(cfg.lidar_max_segment), float(cfg.lidar_free_range), last.ctypes.data,
+            obs.ctypes.data, crossed.ctypes.data)
+        return obs.reshape(geom.shape), crossed
     cells = est.flat_cell[est.is_ground]
     if not len(cells):
         return obs.reshape(geom.shape), crossed
