@@ -12,6 +12,7 @@ import pytest
 
 from msg_adapters import pointcloud2
 from scafusion_core.models import sparse_native
+from scafusion_ros import coverage
 
 NATIVE_OFF = os.environ.get('SCAFUSION_NATIVE', '') == '0'
 HAVE_CC = shutil.which('cc') is not None
@@ -24,6 +25,8 @@ def test_c_kernels_build_where_a_compiler_exists():
         f'{sparse_native.load_error()}'
     assert pointcloud2.native_decoder_available(), \
         f'PointCloud2 decoder failed to build: {pointcloud2.native_decoder_error()}'
+    assert coverage.native_coverage_available(), \
+        f'hazard map coverage passes failed to build: {coverage.native_coverage_error()}'
 
 
 @pytest.mark.skipif(not (shutil.which('cmake') and HAVE_CC and shutil.which('c++')),

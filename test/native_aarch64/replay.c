@@ -11,7 +11,7 @@
  *   "SCAFRPL1", nbuf, ncall;
  *   nbuf x (nbytes, the bytes, zero-padded to a multiple of 8);
  *   ncall x (function index, nargs, nargs x (kind, a, b)):
- *     kind 0: the integer a;  kind 1: buffer a's address + b bytes;  kind 2: NULL.
+ *     kind 0: the integer a (a double's bits for a double argument);  kind 1: buffer a's address + b bytes;  kind 2: NULL.
  * OUT: ncall return values (int64), then every buffer's final bytes, in order.
  */
 #include <inttypes.h>
@@ -20,7 +20,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define MAX_ARGS 16
+#define MAX_ARGS 24
 
 int64_t scaf_replay_call(int64_t fn, const int64_t *args, int64_t nargs, int *ok);
 const char *scaf_vector_path(void);

@@ -1,0 +1,76 @@
+"""The hazard map's C point passes (``scafusion_ros/csrc/coverage.c``) equal the numpy code.
+
+:func:`estimate_ground` and :func:`lidar_coverage` run their per-point passes in C when the
+library is built, else in numpy. Both must give the same bits: the same ground model, the same
+ground / obstacle returns, the same observed cells and ray crossings. The scenes: a 32-beam
+scan of a rock field (``scafusion_core.testing.lunar_scan``) with remembered ground, points
+outside the grid, a NaN ground cell region, no points, float32 points (numpy's path).
+"""
+import numpy as np
+import pytest
+
+from scafusion_core.testing.lunar_scan import pose, scan
+from scafusion_ros import coverage as C
+from scafusion_ros.rolling_grid import GridGeometry
+
+pytestmark = pytest.mark.skipif(not C.native_coverage_available(),
+                                reason='no C compiler or SCAFUSION_NATIVE=0: numpy only')
+
+
+def _numpy(monkeypatch, fn, *args):
+    with monkeypatch.context() as m:
+        m.setattr(C._NATIVE, 'load', lambda: None)
+        return fn(*args)
+
+
+def _same(a, b):
+    for name in ('height', 'is_ground', 'is_obstacle', 'flat_cell'):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        assert np.array_equal(x, y, equal_nan=True), name
+
+
+def _scene(seed):
+    rng = np.random.default_rng(seed)
+    rocks = [(rng.uniform(-5, 20), rng.uniform(-10, 10), s, s, 0.6 * s)
+             for s in rng.uniform(0.2, 0.7, 15)]
+    T = pose(1.3, -0.4, yaw=0.2)
+    pts = scan(T, rocks, n_azimuth=900, noise=0.02, rng=rng)
+    odom = (T[:3, :3] @ pts.T).T + T[:3, 3]
+    return T, np.ascontiguousarray(odom, np.float64)
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_ground_and_lidar_coverage_equal_numpy(monkeypatch, seed):
+    T, pts = _scene(seed)
+    # the grid does not hold every return (some fall outside it)
+    geom = GridGeometry(-20.0, -18.0, 0.2, 180, 200)
+    cfg, cov = C.GroundConfig(), C.CoverageConfig()
+    rng = np.random.default_rng(seed + 10)
+    remembered = np.where(rng.random(geom.coarse(2).shape) < 0.3,
+                          rng.normal(0, 0.05, geom.coarse(2).shape), np.nan).astype(np.float32)
+    for mem in (None, remembered):
+        est = C.estimate_ground(pts, geom, cfg, mem)
+        ref = _numpy(monkeypatch, C.estimate_ground, pts, geom, cfg, mem)
+        _same(est, ref)
+        assert (est.flat_cell < 0).any() and est.is_ground.any() and est.is_obstacle.any()
+        ground = C.fill_ground(est.height, 3)
+        ground[:10, :10] = np.nan              # unknown ground: a ray stretch ends there
+        got = C.lidar_coverage(pts, est, ground, geom, 2, T[:3, 3], cov)
+        want = _numpy(monkeypatch, C.lidar_coverage, pts, ref, ground, geom, 2, T[:3, 3], cov)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert got[0].any() and got[1].any()
+
+
+def test_empty_and_float32_points(monkeypatch):
+    geom = GridGeometry(-10.0, -10.0, 0.2, 100, 100)
+    cfg, cov = C.GroundConfig(), C.CoverageConfig()
+    empty = np.zeros((0, 3))
+    est = C.estimate_ground(empty, geom, cfg)
+    _same(est, _numpy(monkeypatch, C.estimate_ground, empty, geom, cfg))
+    obs, crossed = C.lidar_coverage(empty, est, est.height, geom, 2, np.zeros(3), cov)
+    assert not obs.any() and not crossed.any()
+    T, pts = _scene(3)
+    p32 = pts.astype(np.float32)            # numpy computes in float32 then: so do we
+    _same(C.estimate_ground(p32, geom, cfg), _numpy(monkeypatch, C.estimate_ground, p32, geom,
+                                                    cfg))
