@@ -393,19 +393,22 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
         return out
     xs = geom.x0 + (np.arange(i0, i1) + 0.5) * res
     ys = geom.y0 + (np.arange(j0, j1) + 0.5) * res
-    gx, gy = np.meshgrid(xs, ys)
     gz = ground[(np.arange(j0, j1) // factor)[:, None], (np.arange(i0, i1) // factor)[None, :]]
-    r_t = np.hypot(gx - c[0], gy - c[1])
     inv = np.linalg.inv(T_odom_camera)
     # the depth first (the third row of the transform below): cells behind the camera go
-    # before the full projection
+    # before the full projection. No meshgrid: a cell's x is xs[i], its y ys[j] (the same
+    # products and sums, broadcast); the range only of the cells in front
     with np.errstate(invalid='ignore'):
-        depth = inv[2, 0] * gx + inv[2, 1] * gy + inv[2, 2] * gz + inv[2, 3]
-        cand = np.isfinite(gz) & (r_t <= rng) & (depth > 0.1)
-    jj, ii = np.nonzero(cand)
+        depth = (inv[2, 0] * xs)[None, :] + (inv[2, 1] * ys)[:, None] + inv[2, 2] * gz + \
+            inv[2, 3]
+        jj, ii = np.nonzero(np.isfinite(gz) & (depth > 0.1))
+    tx, ty = xs[ii], ys[jj]
+    r_t = np.hypot(tx - c[0], ty - c[1])
+    near = r_t <= rng
+    jj, ii, tx, ty, r_t = jj[near], ii[near], tx[near], ty[near], r_t[near]
     if not len(jj):
         return out
-    tx, ty, tz, r_t = gx[jj, ii], gy[jj, ii], gz[jj, ii].astype(np.float64), r_t[jj, ii]
+    tz = gz[jj, ii].astype(np.float64)
     # the camera-frame point (transform_points' sums; its depth is ``depth`` above)
     qx, qy = (inv[r, 0] * tx + inv[r, 1] * ty + inv[r, 2] * tz + inv[r, 3] for r in (0, 1))
     qz = depth[jj, ii]
