@@ -214,3 +214,36 @@ def test_fused_epilogue_equals_torch_epilogue(c_out):
         plain = epilogue(apply_table(feats, weight, rules), bias, residual, True)
     assert (fused == 0).any() and (fused > 0).any()
     torch.testing.assert_close(fused, plain, rtol=1e-6, atol=1e-5)
+
+
+def test_avx2_register_tiles_give_the_previous_bits(monkeypatch):
+    """The AVX2 forward's tiles (weights held in registers, half tiles where C_in < C_out)
+    sum every output in the order the previous tiling did: the same bits at every width.
+
+    The previous tiling is the same source built with -DSCAF_AVX2_KM_NO_PIN
+    -DSCAF_AVX2_KM_ALWAYS_FULL (no-ops off the AVX2 path, where the test still holds).
+    """
+    try:
+        other = sparse_native.open_library(sparse_native.build(
+            openmp=sparse_native.uses_openmp(),
+            extra_flags=('-DSCAF_AVX2_KM_NO_PIN', '-DSCAF_AVX2_KM_ALWAYS_FULL')))
+    except (RuntimeError, OSError) as exc:
+        pytest.skip(f'the other build is unavailable here: {exc}')
+    coords = _coords(1500, (24, 20, 11), 14)
+    g = torch.Generator().manual_seed(15)
+
+    def run(rules, feats, weight, bias, residual):
+        with torch.no_grad():
+            return apply_table(feats, weight, rules, bias=bias, residual=residual, relu=True)
+    for subm, stride in ((True, 1), (False, 2)):
+        rules = build_table(coords, (24, 20, 11), (3, 3, 3), (stride,) * 3, (1, 1, 1), subm)
+        m = rules.out_coords.shape[0]
+        for c_in, c_out in WIDTHS + [(128, 128), (64, 32)]:
+            feats = torch.randn(len(coords), c_in, generator=g)
+            weight = torch.randn(c_out, 3, 3, 3, c_in, generator=g)
+            bias = torch.randn(c_out, generator=g)
+            residual = torch.randn(m, c_out, generator=g) if subm else None
+            with monkeypatch.context() as mp:
+                mp.setattr(sparse_native, 'load', lambda: other)
+                ref = run(rules, feats, weight, bias, residual)
+            assert torch.equal(run(rules, feats, weight, bias, residual), ref), (c_in, c_out)

@@ -20,7 +20,7 @@ Environment:
 """
 import ctypes
 import os
-from typing import Optional
+from typing import Optional, Sequence
 
 from scafusion_core import native_build
 from scafusion_core.native_build import cache_dir  # noqa: F401 (public: onnx_deploy)
@@ -68,21 +68,24 @@ def _flags(openmp: bool) -> tuple:
     return _FLAGS + _OPENMP_FLAGS if openmp else _FLAGS
 
 
-def library_path(cc: str, openmp: bool = True) -> str:
+def library_path(cc: str, openmp: bool = True, extra_flags: Sequence[str] = ()) -> str:
     """Cache path of the built kernels for compiler ``cc`` on this CPU."""
-    return native_build.library_path(_SOURCES, 'sparse_conv', _flags(openmp), cc)
+    return native_build.library_path(_SOURCES, 'sparse_conv',
+                                     _flags(openmp) + tuple(extra_flags), cc)
 
 
-def build(cc: Optional[str] = None, openmp: bool = True) -> str:
+def build(cc: Optional[str] = None, openmp: bool = True,
+          extra_flags: Sequence[str] = ()) -> str:
     """Compile the kernels (if not cached) and return the shared library's path.
 
     ``openmp``: build with ``-fopenmp`` (chunks on the process's OpenMP pool) instead of
-    pthreads.
+    pthreads. ``extra_flags``: appended to the flags (e.g. the ``-D`` switches that rebuild
+    an earlier register tiling of csrc/sparse_conv.c for timing or comparison).
 
     Raises:
         RuntimeError: no compiler, or the compiler failed (its message included).
     """
-    return _LIBRARY.build(cc, flags=_flags(openmp))
+    return _LIBRARY.build(cc, flags=_flags(openmp) + tuple(extra_flags))
 
 
 def open_library(path: str) -> ctypes.CDLL:

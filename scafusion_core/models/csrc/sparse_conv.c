@@ -576,8 +576,19 @@ typedef struct {
     int relu;
 } kconv_ctx;
 
-/* One tile of NV vectors (NV * VW outputs starting at column o0) for R pairs at a time. */
-#define DEFINE_KMAJOR(NAME, VT, VW, NV, R)                                                  \
+/* KM_PIN(v): keep a weight vector in a register (an empty asm that claims to change it), so
+ * the compiler cannot fold its load into every FMA that uses it as a memory operand;
+ * KM_USE_FULL(ci, co): whether a layer takes the full tile. Both set per vector path below
+ * (the AVX2 path only; elsewhere no-ops). Neither changes an operation or its order. */
+#if defined(__AVX2__) && !defined(__AVX512F__) && !defined(SCAF_AVX2_KM_NO_PIN)
+#define KM_PIN(v) __asm__("" : "+x"(v))
+#else
+#define KM_PIN(v) ((void)0)
+#endif
+
+/* One tile of NV vectors (NV * VW outputs starting at column o0) for R pairs at a time; PIN:
+ * the weight vectors through KM_PIN. */
+#define DEFINE_KMAJOR(NAME, VT, VW, NV, R, PIN)                                             \
     static void NAME(const kconv_ctx *c, const int32_t *kp, int64_t n, const float *wk,     \
                      int64_t o0) {                                                          \
         const int64_t ci = c->ci, co = c->co;                                               \
@@ -594,7 +605,10 @@ typedef struct {
             for (int64_t q = 0; q < ci; q++) {                                              \
                 const VT *wr = (const VT *)(wk + q * co + o0);                              \
                 VT wv[NV];                                                                  \
-                for (int v = 0; v < (NV); v++) wv[v] = wr[v];                               \
+                for (int v = 0; v < (NV); v++) {                                            \
+                    wv[v] = wr[v];                                                          \
+                    if (PIN) KM_PIN(wv[v]);                                                 \
+                }                                                                           \
                 for (int r = 0; r < (R); r++) {                                             \
                     const float b = xr[r][q];                                               \
                     for (int v = 0; v < (NV); v++) acc[r][v] += b * wv[v];                  \
@@ -622,30 +636,54 @@ typedef struct {
  * multiple of 16 (AVX-512) or 8 (every other path) for the offset-major kernel. */
 #if defined(__AVX512F__)
 enum { KM_VW = 16, KM_NV = 4 };
-DEFINE_KMAJOR(kmajor_tile, v16f, 16, 4, 4)
-DEFINE_KMAJOR(kmajor_tile_half, v16f, 16, 2, 6)
-DEFINE_KMAJOR(kmajor_tile_quarter, v16f, 16, 1, 12)
+DEFINE_KMAJOR(kmajor_tile, v16f, 16, 4, 4, 0)
+DEFINE_KMAJOR(kmajor_tile_half, v16f, 16, 2, 6, 0)
+DEFINE_KMAJOR(kmajor_tile_quarter, v16f, 16, 1, 12, 0)
 #elif defined(__ARM_NEON)
 /* 16 + 8 of the 32 q registers in the full tile */
 enum { KM_VW = 4, KM_NV = 8 };
-DEFINE_KMAJOR(kmajor_tile, v4f, 4, 8, 2)
-DEFINE_KMAJOR(kmajor_tile_half, v4f, 4, 4, 4)
-DEFINE_KMAJOR(kmajor_tile_quarter, v4f, 4, 2, 8)
+DEFINE_KMAJOR(kmajor_tile, v4f, 4, 8, 2, 0)
+DEFINE_KMAJOR(kmajor_tile_half, v4f, 4, 4, 4, 0)
+DEFINE_KMAJOR(kmajor_tile_quarter, v4f, 4, 2, 8, 0)
 #elif defined(__AVX2__)
 /* 16 ymm registers: the full tile 4 x 2 (8 accumulators + 4 weight vectors); the half tile
- * 2 x 6 as on AVX-512 (12 accumulators + 2 weight vectors + the broadcast x value: more
- * independent FMA chains and fewer loads per FMA than 2 x 4, no stack traffic in GCC 12's
- * inner loop); the quarter tile stays 1 x 8 (1 x 12 runs out of general registers for the
- * row pointers and reloads them from the stack). Speed unmeasured. */
+ * 2 x 6 as on AVX-512 (12 accumulators + 2 weight vectors + the broadcast x value); the
+ * quarter tile stays 1 x 8 (1 x 12 runs out of general registers for the row pointers and
+ * reloads them from the stack).
+ * Timed on Zen 3 (2 cores, the shipped lite model's 13 convolutions replayed one thread,
+ * interleaved, CPU time): GCC 12 folds the weight loads into the FMAs as memory operands,
+ * 10 loads per 8 FMAs in the full tile's inner loop and load-bound; with the weight vectors
+ * held in registers (KM_PIN; full tile only, the half tile gained nothing) 6 loads, and
+ * the 64 x 64 layers run 22 % faster, the 32 x 32 ones 15-20 %. Where C_in < C_out (the strided 16 -> 32 and 32 -> 64 layers) four half tiles
+ * beat two full ones by 10-20 %, so those layers skip the full tile (KM_USE_FULL). Full tile
+ * 4 x 3 spills (+50 % on 64 x 64), 4 x 1 is 20 % slower, half tile 2 x 4 is 5-30 % slower
+ * than 2 x 6. -DSCAF_AVX2_KM_{FULL,HALF,QUARTER}_R=n, -DSCAF_AVX2_KM_NO_PIN and
+ * -DSCAF_AVX2_KM_ALWAYS_FULL rebuild the alternatives for timing. */
+#ifndef SCAF_AVX2_KM_ALWAYS_FULL
+#define KM_USE_FULL(ci, co) ((ci) >= (co))
+#endif
+#ifndef SCAF_AVX2_KM_FULL_R
+#define SCAF_AVX2_KM_FULL_R 2
+#endif
+#ifndef SCAF_AVX2_KM_HALF_R
+#define SCAF_AVX2_KM_HALF_R 6
+#endif
+#ifndef SCAF_AVX2_KM_QUARTER_R
+#define SCAF_AVX2_KM_QUARTER_R 8
+#endif
 enum { KM_VW = 8, KM_NV = 4 };
-DEFINE_KMAJOR(kmajor_tile, v8f, 8, 4, 2)
-DEFINE_KMAJOR(kmajor_tile_half, v8f, 8, 2, 6)
-DEFINE_KMAJOR(kmajor_tile_quarter, v8f, 8, 1, 8)
+DEFINE_KMAJOR(kmajor_tile, v8f, 8, 4, SCAF_AVX2_KM_FULL_R, 1)
+DEFINE_KMAJOR(kmajor_tile_half, v8f, 8, 2, SCAF_AVX2_KM_HALF_R, 0)
+DEFINE_KMAJOR(kmajor_tile_quarter, v8f, 8, 1, SCAF_AVX2_KM_QUARTER_R, 0)
 #else
 enum { KM_VW = 8, KM_NV = 4 };
-DEFINE_KMAJOR(kmajor_tile, v8f, 8, 4, 2)
-DEFINE_KMAJOR(kmajor_tile_half, v8f, 8, 2, 4)
-DEFINE_KMAJOR(kmajor_tile_quarter, v8f, 8, 1, 8)
+DEFINE_KMAJOR(kmajor_tile, v8f, 8, 4, 2, 0)
+DEFINE_KMAJOR(kmajor_tile_half, v8f, 8, 2, 4, 0)
+DEFINE_KMAJOR(kmajor_tile_quarter, v8f, 8, 1, 8, 0)
+#endif
+
+#ifndef KM_USE_FULL
+#define KM_USE_FULL(ci, co) 1
 #endif
 
 static void kconv_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
@@ -663,7 +701,8 @@ static void kconv_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
         const int32_t *pk = x->kpairs + 2 * kp[k];
         const float *wk = x->w + k * ci * co;
         int64_t o0 = 0;
-        for (; o0 + tile <= co; o0 += tile) kmajor_tile(x, pk, n, wk, o0);
+        if (KM_USE_FULL(ci, co))
+            for (; o0 + tile <= co; o0 += tile) kmajor_tile(x, pk, n, wk, o0);
         for (; o0 + tile / 2 <= co; o0 += tile / 2) kmajor_tile_half(x, pk, n, wk, o0);
         for (; o0 + tile / 4 <= co; o0 += tile / 4) kmajor_tile_quarter(x, pk, n, wk, o0);
     }
