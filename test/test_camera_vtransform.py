@@ -165,3 +165,46 @@ def test_backward_runs_through_lean_pool():
     assert feat.grad is not None and feat.grad.abs().sum() > 0
     assert vt.depthnet[0].weight.grad.abs().sum() > 0
     assert vt.frustum.grad is None
+
+
+def test_pool_geometry_cache_reuses_equal_matrices_and_follows_changes():
+    """The lean pool's ranks are kept per matrix values: equal values reuse them (the same
+    tensors compute_ranks gives), a changed value or the frozen grid rebuilds them, and the
+    forward is bit for bit the uncached one."""
+    from scafusion_core.models.bev_pool import compute_ranks
+    torch.manual_seed(0)
+    vt = DepthLSSTransform(_small_cfg()).eval()
+    feat, pts, c2l, k, ia, la, l2i = _forward_inputs()
+
+    def fresh(c2l_, k_, ia_, la_):
+        return compute_ranks(vt.get_geometry(c2l_, k_, ia_, la_), vt.bx, vt.dx, vt.nx)
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a[:3], b[:3])) and a[3:] == b[3:]
+    first = vt.pool_geometry(c2l, k, ia, la)
+    assert same(first, fresh(c2l, k, ia, la))
+    # equal values in other tensors: the kept ranks
+    assert vt.pool_geometry(c2l.clone(), k.clone(), ia.clone(), la.clone()) is first
+    # every matrix (and None for the LiDAR augmentation) is part of the key
+    for i in range(4):
+        args = [c2l.clone(), k.clone(), ia.clone(), la.clone()]
+        args[i][..., 0, 3] += 0.25
+        got = vt.pool_geometry(*args)
+        assert got is not first and same(got, fresh(*args))
+        assert vt.pool_geometry(c2l, k, ia, la) is not got
+    got = vt.pool_geometry(c2l, k, ia, None)
+    assert same(got, fresh(c2l, k, ia, None))
+    # an in-place change of the frozen grid rebuilds them
+    vt.pool_geometry(c2l, k, ia, la)
+    with torch.no_grad():
+        vt.dx.mul_(2.0)
+    assert same(vt.pool_geometry(c2l, k, ia, la), fresh(c2l, k, ia, la))
+    with torch.no_grad():
+        vt.dx.div_(2.0)
+    # the forward with the kept ranks equals the forward that computes them
+    with torch.no_grad():
+        a = vt(feat, pts, c2l, k, ia, la, l2i)
+        b = vt(feat, pts, c2l, k, ia, la, l2i)         # from the cache
+        vt._ranks_cache = None
+        c = vt(feat, pts, c2l, k, ia, la, l2i)
+    assert torch.equal(a, b) and torch.equal(a, c)

@@ -11,7 +11,8 @@ from typing import List, Optional, Sequence
 import torch
 from torch import nn
 
-from scafusion_core.models.bev_pool import bev_pool_lean, bev_pool_reference, compute_ranks
+from scafusion_core.models.bev_pool import (bev_pool_lean, bev_pool_reference, compute_ranks,
+                                            PoolRanks)
 
 
 @dataclass
@@ -32,6 +33,11 @@ class DepthLSSConfig:
     pool_chunk_elems: int = 1 << 20
     bn_eps: float = 1e-5
     bn_momentum: float = 0.1
+
+
+def _value_bytes(t: torch.Tensor) -> bytes:
+    """The exact values of a CPU tensor, as bytes (any dtype)."""
+    return t.detach().contiguous().view(-1).view(torch.uint8).numpy().tobytes()
 
 
 def _bn(c: int, cfg: DepthLSSConfig) -> nn.BatchNorm2d:
@@ -60,6 +66,7 @@ class DepthLSSTransform(nn.Module):
         self.nx = nn.Parameter(torch.tensor([int((r[1] - r[0]) / r[2]) for r in bounds],
                                             dtype=torch.long), requires_grad=False)
         self.frustum = self.create_frustum()
+        self._ranks_cache = None     # (key, PoolRanks): see pool_geometry
         self.D = self.frustum.shape[0]
         self.C = cfg.out_channels
         dc = cfg.depth_channels
@@ -184,11 +191,47 @@ class DepthLSSTransform(nn.Module):
                  lean: Optional[bool] = None) -> torch.Tensor:
         """Pool ``depth (B,N,D,fH,fW)`` x ``ctx (B,N,fH,fW,C)`` at ``geom`` -> ``(B,Z*C,X,Y)``."""
         lean = self.cfg.lean_pool if lean is None else lean
+        if not lean and isinstance(geom, PoolRanks):
+            raise TypeError('bev_pool(lean=False) needs the geometry, not PoolRanks')
         if lean:
-            ranks = compute_ranks(geom, self.bx, self.dx, self.nx)
+            ranks = geom if isinstance(geom, PoolRanks) else compute_ranks(
+                geom, self.bx, self.dx, self.nx)
             return bev_pool_lean(depth, ctx, ranks, self.cfg.pool_chunk_elems)
         x = depth.unsqueeze(-1) * ctx.unsqueeze(2)  # (B, N, D, fH, fW, C)
         return bev_pool_reference(geom, x, self.bx, self.dx, self.nx)
+
+    def _geometry_key(self, matrices) -> Optional[tuple]:
+        """Key of the pooling geometry: the matrices' values and the frozen grid tensors.
+
+        ``None`` (no caching) for CUDA tensors, where reading the values would synchronise.
+        """
+        grid = (self.frustum, self.bx, self.dx, self.nx)
+        if any(t is not None and t.is_cuda for t in matrices + grid):
+            return None
+        return tuple((t.data_ptr(), t._version, t.dtype) for t in grid) + tuple(
+            None if t is None else (tuple(t.shape), t.dtype, _value_bytes(t)) for t in matrices)
+
+    def pool_geometry(self, camera2lidar: torch.Tensor, camera_intrinsics: torch.Tensor,
+                      img_aug_matrix: torch.Tensor,
+                      lidar_aug_matrix: Optional[torch.Tensor]):
+        """What :meth:`bev_pool` needs from the matrices: :class:`PoolRanks` (lean pool) or the
+        frustum geometry (:meth:`get_geometry`, reference pool).
+
+        The camera matrices rarely change between frames, so on the CPU the lean pool's ranks
+        are kept with the exact values of the four matrices they came from (and the frozen
+        frustum / grid tensors) and reused while those stay equal: the same tensors
+        :func:`compute_ranks` would return. Any change of a value recomputes them.
+        """
+        matrices = (camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix)
+        if not self.cfg.lean_pool:
+            return self.get_geometry(*matrices)
+        key = self._geometry_key(matrices)
+        cached = self._ranks_cache
+        if key is not None and cached is not None and cached[0] == key:
+            return cached[1]
+        ranks = compute_ranks(self.get_geometry(*matrices), self.bx, self.dx, self.nx)
+        self._ranks_cache = None if key is None else (key, ranks)
+        return ranks
 
     def forward(self, img_feat: torch.Tensor, points: List[torch.Tensor],
                 camera2lidar: torch.Tensor, camera_intrinsics: torch.Tensor,
@@ -211,8 +254,8 @@ class DepthLSSTransform(nn.Module):
         """
         b, n, c, fh, fw = img_feat.shape
         dimg = self.depth_image(points, lidar2image, img_aug_matrix, lidar_aug_matrix)
-        geom = self.get_geometry(camera2lidar, camera_intrinsics, img_aug_matrix,
-                                 lidar_aug_matrix)
+        geom = self.pool_geometry(camera2lidar, camera_intrinsics, img_aug_matrix,
+                                  lidar_aug_matrix)
         depth, ctx, dfeat = self.get_cam_feats(img_feat, dimg)
         if camera_mask is not None:
             ctx = ctx * camera_mask.to(ctx.dtype).view(b, n, 1, 1, 1)
