@@ -543,19 +543,27 @@ static void kmajor_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
     (void)hi_unused;
     const kmajor_ctx *r = (const kmajor_ctx *)p;
     const int64_t K = r->K, lo = r->m * c / r->nchunks, hi = r->m * (c + 1) / r->nchunks;
-    int64_t *kp = r->kptr + (int64_t)c * (K + 1);
+    /* locals: built with -fno-strict-aliasing, every int32 store below could otherwise alias
+     * r's fields and force them to be reloaded per pair */
+    const int64_t *restrict row_ptr = r->row_ptr;
+    const int32_t *restrict pairs = r->pairs;
+    int32_t *restrict kpairs = r->kpairs;
+    int64_t *restrict kp = r->kptr + (int64_t)c * (K + 1);
     for (int64_t k = 0; k <= K; k++) kp[k] = 0;
-    for (int64_t e = r->row_ptr[lo]; e < r->row_ptr[hi]; e++) kp[r->pairs[2 * e] + 1]++;
-    kp[0] = r->row_ptr[lo];
+    for (int64_t e = row_ptr[lo]; e < row_ptr[hi]; e++) kp[pairs[2 * e] + 1]++;
+    kp[0] = row_ptr[lo];
     for (int64_t k = 0; k < K; k++) kp[k + 1] += kp[k];
     int64_t cur[K > 0 ? K : 1];
     for (int64_t k = 0; k < K; k++) cur[k] = kp[k];
-    for (int64_t i = lo; i < hi; i++)
-        for (int64_t e = r->row_ptr[i]; e < r->row_ptr[i + 1]; e++) {
-            const int64_t t = cur[r->pairs[2 * e]]++;
-            r->kpairs[2 * t] = (int32_t)i;
-            r->kpairs[2 * t + 1] = r->pairs[2 * e + 1];
+    int64_t e = row_ptr[lo];
+    for (int64_t i = lo; i < hi; i++) {
+        const int64_t end = row_ptr[i + 1];
+        for (; e < end; e++) {
+            const int64_t t = cur[pairs[2 * e]]++;
+            kpairs[2 * t] = (int32_t)i;
+            kpairs[2 * t + 1] = pairs[2 * e + 1];
         }
+    }
 }
 
 int scaf_kmajor(const int64_t *row_ptr, const int32_t *pairs, int64_t m, int64_t K,
