@@ -43,7 +43,9 @@ _NATIVE = NativeLibrary(_NATIVE_SOURCE, 'coverage', _NATIVE_FLAGS, {
     'scaf_cov_classify': ([_P, _I64, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _P, _P],
                           _I64),
     'scaf_cov_rays': ([_P, _I64, _P, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _I64, _I64,
-                       _P, _F64, _F64, _F64, _P, _P, _P], _I64)})
+                       _P, _F64, _F64, _F64, _P, _P, _P], _I64),
+    'scaf_cov_camera': ([_P, _I64, _P, _P, _P, _I64, _I64, _I64, _I64, _I64, _I64, _I64, _P, _P,
+                         _P, _P, _P], _I64)})
 
 
 def native_coverage_available() -> bool:
@@ -366,22 +368,31 @@ def lidar_coverage(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
 def occluders(points: np.ndarray, est: GroundEstimate, origin: np.ndarray,
               cfg: CoverageConfig) -> np.ndarray:
     """``(N, 3)`` returns as camera occluders: obstacle returns raised by one beam gap."""
+    return _raised(points, est.is_obstacle, origin, cfg)
+
+
+def _raised(points: np.ndarray, is_obstacle: np.ndarray, origin: np.ndarray,
+            cfg: CoverageConfig) -> np.ndarray:
     occ = points.copy()
-    r = np.hypot(points[est.is_obstacle, 0] - origin[0], points[est.is_obstacle, 1] - origin[1])
-    occ[est.is_obstacle, 2] += r * np.tan(np.deg2rad(cfg.occluder_raise_deg))
+    r = np.hypot(points[is_obstacle, 0] - origin[0], points[is_obstacle, 1] - origin[1])
+    occ[is_obstacle, 2] += r * np.tan(np.deg2rad(cfg.occluder_raise_deg))
     return occ
 
 
 def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, int],
                     points: np.ndarray, ground: np.ndarray, geom: GridGeometry, factor: int,
-                    cfg: CoverageConfig) -> np.ndarray:
+                    cfg: CoverageConfig, out: np.ndarray = None,
+                    raise_obstacles: Tuple[np.ndarray, np.ndarray] = None) -> np.ndarray:
     """Cells ``(rows, cols)`` bool a camera observed (frustum, range, terrain occlusion).
 
     ``K (3, 3)``, ``T_odom_camera (4, 4)`` (optical frame: z forward, x right, y down),
-    ``size = (width, height)`` px; ``points (N, 3)`` odom occluders (:func:`occluders`);
-    ``ground`` the ``(rows // factor, cols // factor)`` filled ground heights.
+    ``size = (width, height)`` px; ``points (N, 3)`` odom occluders (:func:`occluders`), or
+    the returns themselves with ``raise_obstacles = (is_obstacle (N,), LiDAR origin (3,))``
+    (raised here as :func:`occluders` does); ``ground`` the ``(rows // factor, cols //
+    factor)`` filled ground heights. ``out``: a ``(rows, cols)`` bool grid to set the observed
+    cells in (returned; others are left as they are).
     """
-    out = np.zeros(geom.shape, bool)
+    out = np.zeros(geom.shape, bool) if out is None else out
     c = T_odom_camera[:3, 3]
     rng = float(cfg.camera_range)
     res = geom.resolution
@@ -391,6 +402,14 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
     j1 = min(int(np.ceil((c[1] + rng - geom.y0) / res)), geom.rows)
     if i0 >= i1 or j0 >= j1:
         return out
+    lib = _NATIVE.load() if np.asarray(points).dtype == np.float64 else None
+    if lib is not None and out.dtype == bool and out.flags.c_contiguous and \
+            out.shape == geom.shape:
+        _camera_native(lib, K, T_odom_camera, size, points, ground, geom, factor, cfg, out,
+                       raise_obstacles, (i0, i1, j0, j1))
+        return out
+    if raise_obstacles is not None:
+        points = _raised(points, raise_obstacles[0], raise_obstacles[1], cfg)
     xs = geom.x0 + (np.arange(i0, i1) + 0.5) * res
     ys = geom.y0 + (np.arange(j0, j1) + 0.5) * res
     gz = ground[(np.arange(j0, j1) // factor)[:, None], (np.arange(i0, i1) // factor)[None, :]]
@@ -424,6 +443,37 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
     visible = _not_occluded(c, tx, ty, tz + cfg.hazard_height, r_t, points, cfg, res)
     out[jj[visible] + j0, ii[visible] + i0] = True
     return out
+
+
+def _camera_native(lib, K, T_odom_camera, size, points, ground, geom, factor, cfg, out,
+                   raise_obstacles, box) -> None:
+    """:func:`camera_coverage` in C (``scaf_cov_camera``: the same cells, bit for bit)."""
+    w, h = size
+    m = float(cfg.camera_margin_px)
+    bin_w = np.deg2rad(cfg.azimuth_bin_deg)
+    inv = np.linalg.inv(T_odom_camera)
+    pts = _points64(points)
+    obst, lid = None, np.zeros(3)
+    if raise_obstacles is not None:
+        obst = np.ascontiguousarray(raise_obstacles[0], bool)
+        lid = np.ascontiguousarray(np.asarray(raise_obstacles[1], np.float64)[:3])
+    # every buffer held by a name while the call runs (it gets their addresses only)
+    g32 = np.ascontiguousarray(ground, np.float32)
+    inv12 = np.ascontiguousarray(inv[:3], np.float64)
+    kk = np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]], np.float64)
+    cam = np.ascontiguousarray(T_odom_camera[:3, 3], np.float64)
+    par = np.array([geom.x0, geom.y0, geom.resolution, w - m, h - m, m,
+                    float(cfg.camera_range), cfg.hazard_height, bin_w, np.pi / bin_w,
+                    np.tan(np.deg2rad(cfg.occluder_raise_deg)), geom.resolution, np.pi],
+                   np.float64)
+    i0, i1, j0, j1 = box
+    got = lib.scaf_cov_camera(pts.ctypes.data, len(pts),
+                              obst.ctypes.data if obst is not None else None, lid.ctypes.data,
+                              g32.ctypes.data, g32.shape[1], int(factor), i0, i1, j0, j1,
+                              geom.cols, inv12.ctypes.data, kk.ctypes.data, cam.ctypes.data,
+                              par.ctypes.data, out.ctypes.data)
+    if got < 0:
+        raise MemoryError('scaf_cov_camera: out of memory')
 
 
 def _not_occluded(c: np.ndarray, tx, ty, tz, r_t, points: np.ndarray, cfg: CoverageConfig,

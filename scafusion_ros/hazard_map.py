@@ -24,7 +24,8 @@ import numpy as np
 from msg_adapters.hazards import FREE, HazardGridConfig, UNKNOWN
 from scafusion_core.structures import Detections
 from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_ground,
-                                    fill_ground, GroundConfig, lidar_coverage, occluders)
+                                    fill_ground, GroundConfig, lidar_coverage,
+                                    native_coverage_available, occluders)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
 from scafusion_ros.rolling_grid import (box_cells_scaled, GridGeometry, RollingWindow,
@@ -273,13 +274,16 @@ class HazardMap:
         ground = fill_ground(mem, int(np.ceil(c.ground.fill_distance / (geom.resolution * k))))
         observed, crossed = lidar_coverage(pts, est, ground, geom, k, T[:3, 3], c.coverage)
         camera_seen = np.zeros(geom.shape, bool)
-        occ = occluders(pts, est, T[:3, 3], c.coverage) if len(cameras) else pts
+        # the C pass raises the obstacle returns itself, as it reads them; numpy once here
+        raise_obstacles = (est.is_obstacle, T[:3, 3]) if native_coverage_available() else None
+        occ = pts if raise_obstacles is not None or not len(cameras) else \
+            occluders(pts, est, T[:3, 3], c.coverage)
         for cam in cameras:
             cam = cam if isinstance(cam, CameraView) else CameraView(*cam)
             T_cam = T @ np.asarray(cam.T_lidar_camera, np.float64)
-            camera_seen |= camera_coverage(np.asarray(cam.K, np.float64), T_cam,
-                                           (int(cam.width), int(cam.height)), occ, ground,
-                                           geom, k, c.coverage)
+            camera_coverage(np.asarray(cam.K, np.float64), T_cam,
+                            (int(cam.width), int(cam.height)), occ, ground, geom, k,
+                            c.coverage, out=camera_seen, raise_obstacles=raise_obstacles)
         n = geom.rows * geom.cols
         counts = (crossed, np.bincount(est.flat_cell[est.is_obstacle], minlength=n))
         return (observed | camera_seen) & ~(counts[1].reshape(geom.shape) > 0), \

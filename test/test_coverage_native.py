@@ -9,7 +9,7 @@ outside the grid, a NaN ground cell region, no points, float32 points (numpy's p
 import numpy as np
 import pytest
 
-from scafusion_core.testing.lunar_scan import pose, scan
+from scafusion_core.testing.lunar_scan import front_camera, pose, scan
 from scafusion_ros import coverage as C
 from scafusion_ros.rolling_grid import GridGeometry
 
@@ -74,3 +74,54 @@ def test_empty_and_float32_points(monkeypatch):
     p32 = pts.astype(np.float32)            # numpy computes in float32 then: so do we
     _same(C.estimate_ground(p32, geom, cfg), _numpy(monkeypatch, C.estimate_ground, p32, geom,
                                                     cfg))
+
+
+def _camera(T, tilt_deg, f=500.0, skew=0.0, size=(640, 480)):
+    """``(K, T_odom_camera, size)``: the front camera pitched ``tilt_deg`` down (90: the nadir)."""
+    K, T_lc, _, _ = front_camera(size[0], size[1], f, tilt_deg)
+    K = K.copy()
+    K[0, 1] = skew
+    return K, T @ T_lc, size
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_camera_coverage_equals_numpy(monkeypatch, seed):
+    """The C camera pass gives numpy's cells: front, wide, skewed and nadir cameras.
+
+    The nadir camera sees cells around itself in every azimuth (no bin span filter); the
+    obstacle returns are raised by the C pass itself or by :func:`occluders` first.
+    """
+    T, pts = _scene(seed)
+    geom = GridGeometry(-20.0, -18.0, 0.2, 180, 200)
+    cfg, cov = C.GroundConfig(), C.CoverageConfig()
+    est = C.estimate_ground(pts, geom, cfg)
+    ground = C.fill_ground(est.height, 3)
+    ground[40:50, 100:140] = np.nan                  # unknown ground: no target there
+    occ = C.occluders(pts, est, T[:3, 3], cov)
+    cams = [_camera(T, 8.0), _camera(T, 3.0, f=250.0, skew=2.0), _camera(T, 90.0, f=150.0),
+            _camera(T, 40.0, size=(1280, 720))]
+    for K, T_cam, size in cams:
+        want = _numpy(monkeypatch, C.camera_coverage, K, T_cam, size, occ, ground, geom, 2,
+                      cov)
+        assert want.sum() > 200
+        got = C.camera_coverage(K, T_cam, size, occ, ground, geom, 2, cov)
+        assert np.array_equal(got, want)
+        got = C.camera_coverage(K, T_cam, size, pts, ground, geom, 2, cov,
+                                raise_obstacles=(est.is_obstacle, T[:3, 3]))
+        assert np.array_equal(got, want)
+        with monkeypatch.context() as m:     # numpy with the raise done in camera_coverage
+            m.setattr(C._NATIVE, 'load', lambda: None)
+            got = C.camera_coverage(K, T_cam, size, pts, ground, geom, 2, cov,
+                                    raise_obstacles=(est.is_obstacle, T[:3, 3]))
+        assert np.array_equal(got, want)
+        seen = np.zeros(geom.shape, bool)
+        seen[:5] = True                           # out: cells set, others left as they are
+        C.camera_coverage(K, T_cam, size, occ, ground, geom, 2, cov, out=seen)
+        assert np.array_equal(seen, want | (np.arange(geom.rows) < 5)[:, None])
+    # a camera looking away from every cell, and one outside the grid
+    K, T_cam, size = _camera(T, -80.0)
+    assert not C.camera_coverage(K, T_cam, size, occ, ground, geom, 2, cov).any()
+    far = T.copy()
+    far[:2, 3] += 200.0
+    K, T_cam, size = _camera(far, 8.0)
+    assert not C.camera_coverage(K, T_cam, size, occ, ground, geom, 2, cov).any()

@@ -12,6 +12,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 /* The map cell of (x, y): its flat index j * cols + i, or -1 outside (NaN too). */
 static inline int64_t cell_of(double x, double y, double x0, double y0, double res,
@@ -175,4 +176,218 @@ int64_t scaf_cov_rays(const double *pts, int64_t n, const int64_t *flat,
         }
     }
     return samples;
+}
+
+/* (key, elevation) pairs of one azimuth bin's occluders, sorted by key (ties in any order: only
+ * their running maximum of the elevation is used). */
+typedef struct {
+    double key, el;
+} occ_t;
+
+static void sort_occ(occ_t *a, int64_t n)
+{
+    while (n > 24) {
+        /* median of three, Hoare partition */
+        occ_t *m = a + n / 2, *z = a + n - 1, t;
+        if (m->key < a->key) { t = *m; *m = *a; *a = t; }
+        if (z->key < m->key) { t = *z; *z = *m; *m = t; }
+        if (m->key < a->key) { t = *m; *m = *a; *a = t; }
+        double p = m->key;
+        int64_t i = -1, j = n;
+        for (;;) {
+            do i++; while (a[i].key < p);
+            do j--; while (a[j].key > p);
+            if (i >= j)
+                break;
+            t = a[i]; a[i] = a[j]; a[j] = t;
+        }
+        /* the smaller side recursively, the larger one in the loop */
+        if (j + 1 < n - j - 1) {
+            sort_occ(a, j + 1);
+            a += j + 1;
+            n -= j + 1;
+        } else {
+            sort_occ(a + j + 1, n - j - 1);
+            n = j + 1;
+        }
+    }
+    for (int64_t i = 1; i < n; i++) {
+        occ_t v = a[i];
+        int64_t j = i - 1;
+        for (; j >= 0 && a[j].key > v.key; j--)
+            a[j + 1] = a[j];
+        a[j + 1] = v;
+    }
+}
+
+/*
+ * One camera's coverage (coverage.camera_coverage and _not_occluded, the same bits): for every
+ * map cell (j, i) of the box j0 <= j < j1, i0 <= i < i1 whose ground (ground: float32 ground
+ * cells, factor map cells wide, gcols a row) is known, that lies in front of the camera (depth >
+ * 0.1), within range of it, projects into the image inside its margin and whose hazard top is not
+ * hidden by the occluders (the points, obstacle returns raised by tan_raise times their range
+ * from the LiDAR), out[j * cols + i] is set to 1 (other cells are left as they are).
+ *
+ * inv: rows 0-2 of the inverse of T_odom_camera (12); kk: K00, K01, K02, K11, K12; cam: the
+ * camera position (3); lid: the LiDAR position (3; with is_obstacle, which may be NULL: no
+ * raise). par: x0, y0, res, w - margin, h - margin, margin, range, hazard_height, bin width,
+ * pi / bin width, tan_raise, the range gap, pi. Returns the number of cells observed, -1 when
+ * out of memory.
+ */
+int64_t scaf_cov_camera(const double *pts, int64_t n, const uint8_t *is_obstacle,
+                        const double *lid, const float *ground, int64_t gcols, int64_t factor,
+                        int64_t i0, int64_t i1, int64_t j0, int64_t j1, int64_t cols,
+                        const double *inv, const double *kk, const double *cam,
+                        const double *par, uint8_t *out)
+{
+    const double x0 = par[0], y0 = par[1], res = par[2], wm = par[3], hm = par[4];
+    const double m = par[5], rng = par[6], hh = par[7], bin_w = par[8], span_lim = par[9];
+    const double tan_raise = par[10], gap = par[11], pi = par[12];
+    const double c0 = cam[0], c1 = cam[1], c2 = cam[2];
+    int64_t nt_max = (i1 - i0) * (j1 - j0);
+    if (nt_max <= 0)
+        return 0;
+    int64_t *t_cell = malloc(sizeof(int64_t) * nt_max), *t_bin = malloc(sizeof(int64_t) * nt_max);
+    double *t_r = malloc(sizeof(double) * nt_max), *t_el = malloc(sizeof(double) * nt_max);
+    int64_t *o_bin = NULL, *start = NULL;
+    double *o_r = NULL, *o_el = NULL;
+    occ_t *occ = NULL;
+    int64_t result = -1;
+    if (!t_cell || !t_bin || !t_r || !t_el)
+        goto done;
+    /* the targets: cells of known ground in front, in range, in the image */
+    int64_t nt = 0, lo = INT64_MAX, hi = INT64_MIN;
+    double rmax = -INFINITY;
+    for (int64_t j = j0; j < j1; j++) {
+        double y = y0 + ((double)j + 0.5) * res;
+        const float *grow = ground + (j / factor) * gcols;
+        for (int64_t i = i0; i < i1; i++) {
+            double x = x0 + ((double)i + 0.5) * res;
+            double gz = (double)grow[i / factor];
+            double depth = inv[8] * x + inv[9] * y + inv[10] * gz + inv[11];
+            if (!(isfinite(gz) && depth > 0.1))
+                continue;
+            double r_t = hypot(x - c0, y - c1);
+            if (!(r_t <= rng))
+                continue;
+            double qx = inv[0] * x + inv[1] * y + inv[2] * gz + inv[3];
+            double qy = inv[4] * x + inv[5] * y + inv[6] * gz + inv[7];
+            double u = kk[0] * qx / depth + kk[1] * qy / depth + kk[2];
+            double v = kk[3] * qy / depth + kk[4];
+            if (!(u >= m && u < wm && v >= m && v < hm))
+                continue;
+            double az = atan2(y - c1, x - c0);
+            int64_t b = (int64_t)floor((az + pi) / bin_w);
+            t_cell[nt] = j * cols + i;
+            t_bin[nt] = b;
+            t_r[nt] = r_t - gap;
+            t_el[nt] = atan2((gz + hh) - c2, r_t);
+            lo = b < lo ? b : lo;
+            hi = b > hi ? b : hi;
+            rmax = r_t > rmax ? r_t : rmax;
+            nt++;
+        }
+    }
+    result = 0;
+    if (!nt)
+        goto done;
+    o_bin = malloc(sizeof(int64_t) * (n ? n : 1));
+    o_r = malloc(sizeof(double) * (n ? n : 1));
+    o_el = malloc(sizeof(double) * (n ? n : 1));
+    result = -1;
+    if (!o_bin || !o_r || !o_el)
+        goto done;
+    /* the occluders: returns between 0.3 m and the farthest target, in the targets' bins when
+     * those span less than half a turn. A loose test on the squared range and on the cosine to
+     * the bins' middle (a bin of margin beyond their half width) goes first; the exact tests
+     * follow on the points that pass it. */
+    int span = (double)(hi - lo) < span_lim;
+    double mid = (double)(lo + hi + 1) / 2 * bin_w - pi;
+    double cm = cos(mid), sm = sin(mid), cb = cos((double)(hi - lo + 1) / 2 * bin_w + bin_w);
+    double r2_hi = rmax * rmax * (1.0 + 1e-9), r2_lo = 0.09 * (1.0 - 1e-9);
+    int64_t no = 0, bmin = lo, bmax = hi;
+    for (int64_t p = 0; p < n; p++) {
+        double dx = pts[3 * p] - c0, dy = pts[3 * p + 1] - c1;
+        double d2 = dx * dx + dy * dy;
+        if (!(d2 < r2_hi && d2 > r2_lo))
+            continue;
+        if (span && dx * cm + dy * sm < sqrt(d2) * cb - 1e-6 * (1.0 + sqrt(d2)))
+            continue;
+        double r_o = hypot(dx, dy);
+        if (!(r_o > 0.3 && r_o < rmax))
+            continue;
+        int64_t b = (int64_t)floor((atan2(dy, dx) + pi) / bin_w);
+        if (span && (b < lo || b > hi))
+            continue;
+        double z = pts[3 * p + 2];
+        if (is_obstacle && is_obstacle[p])
+            z += hypot(pts[3 * p] - lid[0], pts[3 * p + 1] - lid[1]) * tan_raise;
+        o_bin[no] = b;
+        o_r[no] = r_o;
+        o_el[no] = atan2(z - c2, r_o);
+        bmin = b < bmin ? b : bmin;
+        bmax = b > bmax ? b : bmax;
+        no++;
+    }
+    /* per bin, the occluders by key (bin offset * 1e4 + range, as numpy's sort key) */
+    int64_t nb = bmax - bmin + 1;
+    start = calloc(nb + 1, sizeof(int64_t));
+    occ = malloc(sizeof(occ_t) * (no ? no : 1));
+    if (!start || !occ)
+        goto done;
+    for (int64_t q = 0; q < no; q++)
+        start[o_bin[q] - bmin + 1]++;
+    for (int64_t b = 0; b < nb; b++)
+        start[b + 1] += start[b];
+    for (int64_t q = 0; q < no; q++) {
+        int64_t b = o_bin[q] - bmin;
+        double r = o_r[q];
+        r = r < 0.0 ? 0.0 : (r > 1e4 - 1.0 ? 1e4 - 1.0 : r);
+        occ_t *slot = occ + start[b]++;
+        slot->key = (double)b * 1e4 + r;
+        slot->el = o_el[q];
+    }
+    for (int64_t b = nb; b > 0; b--)       /* start[b] is the end of bin b - 1 now */
+        start[b] = start[b - 1];
+    start[0] = 0;
+    for (int64_t b = 0; b < nb; b++) {
+        occ_t *a = occ + start[b];
+        int64_t k = start[b + 1] - start[b];
+        sort_occ(a, k);
+        for (int64_t q = 1; q < k; q++)     /* the running maximum of the elevation */
+            a[q].el = a[q].el > a[q - 1].el ? a[q].el : a[q - 1].el;
+    }
+    /* a target is hidden when an occluder of its bin at a key <= its own is seen higher: the
+     * horizon (el + 10 b) - 10 b, as numpy's running maximum over the bins gives it */
+    int64_t seen = 0;
+    for (int64_t t = 0; t < nt; t++) {
+        int64_t b = t_bin[t] - bmin;
+        double r = t_r[t];
+        r = r < 0.0 ? 0.0 : (r > 1e4 - 1.0 ? 1e4 - 1.0 : r);
+        double key = (double)b * 1e4 + r;
+        const occ_t *a = occ + start[b];
+        int64_t lo_q = 0, hi_q = start[b + 1] - start[b];      /* first key > key */
+        while (lo_q < hi_q) {
+            int64_t mq = (lo_q + hi_q) / 2;
+            if (a[mq].key <= key)
+                lo_q = mq + 1;
+            else
+                hi_q = mq;
+        }
+        int visible = 1;
+        if (lo_q > 0) {
+            double off = 10.0 * (double)t_bin[t];
+            double h = (a[lo_q - 1].el + off) - off;
+            visible = t_el[t] >= h;
+        }
+        if (visible) {
+            out[t_cell[t]] = 1;
+            seen++;
+        }
+    }
+    result = seen;
+done:
+    free(t_cell); free(t_bin); free(t_r); free(t_el);
+    free(o_bin); free(o_r); free(o_el); free(start); free(occ);
+    return result;
 }
