@@ -31,6 +31,7 @@ import pytest
 from msg_adapters import pointcloud2 as P
 from scafusion_core import native_build
 from scafusion_core.models import sparse_native
+from scafusion_core.testing.lunar_scan import front_camera
 from scafusion_ros import coverage as COV
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -362,6 +363,25 @@ def _coverage_calls(t, rng):
                cres, rows // factor, cols // factor, origin, 0.15, 4.0, 10.0,
                np.zeros(rows * cols, np.int64), obs, crossed)
     assert m > 0 and crossed.any()
+    # one camera's coverage: a front camera (obstacle returns raised) and a nadir one (cells
+    # in every azimuth, no raise)
+    g32 = g.astype(np.float32).reshape(rows // factor, cols // factor)
+    g32[:3, :4] = np.nan
+    for tilt, f, obstacle in ((8.0, 300.0, is_obstacle), (90.0, 120.0, None)):
+        K, T_lc, w, h = front_camera(640, 480, f, tilt)
+        T = np.eye(4)
+        T[:3, 3] = origin
+        T_cam = T @ T_lc
+        inv12 = np.ascontiguousarray(np.linalg.inv(T_cam)[:3])
+        kk = np.array([K[0, 0], 1.5, K[0, 2], K[1, 1], K[1, 2]])
+        bin_w = np.deg2rad(0.5)
+        par = np.array([x0, y0, res, w - 8.0, h - 8.0, 8.0, 25.6, 0.15, bin_w, np.pi / bin_w,
+                        np.tan(np.deg2rad(1.0)), res, np.pi])
+        seen = np.zeros(rows * cols, np.uint8)
+        m = t.call('coverage', 'scaf_cov_camera', pts, n, obstacle, origin, g32, cols // factor,
+                   factor, 0, cols, 0, rows, cols, inv12, kk, np.ascontiguousarray(T_cam[:3, 3]),
+                   par, seen)
+        assert 0 < m < seen.size and seen.sum() == m
 
 
 def _run(cmd, timeout=300, **kw):
