@@ -45,7 +45,8 @@ _NATIVE = NativeLibrary(_NATIVE_SOURCE, 'coverage', _NATIVE_FLAGS, {
     'scaf_cov_rays': ([_P, _I64, _P, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _I64, _I64,
                        _P, _F64, _F64, _F64, _P, _P, _P], _I64),
     'scaf_cov_camera': ([_P, _I64, _P, _P, _P, _I64, _I64, _I64, _I64, _I64, _I64, _I64, _P, _P,
-                         _P, _P, _P], _I64)})
+                         _P, _P, _P], _I64),
+    'scaf_cov_odom': ([_P, _I64, _I64, _I64, _P, _F64, _P, _P], _I64)})
 
 
 def native_coverage_available() -> bool:
@@ -56,6 +57,28 @@ def native_coverage_available() -> bool:
 def native_coverage_error() -> Optional[str]:
     """Why the C passes are not used (no compiler, build error, ``SCAFUSION_NATIVE=0``)."""
     return _NATIVE.load_error()
+
+
+def odom_points_native(points: np.ndarray, T: np.ndarray, reach: float
+                       ) -> Optional[Tuple[np.ndarray, int]]:
+    """``hazard_map._odom_points`` in C (``scaf_cov_odom``), or None without the library.
+
+    ``points (N, 3+)`` float32 or float64 (others: None), ``T (4, 4)`` float64.
+    """
+    pts = np.asarray(points)
+    lib = _NATIVE.load() if pts.dtype in (np.float32, np.float64) else None
+    if lib is None:
+        return None
+    pts = pts.reshape(len(pts), -1)
+    if not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts[:, :3])
+    Tc = np.ascontiguousarray(T, np.float64)
+    out = np.empty((len(pts), 3))
+    n_finite = np.zeros(1, np.int64)
+    kept = lib.scaf_cov_odom(pts.ctypes.data, len(pts), pts.shape[1],
+                             int(pts.dtype == np.float32), Tc.ctypes.data, float(reach ** 2),
+                             out.ctypes.data, n_finite.ctypes.data)
+    return out[:kept], int(n_finite[0])
 
 
 def _points64(points: np.ndarray) -> np.ndarray:

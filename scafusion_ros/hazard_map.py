@@ -25,7 +25,8 @@ from msg_adapters.hazards import FREE, HazardGridConfig, UNKNOWN
 from scafusion_core.structures import Detections
 from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_ground,
                                     fill_ground, GroundConfig, lidar_coverage,
-                                    native_coverage_available, occluders)
+                                    native_coverage_available, occluders,
+                                    odom_points_native)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
 from scafusion_ros.rolling_grid import (box_cells_scaled, GridGeometry, RollingWindow,
@@ -361,6 +362,9 @@ def _odom_points(points, T: np.ndarray, reach: float) -> Tuple[np.ndarray, int]:
     """
     if not len(points):
         return np.zeros((0, 3)), 0
+    got = odom_points_native(points, T, reach)
+    if got is not None:
+        return got
     pts = np.asarray(points)
     pts = pts.reshape(len(pts), -1)
     parts, n_finite = [], 0

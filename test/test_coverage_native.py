@@ -125,3 +125,22 @@ def test_camera_coverage_equals_numpy(monkeypatch, seed):
     far[:2, 3] += 200.0
     K, T_cam, size = _camera(far, 8.0)
     assert not C.camera_coverage(K, T_cam, size, occ, ground, geom, 2, cov).any()
+
+
+def test_odom_points_equal_numpy(monkeypatch):
+    """The returns moved into the odom frame and cut to the reach: numpy's rows, in order.
+
+    float64 and float32 clouds with an intensity column, NaN / inf returns, a strided view.
+    """
+    from scafusion_ros import hazard_map as H
+    T, pts = _scene(4)
+    rng = np.random.default_rng(4)
+    cloud = np.concatenate([pts, rng.random((len(pts), 1))], 1)
+    cloud[rng.random(len(cloud)) < 0.02, rng.integers(0, 3)] = np.nan
+    cloud[rng.random(len(cloud)) < 0.01, 1] = np.inf
+    for p in (cloud, cloud.astype(np.float32), cloud[::2], cloud[:, :3], cloud[:0]):
+        got = H._odom_points(p, T, 12.5)
+        want = _numpy(monkeypatch, H._odom_points, p, T, 12.5)
+        assert got[1] == want[1] and got[0].dtype == want[0].dtype
+        assert got[0].tobytes() == want[0].tobytes()
+        assert len(p) == 0 or 0 < len(got[0]) < got[1] < len(p)

@@ -382,6 +382,20 @@ def _coverage_calls(t, rng):
                    factor, 0, cols, 0, rows, cols, inv12, kk, np.ascontiguousarray(T_cam[:3, 3]),
                    par, seen)
         assert 0 < m < seen.size and seen.sum() == m
+    # the returns moved into the odom frame: float64 and float32 rows with an extra column,
+    # non-finite ones among them
+    cloud = np.concatenate([pts, rng.random((n, 1))], 1)
+    cloud[rng.random(n) < 0.03, 2] = np.nan
+    cloud[rng.random(n) < 0.01, 0] = -np.inf
+    T = np.eye(4)
+    T[:3, :3] = [[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = (3.25, -1.5, 0.75)
+    T = np.ascontiguousarray(T)
+    for c in (cloud, cloud.astype(np.float32)):
+        out, n_fin = np.zeros((n, 3)), np.zeros(1, np.int64)
+        m = t.call('coverage', 'scaf_cov_odom', c, n, 4, int(c.dtype == np.float32), T, 64.0,
+                   out, n_fin)
+        assert 0 < m < n_fin[0] < n
 
 
 def _run(cmd, timeout=300, **kw):

@@ -391,3 +391,45 @@ done:
     free(o_bin); free(o_r); free(o_el); free(start); free(occ);
     return result;
 }
+
+/*
+ * The returns moved into the odom frame (hazard_map._odom_points): the rows of pts (n rows of
+ * stride values, float32 when is_f32 else float64; x, y, z first) whose x, y, z are finite, moved
+ * by T (4 x 4, row-major) as rolling_grid.transform_points does, kept in order where their x, y
+ * lie within sqrt(reach2) of T's translation, into out (n, 3). *n_finite: the finite rows.
+ * Returns the number of rows kept.
+ */
+int64_t scaf_cov_odom(const void *pts, int64_t n, int64_t stride, int64_t is_f32,
+                      const double *T, double reach2, double *out, int64_t *n_finite)
+{
+    const float *p32 = (const float *)pts;
+    const double *p64 = (const double *)pts;
+    int64_t kept = 0, fin = 0;
+    for (int64_t p = 0; p < n; p++) {
+        double x, y, z;
+        if (is_f32) {
+            x = p32[p * stride];
+            y = p32[p * stride + 1];
+            z = p32[p * stride + 2];
+        } else {
+            x = p64[p * stride];
+            y = p64[p * stride + 1];
+            z = p64[p * stride + 2];
+        }
+        if (!(isfinite(x) && isfinite(y) && isfinite(z)))
+            continue;
+        fin++;
+        double qx = T[0] * x + T[1] * y + T[2] * z + T[3];
+        double qy = T[4] * x + T[5] * y + T[6] * z + T[7];
+        double qz = T[8] * x + T[9] * y + T[10] * z + T[11];
+        double dx = qx - T[3], dy = qy - T[7];
+        if (!(dx * dx + dy * dy <= reach2))
+            continue;
+        out[3 * kept] = qx;
+        out[3 * kept + 1] = qy;
+        out[3 * kept + 2] = qz;
+        kept++;
+    }
+    *n_finite = fin;
+    return kept;
+}
