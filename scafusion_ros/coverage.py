@@ -46,7 +46,9 @@ _NATIVE = NativeLibrary(_NATIVE_SOURCE, 'coverage', _NATIVE_FLAGS, {
                        _P, _F64, _F64, _F64, _P, _P, _P], _I64),
     'scaf_cov_camera': ([_P, _I64, _P, _P, _P, _I64, _I64, _I64, _I64, _I64, _I64, _I64, _P, _P,
                          _P, _P, _P], _I64),
-    'scaf_cov_odom': ([_P, _I64, _I64, _I64, _P, _F64, _P, _P], _I64)})
+    'scaf_cov_odom': ([_P, _I64, _I64, _I64, _P, _F64, _P, _P], _I64),
+    'scaf_cov_ground': ([_P, _P, _P, _I64, _I64, _F64, _F64, _P, _P, _P], _I64),
+    'scaf_cov_fill': ([_P, _I64, _I64, _I64, _P], _I64)})
 
 
 def native_coverage_available() -> bool:
@@ -173,6 +175,12 @@ def min_filter3(a: np.ndarray) -> np.ndarray:
 def fill_ground(height: np.ndarray, cells: int) -> np.ndarray:
     """``height`` with NaN cells up to ``cells`` away set to their lowest known neighbour."""
     h = height.copy()
+    lib = _NATIVE.load() if h.dtype == np.float32 and h.ndim == 2 else None
+    if lib is not None and h.size:
+        h, work = np.ascontiguousarray(h), np.empty_like(h)     # held while the call runs
+        lib.scaf_cov_fill(h.ctypes.data, h.shape[0], h.shape[1], max(int(cells), 0),
+                          work.ctypes.data)
+        return h
     for _ in range(max(int(cells), 0)):
         hole = np.isnan(h)
         if not hole.any():
@@ -266,6 +274,18 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
     # the lowest return of every cell bounds the ground from above; the slope limit carries
     # that bound across cells (known or not): g <= zmin_k + step * (cells from k)
     step = np.tan(np.deg2rad(cfg.max_slope_deg)) * coarse.resolution
+    if lib is not None and (remembered is None or (remembered.dtype == np.float32 and
+                                                   remembered.shape == coarse.shape)):
+        # the slope limit's fixed point, the spread and empty-cell tests in C
+        # every buffer held by a name while the call runs (it gets their addresses only)
+        g, g64, work = (np.empty(coarse.shape, np.float32), np.empty(coarse.shape),
+                        np.empty(coarse.shape))
+        rem = None if remembered is None else np.ascontiguousarray(remembered)
+        lib.scaf_cov_ground(zmin.ctypes.data, zmax.ctypes.data,
+                            None if rem is None else rem.ctypes.data, coarse.rows, coarse.cols,
+                            float(step), float(cfg.max_spread), work.ctypes.data,
+                            g.ctypes.data, g64.ctypes.data)
+        return _classify(lib, pts, flat, g, g64, coarse, cfg)
     g = zmin.reshape(coarse.shape)
     if remembered is not None:
         g = np.fmin(g, np.where(np.isfinite(remembered), remembered, np.inf))
@@ -280,13 +300,7 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
     g[~np.isfinite(zmin.reshape(coarse.shape))] = np.inf
     g = np.where(np.isfinite(g), g, np.nan).astype(np.float32)
     if lib is not None:
-        is_ground, is_obstacle = np.empty(n, bool), np.empty(n, bool)
-        g64 = np.ascontiguousarray(g, np.float64)       # held: the call gets an address only
-        lib.scaf_cov_classify(pts.ctypes.data, n, flat.ctypes.data, g64.ctypes.data,
-                              float(coarse.x0), float(coarse.y0), float(coarse.resolution),
-                              coarse.rows, coarse.cols, float(cfg.tolerance),
-                              is_ground.ctypes.data, is_obstacle.ctypes.data)
-        return GroundEstimate(g, is_ground, is_obstacle, flat)
+        return _classify(lib, pts, flat, g, np.ascontiguousarray(g, np.float64), coarse, cfg)
     is_ground = np.zeros(n, bool)
     is_obstacle = np.zeros(n, bool)
     if inside.any():
@@ -294,6 +308,18 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
         above = points[inside, 2] - ref
         is_ground[inside] = above <= cfg.tolerance
         is_obstacle[inside] = ~(above <= cfg.tolerance)       # NaN: no ground near, not free
+    return GroundEstimate(g, is_ground, is_obstacle, flat)
+
+
+def _classify(lib, pts, flat, g, g64, coarse: GridGeometry, cfg: GroundConfig
+              ) -> GroundEstimate:
+    """:func:`estimate_ground`'s ground / obstacle test in C (``g64``: ``g`` as float64)."""
+    n = len(pts)
+    is_ground, is_obstacle = np.empty(n, bool), np.empty(n, bool)
+    lib.scaf_cov_classify(pts.ctypes.data, n, flat.ctypes.data, g64.ctypes.data,
+                          float(coarse.x0), float(coarse.y0), float(coarse.resolution),
+                          coarse.rows, coarse.cols, float(cfg.tolerance),
+                          is_ground.ctypes.data, is_obstacle.ctypes.data)
     return GroundEstimate(g, is_ground, is_obstacle, flat)
 
 

@@ -144,3 +144,26 @@ def test_odom_points_equal_numpy(monkeypatch):
         assert got[1] == want[1] and got[0].dtype == want[0].dtype
         assert got[0].tobytes() == want[0].tobytes()
         assert len(p) == 0 or 0 < len(got[0]) < got[1] < len(p)
+
+
+def test_slope_limit_and_fill_equal_numpy(monkeypatch):
+    """The ground's slope-limit fixed point and the hole filling: numpy's heights.
+
+    Sparse returns at random heights (the slope limit carries far), remembered heights in
+    float32 and float64 (numpy's path for the latter), fills of 0 to 40 rounds.
+    """
+    rng = np.random.default_rng(7)
+    geom = GridGeometry(-6.0, -5.0, 0.2, 50, 70)
+    pts = np.stack([rng.uniform(-7, 9, 700), rng.uniform(-6, 6, 700),
+                    rng.normal(0, 1.0, 700)], 1)
+    cfg = C.GroundConfig()
+    rem = np.where(rng.random(geom.coarse(2).shape) < 0.2,
+                   rng.normal(-1, 1, geom.coarse(2).shape), np.nan).astype(np.float32)
+    for mem in (None, rem, rem.astype(np.float64)):
+        est = C.estimate_ground(pts, geom, cfg, mem)
+        _same(est, _numpy(monkeypatch, C.estimate_ground, pts, geom, cfg, mem))
+        assert np.isnan(est.height).any() and np.isfinite(est.height).any()
+        for cells in (0, 1, 3, 40):
+            got = C.fill_ground(est.height, cells)
+            want = _numpy(monkeypatch, C.fill_ground, est.height, cells)
+            assert got.dtype == want.dtype and got.tobytes() == want.tobytes()

@@ -382,6 +382,17 @@ def _coverage_calls(t, rng):
                    factor, 0, cols, 0, rows, cols, inv12, kk, np.ascontiguousarray(T_cam[:3, 3]),
                    par, seen)
         assert 0 < m < seen.size and seen.sum() == m
+    # the ground cells' slope limit (with and without remembered heights) and the hole fill
+    crows, ccols = rows // factor, cols // factor
+    rem = np.where(rng.random(ncell) < 0.3, rng.normal(0, 0.1, ncell), np.nan).astype(np.float32)
+    for r in (None, rem):
+        g32, g64 = np.zeros(ncell, np.float32), np.zeros(ncell)
+        m = t.call('coverage', 'scaf_cov_ground', zmin, zmax, r, crows, ccols,
+                   float(np.tan(np.deg2rad(15.0)) * cres), 0.15, np.zeros(ncell), g32, g64)
+        assert m >= 1 and np.isnan(g32).any()
+    filled = g32.copy()
+    m = t.call('coverage', 'scaf_cov_fill', filled, crows, ccols, 5, np.zeros(ncell, np.float32))
+    assert m >= 1
     # the returns moved into the odom frame: float64 and float32 rows with an extra column,
     # non-finite ones among them
     cloud = np.concatenate([pts, rng.random((n, 1))], 1)

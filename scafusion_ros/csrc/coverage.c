@@ -433,3 +433,112 @@ int64_t scaf_cov_odom(const void *pts, int64_t n, int64_t stride, int64_t is_f32
     *n_finite = fin;
     return kept;
 }
+
+/*
+ * The ground model's cell heights (coverage.estimate_ground between the binning and the
+ * classification): g = the lowest return of each ground cell (zmin), or the remembered height
+ * (remembered: float32, NaN unknown; may be NULL) where lower, limited so that no cell lies more
+ * than step above a neighbour (8-neighbourhood) -- the fixed point of numpy's Jacobi loop, each
+ * cell the least of (cell k's bound + step, + step, ...) over the cells k, reached here by
+ * forward and backward raster sweeps until nothing changes (x -> x + step is monotone: the same
+ * fixed point); then cells whose returns span more than max_spread, or without returns, are NaN.
+ * out32: the heights (float32, as numpy's astype), out64: the same as doubles. work: rows * cols
+ * doubles of scratch. Returns the number of sweeps.
+ */
+int64_t scaf_cov_ground(const double *zmin, const double *zmax, const float *remembered,
+                        int64_t rows, int64_t cols, double step, double max_spread,
+                        double *work, float *out32, double *out64)
+{
+    double *g = work;
+    for (int64_t c = 0; c < rows * cols; c++) {
+        double v = zmin[c];
+        if (remembered) {
+            double r = (double)remembered[c];
+            r = isfinite(r) ? r : INFINITY;
+            v = v != v ? r : (v < r ? v : r);          /* fmin */
+        }
+        g[c] = v;
+    }
+    int64_t sweeps = 0, changed = 1;
+    while (changed) {
+        changed = 0;
+        sweeps++;
+        for (int64_t j = 0; j < rows; j++)       /* forward: the neighbours already swept */
+            for (int64_t i = 0; i < cols; i++) {
+                double m = INFINITY, *row = g + j * cols;
+                if (i > 0 && row[i - 1] < m) m = row[i - 1];
+                if (j > 0) {
+                    const double *up = row - cols;
+                    if (i > 0 && up[i - 1] < m) m = up[i - 1];
+                    if (up[i] < m) m = up[i];
+                    if (i + 1 < cols && up[i + 1] < m) m = up[i + 1];
+                }
+                double v = m + step;
+                if (v < row[i]) {
+                    row[i] = v;
+                    changed = 1;
+                }
+            }
+        for (int64_t j = rows - 1; j >= 0; j--)  /* backward */
+            for (int64_t i = cols - 1; i >= 0; i--) {
+                double m = INFINITY, *row = g + j * cols;
+                if (i + 1 < cols && row[i + 1] < m) m = row[i + 1];
+                if (j + 1 < rows) {
+                    const double *dn = row + cols;
+                    if (i + 1 < cols && dn[i + 1] < m) m = dn[i + 1];
+                    if (dn[i] < m) m = dn[i];
+                    if (i > 0 && dn[i - 1] < m) m = dn[i - 1];
+                }
+                double v = m + step;
+                if (v < row[i]) {
+                    row[i] = v;
+                    changed = 1;
+                }
+            }
+    }
+    for (int64_t c = 0; c < rows * cols; c++) {
+        double v = g[c];
+        if (!(zmax[c] - zmin[c] <= max_spread) || !isfinite(zmin[c]) || !isfinite(v))
+            v = NAN;
+        out32[c] = (float)v;
+        out64[c] = (double)out32[c];
+    }
+    return sweeps;
+}
+
+/*
+ * coverage.fill_ground: up to `cells` times, every NaN cell of h (rows, cols float32, in place)
+ * whose 3 x 3 neighbourhood holds a known height takes the least of them (all cells from the
+ * previous round's heights). work: rows * cols floats of scratch. Returns the rounds done.
+ */
+int64_t scaf_cov_fill(float *h, int64_t rows, int64_t cols, int64_t cells, float *work)
+{
+    int64_t round = 0;
+    for (; round < cells; round++) {
+        int64_t holes = 0, filled = 0;
+        for (int64_t c = 0; c < rows * cols; c++)
+            holes += h[c] != h[c];
+        if (!holes)
+            break;
+        for (int64_t c = 0; c < rows * cols; c++)
+            work[c] = h[c];
+        for (int64_t j = 0; j < rows; j++)
+            for (int64_t i = 0; i < cols; i++) {
+                if (work[j * cols + i] == work[j * cols + i])
+                    continue;
+                float m = INFINITY;
+                for (int64_t b = j > 0 ? j - 1 : 0; b <= j + 1 && b < rows; b++)
+                    for (int64_t a = i > 0 ? i - 1 : 0; a <= i + 1 && a < cols; a++) {
+                        float v = work[b * cols + a];
+                        if (v < m)           /* NaN: never less */
+                            m = v;
+                    }
+                if (isfinite(m)) {
+                    h[j * cols + i] = m;
+                    filled++;
+                }
+            }
+        (void)filled;
+    }
+    return round;
+}
