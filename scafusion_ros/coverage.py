@@ -48,7 +48,9 @@ _NATIVE = NativeLibrary(_NATIVE_SOURCE, 'coverage', _NATIVE_FLAGS, {
                          _P, _P, _P], _I64),
     'scaf_cov_odom': ([_P, _I64, _I64, _I64, _P, _F64, _P, _P], _I64),
     'scaf_cov_ground': ([_P, _P, _P, _I64, _I64, _F64, _F64, _P, _P, _P], _I64),
-    'scaf_cov_fill': ([_P, _I64, _I64, _I64, _P], _I64)})
+    'scaf_cov_fill': ([_P, _I64, _I64, _I64, _P], _I64),
+    'scaf_cov_resample': ([_P, _I64, _I64, _F64, _F64, _F64, _P, _F64, _F64, _F64, _I64, _I64,
+                           _I64, _I64, _P], _I64)})
 
 
 def native_coverage_available() -> bool:
@@ -81,6 +83,23 @@ def odom_points_native(points: np.ndarray, T: np.ndarray, reach: float
                              int(pts.dtype == np.float32), Tc.ctypes.data, float(reach ** 2),
                              out.ctypes.data, n_finite.ctypes.data)
     return out[:kept], int(n_finite[0])
+
+
+def resample_free_native(odom_grid: np.ndarray, geom: GridGeometry, T: np.ndarray, x_min: float,
+                         y_min: float, res: float, shape: Tuple[int, int], free: int,
+                         unknown: int) -> Optional[np.ndarray]:
+    """``map_raster.lidar_frame_grid``'s free / unknown resampling in C (None without it)."""
+    lib = _NATIVE.load() if odom_grid.dtype == np.int8 else None
+    if lib is None:
+        return None
+    src = np.ascontiguousarray(odom_grid)
+    T8 = np.ascontiguousarray(np.asarray(T, np.float64)[:2])
+    out = np.empty(shape, np.int8)
+    lib.scaf_cov_resample(src.ctypes.data, geom.rows, geom.cols, float(geom.x0),
+                          float(geom.y0), float(geom.resolution), T8.ctypes.data, float(x_min),
+                          float(y_min), float(res), shape[0], shape[1], int(free), int(unknown),
+                          out.ctypes.data)
+    return out
 
 
 def _points64(points: np.ndarray) -> np.ndarray:

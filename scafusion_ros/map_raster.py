@@ -7,6 +7,7 @@ import numpy as np
 
 from msg_adapters.hazards import FREE, HazardGridConfig, LETHAL, rasterize_hazards, UNKNOWN
 from scafusion_core.structures import Detections
+from scafusion_ros.coverage import resample_free_native
 from scafusion_ros.rolling_grid import GridGeometry, transform_points
 from scafusion_ros.tracker import TrackSet
 
@@ -61,6 +62,20 @@ def lidar_frame_grid(odom_grid: np.ndarray, geom: GridGeometry, T_odom_lidar: np
     lethal is drawn from the tracks moved into the LiDAR frame.
     """
     rows, cols = grid.shape()
+    out = resample_free_native(odom_grid, geom, T_odom_lidar, grid.x_min, grid.y_min,
+                               grid.resolution, (rows, cols), FREE, UNKNOWN)
+    if out is None:
+        out = _resample_free(odom_grid, geom, T_odom_lidar, grid)
+    lidar_geom = GridGeometry(grid.x_min, grid.y_min, grid.resolution, rows, cols)
+    draw_lethal(out, lidar_geom, lethal_detections(ts, np.linalg.inv(T_odom_lidar), grid),
+                grid.inflation_radius)
+    return out
+
+
+def _resample_free(odom_grid: np.ndarray, geom: GridGeometry, T_odom_lidar: np.ndarray,
+                   grid: HazardGridConfig) -> np.ndarray:
+    """:func:`lidar_frame_grid`'s free / unknown cells in numpy."""
+    rows, cols = grid.shape()
     xs = grid.x_min + (np.arange(cols) + 0.5) * grid.resolution
     ys = grid.y_min + (np.arange(rows) + 0.5) * grid.resolution
     T = T_odom_lidar
@@ -74,7 +89,4 @@ def lidar_frame_grid(odom_grid: np.ndarray, geom: GridGeometry, T_odom_lidar: np
     flat = np.where(inside, fj * geom.cols + fi, 0).astype(np.int64)
     out = np.full((rows, cols), UNKNOWN, np.int8)
     out[inside & (odom_grid.reshape(-1)[flat] == FREE)] = FREE
-    lidar_geom = GridGeometry(grid.x_min, grid.y_min, grid.resolution, rows, cols)
-    draw_lethal(out, lidar_geom, lethal_detections(ts, np.linalg.inv(T), grid),
-                grid.inflation_radius)
     return out

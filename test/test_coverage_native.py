@@ -167,3 +167,22 @@ def test_slope_limit_and_fill_equal_numpy(monkeypatch):
             got = C.fill_ground(est.height, cells)
             want = _numpy(monkeypatch, C.fill_ground, est.height, cells)
             assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+
+
+def test_lidar_frame_resample_equals_numpy():
+    """The LiDAR-frame map's free / unknown cells: numpy's, for a turned and shifted pose."""
+    from msg_adapters.hazards import FREE, HazardGridConfig, UNKNOWN
+    from scafusion_ros import map_raster as R
+    rng = np.random.default_rng(5)
+    geom = GridGeometry(-12.4, -9.6, 0.2, 120, 140)
+    odom = np.where(rng.random(geom.shape) < 0.6, FREE, UNKNOWN).astype(np.int8)
+    odom[rng.random(geom.shape) < 0.05] = 100
+    grid = HazardGridConfig(size_x=30.0, size_y=24.0, x_min=-15.0, y_min=-12.0,
+                            resolution=0.2, sensor_range=None)
+    for yaw in (0.0, 0.3, -2.1):
+        T = pose(1.7, -0.9, yaw=yaw)
+        got = C.resample_free_native(odom, geom, T, grid.x_min, grid.y_min, grid.resolution,
+                                     grid.shape(), FREE, UNKNOWN)
+        want = R._resample_free(odom, geom, T, grid)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        assert (got == FREE).any() and (got == UNKNOWN).any()

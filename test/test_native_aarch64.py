@@ -393,6 +393,13 @@ def _coverage_calls(t, rng):
     filled = g32.copy()
     m = t.call('coverage', 'scaf_cov_fill', filled, crows, ccols, 5, np.zeros(ncell, np.float32))
     assert m >= 1
+    # the LiDAR-frame map's free / unknown cells resampled from a turned odom map
+    odom = np.where(rng.random(rows * cols) < 0.6, 0, -1).astype(np.int8)
+    T = np.array([[0.8, -0.6, 0.0, 1.25], [0.6, 0.8, 0.0, -0.75]])
+    lidar = np.zeros(50 * 70, np.int8)
+    m = t.call('coverage', 'scaf_cov_resample', odom, rows, cols, x0, y0, res, T, -7.0, -5.0,
+               0.2, 50, 70, 0, -1, lidar)
+    assert 0 < m < lidar.size
     # the returns moved into the odom frame: float64 and float32 rows with an extra column,
     # non-finite ones among them
     cloud = np.concatenate([pts, rng.random((n, 1))], 1)

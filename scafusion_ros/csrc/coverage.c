@@ -542,3 +542,35 @@ int64_t scaf_cov_fill(float *h, int64_t rows, int64_t cols, int64_t cells, float
     }
     return round;
 }
+
+/*
+ * The LiDAR-frame map's free cells (map_raster.lidar_frame_grid): out (rows, cols) int8 is
+ * free_value where the odom cell nearest to the LiDAR-frame cell centre (x_min + (i + 0.5) *
+ * res, likewise y; moved by T, rows 0-1 of T_odom_lidar: 8 values) lies in the odom grid (gx0,
+ * gy0, gres, grows, gcols) and holds free_value there, else unknown_value. Returns the number
+ * of free cells.
+ */
+int64_t scaf_cov_resample(const int8_t *odom, int64_t grows, int64_t gcols, double gx0,
+                          double gy0, double gres, const double *T, double x_min, double y_min,
+                          double res, int64_t rows, int64_t cols, int64_t free_value,
+                          int64_t unknown_value, int8_t *out)
+{
+    int64_t n_free = 0;
+    for (int64_t j = 0; j < rows; j++) {
+        double y = y_min + ((double)j + 0.5) * res;
+        double ay = T[1] * y, by = T[5] * y;
+        for (int64_t i = 0; i < cols; i++) {
+            double x = x_min + ((double)i + 0.5) * res;
+            double fi = floor(((T[0] * x + ay) + T[3] - gx0) / gres);
+            double fj = floor(((T[4] * x + by) + T[7] - gy0) / gres);
+            int8_t v = (int8_t)unknown_value;
+            if (fi >= 0.0 && fi < (double)gcols && fj >= 0.0 && fj < (double)grows &&
+                odom[(int64_t)fj * gcols + (int64_t)fi] == free_value) {
+                v = (int8_t)free_value;
+                n_free++;
+            }
+            out[j * cols + i] = v;
+        }
+    }
+    return n_free;
+}
