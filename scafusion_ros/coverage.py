@@ -63,11 +63,13 @@ def native_coverage_error() -> Optional[str]:
     return _NATIVE.load_error()
 
 
-def odom_points_native(points: np.ndarray, T: np.ndarray, reach: float
-                       ) -> Optional[Tuple[np.ndarray, int]]:
+def odom_points_native(points: np.ndarray, T: np.ndarray, reach: float,
+                       buffer: np.ndarray = None) -> Optional[Tuple[np.ndarray, int]]:
     """``hazard_map._odom_points`` in C (``scaf_cov_odom``), or None without the library.
 
-    ``points (N, 3+)`` float32 or float64 (others: None), ``T (4, 4)`` float64.
+    ``points (N, 3+)`` float32 or float64 (others: None), ``T (4, 4)`` float64. ``buffer``:
+    a C-contiguous ``(M, 3)`` float64 array to write into when ``M >= N`` (the result is a
+    view of it), so that a caller reusing it per frame touches no fresh pages.
     """
     pts = np.asarray(points)
     lib = _NATIVE.load() if pts.dtype in (np.float32, np.float64) else None
@@ -77,7 +79,9 @@ def odom_points_native(points: np.ndarray, T: np.ndarray, reach: float
     if not pts.flags.c_contiguous:
         pts = np.ascontiguousarray(pts[:, :3])
     Tc = np.ascontiguousarray(T, np.float64)
-    out = np.empty((len(pts), 3))
+    out = buffer if buffer is not None and len(buffer) >= len(pts) and \
+        buffer.dtype == np.float64 and buffer.shape[1:] == (3,) and \
+        buffer.flags.c_contiguous else np.empty((len(pts), 3))
     n_finite = np.zeros(1, np.int64)
     kept = lib.scaf_cov_odom(pts.ctypes.data, len(pts), pts.shape[1],
                              int(pts.dtype == np.float32), Tc.ctypes.data, float(reach ** 2),

@@ -133,6 +133,7 @@ class HazardMap:
         self._window.add_layer('ground', np.float32, np.nan, factor=k)
         self._last: Optional[Tuple[int, np.ndarray]] = None
         self._pending_reason = ''
+        self._odom_buffer: Optional[np.ndarray] = None
         self.resets = 0
         self.last_reset_reason = ''
         self.timeouts = 0
@@ -265,7 +266,12 @@ class HazardMap:
         # returns that cannot lie in the window (the LiDAR is within a step of its centre)
         # take part in nothing below: dropped as they are moved into the odom frame
         reach = np.sqrt(2.0) * (geom.cols / 2 + self._window.step + 1) * geom.resolution
-        pts, n_finite = _odom_points(points, T, reach)
+        # the odom points' buffer is kept from frame to frame (nothing holds the points
+        # after the frame): fresh pages for 90k returns cost more than the transform
+        n_in = len(points)
+        if self._odom_buffer is None or len(self._odom_buffer) < n_in:
+            self._odom_buffer = np.empty((int(n_in * 1.25) + 1024, 3))
+        pts, n_finite = _odom_points(points, T, reach, self._odom_buffer)
         # without this frame's returns the camera's line of sight cannot be checked
         cameras = cameras if n_finite else ()
         mem = self._window.layer('ground')
@@ -352,17 +358,19 @@ class HazardMap:
 _CHUNK = 16384     # points per step of _odom_points: its temporaries stay in the cache
 
 
-def _odom_points(points, T: np.ndarray, reach: float) -> Tuple[np.ndarray, int]:
+def _odom_points(points, T: np.ndarray, reach: float, buffer: np.ndarray = None
+                 ) -> Tuple[np.ndarray, int]:
     """Move the finite returns of ``points (N, 3+)`` by ``T``; keep those within ``reach``.
 
     Returns ``(M, 3)`` float64 odom points whose x, y lie within ``reach`` of ``T``'s
     translation, and how many returns were finite (x, y, z). Only x, y, z are converted, a
     chunk without a non-finite value is not masked (``all(axis=1)`` over three columns costs
-    several times the transform), and the points go through in chunks.
+    several times the transform), and the points go through in chunks. ``buffer``: where the
+    C pass may write them (see :func:`~scafusion_ros.coverage.odom_points_native`).
     """
     if not len(points):
         return np.zeros((0, 3)), 0
-    got = odom_points_native(points, T, reach)
+    got = odom_points_native(points, T, reach, buffer)
     if got is not None:
         return got
     pts = np.asarray(points)
