@@ -43,7 +43,14 @@ _NATIVE = NativeLibrary(_NATIVE_SOURCE, 'coverage', _NATIVE_FLAGS, {
     'scaf_cov_classify': ([_P, _I64, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _P, _P],
                           _I64),
     'scaf_cov_rays': ([_P, _I64, _P, _P, _P, _F64, _F64, _F64, _I64, _I64, _F64, _I64, _I64,
-                       _P, _F64, _F64, _F64, _P, _P, _P], _I64)})
+                       _P, _F64, _F64, _F64, _P, _P, _P], _I64),
+    'scaf_cov_camera': ([_P, _I64, _P, _P, _P, _I64, _I64, _I64, _I64, _I64, _I64, _I64, _P, _P,
+                         _P, _P, _P], _I64),
+    'scaf_cov_odom': ([_P, _I64, _I64, _I64, _P, _F64, _P, _P], _I64),
+    'scaf_cov_ground': ([_P, _P, _P, _I64, _I64, _F64, _F64, _P, _P, _P], _I64),
+    'scaf_cov_fill': ([_P, _I64, _I64, _I64, _P], _I64),
+    'scaf_cov_resample': ([_P, _I64, _I64, _F64, _F64, _F64, _P, _F64, _F64, _F64, _I64, _I64,
+                           _I64, _I64, _P], _I64)})
 
 
 def native_coverage_available() -> bool:
@@ -54,6 +61,49 @@ def native_coverage_available() -> bool:
 def native_coverage_error() -> Optional[str]:
     """Why the C passes are not used (no compiler, build error, ``SCAFUSION_NATIVE=0``)."""
     return _NATIVE.load_error()
+
+
+def odom_points_native(points: np.ndarray, T: np.ndarray, reach: float,
+                       buffer: np.ndarray = None) -> Optional[Tuple[np.ndarray, int]]:
+    """``hazard_map._odom_points`` in C (``scaf_cov_odom``), or None without the library.
+
+    ``points (N, 3+)`` float32 or float64 (others: None), ``T (4, 4)`` float64. ``buffer``:
+    a C-contiguous ``(M, 3)`` float64 array to write into when ``M >= N`` (the result is a
+    view of it), so that a caller reusing it per frame touches no fresh pages.
+    """
+    pts = np.asarray(points)
+    lib = _NATIVE.load() if pts.dtype in (np.float32, np.float64) else None
+    if lib is None:
+        return None
+    pts = pts.reshape(len(pts), -1)
+    if not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts[:, :3])
+    Tc = np.ascontiguousarray(T, np.float64)
+    out = buffer if buffer is not None and len(buffer) >= len(pts) and \
+        buffer.dtype == np.float64 and buffer.shape[1:] == (3,) and \
+        buffer.flags.c_contiguous else np.empty((len(pts), 3))
+    n_finite = np.zeros(1, np.int64)
+    kept = lib.scaf_cov_odom(pts.ctypes.data, len(pts), pts.shape[1],
+                             int(pts.dtype == np.float32), Tc.ctypes.data, float(reach ** 2),
+                             out.ctypes.data, n_finite.ctypes.data)
+    return out[:kept], int(n_finite[0])
+
+
+def resample_free_native(odom_grid: np.ndarray, geom: GridGeometry, T: np.ndarray, x_min: float,
+                         y_min: float, res: float, shape: Tuple[int, int], free: int,
+                         unknown: int) -> Optional[np.ndarray]:
+    """``map_raster.lidar_frame_grid``'s free / unknown resampling in C (None without it)."""
+    lib = _NATIVE.load() if odom_grid.dtype == np.int8 else None
+    if lib is None:
+        return None
+    src = np.ascontiguousarray(odom_grid)
+    T8 = np.ascontiguousarray(np.asarray(T, np.float64)[:2])
+    out = np.empty(shape, np.int8)
+    lib.scaf_cov_resample(src.ctypes.data, geom.rows, geom.cols, float(geom.x0),
+                          float(geom.y0), float(geom.resolution), T8.ctypes.data, float(x_min),
+                          float(y_min), float(res), shape[0], shape[1], int(free), int(unknown),
+                          out.ctypes.data)
+    return out
 
 
 def _points64(points: np.ndarray) -> np.ndarray:
@@ -148,6 +198,12 @@ def min_filter3(a: np.ndarray) -> np.ndarray:
 def fill_ground(height: np.ndarray, cells: int) -> np.ndarray:
     """``height`` with NaN cells up to ``cells`` away set to their lowest known neighbour."""
     h = height.copy()
+    lib = _NATIVE.load() if h.dtype == np.float32 and h.ndim == 2 else None
+    if lib is not None and h.size:
+        h, work = np.ascontiguousarray(h), np.empty_like(h)     # held while the call runs
+        lib.scaf_cov_fill(h.ctypes.data, h.shape[0], h.shape[1], max(int(cells), 0),
+                          work.ctypes.data)
+        return h
     for _ in range(max(int(cells), 0)):
         hole = np.isnan(h)
         if not hole.any():
@@ -241,6 +297,18 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
     # the lowest return of every cell bounds the ground from above; the slope limit carries
     # that bound across cells (known or not): g <= zmin_k + step * (cells from k)
     step = np.tan(np.deg2rad(cfg.max_slope_deg)) * coarse.resolution
+    if lib is not None and (remembered is None or (remembered.dtype == np.float32 and
+                                                   remembered.shape == coarse.shape)):
+        # the slope limit's fixed point, the spread and empty-cell tests in C
+        # every buffer held by a name while the call runs (it gets their addresses only)
+        g, g64, work = (np.empty(coarse.shape, np.float32), np.empty(coarse.shape),
+                        np.empty(coarse.shape))
+        rem = None if remembered is None else np.ascontiguousarray(remembered)
+        lib.scaf_cov_ground(zmin.ctypes.data, zmax.ctypes.data,
+                            None if rem is None else rem.ctypes.data, coarse.rows, coarse.cols,
+                            float(step), float(cfg.max_spread), work.ctypes.data,
+                            g.ctypes.data, g64.ctypes.data)
+        return _classify(lib, pts, flat, g, g64, coarse, cfg)
     g = zmin.reshape(coarse.shape)
     if remembered is not None:
         g = np.fmin(g, np.where(np.isfinite(remembered), remembered, np.inf))
@@ -255,13 +323,7 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
     g[~np.isfinite(zmin.reshape(coarse.shape))] = np.inf
     g = np.where(np.isfinite(g), g, np.nan).astype(np.float32)
     if lib is not None:
-        is_ground, is_obstacle = np.empty(n, bool), np.empty(n, bool)
-        g64 = np.ascontiguousarray(g, np.float64)       # held: the call gets an address only
-        lib.scaf_cov_classify(pts.ctypes.data, n, flat.ctypes.data, g64.ctypes.data,
-                              float(coarse.x0), float(coarse.y0), float(coarse.resolution),
-                              coarse.rows, coarse.cols, float(cfg.tolerance),
-                              is_ground.ctypes.data, is_obstacle.ctypes.data)
-        return GroundEstimate(g, is_ground, is_obstacle, flat)
+        return _classify(lib, pts, flat, g, np.ascontiguousarray(g, np.float64), coarse, cfg)
     is_ground = np.zeros(n, bool)
     is_obstacle = np.zeros(n, bool)
     if inside.any():
@@ -269,6 +331,18 @@ def estimate_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
         above = points[inside, 2] - ref
         is_ground[inside] = above <= cfg.tolerance
         is_obstacle[inside] = ~(above <= cfg.tolerance)       # NaN: no ground near, not free
+    return GroundEstimate(g, is_ground, is_obstacle, flat)
+
+
+def _classify(lib, pts, flat, g, g64, coarse: GridGeometry, cfg: GroundConfig
+              ) -> GroundEstimate:
+    """:func:`estimate_ground`'s ground / obstacle test in C (``g64``: ``g`` as float64)."""
+    n = len(pts)
+    is_ground, is_obstacle = np.empty(n, bool), np.empty(n, bool)
+    lib.scaf_cov_classify(pts.ctypes.data, n, flat.ctypes.data, g64.ctypes.data,
+                          float(coarse.x0), float(coarse.y0), float(coarse.resolution),
+                          coarse.rows, coarse.cols, float(cfg.tolerance),
+                          is_ground.ctypes.data, is_obstacle.ctypes.data)
     return GroundEstimate(g, is_ground, is_obstacle, flat)
 
 
@@ -366,22 +440,31 @@ def lidar_coverage(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
 def occluders(points: np.ndarray, est: GroundEstimate, origin: np.ndarray,
               cfg: CoverageConfig) -> np.ndarray:
     """``(N, 3)`` returns as camera occluders: obstacle returns raised by one beam gap."""
+    return _raised(points, est.is_obstacle, origin, cfg)
+
+
+def _raised(points: np.ndarray, is_obstacle: np.ndarray, origin: np.ndarray,
+            cfg: CoverageConfig) -> np.ndarray:
     occ = points.copy()
-    r = np.hypot(points[est.is_obstacle, 0] - origin[0], points[est.is_obstacle, 1] - origin[1])
-    occ[est.is_obstacle, 2] += r * np.tan(np.deg2rad(cfg.occluder_raise_deg))
+    r = np.hypot(points[is_obstacle, 0] - origin[0], points[is_obstacle, 1] - origin[1])
+    occ[is_obstacle, 2] += r * np.tan(np.deg2rad(cfg.occluder_raise_deg))
     return occ
 
 
 def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, int],
                     points: np.ndarray, ground: np.ndarray, geom: GridGeometry, factor: int,
-                    cfg: CoverageConfig) -> np.ndarray:
+                    cfg: CoverageConfig, out: np.ndarray = None,
+                    raise_obstacles: Tuple[np.ndarray, np.ndarray] = None) -> np.ndarray:
     """Cells ``(rows, cols)`` bool a camera observed (frustum, range, terrain occlusion).
 
     ``K (3, 3)``, ``T_odom_camera (4, 4)`` (optical frame: z forward, x right, y down),
-    ``size = (width, height)`` px; ``points (N, 3)`` odom occluders (:func:`occluders`);
-    ``ground`` the ``(rows // factor, cols // factor)`` filled ground heights.
+    ``size = (width, height)`` px; ``points (N, 3)`` odom occluders (:func:`occluders`), or
+    the returns themselves with ``raise_obstacles = (is_obstacle (N,), LiDAR origin (3,))``
+    (raised here as :func:`occluders` does); ``ground`` the ``(rows // factor, cols //
+    factor)`` filled ground heights. ``out``: a ``(rows, cols)`` bool grid to set the observed
+    cells in (returned; others are left as they are).
     """
-    out = np.zeros(geom.shape, bool)
+    out = np.zeros(geom.shape, bool) if out is None else out
     c = T_odom_camera[:3, 3]
     rng = float(cfg.camera_range)
     res = geom.resolution
@@ -391,6 +474,14 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
     j1 = min(int(np.ceil((c[1] + rng - geom.y0) / res)), geom.rows)
     if i0 >= i1 or j0 >= j1:
         return out
+    lib = _NATIVE.load() if np.asarray(points).dtype == np.float64 else None
+    if lib is not None and out.dtype == bool and out.flags.c_contiguous and \
+            out.shape == geom.shape:
+        _camera_native(lib, K, T_odom_camera, size, points, ground, geom, factor, cfg, out,
+                       raise_obstacles, (i0, i1, j0, j1))
+        return out
+    if raise_obstacles is not None:
+        points = _raised(points, raise_obstacles[0], raise_obstacles[1], cfg)
     xs = geom.x0 + (np.arange(i0, i1) + 0.5) * res
     ys = geom.y0 + (np.arange(j0, j1) + 0.5) * res
     gz = ground[(np.arange(j0, j1) // factor)[:, None], (np.arange(i0, i1) // factor)[None, :]]
@@ -424,6 +515,37 @@ def camera_coverage(K: np.ndarray, T_odom_camera: np.ndarray, size: Tuple[int, i
     visible = _not_occluded(c, tx, ty, tz + cfg.hazard_height, r_t, points, cfg, res)
     out[jj[visible] + j0, ii[visible] + i0] = True
     return out
+
+
+def _camera_native(lib, K, T_odom_camera, size, points, ground, geom, factor, cfg, out,
+                   raise_obstacles, box) -> None:
+    """:func:`camera_coverage` in C (``scaf_cov_camera``: the same cells, bit for bit)."""
+    w, h = size
+    m = float(cfg.camera_margin_px)
+    bin_w = np.deg2rad(cfg.azimuth_bin_deg)
+    inv = np.linalg.inv(T_odom_camera)
+    pts = _points64(points)
+    obst, lid = None, np.zeros(3)
+    if raise_obstacles is not None:
+        obst = np.ascontiguousarray(raise_obstacles[0], bool)
+        lid = np.ascontiguousarray(np.asarray(raise_obstacles[1], np.float64)[:3])
+    # every buffer held by a name while the call runs (it gets their addresses only)
+    g32 = np.ascontiguousarray(ground, np.float32)
+    inv12 = np.ascontiguousarray(inv[:3], np.float64)
+    kk = np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]], np.float64)
+    cam = np.ascontiguousarray(T_odom_camera[:3, 3], np.float64)
+    par = np.array([geom.x0, geom.y0, geom.resolution, w - m, h - m, m,
+                    float(cfg.camera_range), cfg.hazard_height, bin_w, np.pi / bin_w,
+                    np.tan(np.deg2rad(cfg.occluder_raise_deg)), geom.resolution, np.pi],
+                   np.float64)
+    i0, i1, j0, j1 = box
+    got = lib.scaf_cov_camera(pts.ctypes.data, len(pts),
+                              obst.ctypes.data if obst is not None else None, lid.ctypes.data,
+                              g32.ctypes.data, g32.shape[1], int(factor), i0, i1, j0, j1,
+                              geom.cols, inv12.ctypes.data, kk.ctypes.data, cam.ctypes.data,
+                              par.ctypes.data, out.ctypes.data)
+    if got < 0:
+        raise MemoryError('scaf_cov_camera: out of memory')
 
 
 def _not_occluded(c: np.ndarray, tx, ty, tz, r_t, points: np.ndarray, cfg: CoverageConfig,

@@ -24,7 +24,9 @@ import numpy as np
 from msg_adapters.hazards import FREE, HazardGridConfig, UNKNOWN
 from scafusion_core.structures import Detections
 from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_ground,
-                                    fill_ground, GroundConfig, lidar_coverage, occluders)
+                                    fill_ground, GroundConfig, lidar_coverage,
+                                    native_coverage_available, occluders,
+                                    odom_points_native)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
 from scafusion_ros.rolling_grid import (box_cells_scaled, GridGeometry, RollingWindow,
@@ -131,6 +133,7 @@ class HazardMap:
         self._window.add_layer('ground', np.float32, np.nan, factor=k)
         self._last: Optional[Tuple[int, np.ndarray]] = None
         self._pending_reason = ''
+        self._odom_buffer: Optional[np.ndarray] = None
         self.resets = 0
         self.last_reset_reason = ''
         self.timeouts = 0
@@ -263,7 +266,12 @@ class HazardMap:
         # returns that cannot lie in the window (the LiDAR is within a step of its centre)
         # take part in nothing below: dropped as they are moved into the odom frame
         reach = np.sqrt(2.0) * (geom.cols / 2 + self._window.step + 1) * geom.resolution
-        pts, n_finite = _odom_points(points, T, reach)
+        # the odom points' buffer is kept from frame to frame (nothing holds the points
+        # after the frame): fresh pages for 90k returns cost more than the transform
+        n_in = len(points)
+        if self._odom_buffer is None or len(self._odom_buffer) < n_in:
+            self._odom_buffer = np.empty((int(n_in * 1.25) + 1024, 3))
+        pts, n_finite = _odom_points(points, T, reach, self._odom_buffer)
         # without this frame's returns the camera's line of sight cannot be checked
         cameras = cameras if n_finite else ()
         mem = self._window.layer('ground')
@@ -273,13 +281,16 @@ class HazardMap:
         ground = fill_ground(mem, int(np.ceil(c.ground.fill_distance / (geom.resolution * k))))
         observed, crossed = lidar_coverage(pts, est, ground, geom, k, T[:3, 3], c.coverage)
         camera_seen = np.zeros(geom.shape, bool)
-        occ = occluders(pts, est, T[:3, 3], c.coverage) if len(cameras) else pts
+        # the C pass raises the obstacle returns itself, as it reads them; numpy once here
+        raise_obstacles = (est.is_obstacle, T[:3, 3]) if native_coverage_available() else None
+        occ = pts if raise_obstacles is not None or not len(cameras) else \
+            occluders(pts, est, T[:3, 3], c.coverage)
         for cam in cameras:
             cam = cam if isinstance(cam, CameraView) else CameraView(*cam)
             T_cam = T @ np.asarray(cam.T_lidar_camera, np.float64)
-            camera_seen |= camera_coverage(np.asarray(cam.K, np.float64), T_cam,
-                                           (int(cam.width), int(cam.height)), occ, ground,
-                                           geom, k, c.coverage)
+            camera_coverage(np.asarray(cam.K, np.float64), T_cam,
+                            (int(cam.width), int(cam.height)), occ, ground, geom, k,
+                            c.coverage, out=camera_seen, raise_obstacles=raise_obstacles)
         n = geom.rows * geom.cols
         counts = (crossed, np.bincount(est.flat_cell[est.is_obstacle], minlength=n))
         return (observed | camera_seen) & ~(counts[1].reshape(geom.shape) > 0), \
@@ -347,16 +358,21 @@ class HazardMap:
 _CHUNK = 16384     # points per step of _odom_points: its temporaries stay in the cache
 
 
-def _odom_points(points, T: np.ndarray, reach: float) -> Tuple[np.ndarray, int]:
+def _odom_points(points, T: np.ndarray, reach: float, buffer: np.ndarray = None
+                 ) -> Tuple[np.ndarray, int]:
     """Move the finite returns of ``points (N, 3+)`` by ``T``; keep those within ``reach``.
 
     Returns ``(M, 3)`` float64 odom points whose x, y lie within ``reach`` of ``T``'s
     translation, and how many returns were finite (x, y, z). Only x, y, z are converted, a
     chunk without a non-finite value is not masked (``all(axis=1)`` over three columns costs
-    several times the transform), and the points go through in chunks.
+    several times the transform), and the points go through in chunks. ``buffer``: where the
+    C pass may write them (see :func:`~scafusion_ros.coverage.odom_points_native`).
     """
     if not len(points):
         return np.zeros((0, 3)), 0
+    got = odom_points_native(points, T, reach, buffer)
+    if got is not None:
+        return got
     pts = np.asarray(points)
     pts = pts.reshape(len(pts), -1)
     parts, n_finite = [], 0

@@ -31,6 +31,7 @@ import pytest
 from msg_adapters import pointcloud2 as P
 from scafusion_core import native_build
 from scafusion_core.models import sparse_native
+from scafusion_core.testing.lunar_scan import front_camera
 from scafusion_ros import coverage as COV
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -362,6 +363,57 @@ def _coverage_calls(t, rng):
                cres, rows // factor, cols // factor, origin, 0.15, 4.0, 10.0,
                np.zeros(rows * cols, np.int64), obs, crossed)
     assert m > 0 and crossed.any()
+    # one camera's coverage: a front camera (obstacle returns raised) and a nadir one (cells
+    # in every azimuth, no raise)
+    g32 = g.astype(np.float32).reshape(rows // factor, cols // factor)
+    g32[:3, :4] = np.nan
+    for tilt, f, obstacle in ((8.0, 300.0, is_obstacle), (90.0, 120.0, None)):
+        K, T_lc, w, h = front_camera(640, 480, f, tilt)
+        T = np.eye(4)
+        T[:3, 3] = origin
+        T_cam = T @ T_lc
+        inv12 = np.ascontiguousarray(np.linalg.inv(T_cam)[:3])
+        kk = np.array([K[0, 0], 1.5, K[0, 2], K[1, 1], K[1, 2]])
+        bin_w = np.deg2rad(0.5)
+        par = np.array([x0, y0, res, w - 8.0, h - 8.0, 8.0, 25.6, 0.15, bin_w, np.pi / bin_w,
+                        np.tan(np.deg2rad(1.0)), res, np.pi])
+        seen = np.zeros(rows * cols, np.uint8)
+        m = t.call('coverage', 'scaf_cov_camera', pts, n, obstacle, origin, g32, cols // factor,
+                   factor, 0, cols, 0, rows, cols, inv12, kk, np.ascontiguousarray(T_cam[:3, 3]),
+                   par, seen)
+        assert 0 < m < seen.size and seen.sum() == m
+    # the ground cells' slope limit (with and without remembered heights) and the hole fill
+    crows, ccols = rows // factor, cols // factor
+    rem = np.where(rng.random(ncell) < 0.3, rng.normal(0, 0.1, ncell), np.nan).astype(np.float32)
+    for r in (None, rem):
+        g32, g64 = np.zeros(ncell, np.float32), np.zeros(ncell)
+        m = t.call('coverage', 'scaf_cov_ground', zmin, zmax, r, crows, ccols,
+                   float(np.tan(np.deg2rad(15.0)) * cres), 0.15, np.zeros(ncell), g32, g64)
+        assert m >= 1 and np.isnan(g32).any()
+    filled = g32.copy()
+    m = t.call('coverage', 'scaf_cov_fill', filled, crows, ccols, 5, np.zeros(ncell, np.float32))
+    assert m >= 1
+    # the LiDAR-frame map's free / unknown cells resampled from a turned odom map
+    odom = np.where(rng.random(rows * cols) < 0.6, 0, -1).astype(np.int8)
+    T = np.array([[0.8, -0.6, 0.0, 1.25], [0.6, 0.8, 0.0, -0.75]])
+    lidar = np.zeros(50 * 70, np.int8)
+    m = t.call('coverage', 'scaf_cov_resample', odom, rows, cols, x0, y0, res, T, -7.0, -5.0,
+               0.2, 50, 70, 0, -1, lidar)
+    assert 0 < m < lidar.size
+    # the returns moved into the odom frame: float64 and float32 rows with an extra column,
+    # non-finite ones among them
+    cloud = np.concatenate([pts, rng.random((n, 1))], 1)
+    cloud[rng.random(n) < 0.03, 2] = np.nan
+    cloud[rng.random(n) < 0.01, 0] = -np.inf
+    T = np.eye(4)
+    T[:3, :3] = [[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = (3.25, -1.5, 0.75)
+    T = np.ascontiguousarray(T)
+    for c in (cloud, cloud.astype(np.float32)):
+        out, n_fin = np.zeros((n, 3)), np.zeros(1, np.int64)
+        m = t.call('coverage', 'scaf_cov_odom', c, n, 4, int(c.dtype == np.float32), T, 64.0,
+                   out, n_fin)
+        assert 0 < m < n_fin[0] < n
 
 
 def _run(cmd, timeout=300, **kw):
