@@ -36,7 +36,7 @@ class DepthLSSConfig:
 
 
 def _value_bytes(t: torch.Tensor) -> bytes:
-    """The exact values of a CPU tensor, as bytes (any dtype)."""
+    """Return the exact values of a CPU tensor as bytes (any dtype)."""
     return t.detach().contiguous().view(-1).view(torch.uint8).numpy().tobytes()
 
 
@@ -214,13 +214,15 @@ class DepthLSSTransform(nn.Module):
     def pool_geometry(self, camera2lidar: torch.Tensor, camera_intrinsics: torch.Tensor,
                       img_aug_matrix: torch.Tensor,
                       lidar_aug_matrix: Optional[torch.Tensor]):
-        """What :meth:`bev_pool` needs from the matrices: :class:`PoolRanks` (lean pool) or the
-        frustum geometry (:meth:`get_geometry`, reference pool).
+        """Return what :meth:`bev_pool` needs from the camera matrices.
 
-        The camera matrices rarely change between frames, so on the CPU the lean pool's ranks
-        are kept with the exact values of the four matrices they came from (and the frozen
-        frustum / grid tensors) and reused while those stay equal: the same tensors
-        :func:`compute_ranks` would return. Any change of a value recomputes them.
+        That is :class:`PoolRanks` (lean pool) or the frustum geometry (:meth:`get_geometry`,
+        reference pool). The camera matrices rarely change between frames, so on the CPU the
+        lean pool's ranks are kept with the exact values of the four matrices they came from
+        (and the frozen frustum / grid tensors) and reused while those stay equal: the same
+        tensors :func:`compute_ranks` would return. Any change of a value recomputes them
+        (on a moving rover the node's ``camera2lidar`` carries the ego motion between the
+        image and cloud stamps, so it changes every frame and the cache misses).
         """
         matrices = (camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix)
         if not self.cfg.lean_pool:
