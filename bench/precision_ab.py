@@ -23,6 +23,16 @@ cast, ``F.linear`` in that dtype: no native bf16 / fp16 arithmetic on an AVX2 CP
 
 ``--clock cpu`` (the default with one thread) times the main thread's CPU time, which a busy
 neighbour inflates far less than the wall clock.
+
+Result (AMD EPYC Zen 3, 2 cores, AVX2 + FMA + F16C, no AVX-512 / VNNI / BF16; torch 2.13 CPU;
+host loaded, load 6.1-6.6; two runs of ``--runs 21 --layers``): the swapped layers 25-27 ms
+-> 19.5-21 ms with int8 (-21 to -25 %), the backbone -5 to -10 %, the whole frame (307-317 ms)
+-0.5 to -3.3 %: below the 5 % that would make int8 a deploy option. Even free linears would
+save under 9 % of the frame (the sparse encoder is about half of it). ``fp16w`` +14-18 % on
+the layers; ``bf16`` / ``fp16`` arithmetic 7x slower (layers alone). int8 on the validation
+set (``scafusion eval ... lunar18_val_b --hazards``, the bench's int8 applied after
+``load_deploy``): every hazard figure equal to float32 (recall 80.2 %, precision 95.6 %,
+camera-only 28.0 %, rocks caught 95.6 %), mAP 72.5 -> 72.4, NDS 70.5; scores within 0.016.
 """
 import argparse
 import contextlib
