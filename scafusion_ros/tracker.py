@@ -14,13 +14,20 @@ is deleted after ``clear_misses`` such frames in a row, when its confidence fall
 ``drop_confidence``, when an observation contradicts it (``contradicted``, e.g. LiDAR ground
 returns through its footprint), or by :meth:`HazardTracker.drop`. A one-frame false positive
 therefore fades; a track out of every sensor's view keeps its confidence.
+
+Every deletion is recorded in :attr:`HazardTracker.removals` (bounded, newest last): ``(number,
+reason)`` with reason ``contradicted``, ``misses``, ``confidence``, ``cap``, ``reset`` or the
+reason given to :meth:`HazardTracker.drop` (``window``), for diagnostics and the planner's
+benchmark.
 """
+from collections import deque
 from dataclasses import dataclass
 from typing import Sequence, Tuple
 
 import numpy as np
 
 MAX_TRACK_NUMBER = (2 ** 31 - 1) // 3   # marker ids 3 * n + (0, 1, 2) are int32
+REMOVALS_KEPT = 4096
 
 
 @dataclass
@@ -86,10 +93,13 @@ class HazardTracker:
     def __init__(self, cfg: TrackerConfig = None):
         self.cfg = cfg or TrackerConfig()
         self._next = 1
+        self.removals: deque = deque(maxlen=REMOVALS_KEPT)
+        self._numbers = np.zeros(0, np.uint32)
         self.reset()
 
     def reset(self) -> None:
         """Forget every track (numbers keep increasing: an id never names two rocks)."""
+        self._log_removed(np.ones(len(self._numbers), bool), 'reset')
         self._boxes = np.zeros((0, 7))
         self._names: list = []
         self._numbers = np.zeros(0, np.uint32)
@@ -140,11 +150,17 @@ class HazardTracker:
         missed = ~matched_t & visible & ~contradicted
         self._conf[missed] *= self.cfg.miss_decay
         self._misses[missed] += 1
-        keep = ~(~matched_t & contradicted) & (self._misses < self.cfg.clear_misses) & \
-            (self._conf >= self.cfg.drop_confidence)
+        gone_c = ~matched_t & contradicted
+        gone_m = ~gone_c & (self._misses >= self.cfg.clear_misses)
+        gone_f = ~gone_c & ~gone_m & (self._conf < self.cfg.drop_confidence)
+        for mask, why in ((gone_c, 'contradicted'), (gone_m, 'misses'), (gone_f, 'confidence')):
+            self._log_removed(mask, why)
+        keep = ~(gone_c | gone_m | gone_f)
         new = np.nonzero(det_track < 0)[0]
         self._append(boxes[new], scores[new], [names[d] for d in new])
-        keep = self._cap(np.concatenate([keep, np.ones(len(new), bool)]))
+        keep0 = np.concatenate([keep, np.ones(len(new), bool)])
+        keep = self._cap(keep0)
+        self._log_removed(keep0 & ~keep, 'cap')
         det_track[new] = t + np.arange(len(new))
         kept = keep[det_track]
         det_num = np.where(kept, self._numbers[det_track], 0).astype(np.uint32)
@@ -152,15 +168,19 @@ class HazardTracker:
         self._select(keep)
         return TrackAssignment(tuple(str(n) if n else '' for n in det_num), det_num, det_conf)
 
-    def drop(self, mask: np.ndarray) -> int:
+    def drop(self, mask: np.ndarray, reason: str = 'window') -> int:
         """Delete the tracks where ``mask (T,)`` holds (e.g. out of the map window)."""
         mask = np.asarray(mask, bool)
         if mask.shape != (len(self),):
             raise ValueError(f'HazardTracker.drop: mask must be ({len(self)},)')
+        self._log_removed(mask, reason)
         self._select(~mask)
         return int(mask.sum())
 
     # ------------------------------------------------------------------ internals
+    def _log_removed(self, mask: np.ndarray, reason: str) -> None:
+        self.removals.extend((int(n), reason) for n in self._numbers[np.asarray(mask, bool)])
+
     def _associate(self, boxes: np.ndarray, names: Tuple[str, ...]):
         """Greedy nearest pairs ``(detection, track)`` within the gate, same class."""
         if not len(boxes) or not len(self):
