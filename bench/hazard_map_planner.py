@@ -41,32 +41,53 @@ from scafusion_ros.map_raster import boxes_to_frame, draw_lethal
 from scafusion_ros.rolling_grid import box_cells, GridGeometry
 
 KEYFRAME_TOL_NS = 50_000_000
+MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
+# why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
+MISS_CAUSES = ('detector_miss', 'mislocated', 'low_confidence', 'cleared_contradicted',
+               'cleared_misses', 'cleared_confidence', 'cleared_window', 'cleared_cap',
+               'cleared_reset', 'cleared_unknown')
 
 
 class SensorReach:
-    """Which odom cells the rig could observe from a LiDAR pose (see the module docstring)."""
+    """Which odom cells the rig could observe from a LiDAR pose (see the module docstring).
 
-    def __init__(self, gt: dict, slack: float = 0.5):
+    The LiDAR's beams are fixed in the LiDAR frame, which tilts with the rover (its roll and
+    pitch follow the terrain under the wheels). A cell is within the LiDAR's reach when the
+    lowest beam, in that tilted frame, passes at most ``hazard_height`` above a ground that
+    lies up to ``slack`` above the rover's ground (the base origin): the map counts a ray's low
+    stretch before its ground return as observed (a hazard of that height there would have
+    stopped the ray). The former test took the lowest beam's elevation from the horizontal and
+    the ray's landing point only; on a rover rolled by 8 deg it called cells 2.2-2.4 m out
+    unobservable that the lowest beam did sweep at 0.1 m above their ground (one cell on
+    ``data/bags_val/scene_000``).
+    """
+
+    def __init__(self, gt: dict, slack: float = 0.5, hazard_height: float = 0.15):
         ex = gt['extrinsics']
         self.h = float(ex['base_link->lidar']['translation'][2])
         self.T_lidar_cam = np.asarray(ex['lidar->camera']['matrix'], np.float64)
-        el = np.deg2rad(-min(gt['lidar']['elevation_deg']))
-        self.r_min = max(self.h - slack, 0.0) / np.tan(el)
+        self.el_min = np.deg2rad(min(gt['lidar']['elevation_deg']))
         self.r_max = float(gt['lidar'].get('max_range_m', 100.0))
         cam = gt['camera']
         self.K = np.asarray(cam['K'], np.float64).reshape(3, 3)
         self.size = (int(cam['width']), int(cam['height']))
         self.slack = slack
+        self.hazard_height = hazard_height
 
     def observable(self, T_odom_lidar: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """``(rows, cols)`` bool of cell centres ``x (rows, cols)``, ``y``."""
         o = T_odom_lidar[:3, 3]
-        d = np.hypot(x - o[0], y - o[1])
-        ok = (d >= self.r_min) & (d <= self.r_max)
+        z0 = (T_odom_lidar @ np.array([0.0, 0.0, -self.h, 1.0]))[2]      # the base origin
+        inv = np.linalg.inv(T_odom_lidar)
+        # the highest point the lowest beam may pass over a cell and still observe it
+        z = z0 + self.slack + self.hazard_height
+        q = [inv[r, 0] * x + inv[r, 1] * y + inv[r, 2] * z + inv[r, 3] for r in range(3)]
+        el = np.arctan2(q[2], np.hypot(q[0], q[1]))
+        ok = (el >= self.el_min) & (np.hypot(x - o[0], y - o[1]) <= self.r_max)
         inv = np.linalg.inv(T_odom_lidar @ self.T_lidar_cam)
         w, h = self.size
         for dz in (-self.slack, 0.0, self.slack):
-            z = o[2] - self.h + dz
+            z = z0 + dz
             q = [inv[r, 0] * x + inv[r, 1] * y + inv[r, 2] * z + inv[r, 3] for r in range(3)]
             with np.errstate(divide='ignore', invalid='ignore'):
                 u = self.K[0, 0] * q[0] / q[2] + self.K[0, 2]
@@ -78,17 +99,21 @@ class SensorReach:
 class PlannerProbe:
     """A frame consumer around the hazard consumer that scores its map at the GT keyframes."""
 
-    def __init__(self, inner, gt: dict, cfg, memory_s: float, near: float, min_height: float):
+    def __init__(self, inner, gt: dict, cfg, memory_s: float, near: float, min_height: float,
+                 hazard_height: float = 0.15):
         self.inner = inner
         self.topics = getattr(inner, 'topics', {})
         self.cfg = cfg
-        self.reach = SensorReach(gt)
+        self.reach = SensorReach(gt, hazard_height=hazard_height)
         self.keyframes = {int(k['stamp_ns']): k for k in gt.get('keyframes', [])}
         self.window = deque()
         self.memory_ns = int(memory_s * 1e9)
         self.near, self.min_height = near, min_height
         self.map_ms = []
         self.rocks = [0, 0]             # near hazard rocks: lethal, all
+        self.misses = {k: 0 for k in MISS_CAUSES}
+        self.dets = []                  # per frame: (odom xy (M, 2), track numbers (M,))
+        self.removed = {}               # track number -> why the tracker deleted it
         self.free = [0, 0]              # free cells: unobserved, all
         self.false_lethal_m2 = []
 
@@ -96,9 +121,18 @@ class PlannerProbe:
         """Run the hazard consumer, then judge its map at a keyframe."""
         msgs = self.inner.on_frame(frame)
         self.map_ms.append(self.inner.times_ms[-1] if self.inner.times_ms else 0.0)
+        tracker = self.inner.map.tracker
+        while tracker.removals:
+            n, why = tracker.removals.popleft()
+            self.removed[n] = why
         if frame.pose is None or frame.blind:
             return msgs
         T = np.asarray(frame.pose) @ np.asarray(frame.T_base_lidar)
+        det = frame.detections
+        nums = np.asarray(det.extras.get('track_numbers', np.zeros(len(det), np.uint32)))
+        if len(det):
+            self.dets.append((boxes_to_frame(np.asarray(det.boxes)[:, :7], T)[:, :2],
+                              nums.astype(np.int64)))
         self.window.append((frame.stamp_ns, T))
         while self.window[0][0] < frame.stamp_ns - self.memory_ns:
             self.window.popleft()
@@ -117,6 +151,19 @@ class PlannerProbe:
         self.window.clear()
         self.inner.on_reset(reason)
 
+    def _miss_cause(self, b: np.ndarray, ts) -> str:
+        """Why the near rock ``b`` (odom box) has no lethal cell (see ``MISS_CAUSES``)."""
+        numbers = set()
+        for xy, nums in self.dets:
+            hit = np.hypot(xy[:, 0] - b[0], xy[:, 1] - b[1]) <= MATCH_RADIUS
+            numbers.update(int(n) for n in nums[hit] if n)
+        if not numbers:
+            return 'detector_miss'
+        alive = [k for k, n in enumerate(ts.numbers) if int(n) in numbers]
+        if alive:
+            return 'mislocated' if ts.lethal[alive].any() else 'low_confidence'
+        return 'cleared_' + self.removed.get(max(numbers), 'unknown')
+
     def _judge(self, kf: dict, pose: np.ndarray, T: np.ndarray, out) -> None:
         rows, cols = out.grid.shape
         geom = GridGeometry(out.origin[0], out.origin[1], out.resolution, rows, cols)
@@ -130,7 +177,10 @@ class PlannerProbe:
                 continue
             j, i = box_cells(b, geom)
             self.rocks[1] += 1
-            self.rocks[0] += int(len(j) > 0 and (out.grid[j, i] == LETHAL).any())
+            if len(j) > 0 and (out.grid[j, i] == LETHAL).any():
+                self.rocks[0] += 1
+            else:
+                self.misses[self._miss_cause(b, out.tracks)] += 1
         near_gt = np.zeros(out.grid.shape, np.int8)
         full = np.zeros((len(odom), 9))
         full[:, :7] = odom
@@ -161,7 +211,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
         def make(p, cfg, backend, clock, gt=gt):
             inner = hazard_consumers(dict(p, **{'hazard.memory': True}), cfg, backend, clock)
             probes.append(PlannerProbe(inner[0], gt, cfg, float(p['hazard.free_memory']),
-                                       near, min_height))
+                                       near, min_height, float(p['hazard.height'])))
             return probes[-1:]
         with tempfile.TemporaryDirectory() as tmp:
             s = replay(bag, checkpoint, out=tmp, model=model, consumers=make,
@@ -170,12 +220,17 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
         forward_ms += s['forward_s'] * 1e3
         frames += s['frames']
     rocks = np.sum([p.rocks for p in probes], axis=0)
+    misses = {k: int(sum(p.misses[k] for p in probes)) for k in MISS_CAUSES}
+    detected = int(rocks[1]) - misses['detector_miss']
     free = np.sum([p.free for p in probes], axis=0)
     fl = [a for p in probes for a in p.false_lethal_m2]
     map_ms = [a for p in probes for a in p.map_ms]
     return {'bags': len(bags), 'frames': frames, 'keyframes': len(fl),
             'near_rocks': int(rocks[1]),
             'near_rocks_lethal': float(rocks[0] / rocks[1]) if rocks[1] else None,
+            'near_rock_misses': misses,
+            'near_rocks_detected': detected,
+            'near_rocks_lethal_of_detected': float(rocks[0] / detected) if detected else None,
             'free_cells': int(free[1]),
             'free_unobserved_share': float(free[0] / free[1]) if free[1] else 0.0,
             'false_lethal_m2_per_frame': float(np.mean(fl)) if fl else None,

@@ -1,6 +1,9 @@
 """The planner's benchmark (bench/hazard_map_planner.py) runs on the small sim bag."""
+import numpy as np
 import pytest
 
+from msg_adapters.hazards import FREE
+from scafusion_core.structures import Detections
 from scafusion_core.testing.bags import sim_bag
 from test_hazard_consumer import RockModel
 
@@ -17,3 +20,44 @@ def test_planner_benchmark_on_the_sim_bag(coverage):
         assert r['free_unobserved_share'] == 0.0
     else:                                             # free within range: the blind zone too
         assert r['free_unobserved_share'] > 0.0
+
+
+def _rig_gt(T_lidar_camera, K, width, height):
+    """The ``ground_truth.json`` fields the benchmark's oracle reads, for the synthetic rig."""
+    from scafusion_core.testing.lunar_scan import VLP32C_ELEVATION_DEG
+    return {'extrinsics': {'base_link->lidar': {'translation': [0.0, 0.0, 1.6]},
+                           'lidar->camera': {'matrix': np.asarray(T_lidar_camera).tolist()}},
+            'lidar': {'elevation_deg': list(VLP32C_ELEVATION_DEG), 'max_range_m': 100.0},
+            'camera': {'K': np.asarray(K).reshape(-1).tolist(), 'width': width,
+                       'height': height}}
+
+
+@pytest.mark.parametrize('roll_deg', [0.0, -8.0, 8.0])
+def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg):
+    """A rover rolled by 8 deg on flat ground: its LiDAR's lowest beam sweeps the ground on
+    the low side from about 2.2 m. The map calls those cells free (a low ray crossed them);
+    the oracle must find each free cell observable. The former oracle took the lowest beam's
+    elevation from the horizontal (ground from 2.36 m at best) and failed here."""
+    from bench.hazard_map_planner import SensorReach
+    from scafusion_core.testing.lunar_scan import front_camera, scan
+    from scafusion_ros.hazard_map import CameraView, HazardMap
+    K, Tc, w, h = front_camera(640, 400, 320.0)
+    r = np.deg2rad(roll_deg)
+    T = np.eye(4)
+    T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, np.cos(r), -np.sin(r)], [0.0, np.sin(r), np.cos(r)]]
+    T[:3, 3] = T[:3, :3] @ [0.0, 0.0, 1.6]            # the base origin on the ground (z = 0)
+    hm = HazardMap()
+    out = hm.on_frame(0, T, scan(T, n_azimuth=1800), Detections.empty(('meteor',)),
+                      [CameraView(K, Tc, w, h)])
+    rows, cols = out.grid.shape
+    xs = out.origin[0] + (np.arange(cols) + 0.5) * out.resolution
+    ys = out.origin[1] + (np.arange(rows) + 0.5) * out.resolution
+    X, Y = np.meshgrid(xs, ys)
+    free = out.grid == FREE
+    near = free & (np.hypot(X, Y) < 2.36)
+    if roll_deg:
+        assert near.any()                  # the case the former oracle got wrong
+    seen = SensorReach(_rig_gt(Tc, K, w, h)).observable(T, X, Y)
+    assert free.sum() > 1000 and not (free & ~seen).any()
+    # and the oracle is not everything: directly under the rover nothing is observable
+    assert not seen[np.hypot(X, Y) < 1.0].any()
