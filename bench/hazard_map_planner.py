@@ -8,14 +8,23 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
 - ``near_rocks_lethal``: of the hazard rocks (class ``meteor``, height >= ``--min-height``,
   0.15 m) whose footprint lies within ``--near`` (3 m) of the rover (base origin), blind zone
   included, the share with a lethal cell under the footprint (target >= 0.98);
+- ``near_rock_misses``: each near rock-keyframe without a lethal cell, by cause:
+  ``detector_miss`` (no detection within 1 m of the rock, ``MATCH_RADIUS``, in any frame so
+  far: the model's miss, not the map's), ``mislocated`` (a lethal track of one of its
+  detections lives but its inflated footprint misses the rock's), ``low_confidence`` (that
+  track lives below ``tracks.lethal_confidence``), or ``cleared_<why>``: the newest such
+  track was deleted (``contradicted`` by LiDAR ground rays, camera ``misses``, ``confidence``
+  below the drop level, ``window``, ``cap``, ``reset``);
+  ``near_rocks_detected`` (the rest) and ``near_rocks_lethal_of_detected``;
 - ``free_unobserved_share``: of the cells the map calls free, the share that no sensor could
   have observed in the window (``hazard.free_memory`` seconds back): a sensor-reach oracle from
   the ground truth's rig (``ground_truth.json`` ``lidar`` / ``camera`` / ``extrinsics``),
   independent of the map's own record. Permissive on purpose (no occlusion; ground anywhere
-  within +-0.5 m of the rover's ground plane): a cell is observable when, at some frame of the
-  window, the LiDAR's lowest beam can reach it (range over ``(h - 0.5) / tan(-min elevation)``)
-  within its max range, or it projects into the camera image in front of it. The share is
-  therefore a lower bound of what is unobserved; it must be 0;
+  up to 0.5 m above the rover's ground, :class:`SensorReach`): a cell is observable when, at
+  some frame of the window, the LiDAR's lowest beam (in the LiDAR's tilted frame) passes at
+  most ``hazard.height`` above that ground within its max range, or the cell projects into
+  the camera image in front of it. The share is therefore a lower bound of what is
+  unobserved; it must be 0;
 - ``false_lethal_m2_per_frame``: lethal area farther than the inflation radius plus one cell
   from every ground-truth box (any class, any height) per keyframe;
 - ``map_ms_per_frame``, ``forward_ms_per_frame``, ``map_over_forward``: the consumer's cost
@@ -52,14 +61,16 @@ class SensorReach:
     """Which odom cells the rig could observe from a LiDAR pose (see the module docstring).
 
     The LiDAR's beams are fixed in the LiDAR frame, which tilts with the rover (its roll and
-    pitch follow the terrain under the wheels). A cell is within the LiDAR's reach when the
-    lowest beam, in that tilted frame, passes at most ``hazard_height`` above a ground that
-    lies up to ``slack`` above the rover's ground (the base origin): the map counts a ray's low
-    stretch before its ground return as observed (a hazard of that height there would have
-    stopped the ray). The former test took the lowest beam's elevation from the horizontal and
-    the ray's landing point only; on a rover rolled by 8 deg it called cells 2.2-2.4 m out
-    unobservable that the lowest beam did sweep at 0.1 m above their ground (one cell on
-    ``data/bags_val/scene_000``).
+    pitch follow a plane through the wheel contacts). A cell is within the LiDAR's reach when
+    the lowest beam passes at most ``hazard_height`` above a ground that lies up to ``slack``
+    above either the horizontal plane through the base origin or the rover's own tilted
+    ground plane (``z = -h`` in the LiDAR frame): the map counts a ray's low stretch before
+    its ground return as observed (a hazard of that height there would have stopped the ray).
+    The former test took the lowest beam's elevation from the horizontal and the ray's landing
+    point only. On a rover rolled by 8 deg the beams on the low side reach the ground nearer,
+    and the ground on the high side rises with the rover's plane: it called cells 2.2-2.9 m
+    out unobservable that the lowest beam did sweep at 0.1 m above their ground (one cell on
+    ``data/bags_val/scene_000`` and one on ``data/bags_val_b/scene_000``).
     """
 
     def __init__(self, gt: dict, slack: float = 0.5, hazard_height: float = 0.15):
@@ -79,11 +90,19 @@ class SensorReach:
         o = T_odom_lidar[:3, 3]
         z0 = (T_odom_lidar @ np.array([0.0, 0.0, -self.h, 1.0]))[2]      # the base origin
         inv = np.linalg.inv(T_odom_lidar)
-        # the highest point the lowest beam may pass over a cell and still observe it
-        z = z0 + self.slack + self.hazard_height
+        top = self.slack + self.hazard_height
+        # the highest point the lowest beam may pass over a cell and still observe it: on the
+        # horizontal plane through the base ...
+        z = z0 + top
         q = [inv[r, 0] * x + inv[r, 1] * y + inv[r, 2] * z + inv[r, 3] for r in range(3)]
-        el = np.arctan2(q[2], np.hypot(q[0], q[1]))
-        ok = (el >= self.el_min) & (np.hypot(x - o[0], y - o[1]) <= self.r_max)
+        ok = np.arctan2(q[2], np.hypot(q[0], q[1])) >= self.el_min
+        # ... or on the rover's tilted plane: where the cell's vertical meets z = top - h in
+        # the LiDAR frame
+        a = inv[2, 0] * x + inv[2, 1] * y + inv[2, 3]
+        t = (top - self.h - a) / inv[2, 2]
+        q = [inv[r, 0] * x + inv[r, 1] * y + inv[r, 2] * t + inv[r, 3] for r in range(2)]
+        ok |= np.arctan2(top - self.h, np.hypot(q[0], q[1])) >= self.el_min
+        ok &= np.hypot(x - o[0], y - o[1]) <= self.r_max
         inv = np.linalg.inv(T_odom_lidar @ self.T_lidar_cam)
         w, h = self.size
         for dz in (-self.slack, 0.0, self.slack):

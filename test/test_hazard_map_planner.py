@@ -32,12 +32,15 @@ def _rig_gt(T_lidar_camera, K, width, height):
                        'height': height}}
 
 
-@pytest.mark.parametrize('roll_deg', [0.0, -8.0, 8.0])
-def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg):
+@pytest.mark.parametrize('roll_deg,slope', [(0.0, False), (-8.0, False), (8.0, False),
+                                             (8.0, True)])
+def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     """A rover rolled by 8 deg on flat ground: its LiDAR's lowest beam sweeps the ground on
     the low side from about 2.2 m. The map calls those cells free (a low ray crossed them);
     the oracle must find each free cell observable. The former oracle took the lowest beam's
-    elevation from the horizontal (ground from 2.36 m at best) and failed here."""
+    elevation from the horizontal (ground from 2.36 m at best) and failed here. ``slope``: the
+    rover stands on an 8 deg slope (the ground follows its plane): on the high side the ground
+    rises and the beams land nearer than on a horizontal plane."""
     from bench.hazard_map_planner import SensorReach
     from scafusion_core.testing.lunar_scan import front_camera, scan
     from scafusion_ros.hazard_map import CameraView, HazardMap
@@ -46,17 +49,21 @@ def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg):
     T = np.eye(4)
     T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, np.cos(r), -np.sin(r)], [0.0, np.sin(r), np.cos(r)]]
     T[:3, 3] = T[:3, :3] @ [0.0, 0.0, 1.6]            # the base origin on the ground (z = 0)
+    # the scan of flat ground z = 0 in the rover's plane (slope) or in the odom frame
+    T_ground = T
+    if slope:
+        T_ground = np.eye(4)
+        T_ground[2, 3] = 1.6
     hm = HazardMap()
-    out = hm.on_frame(0, T, scan(T, n_azimuth=1800), Detections.empty(('meteor',)),
+    out = hm.on_frame(0, T, scan(T_ground, n_azimuth=1800), Detections.empty(('meteor',)),
                       [CameraView(K, Tc, w, h)])
     rows, cols = out.grid.shape
     xs = out.origin[0] + (np.arange(cols) + 0.5) * out.resolution
     ys = out.origin[1] + (np.arange(rows) + 0.5) * out.resolution
     X, Y = np.meshgrid(xs, ys)
     free = out.grid == FREE
-    near = free & (np.hypot(X, Y) < 2.36)
-    if roll_deg:
-        assert near.any()                  # the case the former oracle got wrong
+    if roll_deg and not slope:
+        assert (free & (np.hypot(X, Y) < 2.36)).any()      # what the former oracle missed
     seen = SensorReach(_rig_gt(Tc, K, w, h)).observable(T, X, Y)
     assert free.sum() > 1000 and not (free & ~seen).any()
     # and the oracle is not everything: directly under the rover nothing is observable
