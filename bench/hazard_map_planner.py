@@ -10,7 +10,8 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   included, the share with a lethal cell under the footprint (target >= 0.98);
 - ``near_rock_misses``: each near rock-keyframe without a lethal cell, by cause:
   ``detector_miss`` (no detection within 1 m of the rock, ``MATCH_RADIUS``, in any frame so
-  far: the model's miss, not the map's), ``mislocated`` (a lethal track of one of its
+  far: the model's miss, not the map's), ``not_tracked`` (detected, but no detection of it
+  got a track: the track cap), ``mislocated`` (a lethal track of one of its
   detections lives but its inflated footprint misses the rock's), ``low_confidence`` (that
   track lives below ``tracks.lethal_confidence``), or ``cleared_<why>``: the newest such
   track was deleted (``contradicted`` by LiDAR ground rays, camera ``misses``, ``confidence``
@@ -52,7 +53,7 @@ from scafusion_ros.rolling_grid import box_cells, GridGeometry
 KEYFRAME_TOL_NS = 50_000_000
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
 # why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
-MISS_CAUSES = ('detector_miss', 'mislocated', 'low_confidence', 'cleared_contradicted',
+MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'low_confidence', 'cleared_contradicted',
                'cleared_misses', 'cleared_confidence', 'cleared_window', 'cleared_cap',
                'cleared_reset', 'cleared_unknown')
 
@@ -172,12 +173,13 @@ class PlannerProbe:
 
     def _miss_cause(self, b: np.ndarray, ts) -> str:
         """Why the near rock ``b`` (odom box) has no lethal cell (see ``MISS_CAUSES``)."""
-        numbers = set()
+        numbers, detected = set(), False
         for xy, nums in self.dets:
             hit = np.hypot(xy[:, 0] - b[0], xy[:, 1] - b[1]) <= MATCH_RADIUS
+            detected |= bool(hit.any())
             numbers.update(int(n) for n in nums[hit] if n)
         if not numbers:
-            return 'detector_miss'
+            return 'not_tracked' if detected else 'detector_miss'
         alive = [k for k, n in enumerate(ts.numbers) if int(n) in numbers]
         if alive:
             return 'mislocated' if ts.lethal[alive].any() else 'low_confidence'

@@ -7,6 +7,11 @@ latest detection within a wider gate. Each track has a number (``uint32``, never
 process: the detection table's ``track_id`` and the marker id) and a string id (the same
 number in decimal: ``vision_msgs/Detection3D.id``).
 
+Duplicates: a detection left over after the association within the gate of a track its class
+matched in the same frame takes that track (the decoder keeps neighbouring peaks: one rock
+comes as several boxes); the others start tracks, the most confident first, and their own
+duplicates join them. One rock is one track, and duplicates do not fill the cap.
+
 Confidence: a new track starts at its detection's score; each further detection raises it
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
 says which: ``visible``) without a matching detection multiplies it by ``miss_decay``. A track
@@ -156,12 +161,24 @@ class HazardTracker:
         for mask, why in ((gone_c, 'contradicted'), (gone_m, 'misses'), (gone_f, 'confidence')):
             self._log_removed(mask, why)
         keep = ~(gone_c | gone_m | gone_f)
-        new = np.nonzero(det_track < 0)[0]
+        # a detection left over near a track its class matched in this frame is a duplicate
+        # of that rock (the decoder keeps neighbouring peaks): it takes that track
+        det_track = self._absorb(boxes, names, det_track, np.nonzero(matched_t)[0])
+        # the rest start tracks, the most confident first; their duplicates join them
+        order = [int(d) for d in np.argsort(-scores, kind='stable') if det_track[d] < 0]
+        new = []
+        for d in order:
+            if det_track[d] >= 0:
+                continue
+            new.append(d)
+            det_track[d] = t + len(new) - 1
+            det_track = self._absorb(boxes, names, det_track, [], boxes[[d]], [names[d]],
+                                     [det_track[d]])
+        new = np.array(new, np.int64)
         self._append(boxes[new], scores[new], [names[d] for d in new])
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
         keep = self._cap(keep0)
         self._log_removed(keep0 & ~keep, 'cap')
-        det_track[new] = t + np.arange(len(new))
         kept = keep[det_track]
         det_num = np.where(kept, self._numbers[det_track], 0).astype(np.uint32)
         det_conf = np.where(kept, self._conf[det_track], 0.0).astype(np.float32)
@@ -201,6 +218,30 @@ class HazardTracker:
                 used_d.add(di)
                 used_t.add(ti)
         return pairs
+
+    def _absorb(self, boxes: np.ndarray, names: Tuple[str, ...], det_track: np.ndarray,
+                tracks, t_boxes: np.ndarray = None, t_names=None, t_index=None) -> np.ndarray:
+        """``det_track`` with each unassigned detection within the gate of one of ``tracks``
+        (indices into the tracks; or the boxes ``t_boxes`` / ``t_names`` standing for the
+        track indices ``t_index``) of its class given the nearest of them."""
+        free = np.nonzero(det_track < 0)[0]
+        if t_boxes is None:
+            tracks = np.asarray(tracks, np.int64)
+            t_boxes = self._boxes[tracks] if len(tracks) else np.zeros((0, 7))
+            t_names, t_index = [self._names[k] for k in tracks], tracks
+        if not len(free) or not len(t_boxes):
+            return det_track
+        d = np.hypot(boxes[free, None, 0] - t_boxes[None, :, 0],
+                     boxes[free, None, 1] - t_boxes[None, :, 1])
+        gate = np.array([self.cfg.moving_gate if n in self.cfg.moving_classes
+                         else self.cfg.gate for n in t_names])
+        same = np.array([names[k] for k in free], object)[:, None] == \
+            np.array(list(t_names), object)[None, :]
+        d = np.where(same & (d <= gate[None, :]), d, np.inf)
+        near = np.isfinite(d).any(axis=1)
+        det_track = det_track.copy()
+        det_track[free[near]] = np.asarray(t_index, np.int64)[np.argmin(d[near], axis=1)]
+        return det_track
 
     def _hit(self, k: int, box: np.ndarray, score: float) -> None:
         if self._names[k] in self.cfg.moving_classes:

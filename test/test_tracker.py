@@ -120,3 +120,26 @@ def test_bad_evidence_shapes_are_refused():
         tr.update([], [], [], visible=[True, False])
     with pytest.raises(ValueError):
         tr.update([box(0, 0)], [0.5, 0.4], ['meteor'])
+
+
+def test_duplicate_detections_of_one_rock_share_its_track():
+    """The decoder keeps neighbouring peaks: one rock comes as several boxes in a frame. They
+    take one track (no new track per duplicate), so the cap is not filled by duplicates: a
+    rock near the rover seen at a low score keeps its track among 100 duplicated far ones."""
+    tr = HazardTracker(TrackerConfig(max_tracks=120))
+    a = tr.update([box(5, 0), box(5.3, 0.2), box(4.8, -0.3)], [0.4, 0.6, 0.35], ['meteor'] * 3)
+    assert len(tr) == 1 and set(a.ids) == {a.ids[0]} and a.ids[0] != ''
+    assert tr.tracks().boxes[0, 0] == pytest.approx(5.3)    # the most confident starts it
+    a = tr.update([box(5.1, 0), box(5.4, 0.1)], [0.5, 0.5], ['meteor'] * 2)
+    assert len(tr) == 1 and set(a.ids) == {tr.tracks().ids[0]}
+    # two rocks 1.5 m apart stay two
+    tr.update([box(20, 0), box(21.5, 0)], [0.5, 0.5], ['meteor'] * 2)
+    assert len(tr) == 3
+    rng = np.random.default_rng(1)
+    far = rng.uniform(-40, 40, (100, 2)) + [60.0, 0.0]
+    for _ in range(5):
+        dup = np.concatenate([far, far + rng.normal(0, 0.2, far.shape)])
+        a = tr.update([box(x, y) for x, y in dup] + [box(3.0, 1.0)], [0.8] * 200 + [0.3],
+                      ['meteor'] * 201)
+        assert a.ids[-1] != ''
+    assert len(tr) <= 120
