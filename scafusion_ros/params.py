@@ -167,9 +167,10 @@ PARAMS: List[ParamDef] = [
              range=(0.01, 100.0)),
     ParamDef('tracks.moving_classes', ['platform'], 'classes that may move (their track '
              'follows the latest detection; [""] = none)', True),
-    ParamDef('tracks.clear_misses', 5, 'frames a camera looks at a track (4 m or more away) '
-             'without a detection before it is cleared', True, range=(1, 10000)),
-    ParamDef('tracks.miss_decay', 0.8, 'factor on a track\'s confidence per such frame '
+    ParamDef('tracks.clear_misses', 15, 'frames a camera looks at a track (4 m or more away) '
+             'without a detection before it is cleared (one 2 Hz image goes into about 3 of '
+             'the 10 Hz LiDAR frames: 15 = 5 images)', True, range=(1, 10000)),
+    ParamDef('tracks.miss_decay', 0.93, 'factor on a track\'s confidence per such frame '
              '(a detection raises it: c <- 1 - (1 - c)(1 - score))', True, range=(0.01, 1.0)),
     ParamDef('tracks.lethal_confidence', 0.3, 'tracks this confident are lethal in the map',
              True, range=(0.0, 1.0)),

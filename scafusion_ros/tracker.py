@@ -44,8 +44,8 @@ class TrackerConfig:
     moving_classes: Tuple[str, ...] = ('platform',)
     lethal_confidence: float = 0.3
     drop_confidence: float = 0.1
-    miss_decay: float = 0.8
-    clear_misses: int = 5
+    miss_decay: float = 0.93
+    clear_misses: int = 15
     max_tracks: int = 256
     min_gain: float = 0.2
 
