@@ -53,7 +53,8 @@ from scafusion_ros.rolling_grid import box_cells, GridGeometry
 KEYFRAME_TOL_NS = 50_000_000
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
 # why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
-MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'low_confidence', 'cleared_contradicted',
+MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'low_confidence',
+               'cleared_contradicted',
                'cleared_misses', 'cleared_confidence', 'cleared_window', 'cleared_cap',
                'cleared_reset', 'cleared_unknown')
 

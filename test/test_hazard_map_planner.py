@@ -32,8 +32,8 @@ def _rig_gt(T_lidar_camera, K, width, height):
                        'height': height}}
 
 
-@pytest.mark.parametrize('roll_deg,slope', [(0.0, False), (-8.0, False), (8.0, False),
-                                             (8.0, True)])
+@pytest.mark.parametrize('roll_deg,slope',
+                         [(0.0, False), (-8.0, False), (8.0, False), (8.0, True)])
 def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     """A rover rolled by 8 deg on flat ground: its LiDAR's lowest beam sweeps the ground on
     the low side from about 2.2 m. The map calls those cells free (a low ray crossed them);
