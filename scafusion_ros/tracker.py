@@ -7,6 +7,11 @@ latest detection within a wider gate. Each track has a number (``uint32``, never
 process: the detection table's ``track_id`` and the marker id) and a string id (the same
 number in decimal: ``vision_msgs/Detection3D.id``).
 
+Duplicates: a detection left over after the association within the gate of a track its class
+matched in the same frame takes that track (the decoder keeps neighbouring peaks: one rock
+comes as several boxes); the others start tracks, the most confident first, and their own
+duplicates join them. One rock is one track, and duplicates do not fill the cap.
+
 Confidence: a new track starts at its detection's score; each further detection raises it
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
 says which: ``visible``) without a matching detection multiplies it by ``miss_decay``. A track
@@ -14,13 +19,20 @@ is deleted after ``clear_misses`` such frames in a row, when its confidence fall
 ``drop_confidence``, when an observation contradicts it (``contradicted``, e.g. LiDAR ground
 returns through its footprint), or by :meth:`HazardTracker.drop`. A one-frame false positive
 therefore fades; a track out of every sensor's view keeps its confidence.
+
+Every deletion is recorded in :attr:`HazardTracker.removals` (bounded, newest last): ``(number,
+reason)`` with reason ``contradicted``, ``misses``, ``confidence``, ``cap``, ``reset`` or the
+reason given to :meth:`HazardTracker.drop` (``window``), for diagnostics and the planner's
+benchmark.
 """
+from collections import deque
 from dataclasses import dataclass
 from typing import Sequence, Tuple
 
 import numpy as np
 
 MAX_TRACK_NUMBER = (2 ** 31 - 1) // 3   # marker ids 3 * n + (0, 1, 2) are int32
+REMOVALS_KEPT = 4096
 
 
 @dataclass
@@ -32,8 +44,8 @@ class TrackerConfig:
     moving_classes: Tuple[str, ...] = ('platform',)
     lethal_confidence: float = 0.3
     drop_confidence: float = 0.1
-    miss_decay: float = 0.8
-    clear_misses: int = 5
+    miss_decay: float = 0.93
+    clear_misses: int = 15
     max_tracks: int = 256
     min_gain: float = 0.2
 
@@ -86,10 +98,13 @@ class HazardTracker:
     def __init__(self, cfg: TrackerConfig = None):
         self.cfg = cfg or TrackerConfig()
         self._next = 1
+        self.removals: deque = deque(maxlen=REMOVALS_KEPT)
+        self._numbers = np.zeros(0, np.uint32)
         self.reset()
 
     def reset(self) -> None:
         """Forget every track (numbers keep increasing: an id never names two rocks)."""
+        self._log_removed(np.ones(len(self._numbers), bool), 'reset')
         self._boxes = np.zeros((0, 7))
         self._names: list = []
         self._numbers = np.zeros(0, np.uint32)
@@ -140,27 +155,49 @@ class HazardTracker:
         missed = ~matched_t & visible & ~contradicted
         self._conf[missed] *= self.cfg.miss_decay
         self._misses[missed] += 1
-        keep = ~(~matched_t & contradicted) & (self._misses < self.cfg.clear_misses) & \
-            (self._conf >= self.cfg.drop_confidence)
-        new = np.nonzero(det_track < 0)[0]
+        gone_c = ~matched_t & contradicted
+        gone_m = ~gone_c & (self._misses >= self.cfg.clear_misses)
+        gone_f = ~gone_c & ~gone_m & (self._conf < self.cfg.drop_confidence)
+        for mask, why in ((gone_c, 'contradicted'), (gone_m, 'misses'), (gone_f, 'confidence')):
+            self._log_removed(mask, why)
+        keep = ~(gone_c | gone_m | gone_f)
+        # a detection left over near a track its class matched in this frame is a duplicate
+        # of that rock (the decoder keeps neighbouring peaks): it takes that track
+        det_track = self._absorb(boxes, names, det_track, np.nonzero(matched_t)[0])
+        # the rest start tracks, the most confident first; their duplicates join them
+        order = [int(d) for d in np.argsort(-scores, kind='stable') if det_track[d] < 0]
+        new = []
+        for d in order:
+            if det_track[d] >= 0:
+                continue
+            new.append(d)
+            det_track[d] = t + len(new) - 1
+            det_track = self._absorb(boxes, names, det_track, [], boxes[[d]], [names[d]],
+                                     [det_track[d]])
+        new = np.array(new, np.int64)
         self._append(boxes[new], scores[new], [names[d] for d in new])
-        keep = self._cap(np.concatenate([keep, np.ones(len(new), bool)]))
-        det_track[new] = t + np.arange(len(new))
+        keep0 = np.concatenate([keep, np.ones(len(new), bool)])
+        keep = self._cap(keep0)
+        self._log_removed(keep0 & ~keep, 'cap')
         kept = keep[det_track]
         det_num = np.where(kept, self._numbers[det_track], 0).astype(np.uint32)
         det_conf = np.where(kept, self._conf[det_track], 0.0).astype(np.float32)
         self._select(keep)
         return TrackAssignment(tuple(str(n) if n else '' for n in det_num), det_num, det_conf)
 
-    def drop(self, mask: np.ndarray) -> int:
+    def drop(self, mask: np.ndarray, reason: str = 'window') -> int:
         """Delete the tracks where ``mask (T,)`` holds (e.g. out of the map window)."""
         mask = np.asarray(mask, bool)
         if mask.shape != (len(self),):
             raise ValueError(f'HazardTracker.drop: mask must be ({len(self)},)')
+        self._log_removed(mask, reason)
         self._select(~mask)
         return int(mask.sum())
 
     # ------------------------------------------------------------------ internals
+    def _log_removed(self, mask: np.ndarray, reason: str) -> None:
+        self.removals.extend((int(n), reason) for n in self._numbers[np.asarray(mask, bool)])
+
     def _associate(self, boxes: np.ndarray, names: Tuple[str, ...]):
         """Greedy nearest pairs ``(detection, track)`` within the gate, same class."""
         if not len(boxes) or not len(self):
@@ -181,6 +218,30 @@ class HazardTracker:
                 used_d.add(di)
                 used_t.add(ti)
         return pairs
+
+    def _absorb(self, boxes: np.ndarray, names: Tuple[str, ...], det_track: np.ndarray,
+                tracks, t_boxes: np.ndarray = None, t_names=None, t_index=None) -> np.ndarray:
+        """``det_track`` with each unassigned detection within the gate of one of ``tracks``
+        (indices into the tracks; or the boxes ``t_boxes`` / ``t_names`` standing for the
+        track indices ``t_index``) of its class given the nearest of them."""
+        free = np.nonzero(det_track < 0)[0]
+        if t_boxes is None:
+            tracks = np.asarray(tracks, np.int64)
+            t_boxes = self._boxes[tracks] if len(tracks) else np.zeros((0, 7))
+            t_names, t_index = [self._names[k] for k in tracks], tracks
+        if not len(free) or not len(t_boxes):
+            return det_track
+        d = np.hypot(boxes[free, None, 0] - t_boxes[None, :, 0],
+                     boxes[free, None, 1] - t_boxes[None, :, 1])
+        gate = np.array([self.cfg.moving_gate if n in self.cfg.moving_classes
+                         else self.cfg.gate for n in t_names])
+        same = np.array([names[k] for k in free], object)[:, None] == \
+            np.array(list(t_names), object)[None, :]
+        d = np.where(same & (d <= gate[None, :]), d, np.inf)
+        near = np.isfinite(d).any(axis=1)
+        det_track = det_track.copy()
+        det_track[free[near]] = np.asarray(t_index, np.int64)[np.argmin(d[near], axis=1)]
+        return det_track
 
     def _hit(self, k: int, box: np.ndarray, score: float) -> None:
         if self._names[k] in self.cfg.moving_classes:
