@@ -41,14 +41,22 @@ class OutputBuilder:
     def build(self, res: Result) -> dict:
         """Markers, hazard map and detection table, stamped with the cloud stamp.
 
-        A blind result deletes every box and publishes an all-unknown hazard map.
+        A blind result deletes every box and publishes an all-unknown hazard map. With track
+        ids (a tracking frame consumer), the markers show one box per track, its
+        highest-scored detection of the frame: duplicates of one rock share its track, and
+        rviz shows one rock as one marker. The table and ``Detection3DArray`` keep every
+        detection.
         """
         from msg_adapters.hazards import detection_table_msg, hazard_grid_msg
         d = res.detections
         nums, ids = _track_ids(d)
-        markers = self.markers.clear(d.frame_id, d.stamp_ns) if res.blind else \
-            self.markers.build(d, track_ids=nums if nums is not None and
-                               (nums > 0).all() else None)
+        if res.blind:
+            markers = self.markers.clear(d.frame_id, d.stamp_ns)
+        elif nums is not None and (nums > 0).all():
+            first = _best_of_each_track(d.scores, nums)
+            markers = self.markers.build(d.select(first), track_ids=nums[first])
+        else:
+            markers = self.markers.build(d)
         out = {'markers': markers,
                'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend,
                                              fill=UNKNOWN if res.blind else None),
@@ -119,6 +127,14 @@ class OutputBuilder:
         status.level = bytes([level]) if be.name == 'rclpy' else level
         return be.new('diagnostic_msgs/msg/DiagnosticArray', header=be.header('', stamp_ns),
                       status=[status])
+
+
+def _best_of_each_track(scores: np.ndarray, nums: np.ndarray) -> np.ndarray:
+    """Sorted indices ``(T,)`` of the highest-scored detection of each track number."""
+    order = np.lexsort((-np.asarray(scores, np.float64), nums))    # by track, best first
+    keep = np.ones(len(order), bool)
+    keep[1:] = nums[order][1:] != nums[order][:-1]
+    return np.sort(order[keep])
 
 
 def _track_ids(d: Detections):

@@ -221,9 +221,12 @@ class HazardTracker:
 
     def _absorb(self, boxes: np.ndarray, names: Tuple[str, ...], det_track: np.ndarray,
                 tracks, t_boxes: np.ndarray = None, t_names=None, t_index=None) -> np.ndarray:
-        """``det_track`` with each unassigned detection within the gate of one of ``tracks``
-        (indices into the tracks; or the boxes ``t_boxes`` / ``t_names`` standing for the
-        track indices ``t_index``) of its class given the nearest of them."""
+        """Return ``det_track`` with unassigned detections joined to the nearest track.
+
+        Each unassigned detection within the gate of one of ``tracks`` of its class (indices
+        into the tracks; or the boxes ``t_boxes`` / ``t_names`` standing for the track
+        indices ``t_index``) is given the nearest of them.
+        """
         free = np.nonzero(det_track < 0)[0]
         if t_boxes is None:
             tracks = np.asarray(tracks, np.int64)

@@ -313,3 +313,26 @@ def test_node_handlers_survive_garbage():
             h(junk)
     assert sum(pipe.stats.malformed.values()) == 20
     assert sum(pipe.stats.received.values()) == 0
+
+
+def test_markers_show_one_box_per_track_and_the_table_keeps_every_detection():
+    import dataclasses
+    pipe, clock = make_pipeline()
+    _, r = drive(pipe, clock, 0.2)[-1]
+    d = r.detections
+    assert len(d) == 1
+    # three detections: two duplicates of track 7 (the better one second), one of track 9
+    boxes = np.repeat(d.boxes, 3, axis=0)
+    boxes[1, 0] += 0.1
+    boxes[2, 0] += 5.0
+    dup = Detections(boxes, np.array([0.4, 0.9, 0.5], np.float32), np.repeat(d.labels, 3),
+                     d.class_names, d.frame_id, d.stamp_ns,
+                     extras={'track_numbers': np.array([7, 7, 9]),
+                             'track_ids': ['7', '7', '9']})
+    msgs = OutputBuilder(pipe.cfg).build(dataclasses.replace(r, detections=dup))
+    wires = [m for m in msgs['markers'].markers if m.action == 0 and m.type == 5]
+    assert sorted(m.id for m in wires) == [21, 27]                   # 3 * track number
+    seven = next(m for m in wires if m.id == 21)
+    xs = [p.x for p in seven.points]
+    assert abs((min(xs) + max(xs)) / 2 - float(boxes[1, 0])) < 1e-4   # the 0.9 duplicate
+    assert len(read_detection_table(msgs['objects'], CFG.class_names)) == 3
