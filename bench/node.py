@@ -48,6 +48,14 @@ import time
 NS = 1_000_000_000
 
 
+def _drain(drv, w):
+    """Hand the driver's held frames to the worker ``w``, wait for it to finish, stop it."""
+    for f in drv.inputs.flush():
+        w.submit(f)
+    w.wait_idle(600)
+    w.stop()
+
+
 def rss_mb():
     with open('/proc/self/statm') as f:
         return int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20
@@ -90,10 +98,7 @@ def latency_10hz(seconds, raw_msgs, types, sources, new_driver, clock, deseriali
             clouds += topic == '/pc_scan'
             for f in drv.ingest(sources[topic], m):
                 w.submit(f)
-    for f in drv.inputs.flush():
-        w.submit(f)
-    w.wait_idle(600)
-    w.stop()
+    _drain(drv, w)
     q = statistics.quantiles(lat, n=100, method='inclusive') if len(lat) > 1 else lat * 99
     return {'latency_10hz_ms_p50': round(statistics.median(lat), 1) if lat else None,
             'latency_10hz_ms_p99': round(q[98], 1) if lat else None,
@@ -214,10 +219,7 @@ def main(argv=None):
             triggers[int(m.header.stamp.sec) * NS + int(m.header.stamp.nanosec)] = t0
         for f in drv.ingest(sources[topic], m):
             w.submit(f)
-    for f in drv.inputs.flush():
-        w.submit(f)
-    w.wait_idle(600)
-    w.stop()
+    _drain(drv, w)
     # the forward time of this phase (a shared machine's load changes between phases)
     f_over = statistics.median(f for _, f in served)
     lat_ok = [x for x, _ in served]

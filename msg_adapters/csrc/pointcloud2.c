@@ -593,17 +593,23 @@ PV_INLINE v8u pv_acc8(v8u acc, v8u masked)
 #define pv_accbad8(acc) pv_any8(acc)
 #endif
 
+/* the integer words of a loaded vector u converted to float32 in the register: each lane
+   shifted left by ls and arithmetically right by rs (sign extension), masked by um, then
+   converted; lanes where keep is set stay as loaded */
+#define PV_CONVERT8(u, ls, rs, um, keep) do {                                              \
+        v8i s_ = ((v8i)((u) << (ls)) >> (v8i)(rs)) & (v8i)(um);                            \
+        v8f f_ = __builtin_convertvector(s_, v8f);                                         \
+        (u) = pv_sel8((v8u)(keep), (u), (v8u)f_);                                          \
+    } while (0)
+
 /* one point: src -> dst (32 bytes each); return whether a checked word is not finite */
 PV_INLINE int pv_point(const uint8_t *src, uint8_t *dst, const pv_tables *t, int conv,
                        int checked)
 {
     v8u u;
     memcpy(&u, src, 32);
-    if (conv) {
-        v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
-        v8f f = __builtin_convertvector(s, v8f);
-        u = pv_sel8((v8u)t->keep, u, (v8u)f);
-    }
+    if (conv)
+        PV_CONVERT8(u, t->ls, t->rs, t->um, t->keep);
     int bad = checked ? pv_any8((v8u)((u & t->pm) == PV_EXP)) : 0;
     memcpy(dst, &u, 32);
     return bad;
@@ -649,7 +655,6 @@ static void pv_make_group(const pv_tables *t, int64_t k, int V, pv_group_tables 
     }
 }
 
-/* G points of V vectors from src to dst; return whether a checked word is not finite */
 /* G points of V vectors from src to dst; their masked checked words go into *acc (vectors
    by pointer: no 32-byte vector crosses a function boundary on x86-64 without AVX) */
 PV_INLINE void pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables *g, int V,
@@ -658,11 +663,8 @@ PV_INLINE void pv_group(const uint8_t *src, uint8_t *dst, const pv_group_tables 
     for (int v = 0; v < V; v++) {
         v8u u;
         memcpy(&u, src + 32 * v, 32);
-        if (conv) {
-            v8i s = ((v8i)(u << g->ls[v]) >> (v8i)g->rs[v]) & (v8i)g->um[v];
-            v8f f = __builtin_convertvector(s, v8f);
-            u = pv_sel8((v8u)g->keep[v], u, (v8u)f);
-        }
+        if (conv)
+            PV_CONVERT8(u, g->ls[v], g->rs[v], g->um[v], g->keep[v]);
         if (checked)
             *acc = pv_acc8(*acc, u & g->pm[v]);
         memcpy(dst + 32 * v, &u, 32);
@@ -675,11 +677,8 @@ PV_INLINE void pv_point_acc(const uint8_t *src, uint8_t *dst, const pv_tables *t
 {
     v8u u;
     memcpy(&u, src, 32);
-    if (conv) {
-        v8i s = ((v8i)(u << t->ls) >> (v8i)t->rs) & (v8i)t->um;
-        v8f f = __builtin_convertvector(s, v8f);
-        u = pv_sel8((v8u)t->keep, u, (v8u)f);
-    }
+    if (conv)
+        PV_CONVERT8(u, t->ls, t->rs, t->um, t->keep);
     if (checked)
         *acc = pv_acc8(*acc, u & t->pm);
     memcpy(dst, &u, 32);
