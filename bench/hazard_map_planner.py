@@ -8,14 +8,18 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
 - ``near_rocks_lethal``: of the hazard rocks (class ``meteor``, height >= ``--min-height``,
   0.15 m) whose footprint lies within ``--near`` (3 m) of the rover (base origin), blind zone
   included, the share with a lethal cell under the footprint (target >= 0.98);
-- ``near_rock_misses``: each near rock-keyframe without a lethal cell, by cause:
-  ``detector_miss`` (no detection within 1 m of the rock, ``MATCH_RADIUS``, in any frame so
-  far: the model's miss, not the map's), ``not_tracked`` (detected, but no detection of it
-  got a track: the track cap), ``mislocated`` (a lethal track of one of its
-  detections lives but its inflated footprint misses the rock's), ``low_confidence`` (that
-  track lives below ``tracks.lethal_confidence``), or ``cleared_<why>``: the newest such
-  track was deleted (``contradicted`` by LiDAR ground rays, camera ``misses``, ``confidence``
-  below the drop level, ``window``, ``cap``, ``reset``);
+- ``near_rock_misses``: each near rock-keyframe without a lethal cell, by cause. A
+  detection is the rock's when it lies within 1 m of it (``MATCH_RADIUS``) and no other
+  ground-truth object of the keyframe (any class) is nearer. ``detector_miss`` (no detection
+  of the rock in any frame so far: the model's miss, not the map's), ``not_tracked``
+  (detected, but no detection of it got a track: the track cap), ``mislocated`` (a lethal
+  track of its detections lives nearer this rock than any other object, but its inflated
+  footprint misses the rock's), ``merged`` (the lethal tracks of its detections now lie
+  nearer another object: the rock's detections joined a neighbour's track),
+  ``low_confidence`` (such a track lives below ``tracks.lethal_confidence``), or
+  ``cleared_<why>``: the newest such track was deleted (``contradicted`` by LiDAR ground
+  rays, camera ``misses``, ``confidence`` below the drop level, ``window``, ``cap``,
+  ``reset``);
   ``near_rocks_detected`` (the rest) and ``near_rocks_lethal_of_detected``;
 - ``free_unobserved_share``: of the cells the map calls free, the share that no sensor could
   have observed in the window (``hazard.free_memory`` seconds back): a sensor-reach oracle from
@@ -53,10 +57,16 @@ from scafusion_ros.rolling_grid import box_cells, GridGeometry
 KEYFRAME_TOL_NS = 50_000_000
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
 # why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
-MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'low_confidence',
+MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'merged', 'low_confidence',
                'cleared_contradicted',
                'cleared_misses', 'cleared_confidence', 'cleared_window', 'cleared_cap',
                'cleared_reset', 'cleared_unknown')
+
+
+def _nearest(xy: np.ndarray, objects: np.ndarray) -> np.ndarray:
+    """``(N,)`` index of the object of ``objects (G, 2+)`` nearest each point ``xy (N, 2)``."""
+    return np.argmin(np.hypot(xy[:, None, 0] - objects[None, :, 0],
+                              xy[:, None, 1] - objects[None, :, 1]), axis=1)
 
 
 class SensorReach:
@@ -172,18 +182,29 @@ class PlannerProbe:
         self.window.clear()
         self.inner.on_reset(reason)
 
-    def _miss_cause(self, b: np.ndarray, ts) -> str:
-        """Why the near rock ``b`` (odom box) has no lethal cell (see ``MISS_CAUSES``)."""
+    def _miss_cause(self, r: int, objects: np.ndarray, ts) -> str:
+        """Why the near rock ``objects[r]`` has no lethal cell (see ``MISS_CAUSES``).
+
+        ``objects (G, 7)``: every ground-truth object of the keyframe in odom (the rock's
+        detections are those nearest to it, within ``MATCH_RADIUS``).
+        """
+        b = objects[r]
         numbers, detected = set(), False
         for xy, nums in self.dets:
             hit = np.hypot(xy[:, 0] - b[0], xy[:, 1] - b[1]) <= MATCH_RADIUS
+            if hit.any():
+                hit[hit] = _nearest(xy[hit], objects) == r
             detected |= bool(hit.any())
             numbers.update(int(n) for n in nums[hit] if n)
         if not numbers:
             return 'not_tracked' if detected else 'detector_miss'
-        alive = [k for k, n in enumerate(ts.numbers) if int(n) in numbers]
-        if alive:
-            return 'mislocated' if ts.lethal[alive].any() else 'low_confidence'
+        alive = np.array([k for k, n in enumerate(ts.numbers) if int(n) in numbers], np.int64)
+        if len(alive):
+            lethal = alive[ts.lethal[alive]]
+            if len(lethal):
+                own = (_nearest(ts.boxes[lethal, :2], objects) == r).any()
+                return 'mislocated' if own else 'merged'
+            return 'low_confidence'
         return 'cleared_' + self.removed.get(max(numbers), 'unknown')
 
     def _judge(self, kf: dict, pose: np.ndarray, T: np.ndarray, out) -> None:
@@ -192,7 +213,7 @@ class PlannerProbe:
         boxes = np.array([list(b['center']) + list(b['size']) + [b['yaw']]
                           for b in kf['boxes']], np.float64).reshape(-1, 7)
         odom = boxes_to_frame(boxes, T)
-        for b, gt in zip(odom, kf['boxes']):
+        for r, (b, gt) in enumerate(zip(odom, kf['boxes'])):
             if gt['class'] != 'meteor' or gt['size'][2] < self.min_height:
                 continue
             if np.hypot(*(b[:2] - pose[:2, 3])) - 0.5 * max(b[3], b[4]) > self.near:
@@ -202,7 +223,7 @@ class PlannerProbe:
             if len(j) > 0 and (out.grid[j, i] == LETHAL).any():
                 self.rocks[0] += 1
             else:
-                self.misses[self._miss_cause(b, out.tracks)] += 1
+                self.misses[self._miss_cause(r, odom, out.tracks)] += 1
         near_gt = np.zeros(out.grid.shape, np.int8)
         full = np.zeros((len(odom), 9))
         full[:, :7] = odom

@@ -403,6 +403,7 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                                 free_memory=float(p['hazard.free_memory']),
                                 lidar_free_range=float(p['hazard.lidar_free_range'])),
         tracker=TrackerConfig(gate=float(p['tracks.gate']),
+                              duplicate_gate=float(p['tracks.duplicate_gate']),
                               moving_gate=float(p['tracks.moving_gate']),
                               moving_classes=moving,
                               lethal_confidence=float(p['tracks.lethal_confidence']),

@@ -40,6 +40,7 @@ class TrackerConfig:
     """Association and confidence rules (see the module docstring); distances in metres."""
 
     gate: float = 1.0
+    duplicate_gate: float = 1.0
     moving_gate: float = 3.0
     moving_classes: Tuple[str, ...] = ('platform',)
     lethal_confidence: float = 0.3
@@ -50,7 +51,8 @@ class TrackerConfig:
     min_gain: float = 0.2
 
     def __post_init__(self):
-        if self.gate <= 0 or self.moving_gate <= 0 or self.max_tracks < 1 or \
+        if self.gate <= 0 or self.duplicate_gate <= 0 or self.moving_gate <= 0 or \
+                self.max_tracks < 1 or \
                 self.clear_misses < 1 or not 0.0 < self.miss_decay <= 1.0:
             raise ValueError('TrackerConfig: gates > 0, max_tracks >= 1, clear_misses >= 1, '
                              'miss_decay in (0, 1]')
@@ -237,7 +239,7 @@ class HazardTracker:
         d = np.hypot(boxes[free, None, 0] - t_boxes[None, :, 0],
                      boxes[free, None, 1] - t_boxes[None, :, 1])
         gate = np.array([self.cfg.moving_gate if n in self.cfg.moving_classes
-                         else self.cfg.gate for n in t_names])
+                         else self.cfg.duplicate_gate for n in t_names])
         same = np.array([names[k] for k in free], object)[:, None] == \
             np.array(list(t_names), object)[None, :]
         d = np.where(same & (d <= gate[None, :]), d, np.inf)

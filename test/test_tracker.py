@@ -143,3 +143,23 @@ def test_duplicate_detections_of_one_rock_share_its_track():
                       ['meteor'] * 201)
         assert a.ids[-1] != ''
     assert len(tr) <= 120
+
+
+def test_a_neighbouring_rock_is_no_duplicate_below_the_duplicate_gate():
+    """Two rocks 0.8 m apart, both detected in one frame: with ``duplicate_gate`` 0.5 each
+    gets its own track; with the gate of 1 m the second box would be taken for a duplicate of
+    the first and the second rock would never get a track of its own."""
+    rocks = [box(6.0, 0.0, 0.3), box(6.0, 0.8, 0.3)]
+    tight = HazardTracker(TrackerConfig(gate=0.5, duplicate_gate=0.5))
+    wide = HazardTracker(TrackerConfig(gate=1.0, duplicate_gate=1.0))
+    for _ in range(3):
+        a = tight.update(rocks, [0.6, 0.5], ['meteor'] * 2)
+        b = wide.update(rocks, [0.6, 0.5], ['meteor'] * 2)
+    assert len(tight) == 2 and a.ids[0] != a.ids[1]
+    assert len(wide) == 1 and b.ids[0] == b.ids[1]
+    assert sorted(tight.tracks().boxes[:, 1]) == pytest.approx([0.0, 0.8])
+    # a duplicate within the gate still joins: one rock, two boxes 0.3 m apart
+    c = tight.update([box(6.0, 0.0, 0.3), box(6.3, 0.0, 0.3)], [0.6, 0.4], ['meteor'] * 2)
+    assert len(tight) == 2 and c.ids[0] == c.ids[1]
+    with pytest.raises(ValueError):
+        TrackerConfig(duplicate_gate=0.0)
