@@ -190,10 +190,18 @@ typedef struct {
     const int32_t *out_coords;
     const int64_t *in_shape, *ks, *stride, *pad;
     int64_t K, nchunks, m;
-    int64_t *row_ptr;
+    int64_t *row_ptr;        /* row_ptr[i + 1]: first counted from the chunk's start */
     int32_t *pairs;
-    int64_t *chunk_len;
+    int64_t *chunk_len;      /* pairs per chunk, then each chunk's first pair */
 } rule_ctx;
+
+/* Columns of at most RULE_SHORT sites in all (the k1 neighbouring columns of one x offset
+ * together) are scanned without branching on the data: every site is written and only those
+ * inside the kernel are counted, so the sites of all k1 columns are one loop with no
+ * mispredicted exits per column (the lite model's columns hold 1-4 sites; the per-column loop
+ * mispredicted about twice per column). Longer ones (tall, dense columns) take the per-column
+ * loop, which stops at the kernel's top. Both list the same pairs in the same order. */
+enum { RULE_SHORT = 24 };
 
 static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     const rule_ctx *r = (const rule_ctx *)p;
@@ -208,6 +216,9 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     const int64_t st0 = r->stride[0], st1 = r->stride[1], st2 = r->stride[2];
     const int64_t p0 = r->pad[0], p1 = r->pad[1], p2 = r->pad[2];
     int32_t *restrict out = r->pairs + 2 * lo * r->K;
+    /* a site outside the kernel is written at e and not counted: only where e is inside the
+     * chunk's room (always, but for a last row that already has all K pairs) */
+    const int64_t cap = (hi - lo) * r->K;
     int64_t e = 0;
     for (int64_t i = lo; i < hi; i++) {
         const int32_t *oc = oc_all + 4 * i;
@@ -215,18 +226,33 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
         const int64_t y0 = (int64_t)oc[2] * st1 - p1;
         const int32_t z0 = (int32_t)((int64_t)oc[3] * st2 - p2);
         const int64_t cb = (int64_t)oc[0] * s0;
-        const int64_t e0 = e;
+        /* the kernel's y offsets inside the grid: columns y0 + [b_lo, b_hi) */
+        const int64_t b_lo = y0 < 0 ? -y0 : 0;
+        const int64_t b_hi = s1 - y0 < k1 ? s1 - y0 : k1;
         for (int64_t a = 0; a < k0; a++) {
             const int64_t x = x0 + a;
-            if (x < 0 || x >= s0) continue;
-            const int64_t cx = (cb + x) * s1;
-            for (int64_t bb = 0; bb < k1; bb++) {
-                const int64_t y = y0 + bb;
-                if (y < 0 || y >= s1) continue;
-                const int64_t c = cx + y;
-                const int32_t end = cs[c + 1];
-                const int32_t kb = (int32_t)((a * k1 + bb) * k2);
-                for (int32_t t = cs[c]; t < end; t++) {
+            if (x < 0 || x >= s0 || b_lo >= b_hi) continue;
+            const int32_t *col = cs + (cb + x) * s1 + y0 + b_lo;   /* col[0..b_hi - b_lo] */
+            const int32_t t0 = col[0], t1 = col[b_hi - b_lo];
+            int32_t kb = (int32_t)((a * k1 + b_lo) * k2);
+            if (t1 - t0 <= RULE_SHORT && b_hi - b_lo <= 3) {
+                /* column of site t: b_lo + (t >= col[1]) + (t >= col[2]) */
+                const int32_t c1 = b_hi - b_lo > 1 ? col[1] : t1;
+                const int32_t c2 = b_hi - b_lo > 2 ? col[2] : t1;
+                for (int32_t t = t0; t < t1; t++) {
+                    const int32_t d = cz[t] - z0;
+                    const int32_t k = kb + (int32_t)k2 * ((t >= c1) + (t >= c2)) + d;
+                    if (e < cap) {
+                        out[2 * e] = k;
+                        out[2 * e + 1] = crow[t];
+                    }
+                    e += (uint32_t)d < (uint32_t)k2;
+                }
+                continue;
+            }
+            for (int64_t bb = b_lo; bb < b_hi; bb++, kb += (int32_t)k2) {
+                const int32_t end = col[bb - b_lo + 1];
+                for (int32_t t = col[bb - b_lo]; t < end; t++) {
                     const int32_t d = cz[t] - z0;
                     if (d < 0) continue;
                     if (d >= k2) break;
@@ -236,9 +262,18 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
                 }
             }
         }
-        row_ptr[i + 1] = e - e0;
+        row_ptr[i + 1] = e;
     }
     r->chunk_len[chunk] = e;
+}
+
+/* row_ptr[i + 1] of a chunk's rows, counted from the chunk's start by rule_rows, plus the
+ * chunk's first pair (chunk_len[chunk] by then). */
+static void rule_offsets(void *p, int64_t lo, int64_t hi, int chunk) {
+    const rule_ctx *r = (const rule_ctx *)p;
+    const int64_t first = r->chunk_len[chunk];
+    int64_t *restrict row_ptr = r->row_ptr;
+    for (int64_t i = lo; i < hi; i++) row_ptr[i + 1] += first;
 }
 
 /* Compacted rulebook: row_ptr (M + 1) int64 and pairs (room for M * K pairs) (k, j) int32 of
@@ -273,9 +308,11 @@ int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_
         const int64_t lo = m * c / nchunks;
         if (total != lo * K)
             memmove(pairs + 2 * total, pairs + 2 * lo * K, sizeof(int32_t) * 2 * chunk_len[c]);
-        total += chunk_len[c];
+        const int64_t len = chunk_len[c];
+        chunk_len[c] = total;            /* now the chunk's first pair */
+        total += len;
     }
-    for (int64_t i = 0; i < m; i++) row_ptr[i + 1] += row_ptr[i];
+    parallel_chunks(threads, m, (int)nchunks, rule_offsets, &r);
     free(chunk_len);
     colidx_free(&ci);
     return total;
