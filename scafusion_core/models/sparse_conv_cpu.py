@@ -215,7 +215,7 @@ def _native_strided_sites(lib, c32: torch.Tensor, ks, stride, padding,
     shp, k_, s_, p_ = (_i64(v) for v in (out_shape, ks, stride, padding))
     m = lib.scaf_strided_mask(_ptr(c32), n, shp, k_, s_, p_, _ptr(mask), words, batch)
     if m < 0:
-        return None                     # kernel wider than the C path handles: torch path
+        return None     # kernel wider than the C path handles (or no memory): torch path
     out_c = torch.empty((m, 4), dtype=torch.int32)
     lib.scaf_mask_sites(_ptr(mask), words, batch, shp, _ptr(out_c))
     return out_c

@@ -318,33 +318,71 @@ int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_
     return total;
 }
 
+/* The outputs of a strided axis an input coordinate u reaches, o = (u + pad - off) / stride
+ * exactly for off in [0, ks), 0 <= o < out: the consecutive range [*lo, *hi] (empty: lo > hi). */
+static inline void strided_range(int64_t u, int64_t pad, int64_t ks, int64_t stride,
+                                 int64_t out, int32_t *lo, int32_t *hi) {
+    const int64_t top = u + pad, bottom = top - ks + 1 > 0 ? top - ks + 1 : 0;
+    int64_t l = (bottom + stride - 1) / stride, h = top < 0 ? -1 : top / stride;
+    if (h > out - 1) h = out - 1;
+    if (l > h) {
+        l = 1;
+        h = 0;
+    }
+    *lo = (int32_t)l;
+    *hi = (int32_t)h;
+}
+
 /* Output sites of a regular (strided) convolution: every output reached by some input,
  * o = (in + pad - off) / stride exactly, inside out_shape. Marks them in a bitmask of
  * words uint64 per output column (mask, zeroed by the caller, (B * O0 * O1 * words)); then
  * scaf_mask_sites lists them. Returns the number of output sites, or -2 for a kernel wider
- * than 32 along an axis. */
+ * than 32 along an axis (-1: out of memory). */
 int64_t scaf_strided_mask(const int32_t *in_coords, int64_t n_in, const int64_t *out_shape,
                           const int64_t *ks, const int64_t *stride, const int64_t *pad,
                           uint64_t *mask, int64_t words, int64_t batch) {
     if (ks[0] > 32 || ks[1] > 32 || ks[2] > 32) return -2;
+    /* per axis, the output range of every input coordinate u in [0, len[a]) (those that reach
+     * any output, for pad >= 0), looked up instead of divided per input; the outputs of one
+     * axis are consecutive, so an input's z outputs are one run of bits in at most two words
+     * (ks <= 32). Others are computed directly. */
+    int64_t len[3];
+    for (int a = 0; a < 3; a++)
+        len[a] = out_shape[a] > 0 ? (out_shape[a] - 1) * stride[a] + ks[a] : 0;
+    int32_t *tab = (int32_t *)malloc(sizeof(int32_t) * 2 * (len[0] + len[1] + len[2] + 1));
+    if (!tab) return -1;
+    int32_t *rng[3] = {tab, tab + 2 * len[0], tab + 2 * (len[0] + len[1])};
+    for (int a = 0; a < 3; a++)
+        for (int64_t u = 0; u < len[a]; u++)
+            strided_range(u, pad[a], ks[a], stride[a], out_shape[a], rng[a] + 2 * u,
+                          rng[a] + 2 * u + 1);
     for (int64_t i = 0; i < n_in; i++) {
         const int32_t *c = in_coords + 4 * i;
-        int64_t o[3][32];
-        int no[3] = {0, 0, 0};
-        for (int a = 0; a < 3; a++)
-            for (int64_t off = 0; off < ks[a]; off++) {
-                const int64_t num = c[a + 1] + pad[a] - off;
-                if (num < 0 || num % stride[a]) continue;
-                const int64_t v = num / stride[a];
-                if (v < out_shape[a]) o[a][no[a]++] = v;
+        int32_t lo[3], hi[3];
+        for (int a = 0; a < 3; a++) {
+            const int64_t u = c[a + 1];
+            if (u >= 0 && u < len[a]) {
+                lo[a] = rng[a][2 * u];
+                hi[a] = rng[a][2 * u + 1];
+            } else {
+                strided_range(u, pad[a], ks[a], stride[a], out_shape[a], lo + a, hi + a);
             }
-        for (int p = 0; p < no[0]; p++)
-            for (int q = 0; q < no[1]; q++) {
-                uint64_t *w = mask + (((int64_t)c[0] * out_shape[0] + o[0][p]) * out_shape[1]
-                                      + o[1][q]) * words;
-                for (int t = 0; t < no[2]; t++) w[o[2][t] >> 6] |= 1ULL << (o[2][t] & 63);
+        }
+        if (lo[2] > hi[2]) continue;
+        const int64_t w0 = lo[2] >> 6, w1 = hi[2] >> 6;
+        const uint64_t top = ~0ULL >> (63 - (hi[2] & 63));
+        const uint64_t m0 = (~0ULL << (lo[2] & 63)) & (w0 == w1 ? top : ~0ULL);
+        const uint64_t m1 = w0 == w1 ? 0 : top;
+        for (int64_t x = lo[0]; x <= hi[0]; x++) {
+            uint64_t *row = mask + (((int64_t)c[0] * out_shape[0] + x) * out_shape[1] + lo[1])
+                * words + w0;
+            for (int64_t y = lo[1]; y <= hi[1]; y++, row += words) {
+                row[0] |= m0;
+                if (m1) row[1] |= m1;
             }
+        }
     }
+    free(tab);
     int64_t m = 0;
     const int64_t nw = batch * out_shape[0] * out_shape[1] * words;
     for (int64_t t = 0; t < nw; t++) m += __builtin_popcountll(mask[t]);
