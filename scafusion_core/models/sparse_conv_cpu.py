@@ -241,15 +241,15 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
     """
     ks = tuple(int(k) for k in kernel_size)
     in_shape = tuple(int(s) for s in spatial_shape)
-    c = coords.long()
-    n = c.shape[0]
-    lib = sparse_native.load() if native and not c.is_cuda else None
+    n = coords.shape[0]
+    lib = sparse_native.load() if native and not coords.is_cuda else None
+    # the C kernels read int32 coordinates: the encoder's own (no copy) where they are that
+    c32 = (coords if coords.dtype == torch.int32 and coords.is_contiguous()
+           else coords.int().contiguous()) if lib is not None else None
     if subm:
         stride, padding = (1, 1, 1), tuple(k // 2 for k in ks)
         out_shape = in_shape
-        out_c = c
         if lib is not None:
-            c32 = c.int().contiguous()
             return _native_rulebook(lib, c32, in_shape, c32, out_shape, ks, stride, padding)
     else:
         stride = tuple(int(s) for s in stride)
@@ -257,11 +257,14 @@ def build_table(coords: torch.Tensor, spatial_shape: Sequence[int],
         out_shape = tuple((in_shape[a] + 2 * padding[a] - ks[a]) // stride[a] + 1
                           for a in range(3))
         if lib is not None:
-            c32 = c.int().contiguous()
             out_c = _native_strided_sites(lib, c32, ks, stride, padding, out_shape)
             if out_c is not None:
                 return _native_rulebook(lib, c32, in_shape, out_c, out_shape, ks, stride,
                                         padding)
+    c = coords.long()
+    if subm:
+        out_c = c
+    else:
         offs = _offsets(ks, c.device)                                # (K, 3)
         # every (input, offset) that hits an output site: out * s = in + p - off
         num = c[:, None, 1:] + torch.tensor(padding, device=c.device) - offs[None]  # (N,K,3)
