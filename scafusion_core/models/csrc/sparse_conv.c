@@ -151,47 +151,53 @@ static int64_t batch_count(const int32_t *coords, int64_t n) {
 /* Sites sorted by (column, d2), the usual case (a strided layer's output sites are listed in
  * linear-key order): the column index is the sites in input order, so the counting sort and
  * the column sort are skipped and each chunk of sites writes its own entries and the starts
- * of the columns up to its own, in parallel. */
+ * of the columns up to its own, in parallel. A chunk that meets a site out of order stops and
+ * says so (unsorted: the serial build below redoes everything). */
 typedef struct {
     colidx_t *ci;
     const int32_t *coords;
     const int64_t *shape;
     int64_t n;
+    int unsorted;
 } sorted_ctx;
 
 static void colidx_sorted_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     (void)chunk;
-    const sorted_ctx *x = (const sorted_ctx *)p;
+    sorted_ctx *x = (sorted_ctx *)p;
     int32_t *restrict s = x->ci->s;
     int32_t *restrict z = x->ci->z;
     int32_t *restrict row = x->ci->row;
-    int64_t c = lo ? col_of(x->coords + 4 * (lo - 1), x->shape) + 1 : 0;
+    const int32_t *restrict coords = x->coords;
+    const int64_t *shape = x->shape;
+    int64_t c = 0, prev = -1;
+    int32_t zprev = 0;
+    if (lo) {
+        prev = col_of(coords + 4 * (lo - 1), shape);
+        zprev = coords[4 * (lo - 1) + 3];
+        c = prev + 1;
+    }
     for (int64_t i = lo; i < hi; i++) {
-        const int32_t *ct = x->coords + 4 * i;
-        const int64_t col = col_of(ct, x->shape);
+        const int32_t *ct = coords + 4 * i;
+        const int64_t col = col_of(ct, shape);
+        if (col < prev || (col == prev && ct[3] < zprev)) {
+            __atomic_store_n(&x->unsorted, 1, __ATOMIC_RELAXED);
+            return;
+        }
         for (; c <= col; c++) s[c] = (int32_t)i;      /* the columns starting at site i */
         z[i] = ct[3];
         row[i] = (int32_t)i;
+        prev = col;
+        zprev = ct[3];
     }
     if (hi == x->n)
         for (; c < x->ci->ncol + 2; c++) s[c] = (int32_t)x->n;
-}
-
-static int sites_sorted(const int32_t *coords, int64_t n, const int64_t *shape) {
-    for (int64_t i = 1; i < n; i++) {
-        const int64_t a = col_of(coords + 4 * (i - 1), shape), b = col_of(coords + 4 * i, shape);
-        if (a > b || (a == b && coords[4 * (i - 1) + 3] > coords[4 * i + 3])) return 0;
-    }
-    return 1;
 }
 
 /* Returns 0, or -1 when out of memory (nothing left allocated). */
 static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t batch,
                         const int64_t *shape, int threads) {
     ci->ncol = batch * shape[0] * shape[1];
-    const int sorted = sites_sorted(coords, n, shape);
-    ci->s = sorted ? (int32_t *)malloc(sizeof(int32_t) * ((size_t)ci->ncol + 2))
-                   : (int32_t *)calloc((size_t)ci->ncol + 2, sizeof(int32_t));
+    ci->s = (int32_t *)malloc(sizeof(int32_t) * ((size_t)ci->ncol + 2));
     ci->z = (int32_t *)malloc(sizeof(int32_t) * (n > 0 ? n : 1));
     ci->row = (int32_t *)malloc(sizeof(int32_t) * (n > 0 ? n : 1));
     if (!ci->s || !ci->z || !ci->row) {
@@ -200,12 +206,12 @@ static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t 
         free(ci->row);
         return -1;
     }
-    if (sorted) {
-        sorted_ctx sc = {ci, coords, shape, n};
-        parallel_for(threads, n, 1 << 13, colidx_sorted_rows, &sc);
-        return 0;
-    }
+    /* a first site out of order is usually near the start: the unsorted case costs little */
+    sorted_ctx sc = {ci, coords, shape, n, 0};
+    parallel_for(threads, n, 1 << 13, colidx_sorted_rows, &sc);
+    if (!sc.unsorted) return 0;
     int32_t *s = ci->s;
+    memset(s, 0, sizeof(int32_t) * ((size_t)ci->ncol + 2));
     for (int64_t i = 0; i < n; i++) s[col_of(coords + 4 * i, shape) + 2]++;
     for (int64_t c = 0; c < ci->ncol; c++) s[c + 2] += s[c + 1];
     for (int64_t i = 0; i < n; i++) {          /* s[c + 1]: cursor from start(c) to end(c) */
@@ -213,8 +219,8 @@ static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t 
         ci->z[e] = coords[4 * i + 3];
         ci->row[e] = (int32_t)i;
     }
-    sort_ctx sc = {ci};
-    parallel_for(threads, ci->ncol, 1 << 16, sort_columns, &sc);
+    sort_ctx st = {ci};
+    parallel_for(threads, ci->ncol, 1 << 16, sort_columns, &st);
     return 0;
 }
 
