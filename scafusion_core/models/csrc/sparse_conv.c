@@ -674,10 +674,22 @@ static void kmajor_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
     const int32_t *restrict pairs = r->pairs;
     int32_t *restrict kpairs = r->kpairs;
     int64_t *restrict kp = r->kptr + (int64_t)c * (K + 1);
-    for (int64_t k = 0; k <= K; k++) kp[k] = 0;
-    for (int64_t e = row_ptr[lo]; e < row_ptr[hi]; e++) kp[pairs[2 * e] + 1]++;
-    kp[0] = row_ptr[lo];
-    for (int64_t k = 0; k < K; k++) kp[k + 1] += kp[k];
+    /* the count in four interleaved histograms: every row has the centre offset, so one
+     * histogram's counter for it is incremented every few pairs, a chain of stores and
+     * reloads */
+    const int64_t e0 = row_ptr[lo], e1 = row_ptr[hi];
+    int32_t h[4][K > 0 ? K : 1];
+    memset(h, 0, sizeof(h));
+    int64_t e4 = e0;
+    for (; e4 + 4 <= e1; e4 += 4) {
+        h[0][pairs[2 * e4]]++;
+        h[1][pairs[2 * e4 + 2]]++;
+        h[2][pairs[2 * e4 + 4]]++;
+        h[3][pairs[2 * e4 + 6]]++;
+    }
+    for (; e4 < e1; e4++) h[0][pairs[2 * e4]]++;
+    kp[0] = e0;
+    for (int64_t k = 0; k < K; k++) kp[k + 1] = kp[k] + h[0][k] + h[1][k] + h[2][k] + h[3][k];
     int64_t cur[K > 0 ? K : 1];
     for (int64_t k = 0; k < K; k++) cur[k] = kp[k];
     int64_t e = row_ptr[lo];
