@@ -342,7 +342,8 @@ int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_
     colidx_t ci;
     if (colidx_build(&ci, in_coords, n_in, batch, in_shape, threads)) return -1;
     if (threads < 1) threads = 1;
-    int64_t nchunks = m / 1024;
+    /* one thread: one chunk, whose pairs need no moving together (the same pairs) */
+    int64_t nchunks = threads == 1 ? 1 : m / 1024;
     if (nchunks > 8 * (int64_t)threads) nchunks = 8 * (int64_t)threads;
     if (nchunks < 1) nchunks = 1;
     int64_t *chunk_len = (int64_t *)malloc(sizeof(int64_t) * nchunks);
