@@ -318,7 +318,7 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
 }
 
 /* row_ptr[i + 1] of a chunk's rows, counted from the chunk's start by rule_rows, plus the
- * chunk's first pair (chunk_len[chunk] by then). */
+ * chunk's first pair (chunk_len[chunk] by then; 0 for the first chunk). */
 static void rule_offsets(void *p, int64_t lo, int64_t hi, int chunk) {
     const rule_ctx *r = (const rule_ctx *)p;
     const int64_t first = r->chunk_len[chunk];
@@ -363,7 +363,9 @@ int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_
         chunk_len[c] = total;            /* now the chunk's first pair */
         total += len;
     }
-    parallel_chunks(threads, m, (int)nchunks, rule_offsets, &r);
+    /* a few microseconds: on the calling thread, not worth a parallel region */
+    for (int64_t c = 1; c < nchunks; c++)
+        rule_offsets(&r, m * c / nchunks, m * (c + 1) / nchunks, (int)c);
     free(chunk_len);
     colidx_free(&ci);
     return total;
