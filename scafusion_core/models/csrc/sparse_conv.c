@@ -698,10 +698,12 @@ static void kmajor_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
     int64_t e = row_ptr[lo];
     for (int64_t i = lo; i < hi; i++) {
         const int64_t end = row_ptr[i + 1];
-        for (; e < end; e++) {
-            const int64_t t = cur[pairs[2 * e]]++;
-            kpairs[2 * t] = (int32_t)i;
-            kpairs[2 * t + 1] = pairs[2 * e + 1];
+        for (; e < end; e++) {      /* a pair in one load and one store (memcpy) */
+            int32_t pr[2];
+            memcpy(pr, pairs + 2 * e, sizeof(pr));
+            const int64_t t = cur[pr[0]]++;
+            pr[0] = (int32_t)i;
+            memcpy(kpairs + 2 * t, pr, sizeof(pr));
         }
     }
 }
