@@ -247,10 +247,11 @@ typedef struct {
 
 /* Columns of at most RULE_SHORT sites in all (the k1 neighbouring columns of one x offset
  * together) are scanned without branching on the data: every site is written and only those
- * inside the kernel are counted, so the sites of all k1 columns are one loop with no
- * mispredicted exits per column (the lite model's columns hold 1-4 sites; the per-column loop
- * mispredicted about twice per column). Longer ones (tall, dense columns) take the per-column
- * loop, which stops at the kernel's top. Both list the same pairs in the same order. */
+ * inside the kernel are counted, so the sites of all k1 columns are one loop, with no exit
+ * and no d < 0 / d >= k2 branch per column to mispredict (the lite model's columns hold 1.2-3.3
+ * sites on average, 7 at most; its row passes took 20-50 % less time). Longer ones
+ * (tall, dense columns) take the per-column loop, which stops at the kernel's top. Both list
+ * the same pairs in the same order. */
 enum { RULE_SHORT = 24 };
 
 static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
