@@ -54,6 +54,45 @@ def test_native_table_equals_vectorised_table(subm, ks, stride, pad):
     assert torch.equal(pairs[:, 1].long(), fast.table[valid])
 
 
+def _tall_columns(shape, seed, n_cols=40):
+    """Sites filling whole columns (more than rule_rows' short-column scan takes), in order."""
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.stack([torch.randint(0, 2, (n_cols,), generator=g)]
+                     + [torch.randint(0, s, (n_cols,), generator=g) for s in shape[:2]], 1)
+    c = torch.cat([xy.repeat_interleave(shape[2], 0),
+                   torch.arange(shape[2]).repeat(n_cols)[:, None]], 1)
+    return torch.unique(c[torch.rand(len(c), generator=g) < 0.9], dim=0).int()
+
+
+@pytest.mark.parametrize('layout', ['sorted', 'shuffled', 'tall', 'tall-shuffled',
+                                    'tall-z-descending'])
+@pytest.mark.parametrize('subm,ks,stride,pad', CASES + [
+    (False, (1, 1, 1), (3, 3, 3), (0, 0, 0)),    # sites past the strided mask's range table
+    (False, (2, 2, 2), (3, 2, 3), (0, 0, 0))])
+def test_native_rulebook_paths_equal_the_vectorised_table(layout, subm, ks, stride, pad):
+    """Sites in linear-key order (the column index's sorted path), shuffled or by column with
+    d2 descending (its counting sort), columns short (rule_rows' branch-free scan) or tall (its
+    per-column loop), one and two threads: the vectorised table's rulebook every time."""
+    shape = (24, 20, 11) if layout in ('sorted', 'shuffled') else (9, 8, 40)
+    coords = _coords(1500, shape, 5) if shape[2] == 11 else _tall_columns(shape, 6)
+    if layout.endswith('shuffled'):
+        coords = coords[torch.randperm(len(coords), generator=torch.Generator().manual_seed(7))]
+    if layout.endswith('z-descending'):
+        c = coords.long()
+        coords = coords[torch.argsort(((c[:, 0] * shape[0] + c[:, 1]) * shape[1] + c[:, 2])
+                                      * shape[2] - c[:, 3])]
+    slow = build_table(coords, shape, ks, stride, pad, subm, native=False)
+    threads = torch.get_num_threads()
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            fast = build_table(coords, shape, ks, stride, pad, subm)
+            assert torch.equal(fast.out_coords, slow.out_coords)
+            assert torch.equal(fast.table, slow.table)
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize('subm,ks,stride,pad', CASES)
 @pytest.mark.parametrize('c_in,c_out', WIDTHS)
 def test_native_conv_matches_reference_forward_and_backward(subm, ks, stride, pad, c_in, c_out):
