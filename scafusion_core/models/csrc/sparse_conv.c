@@ -148,11 +148,56 @@ static int64_t batch_count(const int32_t *coords, int64_t n) {
     return b;
 }
 
+/* Sites sorted by (column, d2), the usual case (a strided layer's output sites are listed in
+ * linear-key order): the column index is the sites in input order, so the counting sort and
+ * the column sort are skipped and each chunk of sites writes its own entries and the starts
+ * of the columns up to its own, in parallel. A chunk that meets a site out of order stops and
+ * says so (unsorted: the serial build below redoes everything). */
+typedef struct {
+    colidx_t *ci;
+    const int32_t *coords;
+    const int64_t *shape;
+    int64_t n;
+    int unsorted;
+} sorted_ctx;
+
+static void colidx_sorted_rows(void *p, int64_t lo, int64_t hi, int chunk) {
+    (void)chunk;
+    sorted_ctx *x = (sorted_ctx *)p;
+    int32_t *restrict s = x->ci->s;
+    int32_t *restrict z = x->ci->z;
+    int32_t *restrict row = x->ci->row;
+    const int32_t *restrict coords = x->coords;
+    const int64_t *shape = x->shape;
+    int64_t c = 0, prev = -1;
+    int32_t zprev = 0;
+    if (lo) {
+        prev = col_of(coords + 4 * (lo - 1), shape);
+        zprev = coords[4 * (lo - 1) + 3];
+        c = prev + 1;
+    }
+    for (int64_t i = lo; i < hi; i++) {
+        const int32_t *ct = coords + 4 * i;
+        const int64_t col = col_of(ct, shape);
+        if (col < prev || (col == prev && ct[3] < zprev)) {
+            __atomic_store_n(&x->unsorted, 1, __ATOMIC_RELAXED);
+            return;
+        }
+        for (; c <= col; c++) s[c] = (int32_t)i;      /* the columns starting at site i */
+        z[i] = ct[3];
+        row[i] = (int32_t)i;
+        prev = col;
+        zprev = ct[3];
+    }
+    if (hi == x->n)
+        for (; c < x->ci->ncol + 2; c++) s[c] = (int32_t)x->n;
+}
+
 /* Returns 0, or -1 when out of memory (nothing left allocated). */
 static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t batch,
                         const int64_t *shape, int threads) {
     ci->ncol = batch * shape[0] * shape[1];
-    ci->s = (int32_t *)calloc((size_t)ci->ncol + 2, sizeof(int32_t));
+    ci->s = (int32_t *)malloc(sizeof(int32_t) * ((size_t)ci->ncol + 2));
     ci->z = (int32_t *)malloc(sizeof(int32_t) * (n > 0 ? n : 1));
     ci->row = (int32_t *)malloc(sizeof(int32_t) * (n > 0 ? n : 1));
     if (!ci->s || !ci->z || !ci->row) {
@@ -161,7 +206,12 @@ static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t 
         free(ci->row);
         return -1;
     }
+    /* a first site out of order is usually near the start: the unsorted case costs little */
+    sorted_ctx sc = {ci, coords, shape, n, 0};
+    parallel_for(threads, n, 1 << 13, colidx_sorted_rows, &sc);
+    if (!sc.unsorted) return 0;
     int32_t *s = ci->s;
+    memset(s, 0, sizeof(int32_t) * ((size_t)ci->ncol + 2));
     for (int64_t i = 0; i < n; i++) s[col_of(coords + 4 * i, shape) + 2]++;
     for (int64_t c = 0; c < ci->ncol; c++) s[c + 2] += s[c + 1];
     for (int64_t i = 0; i < n; i++) {          /* s[c + 1]: cursor from start(c) to end(c) */
@@ -169,8 +219,8 @@ static int colidx_build(colidx_t *ci, const int32_t *coords, int64_t n, int64_t 
         ci->z[e] = coords[4 * i + 3];
         ci->row[e] = (int32_t)i;
     }
-    sort_ctx sc = {ci};
-    parallel_for(threads, ci->ncol, 1 << 16, sort_columns, &sc);
+    sort_ctx st = {ci};
+    parallel_for(threads, ci->ncol, 1 << 16, sort_columns, &st);
     return 0;
 }
 
@@ -190,10 +240,19 @@ typedef struct {
     const int32_t *out_coords;
     const int64_t *in_shape, *ks, *stride, *pad;
     int64_t K, nchunks, m;
-    int64_t *row_ptr;
+    int64_t *row_ptr;        /* row_ptr[i + 1]: first counted from the chunk's start */
     int32_t *pairs;
-    int64_t *chunk_len;
+    int64_t *chunk_len;      /* pairs per chunk, then each chunk's first pair */
 } rule_ctx;
+
+/* Columns of at most RULE_SHORT sites in all (the k1 neighbouring columns of one x offset
+ * together) are scanned without branching on the data: every site is written and only those
+ * inside the kernel are counted, so the sites of all k1 columns are one loop, with no exit
+ * and no d < 0 / d >= k2 branch per column to mispredict (the lite model's columns hold 1.2-3.3
+ * sites on average, 7 at most; its row passes took 20-50 % less time). Longer ones
+ * (tall, dense columns) take the per-column loop, which stops at the kernel's top. Both list
+ * the same pairs in the same order. */
+enum { RULE_SHORT = 24 };
 
 static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     const rule_ctx *r = (const rule_ctx *)p;
@@ -208,6 +267,9 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
     const int64_t st0 = r->stride[0], st1 = r->stride[1], st2 = r->stride[2];
     const int64_t p0 = r->pad[0], p1 = r->pad[1], p2 = r->pad[2];
     int32_t *restrict out = r->pairs + 2 * lo * r->K;
+    /* a site outside the kernel is written at e and not counted: only where e is inside the
+     * chunk's room (always, but for a last row that already has all K pairs) */
+    const int64_t cap = (hi - lo) * r->K;
     int64_t e = 0;
     for (int64_t i = lo; i < hi; i++) {
         const int32_t *oc = oc_all + 4 * i;
@@ -215,18 +277,33 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
         const int64_t y0 = (int64_t)oc[2] * st1 - p1;
         const int32_t z0 = (int32_t)((int64_t)oc[3] * st2 - p2);
         const int64_t cb = (int64_t)oc[0] * s0;
-        const int64_t e0 = e;
+        /* the kernel's y offsets inside the grid: columns y0 + [b_lo, b_hi) */
+        const int64_t b_lo = y0 < 0 ? -y0 : 0;
+        const int64_t b_hi = s1 - y0 < k1 ? s1 - y0 : k1;
         for (int64_t a = 0; a < k0; a++) {
             const int64_t x = x0 + a;
-            if (x < 0 || x >= s0) continue;
-            const int64_t cx = (cb + x) * s1;
-            for (int64_t bb = 0; bb < k1; bb++) {
-                const int64_t y = y0 + bb;
-                if (y < 0 || y >= s1) continue;
-                const int64_t c = cx + y;
-                const int32_t end = cs[c + 1];
-                const int32_t kb = (int32_t)((a * k1 + bb) * k2);
-                for (int32_t t = cs[c]; t < end; t++) {
+            if (x < 0 || x >= s0 || b_lo >= b_hi) continue;
+            const int32_t *col = cs + (cb + x) * s1 + y0 + b_lo;   /* col[0..b_hi - b_lo] */
+            const int32_t t0 = col[0], t1 = col[b_hi - b_lo];
+            int32_t kb = (int32_t)((a * k1 + b_lo) * k2);
+            if (t1 - t0 <= RULE_SHORT && b_hi - b_lo <= 3) {
+                /* column of site t: b_lo + (t >= col[1]) + (t >= col[2]) */
+                const int32_t c1 = b_hi - b_lo > 1 ? col[1] : t1;
+                const int32_t c2 = b_hi - b_lo > 2 ? col[2] : t1;
+                for (int32_t t = t0; t < t1; t++) {
+                    const int32_t d = cz[t] - z0;
+                    const int32_t k = kb + (int32_t)k2 * ((t >= c1) + (t >= c2)) + d;
+                    if (e < cap) {
+                        out[2 * e] = k;
+                        out[2 * e + 1] = crow[t];
+                    }
+                    e += (uint32_t)d < (uint32_t)k2;
+                }
+                continue;
+            }
+            for (int64_t bb = b_lo; bb < b_hi; bb++, kb += (int32_t)k2) {
+                const int32_t end = col[bb - b_lo + 1];
+                for (int32_t t = col[bb - b_lo]; t < end; t++) {
                     const int32_t d = cz[t] - z0;
                     if (d < 0) continue;
                     if (d >= k2) break;
@@ -236,9 +313,18 @@ static void rule_rows(void *p, int64_t lo, int64_t hi, int chunk) {
                 }
             }
         }
-        row_ptr[i + 1] = e - e0;
+        row_ptr[i + 1] = e;
     }
     r->chunk_len[chunk] = e;
+}
+
+/* row_ptr[i + 1] of a chunk's rows, counted from the chunk's start by rule_rows, plus the
+ * chunk's first pair (chunk_len[chunk] by then; 0 for the first chunk). */
+static void rule_offsets(void *p, int64_t lo, int64_t hi, int chunk) {
+    const rule_ctx *r = (const rule_ctx *)p;
+    const int64_t first = r->chunk_len[chunk];
+    int64_t *restrict row_ptr = r->row_ptr;
+    for (int64_t i = lo; i < hi; i++) row_ptr[i + 1] += first;
 }
 
 /* Compacted rulebook: row_ptr (M + 1) int64 and pairs (room for M * K pairs) (k, j) int32 of
@@ -257,7 +343,8 @@ int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_
     colidx_t ci;
     if (colidx_build(&ci, in_coords, n_in, batch, in_shape, threads)) return -1;
     if (threads < 1) threads = 1;
-    int64_t nchunks = m / 1024;
+    /* one thread: one chunk, whose pairs need no moving together (the same pairs) */
+    int64_t nchunks = threads == 1 ? 1 : m / 1024;
     if (nchunks > 8 * (int64_t)threads) nchunks = 8 * (int64_t)threads;
     if (nchunks < 1) nchunks = 1;
     int64_t *chunk_len = (int64_t *)malloc(sizeof(int64_t) * nchunks);
@@ -273,41 +360,83 @@ int64_t scaf_rulebook(const int32_t *in_coords, int64_t n_in, const int64_t *in_
         const int64_t lo = m * c / nchunks;
         if (total != lo * K)
             memmove(pairs + 2 * total, pairs + 2 * lo * K, sizeof(int32_t) * 2 * chunk_len[c]);
-        total += chunk_len[c];
+        const int64_t len = chunk_len[c];
+        chunk_len[c] = total;            /* now the chunk's first pair */
+        total += len;
     }
-    for (int64_t i = 0; i < m; i++) row_ptr[i + 1] += row_ptr[i];
+    /* a few microseconds: on the calling thread, not worth a parallel region */
+    for (int64_t c = 1; c < nchunks; c++)
+        rule_offsets(&r, m * c / nchunks, m * (c + 1) / nchunks, (int)c);
     free(chunk_len);
     colidx_free(&ci);
     return total;
+}
+
+/* The outputs of a strided axis an input coordinate u reaches, o = (u + pad - off) / stride
+ * exactly for off in [0, ks), 0 <= o < out: the consecutive range [*lo, *hi] (empty: lo > hi). */
+static inline void strided_range(int64_t u, int64_t pad, int64_t ks, int64_t stride,
+                                 int64_t out, int32_t *lo, int32_t *hi) {
+    const int64_t top = u + pad, bottom = top - ks + 1 > 0 ? top - ks + 1 : 0;
+    int64_t l = (bottom + stride - 1) / stride, h = top < 0 ? -1 : top / stride;
+    if (h > out - 1) h = out - 1;
+    if (l > h) {
+        l = 1;
+        h = 0;
+    }
+    *lo = (int32_t)l;
+    *hi = (int32_t)h;
 }
 
 /* Output sites of a regular (strided) convolution: every output reached by some input,
  * o = (in + pad - off) / stride exactly, inside out_shape. Marks them in a bitmask of
  * words uint64 per output column (mask, zeroed by the caller, (B * O0 * O1 * words)); then
  * scaf_mask_sites lists them. Returns the number of output sites, or -2 for a kernel wider
- * than 32 along an axis. */
+ * than 32 along an axis (-1: out of memory). */
 int64_t scaf_strided_mask(const int32_t *in_coords, int64_t n_in, const int64_t *out_shape,
                           const int64_t *ks, const int64_t *stride, const int64_t *pad,
                           uint64_t *mask, int64_t words, int64_t batch) {
     if (ks[0] > 32 || ks[1] > 32 || ks[2] > 32) return -2;
+    /* per axis, the output range of every input coordinate u in [0, len[a]) (those that reach
+     * any output, for pad >= 0), looked up instead of divided per input; the outputs of one
+     * axis are consecutive, so an input's z outputs are one run of bits in at most two words
+     * (ks <= 32). Others are computed directly. */
+    int64_t len[3];
+    for (int a = 0; a < 3; a++)
+        len[a] = out_shape[a] > 0 ? (out_shape[a] - 1) * stride[a] + ks[a] : 0;
+    int32_t *tab = (int32_t *)malloc(sizeof(int32_t) * 2 * (len[0] + len[1] + len[2] + 1));
+    if (!tab) return -1;
+    int32_t *rng[3] = {tab, tab + 2 * len[0], tab + 2 * (len[0] + len[1])};
+    for (int a = 0; a < 3; a++)
+        for (int64_t u = 0; u < len[a]; u++)
+            strided_range(u, pad[a], ks[a], stride[a], out_shape[a], rng[a] + 2 * u,
+                          rng[a] + 2 * u + 1);
     for (int64_t i = 0; i < n_in; i++) {
         const int32_t *c = in_coords + 4 * i;
-        int64_t o[3][32];
-        int no[3] = {0, 0, 0};
-        for (int a = 0; a < 3; a++)
-            for (int64_t off = 0; off < ks[a]; off++) {
-                const int64_t num = c[a + 1] + pad[a] - off;
-                if (num < 0 || num % stride[a]) continue;
-                const int64_t v = num / stride[a];
-                if (v < out_shape[a]) o[a][no[a]++] = v;
+        int32_t lo[3], hi[3];
+        for (int a = 0; a < 3; a++) {
+            const int64_t u = c[a + 1];
+            if (u >= 0 && u < len[a]) {
+                lo[a] = rng[a][2 * u];
+                hi[a] = rng[a][2 * u + 1];
+            } else {
+                strided_range(u, pad[a], ks[a], stride[a], out_shape[a], lo + a, hi + a);
             }
-        for (int p = 0; p < no[0]; p++)
-            for (int q = 0; q < no[1]; q++) {
-                uint64_t *w = mask + (((int64_t)c[0] * out_shape[0] + o[0][p]) * out_shape[1]
-                                      + o[1][q]) * words;
-                for (int t = 0; t < no[2]; t++) w[o[2][t] >> 6] |= 1ULL << (o[2][t] & 63);
+        }
+        if (lo[2] > hi[2]) continue;
+        const int64_t w0 = lo[2] >> 6, w1 = hi[2] >> 6;
+        const uint64_t top = ~0ULL >> (63 - (hi[2] & 63));
+        const uint64_t m0 = (~0ULL << (lo[2] & 63)) & (w0 == w1 ? top : ~0ULL);
+        const uint64_t m1 = w0 == w1 ? 0 : top;
+        for (int64_t x = lo[0]; x <= hi[0]; x++) {
+            uint64_t *row = mask + (((int64_t)c[0] * out_shape[0] + x) * out_shape[1] + lo[1])
+                * words + w0;
+            for (int64_t y = lo[1]; y <= hi[1]; y++, row += words) {
+                row[0] |= m0;
+                if (m1) row[1] |= m1;
             }
+        }
     }
+    free(tab);
     int64_t m = 0;
     const int64_t nw = batch * out_shape[0] * out_shape[1] * words;
     for (int64_t t = 0; t < nw; t++) m += __builtin_popcountll(mask[t]);
@@ -549,19 +678,33 @@ static void kmajor_chunk(void *p, int64_t lo_unused, int64_t hi_unused, int c) {
     const int32_t *restrict pairs = r->pairs;
     int32_t *restrict kpairs = r->kpairs;
     int64_t *restrict kp = r->kptr + (int64_t)c * (K + 1);
-    for (int64_t k = 0; k <= K; k++) kp[k] = 0;
-    for (int64_t e = row_ptr[lo]; e < row_ptr[hi]; e++) kp[pairs[2 * e] + 1]++;
-    kp[0] = row_ptr[lo];
-    for (int64_t k = 0; k < K; k++) kp[k + 1] += kp[k];
+    /* the count in four interleaved histograms: every row has the centre offset, so one
+     * histogram's counter for it is incremented every few pairs, a chain of stores and
+     * reloads */
+    const int64_t e0 = row_ptr[lo], e1 = row_ptr[hi];
+    int32_t h[4][K > 0 ? K : 1];
+    memset(h, 0, sizeof(h));
+    int64_t e4 = e0;
+    for (; e4 + 4 <= e1; e4 += 4) {
+        h[0][pairs[2 * e4]]++;
+        h[1][pairs[2 * e4 + 2]]++;
+        h[2][pairs[2 * e4 + 4]]++;
+        h[3][pairs[2 * e4 + 6]]++;
+    }
+    for (; e4 < e1; e4++) h[0][pairs[2 * e4]]++;
+    kp[0] = e0;
+    for (int64_t k = 0; k < K; k++) kp[k + 1] = kp[k] + h[0][k] + h[1][k] + h[2][k] + h[3][k];
     int64_t cur[K > 0 ? K : 1];
     for (int64_t k = 0; k < K; k++) cur[k] = kp[k];
     int64_t e = row_ptr[lo];
     for (int64_t i = lo; i < hi; i++) {
         const int64_t end = row_ptr[i + 1];
-        for (; e < end; e++) {
-            const int64_t t = cur[pairs[2 * e]]++;
-            kpairs[2 * t] = (int32_t)i;
-            kpairs[2 * t + 1] = pairs[2 * e + 1];
+        for (; e < end; e++) {      /* a pair in one load and one store (memcpy) */
+            int32_t pr[2];
+            memcpy(pr, pairs + 2 * e, sizeof(pr));
+            const int64_t t = cur[pr[0]]++;
+            pr[0] = (int32_t)i;
+            memcpy(kpairs + 2 * t, pr, sizeof(pr));
         }
     }
 }
