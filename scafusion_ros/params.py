@@ -163,7 +163,7 @@ PARAMS: List[ParamDef] = [
              'memory and diagnostics name it', True, range=(0.1, 100.0)),
     ParamDef('tracks.gate', 1.0, 'metres; a detection joins the nearest track of its class '
              'within this distance (odom frame, rocks do not move)', True, range=(0.01, 100.0)),
-    ParamDef('tracks.duplicate_gate', 1.0, 'metres; a detection left over after the '
+    ParamDef('tracks.duplicate_gate', 0.7, 'metres; a detection left over after the '
              'association that lies this near a track its class matched (or started) in the '
              'same frame is a duplicate of that rock and takes its track', True,
              range=(0.01, 100.0)),

@@ -7,10 +7,12 @@ latest detection within a wider gate. Each track has a number (``uint32``, never
 process: the detection table's ``track_id`` and the marker id) and a string id (the same
 number in decimal: ``vision_msgs/Detection3D.id``).
 
-Duplicates: a detection left over after the association within the gate of a track its class
+Association: greedy by distance within ``gate``, one detection per track. Duplicates: a
+detection left over after the association within ``duplicate_gate`` of a track its class
 matched in the same frame takes that track (the decoder keeps neighbouring peaks: one rock
 comes as several boxes); the others start tracks, the most confident first, and their own
-duplicates join them. One rock is one track, and duplicates do not fill the cap.
+duplicates join them. One rock is one track, duplicates do not fill the cap, and a
+neighbouring rock farther than ``duplicate_gate`` keeps a track of its own.
 
 Confidence: a new track starts at its detection's score; each further detection raises it
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
@@ -40,7 +42,7 @@ class TrackerConfig:
     """Association and confidence rules (see the module docstring); distances in metres."""
 
     gate: float = 1.0
-    duplicate_gate: float = 1.0
+    duplicate_gate: float = 0.7
     moving_gate: float = 3.0
     moving_classes: Tuple[str, ...] = ('platform',)
     lethal_confidence: float = 0.3

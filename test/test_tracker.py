@@ -127,7 +127,7 @@ def test_duplicate_detections_of_one_rock_share_its_track():
     take one track (no new track per duplicate), so the cap is not filled by duplicates: a
     rock near the rover seen at a low score keeps its track among 100 duplicated far ones."""
     tr = HazardTracker(TrackerConfig(max_tracks=120))
-    a = tr.update([box(5, 0), box(5.3, 0.2), box(4.8, -0.3)], [0.4, 0.6, 0.35], ['meteor'] * 3)
+    a = tr.update([box(5, 0), box(5.3, 0.2), box(4.9, -0.2)], [0.4, 0.6, 0.35], ['meteor'] * 3)
     assert len(tr) == 1 and set(a.ids) == {a.ids[0]} and a.ids[0] != ''
     assert tr.tracks().boxes[0, 0] == pytest.approx(5.3)    # the most confident starts it
     a = tr.update([box(5.1, 0), box(5.4, 0.1)], [0.5, 0.5], ['meteor'] * 2)
@@ -150,7 +150,7 @@ def test_a_neighbouring_rock_is_no_duplicate_below_the_duplicate_gate():
     gets its own track; with the gate of 1 m the second box would be taken for a duplicate of
     the first and the second rock would never get a track of its own."""
     rocks = [box(6.0, 0.0, 0.3), box(6.0, 0.8, 0.3)]
-    tight = HazardTracker(TrackerConfig(gate=0.5, duplicate_gate=0.5))
+    tight = HazardTracker(TrackerConfig(gate=1.0, duplicate_gate=0.5))
     wide = HazardTracker(TrackerConfig(gate=1.0, duplicate_gate=1.0))
     for _ in range(3):
         a = tight.update(rocks, [0.6, 0.5], ['meteor'] * 2)
@@ -159,7 +159,7 @@ def test_a_neighbouring_rock_is_no_duplicate_below_the_duplicate_gate():
     assert len(wide) == 1 and b.ids[0] == b.ids[1]
     assert sorted(tight.tracks().boxes[:, 1]) == pytest.approx([0.0, 0.8])
     # a duplicate within the gate still joins: one rock, two boxes 0.3 m apart
-    c = tight.update([box(6.0, 0.0, 0.3), box(6.3, 0.0, 0.3)], [0.6, 0.4], ['meteor'] * 2)
+    c = tight.update([box(6.0, 0.0, 0.3), box(6.0, -0.3, 0.3)], [0.6, 0.4], ['meteor'] * 2)
     assert len(tight) == 2 and c.ids[0] == c.ids[1]
     with pytest.raises(ValueError):
         TrackerConfig(duplicate_gate=0.0)
