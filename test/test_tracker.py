@@ -145,12 +145,13 @@ def test_duplicate_detections_of_one_rock_share_its_track():
     assert len(tr) <= 120
 
 
-def test_a_neighbouring_rock_is_no_duplicate_below_the_duplicate_gate():
-    """Two rocks 0.8 m apart, both detected in one frame: with ``duplicate_gate`` 0.5 each
-    gets its own track; with the gate of 1 m the second box would be taken for a duplicate of
-    the first and the second rock would never get a track of its own."""
+def test_a_neighbouring_rock_beyond_the_duplicate_gate_keeps_its_own_track():
+    """Two rocks 0.8 m apart, both detected in one frame: with the default ``duplicate_gate``
+    (0.7 m) each gets its own track; with a duplicate gate of 1 m (the association gate) the
+    second box would be taken for a duplicate of the first and the second rock would never
+    get a track of its own."""
     rocks = [box(6.0, 0.0, 0.3), box(6.0, 0.8, 0.3)]
-    tight = HazardTracker(TrackerConfig(gate=1.0, duplicate_gate=0.5))
+    tight = HazardTracker(TrackerConfig())
     wide = HazardTracker(TrackerConfig(gate=1.0, duplicate_gate=1.0))
     for _ in range(3):
         a = tight.update(rocks, [0.6, 0.5], ['meteor'] * 2)
