@@ -38,10 +38,17 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
 Usage (held-out scenes, the shipped model; CPU)::
 
     PYTHONPATH=$PWD python bench/hazard_map_planner.py BAG [BAG ...] [--checkpoint C]
-        [--max-frames N] [-p NAME:=VALUE]
+        [--max-frames N] [-p NAME:=VALUE] [--cache DIR]
+
+``--cache DIR`` records the model's detections of each bag once (``DIR/<bag>-<key>.npz``; the
+key hashes the checkpoint's bytes, the bag's path and every parameter that is not a map or
+tracker rule, ``hazard.*`` / ``tracks.*``) and replays them on later runs, so that a sweep of
+the map's rules runs the model once. The detections are the model's raw output, before the
+node's thresholds; the replay around them is unchanged.
 """
 import argparse
 from collections import deque
+import hashlib
 import json
 from pathlib import Path
 import tempfile
@@ -243,13 +250,99 @@ class PlannerProbe:
         self.free[1] += int(free.sum())
 
 
+class CachedDetections:
+    """A model stand-in that replays one bag's recorded detections (``--cache``).
+
+    ``model(batch) -> [Detections]`` like the frozen model: the first run calls ``model`` and
+    records each frame's output; :meth:`save` writes them to ``path`` (numpy arrays only,
+    loaded with ``allow_pickle=False``). A later run replays them in order and fails with a
+    message if the replay asks for more frames than were recorded. Attributes other than the
+    call come from ``model`` (its config).
+    """
+
+    def __init__(self, model, path: Path):
+        self.model, self.path, self.calls = model, Path(path), 0
+        self.recorded = []
+        self.stored = None
+        if self.path.exists():
+            with np.load(self.path, allow_pickle=False) as z:
+                self.stored = {k: z[k] for k in z.files}
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def __call__(self, batch):
+        i = self.calls
+        self.calls += 1
+        if self.stored is None:
+            out = self.model(batch)
+            self.recorded.append(out[0])
+            return out
+        z = self.stored
+        if i >= len(z['counts']):
+            raise ValueError(f'{self.path}: {len(z["counts"])} frames recorded, the replay asks '
+                             f'for frame {i + 1}; delete the file to record again')
+        a, b = int(z['offsets'][i]), int(z['offsets'][i + 1])
+        return [Detections(z['boxes'][a:b], z['scores'][a:b], z['labels'][a:b],
+                           tuple(str(n) for n in z['class_names']), str(z['frame_id'][i]),
+                           int(z['stamp_ns'][i]))]
+
+    def save(self) -> None:
+        """Write the recorded frames; after a replay, fail if it asked for more than them.
+
+        (The pipeline counts a failing frame and goes on, so the error is raised here.)
+        """
+        if self.stored is not None:
+            n = len(self.stored['counts'])
+            if self.calls > n:
+                raise ValueError(f'{self.path}: {n} frames recorded, the replay asked for '
+                                 f'{self.calls}; delete the file to record again')
+            return
+        if not self.recorded:
+            return
+        r = self.recorded
+        counts = np.array([len(d) for d in r], np.int64)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix('.tmp.npz')
+        np.savez(tmp, counts=counts, offsets=np.concatenate([[0], np.cumsum(counts)]),
+                 boxes=np.concatenate([d.boxes for d in r]).reshape(-1, 9),
+                 scores=np.concatenate([d.scores for d in r]),
+                 labels=np.concatenate([d.labels for d in r]),
+                 class_names=np.array(r[0].class_names),
+                 frame_id=np.array([d.frame_id for d in r]),
+                 stamp_ns=np.array([d.stamp_ns for d in r], np.int64))
+        tmp.replace(self.path)
+
+
+def cache_path(cache_dir: str, bag, checkpoint: str, params) -> Path:
+    """``DIR/<bag>-<key>.npz``: the key hashes the checkpoint, the bag and the model's params."""
+    from scafusion_ros.runtime import default_checkpoint
+    h = hashlib.sha256()
+    with open(checkpoint or default_checkpoint(), 'rb') as f:
+        for block in iter(lambda: f.read(1 << 20), b''):
+            h.update(block)
+    h.update(str(Path(bag).resolve()).encode())
+    for p in sorted(params):
+        if not p.split(':=')[0].startswith(('hazard.', 'tracks.')):
+            h.update(p.encode())
+    return Path(cache_dir) / f'{Path(bag).parent.name}_{Path(bag).name}-{h.hexdigest()[:16]}.npz'
+
+
 def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params=(),
-             near: float = 3.0, min_height: float = 0.15) -> dict:
+             near: float = 3.0, min_height: float = 0.15, cache: str = '') -> dict:
     """Replay ``bags`` and return the benchmark's numbers (see the module docstring)."""
     from scafusion_ros.replay import replay
+    from scafusion_ros.runtime import load_model
     probes, forward_ms, frames = [], 0.0, 0
+    # a checkpoint named as a node parameter is the one the replay loads
+    checkpoint = checkpoint or next((v.split(':=', 1)[1] for v in params
+                                     if v.split(':=')[0] == 'checkpoint'), '')
+    if cache and model is None:
+        model = load_model(checkpoint)
     for bag in bags:
         gt = json.loads((Path(bag) / 'ground_truth.json').read_text())
+        bag_model = CachedDetections(model, cache_path(cache, bag, checkpoint, params)) \
+            if cache else model
 
         def make(p, cfg, backend, clock, gt=gt):
             inner = hazard_consumers(dict(p, **{'hazard.memory': True}), cfg, backend, clock)
@@ -257,9 +350,11 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
                                        near, min_height, float(p['hazard.height'])))
             return probes[-1:]
         with tempfile.TemporaryDirectory() as tmp:
-            s = replay(bag, checkpoint, out=tmp, model=model, consumers=make,
+            s = replay(bag, checkpoint, out=tmp, model=bag_model, consumers=make,
                        max_frames=max_frames, progress=False, evaluate=False, plots=False,
                        write_bag=False, verbose=False, params=params)
+        if cache:
+            bag_model.save()
         forward_ms += s['forward_s'] * 1e3
         frames += s['frames']
     rocks = np.sum([p.rocks for p in probes], axis=0)
@@ -292,10 +387,12 @@ def main(argv=None) -> int:
     ap.add_argument('--min-height', type=float, default=0.15, help='hazard rock height (m)')
     ap.add_argument('-p', dest='param', action='append', default=[],
                     help='node parameter NAME:=VALUE')
+    ap.add_argument('--cache', default='', help='folder of recorded detections (see above); '
+                    'the forward timings are then those of the cache')
     args = ap.parse_args(argv)
     print(json.dumps(evaluate(args.bags, args.checkpoint, max_frames=args.max_frames,
                               params=args.param, near=args.near,
-                              min_height=args.min_height)))
+                              min_height=args.min_height, cache=args.cache)))
     return 0
 
 

@@ -68,3 +68,23 @@ def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     assert free.sum() > 1000 and not (free & ~seen).any()
     # and the oracle is not everything: directly under the rover nothing is observable
     assert not seen[np.hypot(X, Y) < 1.0].any()
+
+
+def test_the_detection_cache_replays_the_recorded_frames(tmp_path):
+    """``--cache``: the first run records the model's detections, the second replays them
+    without calling the model and gives the same map figures; a longer replay than was
+    recorded fails with a message."""
+    from bench.hazard_map_planner import evaluate
+
+    class NoModel(RockModel):
+        def __call__(self, batch):
+            raise AssertionError('the cache should have answered')
+
+    keys = ('frames', 'keyframes', 'near_rocks', 'near_rock_misses', 'free_cells',
+            'free_unobserved_share', 'false_lethal_m2_per_frame')
+    first = evaluate([sim_bag()], model=RockModel(), max_frames=6, cache=str(tmp_path))
+    assert len(list(tmp_path.glob('*.npz'))) == 1
+    again = evaluate([sim_bag()], model=NoModel(), max_frames=6, cache=str(tmp_path))
+    assert {k: again[k] for k in keys} == {k: first[k] for k in keys}
+    with pytest.raises(ValueError, match='frames recorded'):
+        evaluate([sim_bag()], model=NoModel(), max_frames=8, cache=str(tmp_path))
