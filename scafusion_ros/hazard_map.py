@@ -410,4 +410,5 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                               miss_decay=float(p['tracks.miss_decay']),
                               clear_misses=int(p['tracks.clear_misses']),
                               max_tracks=int(p['tracks.max'])),
-        clear_rays=int(p['hazard.clear_rays']), max_speed=float(p['hazard.max_speed']))
+        clear_rays=int(p['hazard.clear_rays']),
+        miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

@@ -158,6 +158,9 @@ PARAMS: List[ParamDef] = [
     ParamDef('hazard.clear_rays', 3, 'low LiDAR rays across the core of a hazard\'s footprint '
              'to the ground beyond it (and no obstacle return in it) that clear the hazard',
              True, range=(1, 1_000_000)),
+    ParamDef('hazard.miss_min_range', 4.0, 'metres; a camera looking at a track nearer to '
+             'the LiDAR than this is no miss (the LiDAR\'s blind zone; the detector\'s recall '
+             'is not measured there)', True, range=(0.0, 200.0)),
     ParamDef('hazard.max_speed', 2.0, 'm/s; an odometry step longer than max_speed * dt + '
              '0.5 m (or a turn beyond 1 rad/s * dt + 20 deg), or a stamp 0.5 s back, drops the '
              'memory and diagnostics name it', True, range=(0.1, 100.0)),
@@ -171,9 +174,9 @@ PARAMS: List[ParamDef] = [
              range=(0.01, 100.0)),
     ParamDef('tracks.moving_classes', ['platform'], 'classes that may move (their track '
              'follows the latest detection; [""] = none)', True),
-    ParamDef('tracks.clear_misses', 15, 'frames a camera looks at a track (4 m or more away) '
-             'without a detection before it is cleared (one 2 Hz image goes into about 3 of '
-             'the 10 Hz LiDAR frames: 15 = 5 images)', True, range=(1, 10000)),
+    ParamDef('tracks.clear_misses', 15, 'frames a camera looks at a track (hazard.miss_min_range '
+             'or more away) without a detection before it is cleared (one 2 Hz image goes into '
+             'about 3 of the 10 Hz LiDAR frames: 15 = 5 images)', True, range=(1, 10000)),
     ParamDef('tracks.miss_decay', 0.93, 'factor on a track\'s confidence per such frame '
              '(a detection raises it: c <- 1 - (1 - c)(1 - score))', True, range=(0.01, 1.0)),
     ParamDef('tracks.lethal_confidence', 0.3, 'tracks this confident are lethal in the map',

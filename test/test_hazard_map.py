@@ -104,6 +104,25 @@ def test_the_camera_clears_a_false_hazard_after_k_frames():
     assert cell(out, -12.0, 0.0) == LETHAL
 
 
+def test_a_rock_the_lidar_hits_is_no_camera_miss():
+    """The detector stops finding a real rock in the camera's view: its LiDAR returns (its
+    front face) occlude its footprint from the camera, so the camera-miss rule does not count
+    those frames and the rock stays; the same box on bare ground is cleared after
+    ``clear_misses`` camera frames."""
+    rock = (8.0, 0.0, 0.5, 0.5, 0.4)
+    cfg = HazardMapConfig(clear_rays=10 ** 6,     # the LiDAR never clears
+                          tracker=TrackerConfig(clear_misses=4, miss_decay=1.0))
+    T = pose(0.0, 0.0)
+    for world, kept in (([rock], True), ([], False)):
+        hm = HazardMap(cfg)
+        cloud = scan(T, world, n_azimuth=900)
+        hm.on_frame(0, T, cloud, dets_lidar(T, [rock]), [CAM])
+        for k in range(1, 6):
+            out = hm.on_frame(k * 100_000_000, T, cloud, dets_lidar(T, []), [CAM])
+        assert (len(out.tracks) == 1) == kept
+        assert (cell(out, 8.0, 0.0) == LETHAL) == kept
+
+
 def test_a_lidar_timeout_turns_the_memory_unknown():
     rock = (10.0, 2.0, 0.4, 0.4, 0.3)
     hm = HazardMap()
