@@ -19,6 +19,8 @@ Per preset (``presets.<name>``, each in a fresh process):
 ``shipped`` / ``shipped_frame_cost_gemm_gflop``: the shipped deploy file itself (not a randomly
 initialised preset), with every stage it runs in the node: its query count, its sweeps and its
 point refiner (``refiner_ms`` inside the same forwards, ``refiner_share`` over the detector).
+``--checkpoint FILE`` times another deploy file there instead (a candidate: its sweeps and
+input size), under the same keys.
 
 Every child process keeps freed memory for reuse as the node, replay, eval and training do
 (:func:`scafusion_core.allocator.retain_freed_memory`; ``retain_freed_memory`` in each child's
@@ -629,6 +631,8 @@ def main(argv=None):
     ap.add_argument('--quick', action='store_true', help='fewer repeats (smoke run)')
     ap.add_argument('--device', default='cpu', help='cpu or cuda')
     ap.add_argument('--presets', default='lunar-lite,lunar,nuscenes')
+    ap.add_argument('--checkpoint', default='', help='deploy file of the shipped entry '
+                    '(default: the shipped one)')
     ap.add_argument('--child', nargs=2, metavar=('KIND', 'ARG'), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -639,7 +643,7 @@ def main(argv=None):
             name, reps = arg.split(':')
             res = run_preset(name, int(reps), args.device)
         elif kind == 'shipped':
-            res = run_shipped(int(arg), args.device)
+            res = run_shipped(int(arg), args.device, args.checkpoint or None)
         elif kind == 'contended':
             res = run_contended(int(arg))
         elif kind == 'train':
@@ -666,7 +670,8 @@ def main(argv=None):
     dev_arg = ['--device', dev]
     for name in [p for p in args.presets.split(',') if p]:
         result['presets'][name] = _child(['--child', 'preset', f'{name}:{reps}'] + dev_arg)
-    result['shipped'] = _child(['--child', 'shipped', str(reps)] + dev_arg)
+    ck_arg = ['--checkpoint', os.path.abspath(args.checkpoint)] if args.checkpoint else []
+    result['shipped'] = _child(['--child', 'shipped', str(reps)] + dev_arg + ck_arg)
     result['shipped_frame_cost_gemm_gflop'] = result['shipped']['shipped_frame_cost_gemm_gflop']
     if dev == 'cpu':
         n = str(3 if quick else 5)
