@@ -176,7 +176,7 @@ class HazardMap:
         visible, contradicted = self._evidence(ts, geom, camera_seen, counts, T)
         got = self.tracker.update(boxes, detections.scores[ok],
                                   [n for n, k in zip(detections.names, ok) if k],
-                                  visible, contradicted)
+                                  visible, contradicted, (T[0, 3], T[1, 3]))
         m = len(detections)
         ids = np.array([''] * m, object)
         ids[ok] = got.ids
@@ -409,6 +409,7 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                               lethal_confidence=float(p['tracks.lethal_confidence']),
                               miss_decay=float(p['tracks.miss_decay']),
                               clear_misses=int(p['tracks.clear_misses']),
-                              max_tracks=int(p['tracks.max'])),
+                              max_tracks=int(p['tracks.max']),
+                              cap_order=str(p['tracks.cap_order'])),
         clear_rays=int(p['hazard.clear_rays']),
         miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

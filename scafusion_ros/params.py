@@ -181,8 +181,11 @@ PARAMS: List[ParamDef] = [
              '(a detection raises it: c <- 1 - (1 - c)(1 - score))', True, range=(0.01, 1.0)),
     ParamDef('tracks.lethal_confidence', 0.3, 'tracks this confident are lethal in the map',
              True, range=(0.0, 1.0)),
-    ParamDef('tracks.max', 256, 'cap on tracks (the least confident go first)', True,
+    ParamDef('tracks.max', 256, 'cap on tracks (which go first: tracks.cap_order)', True,
              range=(1, 100000)),
+    ParamDef('tracks.cap_order', 'confidence', 'confidence: the cap keeps the most confident '
+             'tracks; distance: the lethal tracks nearest the rover, then the others nearest '
+             'the rover', True, choices=('confidence', 'distance')),
     ParamDef('sync.mode', 'lidar_triggered',
              'lidar_triggered (closest camera within max_camera_lidar_delay, waiting at most '
              'camera_wait) or approximate (message_filters ApproximateTimeSynchronizer '

@@ -35,6 +35,9 @@ import numpy as np
 
 MAX_TRACK_NUMBER = (2 ** 31 - 1) // 3   # marker ids 3 * n + (0, 1, 2) are int32
 REMOVALS_KEPT = 4096
+# which tracks the cap keeps: the most confident, or the lethal ones and then the others,
+# each nearest the rover first (``update(..., rover_xy=)``)
+CAP_ORDERS = ('confidence', 'distance')
 
 
 @dataclass
@@ -50,6 +53,7 @@ class TrackerConfig:
     miss_decay: float = 0.93
     clear_misses: int = 15
     max_tracks: int = 256
+    cap_order: str = 'confidence'
     min_gain: float = 0.2
 
     def __post_init__(self):
@@ -58,6 +62,9 @@ class TrackerConfig:
                 self.clear_misses < 1 or not 0.0 < self.miss_decay <= 1.0:
             raise ValueError('TrackerConfig: gates > 0, max_tracks >= 1, clear_misses >= 1, '
                              'miss_decay in (0, 1]')
+        if self.cap_order not in CAP_ORDERS:
+            raise ValueError(f'TrackerConfig: cap_order must be one of {CAP_ORDERS}, got '
+                             f'{self.cap_order!r}')
         self.moving_classes = tuple(self.moving_classes)
 
 
@@ -126,13 +133,14 @@ class HazardTracker:
                         self._conf >= self.cfg.lethal_confidence, self._hits.copy())
 
     def update(self, boxes: np.ndarray, scores: np.ndarray, names: Sequence[str],
-               visible: np.ndarray = None, contradicted: np.ndarray = None
-               ) -> TrackAssignment:
+               visible: np.ndarray = None, contradicted: np.ndarray = None,
+               rover_xy: Tuple[float, float] = None) -> TrackAssignment:
         """Associate one frame's detections with the tracks; return each detection's track.
 
         ``boxes (M, 7+)`` in the tracker's frame, ``scores (M,)``, ``names (M,)`` class names.
         ``visible`` / ``contradicted``: ``(T,)`` bool over the tracks of :meth:`tracks` before
-        this call (None: all False).
+        this call (None: all False). ``rover_xy``: the rover's position in the tracker's frame,
+        for ``cap_order='distance'`` (None: the cap keeps the most confident).
         """
         boxes = np.asarray(boxes, np.float64)
         boxes = np.zeros((0, 7)) if boxes.size == 0 else boxes.reshape(len(boxes), -1)
@@ -181,7 +189,7 @@ class HazardTracker:
         new = np.array(new, np.int64)
         self._append(boxes[new], scores[new], [names[d] for d in new])
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
-        keep = self._cap(keep0)
+        keep = self._cap(keep0, rover_xy)
         self._log_removed(keep0 & ~keep, 'cap')
         kept = keep[det_track]
         det_num = np.where(kept, self._numbers[det_track], 0).astype(np.uint32)
@@ -272,12 +280,18 @@ class HazardTracker:
         self._hits = np.concatenate([self._hits, np.ones(n, np.int64)])
         self._misses = np.concatenate([self._misses, np.zeros(n, np.int64)])
 
-    def _cap(self, keep: np.ndarray) -> np.ndarray:
-        """``keep`` limited to the ``max_tracks`` most confident tracks (ties: most hits)."""
+    def _cap(self, keep: np.ndarray, rover_xy=None) -> np.ndarray:
+        """``keep`` limited to ``max_tracks`` tracks: the most confident (ties: most hits), or
+        (``cap_order='distance'`` and ``rover_xy``) the lethal ones nearest the rover, then the
+        others nearest the rover."""
         idx = np.nonzero(keep)[0]
         if len(idx) <= self.cfg.max_tracks:
             return keep
-        order = np.lexsort((-self._hits[idx], -self._conf[idx]))
+        if self.cfg.cap_order == 'distance' and rover_xy is not None:
+            d = np.hypot(self._boxes[idx, 0] - rover_xy[0], self._boxes[idx, 1] - rover_xy[1])
+            order = np.lexsort((d, self._conf[idx] < self.cfg.lethal_confidence))
+        else:
+            order = np.lexsort((-self._hits[idx], -self._conf[idx]))
         keep = np.zeros_like(keep)
         keep[idx[order[:self.cfg.max_tracks]]] = True
         return keep
