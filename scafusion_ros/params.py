@@ -186,6 +186,9 @@ PARAMS: List[ParamDef] = [
     ParamDef('tracks.cap_order', 'confidence', 'confidence: the cap keeps the most confident '
              'tracks; distance: the lethal tracks nearest the rover, then the others nearest '
              'the rover', True, choices=('confidence', 'distance')),
+    ParamDef('tracks.start_score', 0.0, 'detections scored below this only join tracks '
+             '(and their duplicates), never start one (0: every detection may)', True,
+             range=(0.0, 1.0)),
     ParamDef('sync.mode', 'lidar_triggered',
              'lidar_triggered (closest camera within max_camera_lidar_delay, waiting at most '
              'camera_wait) or approximate (message_filters ApproximateTimeSynchronizer '

@@ -10,9 +10,12 @@ number in decimal: ``vision_msgs/Detection3D.id``).
 Association: greedy by distance within ``gate``, one detection per track. Duplicates: a
 detection left over after the association within ``duplicate_gate`` of a track its class
 matched in the same frame takes that track (the decoder keeps neighbouring peaks: one rock
-comes as several boxes); the others start tracks, the most confident first, and their own
-duplicates join them. One rock is one track, duplicates do not fill the cap, and a
-neighbouring rock farther than ``duplicate_gate`` keeps a track of its own.
+comes as several boxes); the others scored ``start_score`` or more start tracks, the most
+confident first, and their own duplicates join them (a weaker one that joins nothing stays
+untracked: a weak detection may confirm a rock, not start one). One rock is one track,
+duplicates do not fill the cap, and a neighbouring rock farther than ``duplicate_gate`` keeps
+a track of its own. The cap (``max_tracks``) keeps the most confident tracks, or with
+``cap_order='distance'`` the lethal ones and then the others, nearest the rover first.
 
 Confidence: a new track starts at its detection's score; each further detection raises it
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
@@ -54,6 +57,7 @@ class TrackerConfig:
     clear_misses: int = 15
     max_tracks: int = 256
     cap_order: str = 'confidence'
+    start_score: float = 0.0
     min_gain: float = 0.2
 
     def __post_init__(self):
@@ -176,8 +180,10 @@ class HazardTracker:
         # a detection left over near a track its class matched in this frame is a duplicate
         # of that rock (the decoder keeps neighbouring peaks): it takes that track
         det_track = self._absorb(boxes, names, det_track, np.nonzero(matched_t)[0])
-        # the rest start tracks, the most confident first; their duplicates join them
-        order = [int(d) for d in np.argsort(-scores, kind='stable') if det_track[d] < 0]
+        # the rest start tracks (those scored start_score or more), the most confident first;
+        # their duplicates join them
+        order = [int(d) for d in np.argsort(-scores, kind='stable')
+                 if det_track[d] < 0 and scores[d] >= self.cfg.start_score]
         new = []
         for d in order:
             if det_track[d] >= 0:
@@ -191,7 +197,7 @@ class HazardTracker:
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
         keep = self._cap(keep0, rover_xy)
         self._log_removed(keep0 & ~keep, 'cap')
-        kept = keep[det_track]
+        kept = (det_track >= 0) & keep[np.maximum(det_track, 0)]
         det_num = np.where(kept, self._numbers[det_track], 0).astype(np.uint32)
         det_conf = np.where(kept, self._conf[det_track], 0.0).astype(np.float32)
         self._select(keep)

@@ -180,3 +180,14 @@ def test_the_cap_keeps_the_tracks_its_order_names(order):
     assert sum(bool(i) for i in a.ids) == 2
     with pytest.raises(ValueError, match='cap_order'):
         TrackerConfig(cap_order='age')
+
+
+def test_a_weak_detection_confirms_a_track_but_starts_none():
+    """``start_score``: a detection below it joins a nearby track (or a duplicate of one)
+    but starts none; it is reported untracked (id '', number 0), never as another track."""
+    tr = HazardTracker(TrackerConfig(start_score=0.3))
+    a = tr.update([box(5, 0), box(10, 0)], [0.5, 0.2], ['meteor'] * 2)
+    assert a.ids[0] and a.ids[1] == '' and a.numbers[1] == 0 and len(tr) == 1
+    b = tr.update([box(5.2, 0), box(10, 0)], [0.2, 0.2], ['meteor'] * 2)
+    assert b.ids[0] == a.ids[0] and b.ids[1] == '' and len(tr) == 1
+    assert tr.tracks().confidence[0] > 0.5          # the weak detection confirmed it
