@@ -408,6 +408,7 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                               moving_classes=moving,
                               lethal_confidence=float(p['tracks.lethal_confidence']),
                               miss_decay=float(p['tracks.miss_decay']),
+                              contradiction_decay=float(p['tracks.contradiction_decay']),
                               clear_misses=int(p['tracks.clear_misses']),
                               max_tracks=int(p['tracks.max']),
                               cap_order=str(p['tracks.cap_order']),

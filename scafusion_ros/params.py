@@ -179,6 +179,10 @@ PARAMS: List[ParamDef] = [
              'about 3 of the 10 Hz LiDAR frames: 15 = 5 images)', True, range=(1, 10000)),
     ParamDef('tracks.miss_decay', 0.93, 'factor on a track\'s confidence per such frame '
              '(a detection raises it: c <- 1 - (1 - c)(1 - score))', True, range=(0.01, 1.0)),
+    ParamDef('tracks.contradiction_decay', 0.0, 'factor on a track\'s confidence per frame in '
+             'which LiDAR ground rays contradict it (hazard.clear_rays) without a detection; '
+             'below 0.1 it is cleared (0: the first such frame clears it)', True,
+             range=(0.0, 0.99)),
     ParamDef('tracks.lethal_confidence', 0.3, 'tracks this confident are lethal in the map',
              True, range=(0.0, 1.0)),
     ParamDef('tracks.max', 256, 'cap on tracks (which go first: tracks.cap_order)', True,

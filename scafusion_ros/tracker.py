@@ -21,8 +21,10 @@ Confidence: a new track starts at its detection's score; each further detection 
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
 says which: ``visible``) without a matching detection multiplies it by ``miss_decay``. A track
 is deleted after ``clear_misses`` such frames in a row, when its confidence falls below
-``drop_confidence``, when an observation contradicts it (``contradicted``, e.g. LiDAR ground
-returns through its footprint), or by :meth:`HazardTracker.drop`. A one-frame false positive
+``drop_confidence``, when observations that contradict it (e.g. LiDAR ground returns through
+its footprint) have brought its confidence below ``drop_confidence`` (``contradicted``: each
+such frame without a detection multiplies it by ``contradiction_decay``; 0: the first one
+deletes it), or by :meth:`HazardTracker.drop`. A one-frame false positive
 therefore fades; a track out of every sensor's view keeps its confidence.
 
 Every deletion is recorded in :attr:`HazardTracker.removals` (bounded, newest last): ``(number,
@@ -54,6 +56,7 @@ class TrackerConfig:
     lethal_confidence: float = 0.3
     drop_confidence: float = 0.1
     miss_decay: float = 0.93
+    contradiction_decay: float = 0.0
     clear_misses: int = 15
     max_tracks: int = 256
     cap_order: str = 'confidence'
@@ -63,9 +66,10 @@ class TrackerConfig:
     def __post_init__(self):
         if self.gate <= 0 or self.duplicate_gate <= 0 or self.moving_gate <= 0 or \
                 self.max_tracks < 1 or \
-                self.clear_misses < 1 or not 0.0 < self.miss_decay <= 1.0:
+                self.clear_misses < 1 or not 0.0 < self.miss_decay <= 1.0 or \
+                not 0.0 <= self.contradiction_decay < 1.0:
             raise ValueError('TrackerConfig: gates > 0, max_tracks >= 1, clear_misses >= 1, '
-                             'miss_decay in (0, 1]')
+                             'miss_decay in (0, 1], contradiction_decay in [0, 1)')
         if self.cap_order not in CAP_ORDERS:
             raise ValueError(f'TrackerConfig: cap_order must be one of {CAP_ORDERS}, got '
                              f'{self.cap_order!r}')
@@ -171,7 +175,9 @@ class HazardTracker:
         missed = ~matched_t & visible & ~contradicted
         self._conf[missed] *= self.cfg.miss_decay
         self._misses[missed] += 1
-        gone_c = ~matched_t & contradicted
+        against = ~matched_t & contradicted
+        self._conf[against] *= self.cfg.contradiction_decay
+        gone_c = against & (self._conf < self.cfg.drop_confidence)
         gone_m = ~gone_c & (self._misses >= self.cfg.clear_misses)
         gone_f = ~gone_c & ~gone_m & (self._conf < self.cfg.drop_confidence)
         for mask, why in ((gone_c, 'contradicted'), (gone_m, 'misses'), (gone_f, 'confidence')):

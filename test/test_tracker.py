@@ -191,3 +191,21 @@ def test_a_weak_detection_confirms_a_track_but_starts_none():
     b = tr.update([box(5.2, 0), box(10, 0)], [0.2, 0.2], ['meteor'] * 2)
     assert b.ids[0] == a.ids[0] and b.ids[1] == '' and len(tr) == 1
     assert tr.tracks().confidence[0] > 0.5          # the weak detection confirmed it
+
+
+def test_contradictions_wear_a_confident_track_down_instead_of_deleting_it():
+    """``contradiction_decay`` 0.5: each contradicted frame halves a track's confidence and
+    it goes below 0.1; a confident rock (0.9) outlasts three such frames, a weak one (0.3)
+    goes at the second; the default (0) deletes at the first."""
+    for decay, frames_kept in ((0.5, (3, 1)), (0.0, (0, 0))):
+        for score, kept in zip((0.9, 0.3), frames_kept):
+            tr = HazardTracker(TrackerConfig(contradiction_decay=decay))
+            tr.update([box(5, 0)], [score], ['meteor'])
+            n = 0
+            while len(tr) and n < 10:
+                tr.update(np.zeros((0, 7)), [], [], np.zeros(1, bool), np.ones(1, bool))
+                n += len(tr)
+            assert n == kept, (decay, score, n)
+            assert tr.removals[-1][1] == 'contradicted'
+    with pytest.raises(ValueError, match='contradiction_decay'):
+        TrackerConfig(contradiction_decay=1.0)
