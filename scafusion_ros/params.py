@@ -179,7 +179,7 @@ PARAMS: List[ParamDef] = [
              'about 3 of the 10 Hz LiDAR frames: 15 = 5 images)', True, range=(1, 10000)),
     ParamDef('tracks.miss_decay', 0.93, 'factor on a track\'s confidence per such frame '
              '(a detection raises it: c <- 1 - (1 - c)(1 - score))', True, range=(0.01, 1.0)),
-    ParamDef('tracks.contradiction_decay', 0.0, 'factor on a track\'s confidence per frame in '
+    ParamDef('tracks.contradiction_decay', 0.5, 'factor on a track\'s confidence per frame in '
              'which LiDAR ground rays contradict it (hazard.clear_rays) without a detection; '
              'below 0.1 it is cleared (0: the first such frame clears it)', True,
              range=(0.0, 0.99)),
@@ -187,7 +187,7 @@ PARAMS: List[ParamDef] = [
              True, range=(0.0, 1.0)),
     ParamDef('tracks.max', 256, 'cap on tracks (which go first: tracks.cap_order)', True,
              range=(1, 100000)),
-    ParamDef('tracks.cap_order', 'confidence', 'confidence: the cap keeps the most confident '
+    ParamDef('tracks.cap_order', 'distance', 'confidence: the cap keeps the most confident '
              'tracks; distance: the lethal tracks nearest the rover, then the others nearest '
              'the rover', True, choices=('confidence', 'distance')),
     ParamDef('tracks.start_score', 0.0, 'detections scored below this only join tracks '

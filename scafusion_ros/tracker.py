@@ -56,10 +56,10 @@ class TrackerConfig:
     lethal_confidence: float = 0.3
     drop_confidence: float = 0.1
     miss_decay: float = 0.93
-    contradiction_decay: float = 0.0
+    contradiction_decay: float = 0.5
     clear_misses: int = 15
     max_tracks: int = 256
-    cap_order: str = 'confidence'
+    cap_order: str = 'distance'
     start_score: float = 0.0
     min_gain: float = 0.2
 

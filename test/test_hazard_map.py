@@ -69,8 +69,14 @@ def test_lidar_ground_returns_clear_a_false_hazard():
     ground = scan(T, [], n_azimuth=900)
     out = hm.on_frame(0, T, ground, dets_lidar(T, [fp]))
     assert cell(out, 9.7, 0.0) == LETHAL
-    # no camera: only the LiDAR rays that cross the footprint low can clear it
-    out = hm.on_frame(100_000_000, T, ground, dets_lidar(T, []))
+    # no camera: only the LiDAR rays that cross the footprint low can clear it; each such
+    # frame halves its confidence (tracks.contradiction_decay 0.5): 0.6 -> 0.3 -> 0.15 ->
+    # 0.075, below 0.1 at the third, and it stops being lethal (0.3) after the second
+    for k in (1, 2):
+        out = hm.on_frame(k * 100_000_000, T, ground, dets_lidar(T, []))
+        assert len(out.tracks) == 1
+    assert cell(out, 9.7, 0.0) != LETHAL
+    out = hm.on_frame(300_000_000, T, ground, dets_lidar(T, []))
     assert len(out.tracks) == 0
     assert cell(out, 9.7, 0.0) == FREE
     # the same detection on a real rock is not cleared by the rays the rock stops

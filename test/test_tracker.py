@@ -64,6 +64,11 @@ def test_out_of_view_tracks_persist_and_contradicted_tracks_go():
         tr.update([], [], [], visible=[False, False])
     ts = tr.tracks()
     assert ts.ids == ('1', '2') and np.allclose(ts.confidence, 0.5)
+    # each contradicted frame halves the confidence (contradiction_decay 0.5): 0.5 -> 0.25
+    # -> 0.125 -> 0.0625, below 0.1 at the third
+    for _ in range(2):
+        tr.update([], [], [], contradicted=[False, True])
+    assert tr.tracks().ids == ('1', '2') and np.isclose(tr.tracks().confidence[1], 0.125)
     tr.update([], [], [], contradicted=[False, True])
     assert tr.tracks().ids == ('1',)
     # a detection wins over a contradiction in the same frame
