@@ -633,6 +633,8 @@ def main(argv=None):
     ap.add_argument('--presets', default='lunar-lite,lunar,nuscenes')
     ap.add_argument('--checkpoint', default='', help='deploy file of the shipped entry '
                     '(default: the shipped one)')
+    ap.add_argument('--shipped-only', action='store_true', help='time only the shipped entry '
+                    '(of --checkpoint) and print its JSON')
     ap.add_argument('--child', nargs=2, metavar=('KIND', 'ARG'), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -668,10 +670,13 @@ def main(argv=None):
         f'torch ({sparse_native.load_error()})'
     result['sparse_kernels_vector_path'] = sparse_native.vector_path()
     dev_arg = ['--device', dev]
-    for name in [p for p in args.presets.split(',') if p]:
+    for name in [p for p in args.presets.split(',') if p and not args.shipped_only]:
         result['presets'][name] = _child(['--child', 'preset', f'{name}:{reps}'] + dev_arg)
     ck_arg = ['--checkpoint', os.path.abspath(args.checkpoint)] if args.checkpoint else []
     result['shipped'] = _child(['--child', 'shipped', str(reps)] + dev_arg + ck_arg)
+    if args.shipped_only:
+        print(json.dumps(result['shipped']))
+        return 0
     result['shipped_frame_cost_gemm_gflop'] = result['shipped']['shipped_frame_cost_gemm_gflop']
     if dev == 'cpu':
         n = str(3 if quick else 5)
