@@ -2,9 +2,10 @@
 
 The scene: flat ground with 20 box rocks (0.3-0.6 m) around a rover driving at 1 m/s, LiDAR
 frames at 10 Hz of 3 merged sweeps (about 30k returns each, a 32-beam scan from
-``scafusion_core.testing.lunar_scan``), 20 detections a frame (the rocks, jittered), one
-front camera. It times :meth:`scafusion_ros.hazard_map.HazardMap.on_frame` only (the scans are
-made beforehand), for ``coverage`` ``sensors`` and ``range``, after warm-up frames; medians
+``scafusion_core.testing.lunar_scan``), 20 detections a frame (the rocks, jittered; with
+``--detections N``, N a frame: the rocks plus weak boxes at new places on bare ground), one
+front camera. It times :meth:`scafusion_ros.hazard_map.HazardMap.on_frame` only (the scans
+are made beforehand), for ``coverage`` ``sensors`` and ``range``, after warm-up frames; medians
 and 90th percentiles in ms. On a shared machine, compare numbers only within one run.
 
 ``--forward`` (default) also times the shipped lite model's forward (``bench/model.py``'s
@@ -28,9 +29,11 @@ from scafusion_ros.coverage import CoverageConfig
 from scafusion_ros.hazard_map import CameraView, HazardMap, HazardMapConfig
 
 
-def make_frames(n_frames: int, n_azimuth: int = 1900, n_rocks: int = 20, seed: int = 0):
+def make_frames(n_frames: int, n_azimuth: int = 1900, n_rocks: int = 20, seed: int = 0,
+                n_detections: int = 0):
     """``[(stamp_ns, T_odom_lidar (4, 4), points (N, 3), Detections)]`` of the scene."""
     rng = np.random.default_rng(seed)
+    extra = np.random.default_rng(seed + 1)
     rocks = [(rng.uniform(-5, 25), rng.uniform(-15, 15), s, s, 0.6 * s)
              for s in rng.uniform(0.3, 0.6, n_rocks)]
     frames = []
@@ -48,8 +51,14 @@ def make_frames(n_frames: int, n_azimuth: int = 1900, n_rocks: int = 20, seed: i
         for x, y, sx, sy, h in rocks:
             c = inv @ np.array([x + rng.normal(0, 0.1), y + rng.normal(0, 0.1), h / 2, 1.0])
             boxes.append([c[0], c[1], c[2], sx, sy, h, 0.0, 0.0, 0.0])
-        dets = Detections(np.array(boxes), rng.uniform(0.3, 0.9, n_rocks),
-                          np.zeros(n_rocks, np.int64), ('meteor', 'platform'))
+        scores = list(rng.uniform(0.3, 0.9, n_rocks))
+        for _ in range(max(n_detections - n_rocks, 0)):
+            # weak boxes on bare ground, new places every frame (the shipped model's load)
+            c = inv @ np.array([extra.uniform(-5, 25), extra.uniform(-15, 15), 0.15, 1.0])
+            boxes.append([c[0], c[1], c[2], 0.4, 0.4, 0.3, 0.0, 0.0, 0.0])
+            scores.append(extra.uniform(0.15, 0.3))
+        dets = Detections(np.array(boxes), np.array(scores), np.zeros(len(boxes), np.int64),
+                          ('meteor', 'platform'))
         frames.append((k * 100_000_000, T, pts, dets))
     return frames
 
@@ -102,8 +111,11 @@ def main(argv=None) -> int:
     ap.add_argument('--warmup', type=int, default=5)
     ap.add_argument('--no-forward', action='store_true', help='do not time the model forward')
     ap.add_argument('--threads', type=int, default=2, help='torch threads of the forward')
+    ap.add_argument('--detections', type=int, default=20, help='boxes a frame: the 20 rocks, '
+                    'then weak boxes (0.15-0.3) at new places on bare ground each frame (the '
+                    'shipped model publishes 160-256 a frame at the node\'s thresholds)')
     args = ap.parse_args(argv)
-    frames = make_frames(args.frames + args.warmup)
+    frames = make_frames(args.frames + args.warmup, n_detections=args.detections)
     out = {'points_per_frame': int(np.mean([len(f[2]) for f in frames])),
            'detections_per_frame': len(frames[0][3]), 'frames_timed': args.frames}
     for mode in ('sensors', 'range'):

@@ -29,7 +29,7 @@ from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_gr
                                     odom_points_native)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
-from scafusion_ros.rolling_grid import (box_cells_scaled, GridGeometry, RollingWindow,
+from scafusion_ros.rolling_grid import (boxes_cells, GridGeometry, RollingWindow,
                                         transform_points)
 from scafusion_ros.tracker import HazardTracker, TrackerConfig, TrackSet
 
@@ -308,20 +308,29 @@ class HazardMap:
         """
         n = len(ts)
         visible, contradicted = np.zeros(n, bool), np.zeros(n, bool)
-        for t in range(n):
-            box = ts.boxes[t]
-            dist = np.hypot(box[0] - T[0, 3], box[1] - T[1, 3])
-            far = dist >= self.cfg.miss_min_range
-            if counts is None:
-                visible[t] = far and dist <= float(self.cfg.grid.sensor_range)
-                continue
-            (j, i), (jc, ic) = box_cells_scaled(box, geom, (1.0, self.cfg.clear_core))
-            if not len(j):
-                continue
-            visible[t] = far and bool(camera_seen[j, i].all())
-            crossings = counts[0][jc * geom.cols + ic].sum()
-            obstacle = counts[1][j * geom.cols + i].sum()
-            contradicted[t] = crossings >= self.cfg.clear_rays and obstacle == 0
+        if not n:
+            return visible, contradicted
+        boxes = np.asarray(ts.boxes, np.float64)
+        dist = np.hypot(boxes[:, 0] - T[0, 3], boxes[:, 1] - T[1, 3])
+        far = dist >= self.cfg.miss_min_range
+        if counts is None:
+            return far & (dist <= float(self.cfg.grid.sensor_range)), contradicted
+        # every track's footprint and core at once (rolling_grid.boxes_cells: box_cells'
+        # cells, the centre cell counted again as box_cells lists it)
+        crossed, obstacles = counts[0].reshape(geom.shape), counts[1].reshape(geom.shape)
+        inside, jj, ii, centre, cj, ci = boxes_cells(boxes, geom, 1.0)
+        rows, cols = jj[:, :, None], ii[:, None, :]
+        cjc, cic = np.clip(cj, 0, geom.rows - 1), np.clip(ci, 0, geom.cols - 1)
+        any_cell = inside.any(axis=(1, 2)) | centre
+        unseen = (inside & ~camera_seen[rows, cols]).any(axis=(1, 2)) | \
+            (centre & ~camera_seen[cjc, cic])
+        obstacle = np.where(inside, obstacles[rows, cols], 0).sum(axis=(1, 2)) + \
+            np.where(centre, obstacles[cjc, cic], 0)
+        core, jc, ic, _, _, _ = boxes_cells(boxes, geom, self.cfg.clear_core)
+        crossings = np.where(core, crossed[jc[:, :, None], ic[:, None, :]], 0).sum(axis=(1, 2)) \
+            + np.where(centre, crossed[cjc, cic], 0)
+        visible = any_cell & far & ~unseen
+        contradicted = any_cell & (crossings >= self.cfg.clear_rays) & (obstacle == 0)
         return visible, contradicted
 
     def _output(self, stamp_ns: int, T: np.ndarray, ids, nums, conf) -> HazardMapOutput:

@@ -110,6 +110,45 @@ def box_cells_scaled(box: np.ndarray, geom: GridGeometry, scales: Sequence[float
     return out
 
 
+def boxes_cells(boxes: np.ndarray, geom: GridGeometry, scale: float = 1.0):
+    """:func:`box_cells` of many boxes at once: the same cells, as windows.
+
+    ``boxes (T, 7+)``. Returns ``(inside (T, H, W) bool, j (T, H), i (T, W), centre (T,) bool,
+    cj (T,), ci (T,))``: box ``t``'s cells are ``(j[t, a], i[t, b])`` where ``inside[t, a,
+    b]``, plus ``(cj[t], ci[t])`` where ``centre[t]`` (the centre cell, in the grid; it may be
+    one of the former too, as :func:`box_cells` lists it twice then). The arithmetic is
+    :func:`box_cells_scaled`'s, element by element, so the cells are the same.
+    """
+    b = np.asarray(boxes, np.float64)
+    b = b.reshape(0, 7) if b.size == 0 else b.reshape(len(b), -1)
+    n, r = len(b), float(geom.resolution)
+    x, y = b[:, 0], b[:, 1]
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    ci = np.floor((x - geom.x0) / r).astype(np.int64)
+    cj = np.floor((y - geom.y0) / r).astype(np.int64)
+    centre = (ci >= 0) & (ci < geom.cols) & (cj >= 0) & (cj < geom.rows)
+    hl, hw = 0.5 * b[:, 3] * scale, 0.5 * b[:, 4] * scale
+    ex, ey = np.abs(c) * hl + np.abs(s) * hw, np.abs(s) * hl + np.abs(c) * hw
+    i0 = np.maximum(np.floor((x - ex - geom.x0) / r), 0).astype(np.int64)
+    i1 = np.minimum(np.ceil((x + ex - geom.x0) / r), geom.cols).astype(np.int64)
+    j0 = np.maximum(np.floor((y - ey - geom.y0) / r), 0).astype(np.int64)
+    j1 = np.minimum(np.ceil((y + ey - geom.y0) / r), geom.rows).astype(np.int64)
+    width = int(max((i1 - i0).max(initial=0), 0))
+    height = int(max((j1 - j0).max(initial=0), 0))
+    ii = i0[:, None] + np.arange(width)[None, :]
+    jj = j0[:, None] + np.arange(height)[None, :]
+    xs = geom.x0 + (ii + 0.5) * r - x[:, None]
+    ys = geom.y0 + (jj + 0.5) * r - y[:, None]
+    u = np.abs(c[:, None, None] * xs[:, None, :] + s[:, None, None] * ys[:, :, None])
+    v = np.abs(-s[:, None, None] * xs[:, None, :] + c[:, None, None] * ys[:, :, None])
+    inside = (u <= hl[:, None, None]) & (v <= hw[:, None, None]) & \
+        (ii < i1[:, None])[:, None, :] & (jj < j1[:, None])[:, :, None]
+    inside &= ((i0 < i1) & (j0 < j1))[:, None, None]
+    ii = np.minimum(ii, max(geom.cols - 1, 0))
+    jj = np.minimum(jj, max(geom.rows - 1, 0))
+    return inside.reshape(n, height, width), jj, ii, centre, cj, ci
+
+
 class RollingWindow:
     """A square odom-frame window of layers that follows the rover (Nav2 ``rolling_window``).
 

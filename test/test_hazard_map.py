@@ -344,3 +344,68 @@ def test_a_reset_drops_the_memory_and_says_why():
     out = hm.on_frame(100_000_000, T, cloud, dets_lidar(T, [rock]), [CAM])
     assert out.reset_reason == '' and out.track_ids != first.track_ids   # ids never reused
     assert cell(out, 9.0, 1.0) == LETHAL
+
+
+def test_the_vectorised_evidence_matches_the_per_track_rule():
+    """``HazardMap._evidence`` (all tracks at once) gives the per-track rule's verdicts:
+    footprint cells by ``box_cells_scaled`` (the centre cell listed again), visible when every
+    one is camera-seen and the track is ``miss_min_range`` away, contradicted on
+    ``clear_rays`` core crossings and no obstacle return. Random tracks, some off the grid,
+    some larger than a platform, random layers."""
+    from scafusion_ros.rolling_grid import box_cells_scaled, GridGeometry
+    rng = np.random.default_rng(3)
+    geom = GridGeometry(-10.0, -8.0, 0.2, 80, 100)
+    cfg = HazardMapConfig(clear_rays=3)
+    hm = HazardMap(cfg)
+
+    class Tracks:
+        def __init__(self, boxes):
+            self.boxes = boxes
+
+        def __len__(self):
+            return len(self.boxes)
+    verdicts = np.zeros(2, int)
+    for trial in range(20):
+        n = int(rng.integers(0, 60))
+        boxes = np.column_stack([rng.uniform(-14, 14, n), rng.uniform(-12, 12, n),
+                                 np.zeros(n), rng.uniform(0.05, 3.0, n),
+                                 rng.uniform(0.05, 3.0, n), np.full(n, 0.3),
+                                 rng.uniform(-4, 4, n)])
+        seen = rng.random(geom.shape) < 0.9
+        counts = (rng.integers(0, 3, geom.rows * geom.cols) * (rng.random(geom.rows * geom.cols)
+                                                               < 0.5),
+                  rng.integers(0, 2, geom.rows * geom.cols) * (rng.random(geom.rows * geom.cols)
+                                                               < 0.05))
+        T = np.eye(4)
+        T[:2, 3] = rng.uniform(-3, 3, 2)
+        got = hm._evidence(Tracks(boxes), geom, seen, counts, T)
+        want_v, want_c = np.zeros(n, bool), np.zeros(n, bool)
+        for t in range(n):
+            b = boxes[t]
+            dist = np.hypot(b[0] - T[0, 3], b[1] - T[1, 3])
+            (j, i), (jc, ic) = box_cells_scaled(b, geom, (1.0, cfg.clear_core))
+            if not len(j):
+                continue
+            want_v[t] = dist >= cfg.miss_min_range and bool(seen[j, i].all())
+            want_c[t] = counts[0][jc * geom.cols + ic].sum() >= cfg.clear_rays and \
+                counts[1][j * geom.cols + i].sum() == 0
+        assert np.array_equal(got[0], want_v) and np.array_equal(got[1], want_c), trial
+        verdicts += [want_v.sum(), want_c.sum()]
+    assert (verdicts > 10).all()         # both rules fired on some tracks
+
+
+def test_boxes_cells_gives_box_cells_cells():
+    from scafusion_ros.rolling_grid import box_cells, boxes_cells, GridGeometry
+    rng = np.random.default_rng(5)
+    geom = GridGeometry(-5.0, -4.0, 0.2, 40, 50)
+    boxes = np.column_stack([rng.uniform(-7, 7, 200), rng.uniform(-6, 6, 200), np.zeros(200),
+                             rng.uniform(0.01, 2.5, 200), rng.uniform(0.01, 2.5, 200),
+                             np.ones(200), rng.uniform(-4, 4, 200)])
+    for scale in (1.0, 0.5):
+        inside, jj, ii, centre, cj, ci = boxes_cells(boxes, geom, scale)
+        for t in range(len(boxes)):
+            j, i = box_cells(boxes[t], geom, scale)
+            a, b = np.nonzero(inside[t])
+            got = sorted(zip(jj[t, a].tolist(), ii[t, b].tolist())) + \
+                ([(int(cj[t]), int(ci[t]))] if centre[t] else [])
+            assert sorted(got) == sorted(zip(j.tolist(), i.tolist())), t
