@@ -203,9 +203,13 @@ class HazardTracker:
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
         keep = self._cap(keep0, rover_xy)
         self._log_removed(keep0 & ~keep, 'cap')
-        kept = (det_track >= 0) & keep[np.maximum(det_track, 0)]
-        det_num = np.where(kept, self._numbers[det_track], 0).astype(np.uint32)
-        det_conf = np.where(kept, self._conf[det_track], 0.0).astype(np.float32)
+        tracked = det_track >= 0          # (a weak detection may start no track)
+        kept = np.zeros(len(det_track), bool)
+        kept[tracked] = keep[det_track[tracked]]
+        det_num = np.zeros(len(det_track), np.uint32)
+        det_num[kept] = self._numbers[det_track[kept]]
+        det_conf = np.zeros(len(det_track), np.float32)
+        det_conf[kept] = self._conf[det_track[kept]]
         self._select(keep)
         return TrackAssignment(tuple(str(n) if n else '' for n in det_num), det_num, det_conf)
 

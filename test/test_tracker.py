@@ -191,6 +191,8 @@ def test_a_weak_detection_confirms_a_track_but_starts_none():
     """``start_score``: a detection below it joins a nearby track (or a duplicate of one)
     but starts none; it is reported untracked (id '', number 0), never as another track."""
     tr = HazardTracker(TrackerConfig(start_score=0.3))
+    a = tr.update([box(10, 0)], [0.2], ['meteor'])        # no track yet: none starts
+    assert a.ids == ('',) and a.numbers[0] == 0 and len(tr) == 0
     a = tr.update([box(5, 0), box(10, 0)], [0.5, 0.2], ['meteor'] * 2)
     assert a.ids[0] and a.ids[1] == '' and a.numbers[1] == 0 and len(tr) == 1
     b = tr.update([box(5.2, 0), box(10, 0)], [0.2, 0.2], ['meteor'] * 2)
