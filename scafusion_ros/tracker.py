@@ -297,9 +297,11 @@ class HazardTracker:
         self._misses = np.concatenate([self._misses, np.zeros(n, np.int64)])
 
     def _cap(self, keep: np.ndarray, rover_xy=None) -> np.ndarray:
-        """``keep`` limited to ``max_tracks`` tracks: the most confident (ties: most hits), or
-        (``cap_order='distance'`` and ``rover_xy``) the lethal ones nearest the rover, then the
-        others nearest the rover."""
+        """Return ``keep`` limited to ``max_tracks`` tracks (see ``cap_order``).
+
+        The most confident (ties: most hits), or (``cap_order='distance'`` and ``rover_xy``)
+        the lethal ones nearest the rover, then the others nearest the rover.
+        """
         idx = np.nonzero(keep)[0]
         if len(idx) <= self.cfg.max_tracks:
             return keep
