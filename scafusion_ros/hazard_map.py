@@ -36,6 +36,10 @@ from scafusion_ros.tracker import HazardTracker, TrackerConfig, TrackSet
 NEVER = np.iinfo(np.int64).min
 
 
+# tracks per vectorised evidence chunk (HazardMap._evidence)
+EVIDENCE_CHUNK = 64
+
+
 @dataclass
 class CameraView:
     """One camera of a frame: ``K (3, 3)``, ``T_lidar_camera (4, 4)`` (optical frame), size."""
@@ -315,22 +319,28 @@ class HazardMap:
         far = dist >= self.cfg.miss_min_range
         if counts is None:
             return far & (dist <= float(self.cfg.grid.sensor_range)), contradicted
-        # every track's footprint and core at once (rolling_grid.boxes_cells: box_cells'
-        # cells, the centre cell counted again as box_cells lists it)
+        # the tracks' footprints and cores at once (rolling_grid.boxes_cells: box_cells'
+        # cells, the centre cell counted again as box_cells lists it), in chunks of tracks of
+        # similar size: the windows are as large as a chunk's largest box
         crossed, obstacles = counts[0].reshape(geom.shape), counts[1].reshape(geom.shape)
-        inside, jj, ii, centre, cj, ci = boxes_cells(boxes, geom, 1.0)
-        rows, cols = jj[:, :, None], ii[:, None, :]
-        cjc, cic = np.clip(cj, 0, geom.rows - 1), np.clip(ci, 0, geom.cols - 1)
-        any_cell = inside.any(axis=(1, 2)) | centre
-        unseen = (inside & ~camera_seen[rows, cols]).any(axis=(1, 2)) | \
-            (centre & ~camera_seen[cjc, cic])
-        obstacle = np.where(inside, obstacles[rows, cols], 0).sum(axis=(1, 2)) + \
-            np.where(centre, obstacles[cjc, cic], 0)
-        core, jc, ic, _, _, _ = boxes_cells(boxes, geom, self.cfg.clear_core)
-        crossings = np.where(core, crossed[jc[:, :, None], ic[:, None, :]], 0).sum(axis=(1, 2)) \
-            + np.where(centre, crossed[cjc, cic], 0)
-        visible = any_cell & far & ~unseen
-        contradicted = any_cell & (crossings >= self.cfg.clear_rays) & (obstacle == 0)
+        span = (boxes[:, 3] + boxes[:, 4]) / geom.resolution
+        order = np.argsort(span, kind='stable')
+        for k in range(0, n, EVIDENCE_CHUNK):
+            idx = order[k:k + EVIDENCE_CHUNK]
+            b = boxes[idx]
+            inside, jj, ii, centre, cj, ci = boxes_cells(b, geom, 1.0)
+            rows, cols = jj[:, :, None], ii[:, None, :]
+            cjc, cic = np.clip(cj, 0, geom.rows - 1), np.clip(ci, 0, geom.cols - 1)
+            any_cell = inside.any(axis=(1, 2)) | centre
+            unseen = (inside & ~camera_seen[rows, cols]).any(axis=(1, 2)) | \
+                (centre & ~camera_seen[cjc, cic])
+            obstacle = np.where(inside, obstacles[rows, cols], 0).sum(axis=(1, 2)) + \
+                np.where(centre, obstacles[cjc, cic], 0)
+            core, jc, ic, _, _, _ = boxes_cells(b, geom, self.cfg.clear_core)
+            crossings = np.where(core, crossed[jc[:, :, None], ic[:, None, :]], 0).sum(
+                axis=(1, 2)) + np.where(centre, crossed[cjc, cic], 0)
+            visible[idx] = any_cell & far[idx] & ~unseen
+            contradicted[idx] = any_cell & (crossings >= self.cfg.clear_rays) & (obstacle == 0)
         return visible, contradicted
 
     def _output(self, stamp_ns: int, T: np.ndarray, ids, nums, conf) -> HazardMapOutput:

@@ -351,7 +351,7 @@ def test_the_vectorised_evidence_matches_the_per_track_rule():
     footprint cells by ``box_cells_scaled`` (the centre cell listed again), visible when every
     one is camera-seen and the track is ``miss_min_range`` away, contradicted on
     ``clear_rays`` core crossings and no obstacle return. Random tracks, some off the grid,
-    some larger than a platform, random layers."""
+    some larger than a platform, one larger than the grid, random layers."""
     from scafusion_ros.rolling_grid import box_cells_scaled, GridGeometry
     rng = np.random.default_rng(3)
     geom = GridGeometry(-10.0, -8.0, 0.2, 80, 100)
@@ -366,11 +366,13 @@ def test_the_vectorised_evidence_matches_the_per_track_rule():
             return len(self.boxes)
     verdicts = np.zeros(2, int)
     for trial in range(20):
-        n = int(rng.integers(0, 60))
+        n = int(rng.integers(0, 150))          # several evidence chunks (EVIDENCE_CHUNK)
         boxes = np.column_stack([rng.uniform(-14, 14, n), rng.uniform(-12, 12, n),
                                  np.zeros(n), rng.uniform(0.05, 3.0, n),
                                  rng.uniform(0.05, 3.0, n), np.full(n, 0.3),
                                  rng.uniform(-4, 4, n)])
+        if n > 2:
+            boxes[1, 3:5] = 40.0                # larger than the grid
         seen = rng.random(geom.shape) < 0.9
         counts = (rng.integers(0, 3, geom.rows * geom.cols) * (rng.random(geom.rows * geom.cols)
                                                                < 0.5),
