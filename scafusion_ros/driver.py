@@ -193,7 +193,7 @@ class PipelineDriver:
             if not self.safety.admit(fr):
                 return None
             res, extra = self._consume(res)
-            msgs = self.outputs.build(res)
+            msgs = self.outputs.build(res, provided=extra.keys())
             msgs.update(extra)
             return self._emit(Outputs('frame', fr.stamp_ns, res.detections.frame_id, msgs,
                                       res))

@@ -38,10 +38,12 @@ class OutputBuilder:
         self.label_map = label_map
         self.detections3d = bool(detections3d)
 
-    def build(self, res: Result) -> dict:
+    def build(self, res: Result, provided=()) -> dict:
         """Markers, hazard map and detection table, stamped with the cloud stamp.
 
-        A blind result deletes every box and publishes an all-unknown hazard map. With track
+        A blind result deletes every box and publishes an all-unknown hazard map. The outputs
+        named in ``provided`` (a frame consumer's, e.g. the remembered ``hazard_map``, which
+        replaces the one-frame map) are not built here. With track
         ids (a tracking frame consumer), the markers show one box per track, its
         highest-scored detection of the frame: duplicates of one rock share its track, and
         rviz shows one rock as one marker. The table and ``Detection3DArray`` keep every
@@ -58,10 +60,11 @@ class OutputBuilder:
         else:
             markers = self.markers.build(d)
         out = {'markers': markers,
-               'hazard_map': hazard_grid_msg(d, self.cfg.hazard, self.backend,
-                                             fill=UNKNOWN if res.blind else None),
                'objects': detection_table_msg(d, self.backend, label_map=self.label_map,
                                               track_ids=nums)}
+        if 'hazard_map' not in provided:
+            out['hazard_map'] = hazard_grid_msg(d, self.cfg.hazard, self.backend,
+                                                fill=UNKNOWN if res.blind else None)
         if self.detections3d:
             from msg_adapters.vision import detection3d_array_msg
             out['detections'] = detection3d_array_msg(d, self.backend, ids=ids)

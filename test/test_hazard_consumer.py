@@ -153,6 +153,24 @@ def test_memory_off_is_the_one_frame_map(bag):
     assert hazard_consumers(p, drv.cfg) == []
 
 
+def test_the_one_frame_map_is_not_built_when_the_consumer_publishes_one(bag, monkeypatch):
+    import msg_adapters.hazards as H
+    msgs, t_bl = _messages(bag)
+    drv, model, clock, hc = _driver(t_bl)
+    calls = []
+    real = H.hazard_grid_msg
+    monkeypatch.setattr(H, 'hazard_grid_msg', lambda *a, **k: calls.append(1) or real(*a, **k))
+    frames = [o for o in _feed(drv, model, clock, msgs, t_bl) if o.kind == 'frame']
+    assert len(frames) >= 10 and not calls
+    # the map published is the consumer's: the remembered rock, seen from the LiDAR
+    assert all((occupancy_grid_to_numpy(o.messages['hazard_map']) == LETHAL).any()
+               for o in frames[1:])
+    # the builder alone still makes the one-frame map
+    res = frames[-1].result
+    assert 'hazard_map' in drv.outputs.build(res) and calls
+    assert 'hazard_map' not in drv.outputs.build(res, provided={'hazard_map'})
+
+
 def test_replay_writes_the_odom_map_and_track_ids(bag, tmp_path):
     from rosbags.highlevel import AnyReader
 
