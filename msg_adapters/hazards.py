@@ -61,25 +61,59 @@ def rasterize_hazards(dets: Detections, cfg: Optional[HazardGridConfig] = None) 
     if cfg.classes is not None:
         allowed = set(cfg.classes)
         keep &= np.array([n in allowed for n in dets.names], bool)
-    r = float(cfg.inflation_radius)
-    for b in dets.boxes[keep]:
-        x, y, hl, hw, yaw = float(b[0]), float(b[1]), b[3] / 2, b[4] / 2, float(b[6])
-        c, s = np.cos(yaw), np.sin(yaw)
-        ex = abs(c) * hl + abs(s) * hw + r
-        ey = abs(s) * hl + abs(c) * hw + r
-        i0 = max(int(np.floor((x - ex - cfg.x_min) / res)), 0)
-        i1 = min(int(np.ceil((x + ex - cfg.x_min) / res)), cols)
-        j0 = max(int(np.floor((y - ey - cfg.y_min) / res)), 0)
-        j1 = min(int(np.ceil((y + ey - cfg.y_min) / res)), rows)
-        if i0 >= i1 or j0 >= j1:
-            continue
-        dx = xs[None, i0:i1] - x
-        dy = ys[j0:j1, None] - y
-        u = np.maximum(np.abs(c * dx + s * dy) - hl, 0.0)
-        v = np.maximum(np.abs(-s * dx + c * dy) - hw, 0.0)
-        inside = u * u + v * v <= r * r + 1e-12
-        grid[j0:j1, i0:i1][inside] = LETHAL
+    draw_footprints(grid, dets.boxes[keep], cfg, xs, ys)
     return grid
+
+
+# boxes per vectorised step of draw_footprints (of similar size: the windows are as large as
+# a step's largest footprint)
+FOOTPRINT_CHUNK = 64
+
+
+def draw_footprints(grid: np.ndarray, boxes: np.ndarray, cfg: HazardGridConfig,
+                    xs: np.ndarray, ys: np.ndarray) -> None:
+    """Set ``grid (rows, cols)`` to 100 under each box footprint grown by the inflation radius.
+
+    ``boxes (M, 7+)`` ``x, y, z, l, w, h, yaw`` in the grid's frame; ``xs (cols,)`` / ``ys
+    (rows,)``: the cell centres. A cell is lethal when its centre lies within
+    ``inflation_radius`` of the box's rectangle (the distance to the rectangle, per box in its
+    own axes). The boxes go through in chunks of similar size, each box in a window of its
+    bounding rectangle (cells outside its own window are never set), with the same float64
+    operations per cell as one box at a time.
+    """
+    rows, cols = grid.shape
+    if not len(boxes):
+        return
+    res, r = float(cfg.resolution), float(cfg.inflation_radius)
+    b = np.asarray(boxes)
+    x, y, yaw = (b[:, k].astype(np.float64) for k in (0, 1, 6))
+    hl, hw = (b[:, 3] / 2).astype(np.float64), (b[:, 4] / 2).astype(np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    ex = np.abs(c) * hl + np.abs(s) * hw + r
+    ey = np.abs(s) * hl + np.abs(c) * hw + r
+    i0 = np.clip(np.floor((x - ex - cfg.x_min) / res), 0, cols).astype(np.int64)
+    i1 = np.clip(np.ceil((x + ex - cfg.x_min) / res), 0, cols).astype(np.int64)
+    j0 = np.clip(np.floor((y - ey - cfg.y_min) / res), 0, rows).astype(np.int64)
+    j1 = np.clip(np.ceil((y + ey - cfg.y_min) / res), 0, rows).astype(np.int64)
+    some = (i1 > i0) & (j1 > j0)
+    idx = np.nonzero(some)[0]
+    idx = idx[np.argsort((i1 - i0 + j1 - j0)[idx], kind='stable')]
+    lim = r * r + 1e-12
+    for k in range(0, len(idx), FOOTPRINT_CHUNK):
+        q = idx[k:k + FOOTPRINT_CHUNK]
+        w, h = int((i1[q] - i0[q]).max()), int((j1[q] - j0[q]).max())
+        ii = i0[q, None] + np.arange(w)[None, :]                 # (n, w)
+        jj = j0[q, None] + np.arange(h)[None, :]                 # (n, h)
+        ok = (ii < i1[q, None])[:, None, :] & (jj < j1[q, None])[:, :, None]
+        ii, jj = np.minimum(ii, cols - 1), np.minimum(jj, rows - 1)
+        dx = (xs[ii] - x[q, None])[:, None, :]                   # (n, 1, w)
+        dy = (ys[jj] - y[q, None])[:, :, None]                   # (n, h, 1)
+        cq, sq = c[q, None, None], s[q, None, None]
+        u = np.maximum(np.abs(cq * dx + sq * dy) - hl[q, None, None], 0.0)
+        v = np.maximum(np.abs(-sq * dx + cq * dy) - hw[q, None, None], 0.0)
+        inside = ok & (u * u + v * v <= lim)
+        n_, jr, ic = np.nonzero(inside)
+        grid[jj[n_, jr], ii[n_, ic]] = LETHAL
 
 
 def hazard_grid_msg(dets: Detections, cfg: Optional[HazardGridConfig] = None, backend=None,

@@ -83,6 +83,52 @@ def test_hazard_grid():
     TS.serialize_cdr(msg, 'nav_msgs/msg/OccupancyGrid')
 
 
+def _footprints_one_box_at_a_time(dets, cfg):
+    """The footprint rule, one box at a time (the reference of the vectorised draw)."""
+    rows, cols = cfg.shape()
+    res, r = cfg.resolution, float(cfg.inflation_radius)
+    xs = cfg.x_min + (np.arange(cols) + 0.5) * res
+    ys = cfg.y_min + (np.arange(rows) + 0.5) * res
+    grid = np.zeros((rows, cols), np.int8)
+    for b in dets.boxes:
+        x, y, hl, hw, yaw = float(b[0]), float(b[1]), b[3] / 2, b[4] / 2, float(b[6])
+        c, s = np.cos(yaw), np.sin(yaw)
+        ex = abs(c) * hl + abs(s) * hw + r
+        ey = abs(s) * hl + abs(c) * hw + r
+        i0 = max(int(np.floor((x - ex - cfg.x_min) / res)), 0)
+        i1 = min(int(np.ceil((x + ex - cfg.x_min) / res)), cols)
+        j0 = max(int(np.floor((y - ey - cfg.y_min) / res)), 0)
+        j1 = min(int(np.ceil((y + ey - cfg.y_min) / res)), rows)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        dx = xs[None, i0:i1] - x
+        dy = ys[j0:j1, None] - y
+        u = np.maximum(np.abs(c * dx + s * dy) - hl, 0.0)
+        v = np.maximum(np.abs(-s * dx + c * dy) - hw, 0.0)
+        grid[j0:j1, i0:i1][u * u + v * v <= r * r + 1e-12] = 100
+    return grid
+
+
+@pytest.mark.parametrize('inflation', [0.0, 0.5, 1.3])
+def test_vectorised_footprints_match_one_box_at_a_time(inflation):
+    rng = np.random.default_rng(3)
+    n = 300                 # several chunks of boxes
+    b = np.zeros((n, 9), np.float32)
+    b[:, :2] = rng.uniform(-14, 14, (n, 2))         # some beyond the grid's edges
+    b[:, 3:5] = rng.choice([0.05, 0.3, 0.7, 2.5], (n, 2)) * rng.uniform(0.5, 1.5, (n, 2))
+    b[:, 6] = rng.uniform(-np.pi, np.pi, n)
+    b[:4, 3:5] = 40.0                               # boxes larger than the grid
+    b[4, :2] = 1e20                                 # far outside
+    d = Detections(b, np.ones(n), np.zeros(n, np.int64), NAMES)
+    cfg = HazardGridConfig(resolution=0.2, size_x=20, size_y=16, x_min=-10, y_min=-8,
+                           inflation_radius=inflation, sensor_range=None)
+    for sel in (slice(4, None), slice(None)):
+        got = rasterize_hazards(d.select(np.arange(n)[sel]), cfg)
+        want = _footprints_one_box_at_a_time(d.select(np.arange(n)[sel]), cfg)
+        np.testing.assert_array_equal(got, want)
+        assert 0 < (got == 100).sum() < got.size or sel == slice(None)
+
+
 @pytest.mark.parametrize('backend', [None, TS])
 def test_detection_table_roundtrip(backend):
     d = dets(5)
