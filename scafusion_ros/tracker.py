@@ -165,13 +165,14 @@ class HazardTracker:
             np.asarray(contradicted, bool)
         if visible.shape != (t,) or contradicted.shape != (t,):
             raise ValueError(f'HazardTracker.update: visible / contradicted must be ({t},)')
-        pairs = self._associate(boxes, names)
+        codes, t_codes = self._codes(names)
+        pairs = self._associate(boxes, codes, t_codes)
         matched_t = np.zeros(t, bool)
         det_track = np.full(len(boxes), -1, np.int64)
-        for d, k in pairs:
-            self._hit(k, boxes[d], scores[d])
-            matched_t[k] = True
-            det_track[d] = k
+        if len(pairs):
+            self._hit(pairs[:, 1], boxes[pairs[:, 0]], scores[pairs[:, 0]])
+            matched_t[pairs[:, 1]] = True
+            det_track[pairs[:, 0]] = pairs[:, 1]
         missed = ~matched_t & visible & ~contradicted
         self._conf[missed] *= self.cfg.miss_decay
         self._misses[missed] += 1
@@ -185,20 +186,12 @@ class HazardTracker:
         keep = ~(gone_c | gone_m | gone_f)
         # a detection left over near a track its class matched in this frame is a duplicate
         # of that rock (the decoder keeps neighbouring peaks): it takes that track
-        det_track = self._absorb(boxes, names, det_track, np.nonzero(matched_t)[0])
+        matched = np.nonzero(matched_t)[0]
+        det_track = self._absorb(boxes, codes, det_track, self._boxes[matched],
+                                 t_codes[matched], matched)
         # the rest start tracks (those scored start_score or more), the most confident first;
         # their duplicates join them
-        order = [int(d) for d in np.argsort(-scores, kind='stable')
-                 if det_track[d] < 0 and scores[d] >= self.cfg.start_score]
-        new = []
-        for d in order:
-            if det_track[d] >= 0:
-                continue
-            new.append(d)
-            det_track[d] = t + len(new) - 1
-            det_track = self._absorb(boxes, names, det_track, [], boxes[[d]], [names[d]],
-                                     [det_track[d]])
-        new = np.array(new, np.int64)
+        new = self._start(boxes, scores, codes, det_track, t)
         self._append(boxes[new], scores[new], [names[d] for d in new])
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
         keep = self._cap(keep0, rover_xy)
@@ -226,61 +219,100 @@ class HazardTracker:
     def _log_removed(self, mask: np.ndarray, reason: str) -> None:
         self.removals.extend((int(n), reason) for n in self._numbers[np.asarray(mask, bool)])
 
-    def _associate(self, boxes: np.ndarray, names: Tuple[str, ...]):
-        """Greedy nearest pairs ``(detection, track)`` within the gate, same class."""
+    def _codes(self, names: Tuple[str, ...]) -> Tuple[np.ndarray, np.ndarray]:
+        """Integer class codes ``(M,)`` of ``names`` and ``(T,)`` of the tracks (one table)."""
+        table: dict = {}
+        codes = np.array([table.setdefault(n, len(table)) for n in names], np.int64)
+        t_codes = np.array([table.setdefault(n, len(table)) for n in self._names], np.int64)
+        self._moving_codes = np.array([table[n] for n in self.cfg.moving_classes
+                                       if n in table], np.int64)
+        return codes, t_codes
+
+    def _gates(self, t_codes: np.ndarray, static_gate: float) -> np.ndarray:
+        """``(T,)`` gate of each track code: ``moving_gate`` or ``static_gate``."""
+        return np.where(np.isin(t_codes, self._moving_codes), self.cfg.moving_gate,
+                        static_gate)
+
+    def _associate(self, boxes: np.ndarray, codes: np.ndarray, t_codes: np.ndarray
+                   ) -> np.ndarray:
+        """``(P, 2)`` greedy nearest pairs ``(detection, track)`` within the gate, same class."""
         if not len(boxes) or not len(self):
-            return []
+            return np.zeros((0, 2), np.int64)
         d = np.hypot(boxes[:, None, 0] - self._boxes[None, :, 0],
                      boxes[:, None, 1] - self._boxes[None, :, 1])
-        gate = np.array([self.cfg.moving_gate if n in self.cfg.moving_classes
-                         else self.cfg.gate for n in self._names])
-        same = np.array(names, object)[:, None] == np.array(self._names, object)[None, :]
-        d = np.where(same & (d <= gate[None, :]), d, np.inf)
+        gate = self._gates(t_codes, self.cfg.gate)
+        ok = (codes[:, None] == t_codes[None, :]) & (d <= gate[None, :])
+        di, ti = np.nonzero(ok)
+        # nearest first; ties in (detection, track) row-major order, as a stable sort of the
+        # whole matrix gives them
+        order = np.argsort(d[di, ti], kind='stable')
         pairs, used_d, used_t = [], set(), set()
-        for flat in np.argsort(d, axis=None):
-            di, ti = divmod(int(flat), d.shape[1])
-            if not np.isfinite(d[di, ti]):
-                break
-            if di not in used_d and ti not in used_t:
-                pairs.append((di, ti))
-                used_d.add(di)
-                used_t.add(ti)
-        return pairs
+        for a, b in zip(di[order].tolist(), ti[order].tolist()):
+            if a not in used_d and b not in used_t:
+                pairs.append((a, b))
+                used_d.add(a)
+                used_t.add(b)
+        return np.array(pairs, np.int64).reshape(-1, 2)
 
-    def _absorb(self, boxes: np.ndarray, names: Tuple[str, ...], det_track: np.ndarray,
-                tracks, t_boxes: np.ndarray = None, t_names=None, t_index=None) -> np.ndarray:
+    def _absorb(self, boxes: np.ndarray, codes: np.ndarray, det_track: np.ndarray,
+                t_boxes: np.ndarray, t_codes: np.ndarray, t_index: np.ndarray) -> np.ndarray:
         """Return ``det_track`` with unassigned detections joined to the nearest track.
 
-        Each unassigned detection within the gate of one of ``tracks`` of its class (indices
-        into the tracks; or the boxes ``t_boxes`` / ``t_names`` standing for the track
-        indices ``t_index``) is given the nearest of them.
+        Each unassigned detection within the duplicate gate of one of the tracks ``t_boxes``
+        (their class codes ``t_codes``, standing for the track indices ``t_index``) of its
+        class is given the nearest of them.
         """
         free = np.nonzero(det_track < 0)[0]
-        if t_boxes is None:
-            tracks = np.asarray(tracks, np.int64)
-            t_boxes = self._boxes[tracks] if len(tracks) else np.zeros((0, 7))
-            t_names, t_index = [self._names[k] for k in tracks], tracks
         if not len(free) or not len(t_boxes):
             return det_track
         d = np.hypot(boxes[free, None, 0] - t_boxes[None, :, 0],
                      boxes[free, None, 1] - t_boxes[None, :, 1])
-        gate = np.array([self.cfg.moving_gate if n in self.cfg.moving_classes
-                         else self.cfg.duplicate_gate for n in t_names])
-        same = np.array([names[k] for k in free], object)[:, None] == \
-            np.array(list(t_names), object)[None, :]
-        d = np.where(same & (d <= gate[None, :]), d, np.inf)
+        gate = self._gates(t_codes, self.cfg.duplicate_gate)
+        d = np.where((codes[free, None] == t_codes[None, :]) & (d <= gate[None, :]), d, np.inf)
         near = np.isfinite(d).any(axis=1)
         det_track = det_track.copy()
         det_track[free[near]] = np.asarray(t_index, np.int64)[np.argmin(d[near], axis=1)]
         return det_track
 
-    def _hit(self, k: int, box: np.ndarray, score: float) -> None:
-        if self._names[k] in self.cfg.moving_classes:
-            self._boxes[k] = box
-        else:
-            gain = max(1.0 / (self._hits[k] + 1), self.cfg.min_gain)
-            self._boxes[k, :6] += gain * (box[:6] - self._boxes[k, :6])
-            self._boxes[k, 6] = box[6]
+    def _start(self, boxes: np.ndarray, scores: np.ndarray, codes: np.ndarray,
+               det_track: np.ndarray, t: int) -> np.ndarray:
+        """Start tracks; return the detections that start them (``det_track`` is updated).
+
+        The unassigned detections scored ``start_score`` or more, the most confident first,
+        each start a track (index ``t``, ``t + 1``, ...), and the unassigned detections of its
+        class within its duplicate gate join it.
+        """
+        free = np.nonzero(det_track < 0)[0]
+        if not len(free):
+            return np.zeros(0, np.int64)
+        d = np.hypot(boxes[free, None, 0] - boxes[None, free, 0],
+                     boxes[free, None, 1] - boxes[None, free, 1])
+        gate = self._gates(codes[free], self.cfg.duplicate_gate)
+        # near[a, b]: free detection b joins a track started by free detection a
+        near = (codes[free, None] == codes[None, free]) & (d <= gate[:, None])
+        order = np.argsort(-scores[free], kind='stable')
+        order = order[scores[free][order] >= self.cfg.start_score]
+        taken = np.zeros(len(free), bool)
+        new = []
+        for a in order.tolist():
+            if taken[a]:
+                continue
+            join = near[a] & ~taken
+            join[a] = True
+            taken |= join
+            det_track[free[join]] = t + len(new)
+            new.append(free[a])
+        return np.array(new, np.int64)
+
+    def _hit(self, k: np.ndarray, box: np.ndarray, score: np.ndarray) -> None:
+        """Update the tracks ``k (P,)`` (distinct) with the detections ``box (P, 7)``."""
+        moving = np.isin(np.array([self._names[i] for i in k.tolist()], object),
+                         np.array(self.cfg.moving_classes, object))
+        km, ks = k[moving], k[~moving]
+        self._boxes[km] = box[moving]
+        gain = np.maximum(1.0 / (self._hits[ks] + 1), self.cfg.min_gain)
+        self._boxes[ks, :6] += gain[:, None] * (box[~moving, :6] - self._boxes[ks, :6])
+        self._boxes[ks, 6] = box[~moving, 6]
         self._conf[k] = 1.0 - (1.0 - self._conf[k]) * (1.0 - score)
         self._hits[k] += 1
         self._misses[k] = 0
