@@ -86,9 +86,10 @@ class RclpyBackend:
     def new(self, typename, **fields):
         """Construct ``typename``; numpy / bytes values go to the matching container."""
         c = self.cls(typename)
-        types = c.get_fields_and_field_types()
+        types = None
         for k, v in fields.items():
             if isinstance(v, (np.ndarray, bytes, bytearray, memoryview)):
+                types = c.get_fields_and_field_types() if types is None else types
                 t = types.get(k)
                 if t is None:
                     raise ValueError(f'{typename} has no field {k!r}')

@@ -125,48 +125,50 @@ class MarkerPublisherState:
                              {cfg.ns_prefix + n for n in dets.names}):
                 markers.append(self._marker(header, ns, -1, LINE_LIST, DELETEALL))
         counters: Dict[str, int] = {}
+        # sub-messages every marker of a class shares (the array is built, then only read)
+        Point = be.cls('geometry_msgs/msg/Point')
         ident = new('geometry_msgs/msg/Quaternion', x=0.0, y=0.0, z=0.0, w=1.0)
+        pose0 = new('geometry_msgs/msg/Pose', position=Point(x=0.0, y=0.0, z=0.0),
+                    orientation=ident)
+        lifetime = new('builtin_interfaces/msg/Duration', sec=life_ns // 1_000_000_000,
+                       nanosec=life_ns % 1_000_000_000)
+        line_scale = new('geometry_msgs/msg/Vector3', x=cfg.line_width, y=0.0, z=0.0)
+        text_scale = new('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=cfg.text_height)
+        arrow_scale = new('geometry_msgs/msg/Vector3', x=cfg.arrow_width,
+                          y=2 * cfg.arrow_width, z=2 * cfg.arrow_width)
+        # the fields a box marker leaves at their defaults, made once
+        unused = dict(texture=new('sensor_msgs/msg/CompressedImage'),
+                      mesh_file=new('visualization_msgs/msg/MeshFile'))
+        colours = {}
+        edges = corners[:, _EDGES].astype(np.float64).tolist() if len(dets) else []
         for k in range(len(dets)):
             name = dets.class_names[dets.labels[k]]
             ns = cfg.ns_prefix + name
             j = counters.get(ns, 0) if track_ids is None else int(track_ids[k])
             counters[ns] = j + 1
-            r, g, b = class_colour(name, cfg.colours)
+            if name not in colours:
+                r, g, b = class_colour(name, cfg.colours)
+                colours[name] = new('std_msgs/msg/ColorRGBA', r=r, g=g, b=b,
+                                    a=float(cfg.alpha))
+            common = dict(color=colours[name], lifetime=lifetime, **unused)
             x, y, z, ln, w, h, yaw = (float(v) for v in dets.boxes[k, :7])
-
-            def common():
-                return dict(color=new('std_msgs/msg/ColorRGBA', r=r, g=g, b=b,
-                                      a=float(cfg.alpha)),
-                            lifetime=new('builtin_interfaces/msg/Duration',
-                                         sec=life_ns // 1_000_000_000,
-                                         nanosec=life_ns % 1_000_000_000))
-            pose0 = new('geometry_msgs/msg/Pose',
-                        position=new('geometry_msgs/msg/Point', x=0.0, y=0.0, z=0.0),
-                        orientation=ident)
-            pts = [new('geometry_msgs/msg/Point', x=float(p[0]), y=float(p[1]), z=float(p[2]))
-                   for p in corners[k][_EDGES]]
+            pts = [Point(x=p[0], y=p[1], z=p[2]) for p in edges[k]]
             markers.append(self._marker(
-                header, ns, 3 * j, LINE_LIST, ADD, pose=pose0, points=pts,
-                scale=new('geometry_msgs/msg/Vector3', x=cfg.line_width, y=0.0, z=0.0),
-                **common()))
+                header, ns, 3 * j, LINE_LIST, ADD, pose=pose0, points=pts, scale=line_scale,
+                **common))
             tpose = new('geometry_msgs/msg/Pose',
-                        position=new('geometry_msgs/msg/Point', x=x, y=y,
-                                     z=z + h / 2 + cfg.text_offset),
+                        position=Point(x=x, y=y, z=z + h / 2 + cfg.text_offset),
                         orientation=ident)
             markers.append(self._marker(
                 header, ns, 3 * j + 1, TEXT_VIEW_FACING, ADD, pose=tpose,
-                text=f'{name} {float(dets.scores[k]):.2f}',
-                scale=new('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=cfg.text_height),
-                **common()))
+                text=f'{name} {float(dets.scores[k]):.2f}', scale=text_scale, **common))
             reach = ln / 2 + 1.0
-            arrow = [new('geometry_msgs/msg/Point', x=x, y=y, z=z),
-                     new('geometry_msgs/msg/Point', x=x + reach * np.cos(yaw),
-                         y=y + reach * np.sin(yaw), z=z)]
+            arrow = [Point(x=x, y=y, z=z),
+                     Point(x=x + reach * float(np.cos(yaw)), y=y + reach * float(np.sin(yaw)),
+                           z=z)]
             markers.append(self._marker(
-                header, ns, 3 * j + 2, ARROW, ADD, pose=pose0, points=arrow,
-                scale=new('geometry_msgs/msg/Vector3', x=cfg.arrow_width,
-                          y=2 * cfg.arrow_width, z=2 * cfg.arrow_width),
-                **common()))
+                header, ns, 3 * j + 2, ARROW, ADD, pose=pose0, points=arrow, scale=arrow_scale,
+                **common))
             current.update({(ns, 3 * j), (ns, 3 * j + 1), (ns, 3 * j + 2)})
         if cfg.mode == 'replace':
             for ns, mid in sorted(self.published - current):
