@@ -242,17 +242,28 @@ class HazardTracker:
                      boxes[:, None, 1] - self._boxes[None, :, 1])
         gate = self._gates(t_codes, self.cfg.gate)
         ok = (codes[:, None] == t_codes[None, :]) & (d <= gate[None, :])
-        di, ti = np.nonzero(ok)
-        # nearest first; ties in (detection, track) row-major order, as a stable sort of the
-        # whole matrix gives them
-        order = np.argsort(d[di, ti], kind='stable')
-        pairs, used_d, used_t = [], set(), set()
-        for a, b in zip(di[order].tolist(), ti[order].tolist()):
-            if a not in used_d and b not in used_t:
-                pairs.append((a, b))
-                used_d.add(a)
-                used_t.add(b)
-        return np.array(pairs, np.int64).reshape(-1, 2)
+        d = np.where(ok, d, np.inf)
+        # greedy nearest-first matching, in rounds: a pair that is the nearest of both its
+        # detection and its track among those left is one the greedy order takes (nothing
+        # nearer claims either); take every such pair, drop their rows and columns, repeat
+        rows, cols = np.nonzero(ok.any(axis=1))[0], np.nonzero(ok.any(axis=0))[0]
+        d = d[np.ix_(rows, cols)]
+        pairs = []
+        while d.size:
+            best_t = np.argmin(d, axis=1)
+            best_d = np.argmin(d, axis=0)
+            r = np.arange(len(rows))
+            mutual = np.isfinite(d[r, best_t]) & (best_d[best_t] == r)
+            if not mutual.any():
+                break
+            pairs.append(np.c_[rows[mutual], cols[best_t[mutual]]])
+            keep_c = np.ones(len(cols), bool)
+            keep_c[best_t[mutual]] = False
+            keep_r = ~mutual
+            d, rows, cols = d[np.ix_(keep_r, keep_c)], rows[keep_r], cols[keep_c]
+            live_r, live_c = np.isfinite(d).any(axis=1), np.isfinite(d).any(axis=0)
+            d, rows, cols = d[np.ix_(live_r, live_c)], rows[live_r], cols[live_c]
+        return np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
 
     def _absorb(self, boxes: np.ndarray, codes: np.ndarray, det_track: np.ndarray,
                 t_boxes: np.ndarray, t_codes: np.ndarray, t_index: np.ndarray) -> np.ndarray:
