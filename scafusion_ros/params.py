@@ -189,7 +189,8 @@ PARAMS: List[ParamDef] = [
              range=(1, 100000)),
     ParamDef('tracks.cap_order', 'distance', 'confidence: the cap keeps the most confident '
              'tracks; distance: the lethal tracks nearest the rover, then the others nearest '
-             'the rover', True, choices=('confidence', 'distance')),
+             'the rover; nearest: the tracks nearest the rover, lethal or not', True,
+             choices=('confidence', 'distance', 'nearest')),
     ParamDef('tracks.start_score', 0.0, 'detections scored below this only join tracks '
              '(and their duplicates), never start one (0: every detection may)', True,
              range=(0.0, 1.0)),

@@ -15,7 +15,8 @@ confident first, and their own duplicates join them (a weaker one that joins not
 untracked: a weak detection may confirm a rock, not start one). One rock is one track,
 duplicates do not fill the cap, and a neighbouring rock farther than ``duplicate_gate`` keeps
 a track of its own. The cap (``max_tracks``) keeps the most confident tracks, or with
-``cap_order='distance'`` the lethal ones and then the others, nearest the rover first.
+``cap_order='distance'`` the lethal ones and then the others, nearest the rover first, or
+with ``'nearest'`` the nearest the rover, lethal or not.
 
 Confidence: a new track starts at its detection's score; each further detection raises it
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
@@ -40,9 +41,9 @@ import numpy as np
 
 MAX_TRACK_NUMBER = (2 ** 31 - 1) // 3   # marker ids 3 * n + (0, 1, 2) are int32
 REMOVALS_KEPT = 4096
-# which tracks the cap keeps: the most confident, or the lethal ones and then the others,
-# each nearest the rover first (``update(..., rover_xy=)``)
-CAP_ORDERS = ('confidence', 'distance')
+# which tracks the cap keeps: the most confident; the lethal ones and then the others, each
+# nearest the rover first; or the nearest the rover, lethal or not (``update(..., rover_xy=)``)
+CAP_ORDERS = ('confidence', 'distance', 'nearest')
 
 
 @dataclass
@@ -343,14 +344,16 @@ class HazardTracker:
         """Return ``keep`` limited to ``max_tracks`` tracks (see ``cap_order``).
 
         The most confident (ties: most hits), or (``cap_order='distance'`` and ``rover_xy``)
-        the lethal ones nearest the rover, then the others nearest the rover.
+        the lethal ones nearest the rover, then the others nearest the rover, or
+        (``'nearest'``) the nearest the rover.
         """
         idx = np.nonzero(keep)[0]
         if len(idx) <= self.cfg.max_tracks:
             return keep
-        if self.cfg.cap_order == 'distance' and rover_xy is not None:
+        if self.cfg.cap_order in ('distance', 'nearest') and rover_xy is not None:
             d = np.hypot(self._boxes[idx, 0] - rover_xy[0], self._boxes[idx, 1] - rover_xy[1])
-            order = np.lexsort((d, self._conf[idx] < self.cfg.lethal_confidence))
+            order = np.lexsort((d, self._conf[idx] < self.cfg.lethal_confidence)) \
+                if self.cfg.cap_order == 'distance' else np.argsort(d, kind='stable')
         else:
             order = np.lexsort((-self._hits[idx], -self._conf[idx]))
         keep = np.zeros_like(keep)

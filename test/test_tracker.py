@@ -171,17 +171,19 @@ def test_a_neighbouring_rock_beyond_the_duplicate_gate_keeps_its_own_track():
         TrackerConfig(duplicate_gate=0.0)
 
 
-@pytest.mark.parametrize('order', ['confidence', 'distance'])
+@pytest.mark.parametrize('order', ['confidence', 'distance', 'nearest'])
 def test_the_cap_keeps_the_tracks_its_order_names(order):
     """Four rock tracks, a cap of 2. ``confidence`` keeps the two most confident, wherever
     they lie; ``distance`` keeps the lethal tracks first, then the others nearest the rover,
-    so a weak track beside the rover outlives a less weak one 15 m away."""
+    so a weak track beside the rover outlives a less weak one 15 m away; ``nearest`` keeps
+    the two nearest, so both weak tracks beside the rover outlive a lethal one 20 m away."""
     tr = HazardTracker(TrackerConfig(max_tracks=2, cap_order=order))
     # lethal far, weak near, weak far, weakest near (lethal_confidence 0.3)
     xy, sc = [(20, 0), (2, 0), (15, 0), (3, 0)], [0.9, 0.2, 0.25, 0.15]
     a = tr.update([box(x, y) for x, y in xy], sc, ['meteor'] * 4, rover_xy=(0.0, 0.0))
     kept = {tuple(int(v) for v in np.round(b[:2])) for b in tr.tracks().boxes}
-    assert kept == ({(20, 0), (15, 0)} if order == 'confidence' else {(20, 0), (2, 0)})
+    assert kept == {'confidence': {(20, 0), (15, 0)}, 'distance': {(20, 0), (2, 0)},
+                    'nearest': {(2, 0), (3, 0)}}[order]
     assert sum(bool(i) for i in a.ids) == 2
     with pytest.raises(ValueError, match='cap_order'):
         TrackerConfig(cap_order='age')
