@@ -25,7 +25,9 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   have observed in the window (``hazard.free_memory`` seconds back): a sensor-reach oracle from
   the ground truth's rig (``ground_truth.json`` ``lidar`` / ``camera`` / ``extrinsics``),
   independent of the map's own record. Permissive on purpose (no occlusion; ground anywhere
-  up to 0.5 m above the rover's ground, :class:`SensorReach`): a cell is observable when, at
+  up to 0.5 m above the rover's ground, or as high as the window's LiDAR returns within two
+  cells of it: a crater rim behind the rover, :class:`SensorReach`): a cell is observable
+  when, at
   some frame of the window, the LiDAR's lowest beam (in the LiDAR's tilted frame) passes at
   most ``hazard.height`` above that ground within its max range, or the cell projects into
   the camera image in front of it. The share is therefore a lower bound of what is
@@ -59,9 +61,14 @@ from msg_adapters.hazards import FREE, LETHAL
 from scafusion_core.structures import Detections
 from scafusion_ros.hazard_consumer import hazard_consumers
 from scafusion_ros.map_raster import boxes_to_frame, draw_lethal
-from scafusion_ros.rolling_grid import box_cells, GridGeometry
+from scafusion_ros.rolling_grid import box_cells, GridGeometry, transform_points
 
 KEYFRAME_TOL_NS = 50_000_000
+# cells around a cell whose returns say how high its ground may lie (SensorReach.ground_top)
+GROUND_RADIUS_CELLS = 2
+# returns farther than this from the LiDAR do not go into ground_top (the lowest beam reaches
+# the ground well inside it on any terrain the rover drives)
+GROUND_POINTS_RANGE = 8.0
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
 # why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
 MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'merged', 'low_confidence',
@@ -104,15 +111,36 @@ class SensorReach:
         self.slack = slack
         self.hazard_height = hazard_height
 
-    def observable(self, T_odom_lidar: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """``(rows, cols)`` bool of cell centres ``x (rows, cols)``, ``y``."""
+    def ground_top(self, shape, origin, resolution: float, points) -> np.ndarray:
+        """``(rows, cols)`` the highest odom z of the returns ``points`` (a list of ``(N, 3)``
+        odom arrays: the window's sweeps) within ``GROUND_RADIUS_CELLS`` cells of each cell
+        (-inf where none): terrain the LiDAR showed to lie higher than the slack allows."""
+        from scipy.ndimage import maximum_filter
+        rows, cols = shape
+        top = np.full(rows * cols, -np.inf)
+        for p in points:
+            i = np.floor((p[:, 0] - origin[0]) / resolution).astype(np.int64)
+            j = np.floor((p[:, 1] - origin[1]) / resolution).astype(np.int64)
+            ok = (i >= 0) & (i < cols) & (j >= 0) & (j < rows)
+            np.maximum.at(top, j[ok] * cols + i[ok], p[ok, 2])
+        return maximum_filter(top.reshape(rows, cols), size=2 * GROUND_RADIUS_CELLS + 1,
+                              mode='constant', cval=-np.inf)
+
+    def observable(self, T_odom_lidar: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   ground_top: np.ndarray = None) -> np.ndarray:
+        """``(rows, cols)`` bool of cell centres ``x (rows, cols)``, ``y``.
+
+        ``ground_top (rows, cols)``: odom heights the ground may also reach at each cell
+        (:meth:`ground_top`; None: only the slack above the rover's ground).
+        """
         o = T_odom_lidar[:3, 3]
         z0 = (T_odom_lidar @ np.array([0.0, 0.0, -self.h, 1.0]))[2]      # the base origin
         inv = np.linalg.inv(T_odom_lidar)
         top = self.slack + self.hazard_height
         # the highest point the lowest beam may pass over a cell and still observe it: on the
-        # horizontal plane through the base ...
-        z = z0 + top
+        # horizontal plane through the base (or as high as the returns near the cell) ...
+        z = z0 + top if ground_top is None else \
+            np.maximum(z0 + self.slack, ground_top) + self.hazard_height
         q = [inv[r, 0] * x + inv[r, 1] * y + inv[r, 2] * z + inv[r, 3] for r in range(3)]
         ok = np.arctan2(q[2], np.hypot(q[0], q[1])) >= self.el_min
         # ... or on the rover's tilted plane: where the cell's vertical meets z = top - h in
@@ -171,7 +199,10 @@ class PlannerProbe:
         if len(det):
             self.dets.append((boxes_to_frame(np.asarray(det.boxes)[:, :7], T)[:, :2],
                               nums.astype(np.int64)))
-        self.window.append((frame.stamp_ns, T))
+        pts = np.asarray(frame.points)[:, :3].astype(np.float64)
+        pts = pts[np.isfinite(pts).all(axis=1)
+                  & (np.hypot(pts[:, 0], pts[:, 1]) <= GROUND_POINTS_RANGE)]
+        self.window.append((frame.stamp_ns, T, transform_points(pts, T)))
         while self.window[0][0] < frame.stamp_ns - self.memory_ns:
             self.window.popleft()
         near = [s for s in self.keyframes if abs(s - frame.stamp_ns) <= KEYFRAME_TOL_NS]
@@ -243,8 +274,10 @@ class PlannerProbe:
         xs, ys = geom.centres()
         X, Y = np.meshgrid(xs, ys)
         seen = np.zeros(out.grid.shape, bool)
-        for _, Tw in self.window:
-            seen |= self.reach.observable(Tw, X, Y)
+        top = self.reach.ground_top(out.grid.shape, out.origin, out.resolution,
+                                    [p for _, _, p in self.window])
+        for _, Tw, _ in self.window:
+            seen |= self.reach.observable(Tw, X, Y, top)
         free = out.grid == FREE
         self.free[0] += int((free & ~seen).sum())
         self.free[1] += int(free.sum())

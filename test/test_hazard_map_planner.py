@@ -5,6 +5,7 @@ import pytest
 from msg_adapters.hazards import FREE
 from scafusion_core.structures import Detections
 from scafusion_core.testing.bags import sim_bag
+from scafusion_ros.rolling_grid import transform_points
 from test_hazard_consumer import RockModel
 
 
@@ -32,15 +33,20 @@ def _rig_gt(T_lidar_camera, K, width, height):
                        'height': height}}
 
 
-@pytest.mark.parametrize('roll_deg,slope',
-                         [(0.0, False), (-8.0, False), (8.0, False), (8.0, True)])
+@pytest.mark.parametrize('roll_deg,slope', [(0.0, False), (-8.0, False), (8.0, False),
+                                            (8.0, True), (0.0, 'rim')])
 def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     """A rover rolled by 8 deg on flat ground: its LiDAR's lowest beam sweeps the ground on
     the low side from about 2.2 m. The map calls those cells free (a low ray crossed them);
     the oracle must find each free cell observable. The former oracle took the lowest beam's
     elevation from the horizontal (ground from 2.36 m at best) and failed here. ``slope``: the
     rover stands on an 8 deg slope (the ground follows its plane): on the high side the ground
-    rises and the beams land nearer than on a horizontal plane."""
+    rises and the beams land nearer than on a horizontal plane. ``'rim'``: a level rover at the
+    foot of a 25 deg slope behind it (a crater rim): the ground 1.7 m behind lies 0.8 m above
+    the rover's, the returns show it and the map calls it free; an oracle that only allows
+    ground up to 0.5 m above the rover's calls it unobservable (``data/bags_planner_val4``
+    scene 015), so the oracle also allows ground as high as the window's returns near a
+    cell."""
     from bench.hazard_map_planner import SensorReach
     from scafusion_core.testing.lunar_scan import front_camera, scan
     from scafusion_ros.hazard_map import CameraView, HazardMap
@@ -51,12 +57,17 @@ def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     T[:3, 3] = T[:3, :3] @ [0.0, 0.0, 1.6]            # the base origin on the ground (z = 0)
     # the scan of flat ground z = 0 in the rover's plane (slope) or in the odom frame
     T_ground = T
-    if slope:
+    if slope == 'rim':
+        a = np.deg2rad(-25.0)        # the ground plane z = -tan(25 deg) x, rising behind
+        R = np.eye(4)
+        R[:3, :3] = [[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]]
+        T_ground = R @ T
+    elif slope:
         T_ground = np.eye(4)
         T_ground[2, 3] = 1.6
+    pts = scan(T_ground, n_azimuth=1800)
     hm = HazardMap()
-    out = hm.on_frame(0, T, scan(T_ground, n_azimuth=1800), Detections.empty(('meteor',)),
-                      [CameraView(K, Tc, w, h)])
+    out = hm.on_frame(0, T, pts, Detections.empty(('meteor',)), [CameraView(K, Tc, w, h)])
     rows, cols = out.grid.shape
     xs = out.origin[0] + (np.arange(cols) + 0.5) * out.resolution
     ys = out.origin[1] + (np.arange(rows) + 0.5) * out.resolution
@@ -64,7 +75,20 @@ def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     free = out.grid == FREE
     if roll_deg and not slope:
         assert (free & (np.hypot(X, Y) < 2.36)).any()      # what the former oracle missed
-    seen = SensorReach(_rig_gt(Tc, K, w, h)).observable(T, X, Y)
+    reach = SensorReach(_rig_gt(Tc, K, w, h))
+    top = reach.ground_top(out.grid.shape, out.origin, out.resolution, [transform_points(
+        pts, T)])
+    seen = reach.observable(T, X, Y, top)
+    if slope == 'rim':
+        odom = transform_points(pts, T)
+        hit = np.zeros(out.grid.shape, bool)
+        i = ((odom[:, 0] - out.origin[0]) // out.resolution).astype(int)
+        j = ((odom[:, 1] - out.origin[1]) // out.resolution).astype(int)
+        ok = (i >= 0) & (i < hit.shape[1]) & (j >= 0) & (j < hit.shape[0])
+        hit[j[ok], i[ok]] = True
+        behind = hit & (X < -1.5) & (X > -2.0) & (np.abs(Y) < 0.5)
+        assert behind.any() and not (reach.observable(T, X, Y) & behind).any()
+        assert seen[behind].all()
     assert free.sum() > 1000 and not (free & ~seen).any()
     # and the oracle is not everything: directly under the rover nothing is observable
     assert not seen[np.hypot(X, Y) < 1.0].any()
