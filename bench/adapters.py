@@ -9,6 +9,9 @@ the cloud's bytes (57,600 x 24 B), as many as the dense decode writes (57,600 x 
 ``pointcloud_decoder`` says which decoder ran: ``c`` (msg_adapters/csrc/pointcloud2.c) or
 ``numpy (<why the C decoder is not used>)``; ``pointcloud_decoder_vector_path`` the vector ISA
 the C decoder was built for (``avx512``, ``avx2``, ``neon``, ``generic``; null with numpy).
+``outputs_200_boxes_ms``: the markers and the one-frame hazard grid of 200 boxes (rclpy);
+``markers_200_tracks_ms`` / ``_rosbags_ms``: the markers of 200 tracked boxes alone (rclpy /
+rosbags backend), medians of 10.
 """
 import json
 import time
@@ -90,6 +93,12 @@ def main():
                       tuple(f'c{i}' for i in range(10)), 'lidar', 1)
     state = MarkerPublisherState()
     t_out = best(lambda: (state.build(dets), hazard_grid_msg(dets)), 10)
+    # the markers alone, rclpy and rosbags backends, tracked boxes (3 markers per track)
+    from rosbags.typesys import get_typestore, Stores
+    ids = np.arange(1, m + 1)
+    t_mk = best(lambda: state.build(dets, track_ids=ids), 10)
+    bag_state = MarkerPublisherState(backend=get_typestore(Stores.ROS2_JAZZY))
+    t_mk_bag = best(lambda: bag_state.build(dets, track_ids=ids), 10)
     result = {
         'pointcloud_decode_over_memcpy': round(pc['dense'] / pc_copy['dense'], 2),
         'pointcloud_decode_ms': round(pc['dense'] * 1e3, 3),
@@ -100,6 +109,8 @@ def main():
         'image_decode_over_memcpy': round(im['decode'] / im['copy'], 2),
         'image_decode_ms': round(im['decode'] * 1e3, 3),
         'outputs_200_boxes_ms': round(t_out * 1e3, 1),
+        'markers_200_tracks_ms': round(t_mk * 1e3, 1),
+        'markers_200_tracks_rosbags_ms': round(t_mk_bag * 1e3, 1),
         'pointcloud_decoder': 'c' if native_decoder_available() else
         f'numpy ({native_decoder_error()})',
         'pointcloud_decoder_vector_path': native_decoder_vector_path(),
