@@ -120,6 +120,7 @@ class HazardTracker:
         self._next = 1
         self.removals: deque = deque(maxlen=REMOVALS_KEPT)
         self._numbers = np.zeros(0, np.uint32)
+        self._moving_codes = np.zeros(0, np.int64)   # of the current update (_codes)
         self.reset()
 
     def reset(self) -> None:
@@ -297,11 +298,8 @@ class HazardTracker:
         free = np.nonzero(det_track < 0)[0]
         if not len(free):
             return np.zeros(0, np.int64)
-        d = np.hypot(boxes[free, None, 0] - boxes[None, free, 0],
-                     boxes[free, None, 1] - boxes[None, free, 1])
-        gate = self._gates(codes[free], self.cfg.duplicate_gate)
-        # near[a, b]: free detection b joins a track started by free detection a
-        near = (codes[free, None] == codes[None, free]) & (d <= gate[:, None])
+        fx, fy, fc = boxes[free, 0], boxes[free, 1], codes[free]
+        gate = self._gates(fc, self.cfg.duplicate_gate)
         order = np.argsort(-scores[free], kind='stable')
         order = order[scores[free][order] >= self.cfg.start_score]
         taken = np.zeros(len(free), bool)
@@ -309,7 +307,8 @@ class HazardTracker:
         for a in order.tolist():
             if taken[a]:
                 continue
-            join = near[a] & ~taken
+            # the free detections of its class within its gate, not yet taken, join it
+            join = (fc == fc[a]) & (np.hypot(fx - fx[a], fy - fy[a]) <= gate[a]) & ~taken
             join[a] = True
             taken |= join
             det_track[free[join]] = t + len(new)
