@@ -262,8 +262,11 @@ def test_detection3d_array_subscriber_receives_what_the_markers_show(ctx):
     rec.create_subscription(MarkerArray, '/scafusion_node/output/markers',
                             lambda m: got['markers'].setdefault(
                                 stamp(m.markers[0]) if m.markers else -1, m), q)
+    # frames only: a LiDAR-timeout clear (an empty array and marker deletes at one node-clock
+    # stamp) can come between two clouds when a frame is slow on a loaded host
     rec.create_subscription(Detection3DArray, '/scafusion_node/output/detections',
-                            lambda m: got['dets'].setdefault(stamp(m), m), q)
+                            lambda m: got['dets'].setdefault(stamp(m), m) if m.detections
+                            else None, q)
     pub = rec.create_publisher(PointCloud2, '/det3d/cloud', 10)
     sp = Spinner(ctx, [node, rec])
     try:
