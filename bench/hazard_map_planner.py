@@ -44,7 +44,7 @@ Usage (held-out scenes, the shipped model; CPU)::
 
 ``--cache DIR`` records the model's detections of each bag once (``DIR/<bag>-<key>.npz``; the
 key hashes the checkpoint's bytes, the bag's path and every parameter that is not a map or
-tracker rule, ``hazard.*`` / ``tracks.*``) and replays them on later runs, so that a sweep of
+tracker rule or a score threshold, ``hazard.*`` / ``tracks.*`` / ``score_threshold.*``) and replays them on later runs, so that a sweep of
 the map's rules runs the model once. The detections are the model's raw output, before the
 node's thresholds; the replay around them is unchanged.
 """
@@ -356,7 +356,7 @@ def cache_path(cache_dir: str, bag, checkpoint: str, params) -> Path:
             h.update(block)
     h.update(str(Path(bag).resolve()).encode())
     for p in sorted(params):
-        if not p.split(':=')[0].startswith(('hazard.', 'tracks.')):
+        if not p.split(':=')[0].startswith(('hazard.', 'tracks.', 'score_threshold.')):
             h.update(p.encode())
     return Path(cache_dir) / f'{Path(bag).parent.name}_{Path(bag).name}-{h.hexdigest()[:16]}.npz'
 

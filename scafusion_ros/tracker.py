@@ -172,7 +172,8 @@ class HazardTracker:
         matched_t = np.zeros(t, bool)
         det_track = np.full(len(boxes), -1, np.int64)
         if len(pairs):
-            self._hit(pairs[:, 1], boxes[pairs[:, 0]], scores[pairs[:, 0]])
+            self._hit(pairs[:, 1], boxes[pairs[:, 0]], scores[pairs[:, 0]],
+                      t_codes[pairs[:, 1]])
             matched_t[pairs[:, 1]] = True
             det_track[pairs[:, 0]] = pairs[:, 1]
         missed = ~matched_t & visible & ~contradicted
@@ -315,10 +316,11 @@ class HazardTracker:
             new.append(free[a])
         return np.array(new, np.int64)
 
-    def _hit(self, k: np.ndarray, box: np.ndarray, score: np.ndarray) -> None:
-        """Update the tracks ``k (P,)`` (distinct) with the detections ``box (P, 7)``."""
-        moving = np.isin(np.array([self._names[i] for i in k.tolist()], object),
-                         np.array(self.cfg.moving_classes, object))
+    def _hit(self, k: np.ndarray, box: np.ndarray, score: np.ndarray,
+             k_codes: np.ndarray) -> None:
+        """Update the tracks ``k (P,)`` (distinct, class codes ``k_codes``, :meth:`_codes`)
+        with the detections ``box (P, 7)``."""
+        moving = np.isin(k_codes, self._moving_codes)
         km, ks = k[moving], k[~moving]
         self._boxes[km] = box[moving]
         gain = np.maximum(1.0 / (self._hits[ks] + 1), self.cfg.min_gain)
