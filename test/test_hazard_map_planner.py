@@ -112,3 +112,22 @@ def test_the_detection_cache_replays_the_recorded_frames(tmp_path):
     assert {k: again[k] for k in keys} == {k: first[k] for k in keys}
     with pytest.raises(ValueError, match='frames recorded'):
         evaluate([sim_bag()], model=NoModel(), max_frames=8, cache=str(tmp_path))
+
+
+def test_the_cache_key_names_the_model_inputs_not_the_thresholds_or_map_rules(tmp_path):
+    """The cache holds the model's output before the node's thresholds: a score threshold,
+    a map or a tracker rule reuses it; a model input parameter (sweeps), another checkpoint
+    or another bag does not."""
+    from bench.hazard_map_planner import cache_path
+    ck = tmp_path / 'a.safetensors'
+    ck.write_bytes(b'weights a')
+    other = tmp_path / 'b.safetensors'
+    other.write_bytes(b'weights b')
+    base = cache_path(str(tmp_path), 'bags/scene_000', str(ck), ['threads:=1'])
+    same = ['threads:=1', 'score_threshold.meteor:=0.05', 'tracks.gate:=0.6',
+            'hazard.clear_rays:=5']
+    assert cache_path(str(tmp_path), 'bags/scene_000', str(ck), same) == base
+    assert cache_path(str(tmp_path), 'bags/scene_000', str(ck),
+                      ['threads:=1', 'sweeps:=3']) != base
+    assert cache_path(str(tmp_path), 'bags/scene_000', str(other), ['threads:=1']) != base
+    assert cache_path(str(tmp_path), 'bags/scene_001', str(ck), ['threads:=1']) != base
