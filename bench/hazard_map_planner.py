@@ -45,8 +45,9 @@ Usage (held-out scenes, the shipped model; CPU)::
 ``--cache DIR`` records the model's detections of each bag once (``DIR/<bag>-<key>.npz``; the
 key hashes the checkpoint's bytes, the bag's path and every parameter that is not a map or
 tracker rule or a score threshold: ``hazard.*`` / ``tracks.*`` / ``score_threshold.*``) and
-replays them on later runs, so that a sweep of the map's rules runs the model once. The detections are the model's raw output, before the
-node's thresholds; the replay around them is unchanged.
+replays them on later runs, so that a sweep of the map's rules or thresholds runs the model
+once. The detections are the model's raw output, before the node's thresholds; the replay
+around them is unchanged.
 """
 import argparse
 from collections import deque

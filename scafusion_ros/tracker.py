@@ -318,8 +318,10 @@ class HazardTracker:
 
     def _hit(self, k: np.ndarray, box: np.ndarray, score: np.ndarray,
              k_codes: np.ndarray) -> None:
-        """Update the tracks ``k (P,)`` (distinct, class codes ``k_codes``, :meth:`_codes`)
-        with the detections ``box (P, 7)``."""
+        """Update the tracks ``k (P,)`` (distinct) with the detections ``box (P, 7)``.
+
+        ``k_codes (P,)``: the tracks' class codes (:meth:`_codes`).
+        """
         moving = np.isin(k_codes, self._moving_codes)
         km, ks = k[moving], k[~moving]
         self._boxes[km] = box[moving]
