@@ -177,7 +177,7 @@ PARAMS: List[ParamDef] = [
     ParamDef('tracks.clear_misses', 15, 'frames a camera looks at a track (hazard.miss_min_range '
              'or more away) without a detection before it is cleared (one 2 Hz image goes into '
              'about 3 of the 10 Hz LiDAR frames: 15 = 5 images)', True, range=(1, 10000)),
-    ParamDef('tracks.miss_decay', 0.93, 'factor on a track\'s confidence per such frame '
+    ParamDef('tracks.miss_decay', 0.97, 'factor on a track\'s confidence per such frame '
              '(a detection raises it: c <- 1 - (1 - c)(1 - score))', True, range=(0.01, 1.0)),
     ParamDef('tracks.contradiction_decay', 0.5, 'factor on a track\'s confidence per frame in '
              'which LiDAR ground rays contradict it (hazard.clear_rays) without a detection; '

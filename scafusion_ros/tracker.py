@@ -56,7 +56,7 @@ class TrackerConfig:
     moving_classes: Tuple[str, ...] = ('platform',)
     lethal_confidence: float = 0.3
     drop_confidence: float = 0.1
-    miss_decay: float = 0.93
+    miss_decay: float = 0.97
     contradiction_decay: float = 0.5
     clear_misses: int = 15
     max_tracks: int = 256
