@@ -34,6 +34,8 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   unobserved; it must be 0;
 - ``false_lethal_m2_per_frame``: lethal area farther than the inflation radius plus one cell
   from every ground-truth box (any class, any height) per keyframe;
+  ``false_lethal_far_m2_per_frame`` the part of it farther than 1.5 m (``FAR_FROM_OBJECTS``)
+  from every box: false obstacles on open ground, not a footprint drawn beside a rock;
 - ``map_ms_per_frame``, ``forward_ms_per_frame``, ``map_over_forward``: the consumer's cost
   and the model's forward in the same replay (target <= 0.10).
 
@@ -71,6 +73,8 @@ GROUND_RADIUS_CELLS = 2
 # the ground well inside it on any terrain the rover drives)
 GROUND_POINTS_RANGE = 8.0
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
+# m; lethal area farther than this from every object is open ground (false_lethal_far_...)
+FAR_FROM_OBJECTS = 1.5
 # why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
 MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'merged', 'low_confidence',
                'cleared_contradicted',
@@ -182,7 +186,7 @@ class PlannerProbe:
         self.dets = []                  # per frame: (odom xy (M, 2), track numbers (M,))
         self.removed = {}               # track number -> why the tracker deleted it
         self.free = [0, 0]              # free cells: unobserved, all
-        self.false_lethal_m2 = []
+        self.false_lethal_m2, self.false_lethal_far_m2 = [], []
 
     def on_frame(self, frame):
         """Run the hazard consumer, then judge its map at a keyframe."""
@@ -263,15 +267,10 @@ class PlannerProbe:
                 self.rocks[0] += 1
             else:
                 self.misses[self._miss_cause(r, odom, out.tracks)] += 1
-        near_gt = np.zeros(out.grid.shape, np.int8)
-        full = np.zeros((len(odom), 9))
-        full[:, :7] = odom
-        draw_lethal(near_gt, geom, Detections(full, np.ones(len(odom)), np.zeros(len(odom)),
-                                              ('gt',)),
-                    self.cfg.hazard.inflation_radius + out.resolution)
-        lethal = out.grid == LETHAL
-        self.false_lethal_m2.append(float((lethal & (near_gt != LETHAL)).sum())
-                                    * out.resolution ** 2)
+        self.false_lethal_m2.append(false_lethal_m2(
+            out.grid, geom, odom, self.cfg.hazard.inflation_radius + out.resolution))
+        self.false_lethal_far_m2.append(false_lethal_m2(out.grid, geom, odom,
+                                                        FAR_FROM_OBJECTS))
         xs, ys = geom.centres()
         X, Y = np.meshgrid(xs, ys)
         seen = np.zeros(out.grid.shape, bool)
@@ -282,6 +281,20 @@ class PlannerProbe:
         free = out.grid == FREE
         self.free[0] += int((free & ~seen).sum())
         self.free[1] += int(free.sum())
+
+
+def false_lethal_m2(grid: np.ndarray, geom: GridGeometry, objects: np.ndarray,
+                    radius: float) -> float:
+    """Lethal area (m2) of ``grid`` farther than ``radius`` from every box ``objects (G, 7)``.
+
+    ``grid (rows, cols)`` int8 map values on ``geom``; the boxes in the grid's frame.
+    """
+    near = np.zeros(grid.shape, np.int8)
+    full = np.zeros((len(objects), 9))
+    full[:, :7] = objects
+    draw_lethal(near, geom, Detections(full, np.ones(len(objects)), np.zeros(len(objects)),
+                                       ('gt',)), radius)
+    return float(((grid == LETHAL) & (near != LETHAL)).sum()) * geom.resolution ** 2
 
 
 class CachedDetections:
@@ -396,6 +409,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
     detected = int(rocks[1]) - misses['detector_miss']
     free = np.sum([p.free for p in probes], axis=0)
     fl = [a for p in probes for a in p.false_lethal_m2]
+    far = [a for p in probes for a in p.false_lethal_far_m2]
     map_ms = [a for p in probes for a in p.map_ms]
     return {'bags': len(bags), 'frames': frames, 'keyframes': len(fl),
             'near_rocks': int(rocks[1]),
@@ -406,6 +420,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'free_cells': int(free[1]),
             'free_unobserved_share': float(free[0] / free[1]) if free[1] else 0.0,
             'false_lethal_m2_per_frame': float(np.mean(fl)) if fl else None,
+            'false_lethal_far_m2_per_frame': float(np.mean(far)) if far else None,
             'map_ms_per_frame': float(np.mean(map_ms)) if map_ms else None,
             'forward_ms_per_frame': forward_ms / frames if frames else None,
             'map_over_forward': float(np.sum(map_ms) / forward_ms) if forward_ms else None}

@@ -17,6 +17,7 @@ def test_planner_benchmark_on_the_sim_bag(coverage):
     assert r['frames'] == 8 and r['keyframes'] >= 1 and r['free_cells'] > 0
     assert r['map_ms_per_frame'] > 0 and r['map_over_forward'] > 0
     assert r['false_lethal_m2_per_frame'] == 0.0     # the fake reports no rock here
+    assert r['false_lethal_far_m2_per_frame'] == 0.0
     if coverage == 'sensors':
         assert r['free_unobserved_share'] == 0.0
     else:                                             # free within range: the blind zone too
@@ -131,3 +132,28 @@ def test_the_cache_key_names_the_model_inputs_not_the_thresholds_or_map_rules(tm
                       ['threads:=1', 'sweeps:=3']) != base
     assert cache_path(str(tmp_path), 'bags/scene_000', str(other), ['threads:=1']) != base
     assert cache_path(str(tmp_path), 'bags/scene_001', str(ck), ['threads:=1']) != base
+
+
+def test_false_lethal_area_counts_lethal_cells_beyond_the_radius_of_every_object():
+    """A lethal square 0.6-1.0 m from a rock counts at radius 0.5, not at 1.5; one 5 m
+    away counts at both; free and unknown cells never count."""
+    from bench.hazard_map_planner import false_lethal_m2
+    from msg_adapters.hazards import LETHAL, UNKNOWN
+    from scafusion_ros.rolling_grid import GridGeometry
+    geom = GridGeometry(-10.0, -10.0, 0.2, 100, 100)
+    grid = np.full(geom.shape, FREE, np.int8)
+    grid[:20, :20] = UNKNOWN
+    xs, ys = geom.centres()
+
+    def square(x0, x1, y0, y1):
+        i = (xs >= x0) & (xs < x1)
+        j = (ys >= y0) & (ys < y1)
+        grid[np.ix_(j, i)] = LETHAL
+        return int(i.sum() * j.sum()) * 0.04
+    rock = np.array([[0.0, 0.0, 0.1, 0.2, 0.2, 0.2, 0.0]])
+    beside = square(0.7, 1.1, -0.2, 0.2)      # 0.6-1.0 m from the rock's edge
+    far = square(5.0, 5.4, 5.0, 5.4)
+    assert beside > 0 and far > 0
+    assert false_lethal_m2(grid, geom, rock, 0.5) == pytest.approx(beside + far)
+    assert false_lethal_m2(grid, geom, rock, 1.5) == pytest.approx(far)
+    assert false_lethal_m2(grid, geom, np.zeros((0, 7)), 1.5) == pytest.approx(beside + far)
