@@ -6,10 +6,10 @@ and the model's parameters) and the bag's ``ground_truth.json``. At every keyfra
 detection of ``--class`` scored ``--min-score`` or more is given the ground-truth object
 nearest to it (any class, BEV centre distance, the LiDAR frame at the scan stamp); it counts
 when that object is of ``--class`` and lies within ``--match-radius`` (1 m, the planner
-bench's ``MATCH_RADIUS``). Prints one JSON line per score band, one per range band (the rock's
-distance from the LiDAR) with the distance's median and 90th / 95th percentiles, and one line
-with the distance from each matched rock to the nearest other object (its 10th, 25th and 50th
-percentiles)::
+bench's ``MATCH_RADIUS``). Prints one JSON line per score band (the distance's median, 90th
+and 95th percentiles), one per range band (the rock's distance from the LiDAR; median and 90th
+percentile), and one with the distance from each matched detection's rock to the nearest other
+object (10th, 25th and 50th percentiles, one value per matched detection)::
 
     PYTHONPATH=$PWD python tools/detection_scatter.py --cache DIR BAG [BAG ...] \
         [--checkpoint C] [-p NAME:=VALUE]
