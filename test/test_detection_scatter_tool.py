@@ -10,7 +10,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
 
 import detection_scatter  # noqa: E402
 
-from bench.hazard_map_planner import cache_path  # noqa: E402
+from bench.hazard_map_planner import cache_path, CachedDetections  # noqa: E402
+from scafusion_core.structures import Detections  # noqa: E402
 
 
 def _bag(tmp_path, objects):
@@ -24,17 +25,18 @@ def _bag(tmp_path, objects):
 
 
 def _cache(tmp_path, bag, ck, dets):
-    """One frame of detections ``[(label, x, y, score)]`` at the keyframe's stamp."""
+    """Record one frame of detections ``[(label, x, y, score)]`` at the keyframe's stamp,
+    through the planner bench's own cache writer."""
     path = cache_path(str(tmp_path / 'cache'), str(bag), str(ck), ['threads:=1'])
-    path.parent.mkdir(exist_ok=True)
     boxes = np.zeros((len(dets), 9), np.float32)
     boxes[:, 0] = [d[1] for d in dets]
     boxes[:, 1] = [d[2] for d in dets]
-    np.savez(path, counts=np.array([len(dets)]), offsets=np.array([0, len(dets)]),
-             boxes=boxes, scores=np.array([d[3] for d in dets], np.float32),
-             labels=np.array([d[0] for d in dets], np.int64),
-             class_names=np.array(['meteor', 'platform']), frame_id=np.array(['lidar']),
-             stamp_ns=np.array([1_000_000_000 + 10_000_000], np.int64))
+    frame = Detections(boxes, np.array([d[3] for d in dets], np.float32),
+                       np.array([d[0] for d in dets], np.int64), ('meteor', 'platform'),
+                       'lidar', 1_000_000_000 + 10_000_000)
+    recorder = CachedDetections(lambda batch: [frame], path)
+    recorder({})
+    recorder.save()
 
 
 def test_distances_go_to_the_nearest_object_of_the_class_within_the_radius(tmp_path):
