@@ -36,6 +36,9 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   from every ground-truth box (any class, any height) per keyframe;
   ``false_lethal_far_m2_per_frame`` the part of it farther than 1.5 m (``FAR_FROM_OBJECTS``)
   from every box: false obstacles on open ground, not a footprint drawn beside a rock;
+  ``false_lethal_far_by_range_m2_per_frame`` splits that open-ground area by the cells'
+  distance from the rover (``RANGE_BANDS``, m): what a planner meets soon against what later
+  frames can still correct;
 - ``map_ms_per_frame``, ``forward_ms_per_frame``, ``map_over_forward``: the consumer's cost
   and the model's forward in the same replay (target <= 0.10).
 
@@ -75,6 +78,8 @@ GROUND_POINTS_RANGE = 8.0
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
 # m; lethal area farther than this from every object is open ground (false_lethal_far_...)
 FAR_FROM_OBJECTS = 1.5
+# m from the rover; bands of false_lethal_far_by_range_m2_per_frame (the last one is open)
+RANGE_BANDS = (0.0, 5.0, 10.0, 15.0)
 # why a near hazard rock has no lethal cell under its footprint (near_rock_misses)
 MISS_CAUSES = ('detector_miss', 'not_tracked', 'mislocated', 'merged', 'low_confidence',
                'cleared_contradicted',
@@ -187,6 +192,7 @@ class PlannerProbe:
         self.removed = {}               # track number -> why the tracker deleted it
         self.free = [0, 0]              # free cells: unobserved, all
         self.false_lethal_m2, self.false_lethal_far_m2 = [], []
+        self.false_lethal_far_bands = []    # per keyframe: (len(RANGE_BANDS),) m2
 
     def on_frame(self, frame):
         """Run the hazard consumer, then judge its map at a keyframe."""
@@ -269,10 +275,12 @@ class PlannerProbe:
                 self.misses[self._miss_cause(r, odom, out.tracks)] += 1
         self.false_lethal_m2.append(false_lethal_m2(
             out.grid, geom, odom, self.cfg.hazard.inflation_radius + out.resolution))
-        self.false_lethal_far_m2.append(false_lethal_m2(out.grid, geom, odom,
-                                                        FAR_FROM_OBJECTS))
+        far = false_lethal_cells(out.grid, geom, odom, FAR_FROM_OBJECTS)
+        self.false_lethal_far_m2.append(float(far.sum()) * geom.resolution ** 2)
         xs, ys = geom.centres()
         X, Y = np.meshgrid(xs, ys)
+        self.false_lethal_far_bands.append(area_by_range(
+            far, np.hypot(X - pose[0, 3], Y - pose[1, 3]), geom.resolution))
         seen = np.zeros(out.grid.shape, bool)
         top = self.reach.ground_top(out.grid.shape, out.origin, out.resolution,
                                     [p for _, _, p in self.window])
@@ -283,18 +291,37 @@ class PlannerProbe:
         self.free[1] += int(free.sum())
 
 
-def false_lethal_m2(grid: np.ndarray, geom: GridGeometry, objects: np.ndarray,
-                    radius: float) -> float:
-    """Lethal area (m2) of ``grid`` farther than ``radius`` from every box ``objects (G, 7)``.
+def false_lethal_cells(grid: np.ndarray, geom: GridGeometry, objects: np.ndarray,
+                       radius: float) -> np.ndarray:
+    """Mask ``(rows, cols)`` bool of the lethal cells farther than ``radius`` from every box.
 
-    ``grid (rows, cols)`` int8 map values on ``geom``; the boxes in the grid's frame.
+    ``grid (rows, cols)`` int8 map values on ``geom``; ``objects (G, 7)`` the boxes in the
+    grid's frame.
     """
     near = np.zeros(grid.shape, np.int8)
     full = np.zeros((len(objects), 9))
     full[:, :7] = objects
     draw_lethal(near, geom, Detections(full, np.ones(len(objects)), np.zeros(len(objects)),
                                        ('gt',)), radius)
-    return float(((grid == LETHAL) & (near != LETHAL)).sum()) * geom.resolution ** 2
+    return (grid == LETHAL) & (near != LETHAL)
+
+
+def false_lethal_m2(grid: np.ndarray, geom: GridGeometry, objects: np.ndarray,
+                    radius: float) -> float:
+    """Lethal area (m2) of ``grid`` farther than ``radius`` from every box ``objects (G, 7)``."""
+    return float(false_lethal_cells(grid, geom, objects, radius).sum()) * geom.resolution ** 2
+
+
+def area_by_range(mask: np.ndarray, dist: np.ndarray, resolution: float,
+                  bands=RANGE_BANDS) -> np.ndarray:
+    """Area (m2) of ``mask (rows, cols)`` per distance band: ``(len(bands),)``.
+
+    ``dist (rows, cols)`` the cells' distance (m) from the rover; band ``k`` holds
+    ``bands[k] <= dist < bands[k + 1]``, the last band everything from ``bands[-1]`` on.
+    """
+    k = np.searchsorted(np.asarray(bands, float), dist[mask], side='right') - 1
+    return np.bincount(np.clip(k, 0, len(bands) - 1), minlength=len(bands)) \
+        * resolution ** 2
 
 
 class CachedDetections:
@@ -410,6 +437,9 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
     free = np.sum([p.free for p in probes], axis=0)
     fl = [a for p in probes for a in p.false_lethal_m2]
     far = [a for p in probes for a in p.false_lethal_far_m2]
+    bands = [a for p in probes for a in p.false_lethal_far_bands]
+    names = [f'{a:g}-{b:g}' for a, b in zip(RANGE_BANDS, RANGE_BANDS[1:])] \
+        + [f'{RANGE_BANDS[-1]:g}+']
     map_ms = [a for p in probes for a in p.map_ms]
     return {'bags': len(bags), 'frames': frames, 'keyframes': len(fl),
             'near_rocks': int(rocks[1]),
@@ -421,6 +451,8 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'free_unobserved_share': float(free[0] / free[1]) if free[1] else 0.0,
             'false_lethal_m2_per_frame': float(np.mean(fl)) if fl else None,
             'false_lethal_far_m2_per_frame': float(np.mean(far)) if far else None,
+            'false_lethal_far_by_range_m2_per_frame':
+                dict(zip(names, np.mean(bands, axis=0).tolist())) if bands else None,
             'map_ms_per_frame': float(np.mean(map_ms)) if map_ms else None,
             'forward_ms_per_frame': forward_ms / frames if frames else None,
             'map_over_forward': float(np.sum(map_ms) / forward_ms) if forward_ms else None}

@@ -18,6 +18,7 @@ def test_planner_benchmark_on_the_sim_bag(coverage):
     assert r['map_ms_per_frame'] > 0 and r['map_over_forward'] > 0
     assert r['false_lethal_m2_per_frame'] == 0.0     # the fake reports no rock here
     assert r['false_lethal_far_m2_per_frame'] == 0.0
+    assert sum(r['false_lethal_far_by_range_m2_per_frame'].values()) == 0.0
     if coverage == 'sensors':
         assert r['free_unobserved_share'] == 0.0
     else:                                             # free within range: the blind zone too
@@ -157,3 +158,15 @@ def test_false_lethal_area_counts_lethal_cells_beyond_the_radius_of_every_object
     assert false_lethal_m2(grid, geom, rock, 0.5) == pytest.approx(beside + far)
     assert false_lethal_m2(grid, geom, rock, 1.5) == pytest.approx(far)
     assert false_lethal_m2(grid, geom, np.zeros((0, 7)), 1.5) == pytest.approx(beside + far)
+
+
+def test_area_by_range_puts_each_cell_in_the_band_of_its_distance():
+    """Band k holds bands[k] <= d < bands[k + 1]; the last band is open; unmasked cells never
+    count."""
+    from bench.hazard_map_planner import area_by_range
+    dist = np.array([[0.0, 4.99, 5.0, 9.0], [10.0, 14.9, 15.0, 40.0]])
+    mask = np.ones(dist.shape, bool)
+    mask[1, 3] = False
+    got = area_by_range(mask, dist, 0.5, bands=(0.0, 5.0, 10.0, 15.0))
+    np.testing.assert_allclose(got, np.array([2, 2, 2, 1]) * 0.25)
+    assert area_by_range(np.zeros(dist.shape, bool), dist, 0.5).sum() == 0.0
