@@ -29,7 +29,7 @@ scafusion_node:
       meteor: 0.15                  # hazard recall at >= 90 % precision on both sets
       platform: 0.1                 # (docs/detection_quality.md)
     max_camera_lidar_delay: 0.12    # s; older camera frames are masked (output degraded)
-    sweeps: -1                      # past sweeps merged; -1 = the model file's (lunar-lite: 1)
+    sweeps: -1                      # past sweeps merged; -1 = the model file's (lunar-lite: 3)
     max_sweep_age: -1.0             # s; -1 = the model file's input spec (1.0)
     remove_close: -1.0              # m; -1 = the model file's input spec (1.0)
     T_base_lidar: [1.0, 0.0, 0.0, 0.0,

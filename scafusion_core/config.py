@@ -13,9 +13,11 @@ Deviations from the paper, with reasons:
   4 sweeps, 32-beam LiDAR, +-54 m at 0.075 m; BEVFusion widths. The CATB uses the two lunar tasks.
 - ``lunar-lite``: shrunk so it trains on 2 CPU cores in about an hour: one 160x256 camera,
   +-25.6 m at 0.1 m voxels (512^2 x 41 sparse grid, 64x64 BEV at 0.8 m), half / quarter widths
-  everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 1 past sweep, 64 proposals. The
-  sparse encoder dominates CPU time and scales with the voxel count, hence the range, the single
-  past sweep and one SparseBasicBlock per encoder stage instead of two.
+  everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 3 past sweeps, 64 proposals. The
+  sparse encoder dominates CPU time and scales with the voxel count, hence the range and one
+  SparseBasicBlock per encoder stage instead of two. The past sweeps were 1 until stop 24: 3
+  hit the near rocks that the newest sweeps miss, at about 1.4x the frame cost
+  (``docs/detection_quality.md``).
   All four parts are kept (and switchable).
 """
 import dataclasses
@@ -254,7 +256,7 @@ def lunar_lite(**switches) -> SCAFusionConfig:
     return SCAFusionConfig(
         name='lunar-lite', class_names=LUNAR_CLASSES, geometry=geometry,
         data=DataConfig(cameras=('CAM_FRONT',), image_size=image_size, resize_test=0.4,
-                        resize_lim_train=(0.36, 0.44), sweeps=1,
+                        resize_lim_train=(0.36, 0.44), sweeps=3,
                         rot_lim=(-0.3927, 0.3927), scale_lim=(0.95, 1.05), trans_std=0.2,
                         yaw_period_pi=LUNAR_CLASSES, gt_filter='seen'),
         backbone=SwinConfig(embed_dim=48, depths=(2, 2, 2, 2), num_heads=(3, 6, 12, 24),

@@ -19,7 +19,7 @@ def test_spec_round_trip_and_errors():
     cfg = get_preset('lunar-lite')
     spec = _lite_spec()
     assert spec.cameras == ('CAM_FRONT',) and spec.image_size == (160, 256)
-    assert spec.resize == 0.4 and spec.sweeps == 1 and spec.class_names == ('meteor', 'platform')
+    assert spec.resize == 0.4 and spec.sweeps == 3 and spec.class_names == ('meteor', 'platform')
     assert spec.crop == 'bottom-centre' and spec.point_cloud_range[3] == 25.6
     assert InputSpec.from_metadata(spec.to_metadata()) == spec
     meta = dict(deploy.config_metadata(cfg), input_spec=spec.to_metadata())
@@ -91,7 +91,7 @@ def test_sweep_rules_are_in_the_spec_and_old_files_get_the_former_values():
     p = P.resolve({})
     assert p['max_sweep_age'] == -1.0 and p['remove_close'] == -1.0 and p['sweeps'] == -1
     pc = PipelineConfig.from_params(p, cfg, spec)
-    assert (pc.max_sweep_age_s, pc.remove_close, pc.sweeps) == (0.5, 2.0, 1)
+    assert (pc.max_sweep_age_s, pc.remove_close, pc.sweeps) == (0.5, 2.0, 3)
     assert pc.input_spec == spec and pc.image_resize == 'model'
     pc = PipelineConfig.from_params(P.resolve({'remove_close': 0.0, 'max_sweep_age': 3.0,
                                                'sweeps': 0}), cfg, spec)

@@ -18,13 +18,15 @@ pytestmark = pytest.mark.slow
 
 #: Test-only scenes, 4 s each with 3 boulder fields (16 key frames, 475 hazard sightings).
 SEEDS = (7101, 7102)
-#: The shipped file (stop 18) measured on exactly these scenes (work: ``tools/blank_camera.py``
-#: and the commands of the model card): per-frame hazard recall 0.777 (camera images blanked:
-#: 0.773), camera-only recall 0.25 (blanked: 0.22; 32 sightings), precision 0.951, devkit mAP
-#: 0.694 (blanked 0.697). The camera branch adds nothing measurable on these scenes, so no
-#: floor here can tell a broken camera path from a working one (docs/detection_quality.md);
-#: the floors catch a detector that lost a tenth of its hazard recall or its precision.
-FLOORS = {'recall': 0.70, 'camera_only': 0.10, 'precision': 0.90, 'map': 0.60}
+#: The shipped file (stop 24, 3 past sweeps) measured on exactly these scenes (the commands of
+#: the model card; ``tools/blank_camera.py`` for the blanked run): per-frame hazard recall
+#: 0.842 (camera images blanked: 0.834), camera-only recall 0.18 (blanked: 0.14; 22 sightings,
+#: fewer than the stop-18 file's 32 because the older sweeps hit more rocks), precision 0.969
+#: (0.957), devkit mAP 0.697 (0.706). The camera branch still adds little on these scenes (4
+#: camera-only hits against 3), so no floor here can tell a broken camera path from a working
+#: one (docs/detection_quality.md); the floors catch a detector that lost a tenth of its hazard
+#: recall or its precision. (The stop-18 file: 0.777 / 0.25 / 0.951 / 0.694.)
+FLOORS = {'recall': 0.75, 'camera_only': 0.10, 'precision': 0.90, 'map': 0.60}
 #: The shipped decoding (metadata ``head``): 256 queries, rock peaks without the 3 x 3
 #: local-maximum suppression, no point refiner.
 SHIPPED_DECODING = {'num_proposals': 256, 'small_kernel_classes': (0,), 'point_refiner': False}
@@ -44,6 +46,7 @@ def test_shipped_checkpoint_exists_and_is_deployable():
     assert os.path.getsize(path) <= 25 * 1024 * 1024
     model = load_model(path)
     assert model.cfg.name == 'lunar-lite'
+    assert model.cfg.data.sweeps == 3           # the chosen sweep count (stop 24)
     assert model.training_branches is None
     assert not any(p.requires_grad for p in model.parameters())
     assert SHIPPED_DECODING == {'num_proposals': model.head.num_proposals,
