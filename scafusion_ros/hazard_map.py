@@ -431,6 +431,7 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                               clear_misses=int(p['tracks.clear_misses']),
                               max_tracks=int(p['tracks.max']),
                               cap_order=str(p['tracks.cap_order']),
-                              start_score=float(p['tracks.start_score'])),
+                              start_score=float(p['tracks.start_score']),
+                              footprint_spread=float(p['tracks.footprint_spread'])),
         clear_rays=int(p['hazard.clear_rays']),
         miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

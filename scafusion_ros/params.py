@@ -194,6 +194,9 @@ PARAMS: List[ParamDef] = [
     ParamDef('tracks.start_score', 0.0, 'detections scored below this only join tracks '
              '(and their duplicates), never start one (0: every detection may)', True,
              range=(0.0, 1.0)),
+    ParamDef('tracks.footprint_spread', 0.0, 'metres; the most a lethal track\'s footprint '
+             'grows by the RMS distance of its detections from its centre (a neighbour\'s '
+             'detections that joined it; 0: no growth)', True, range=(0.0, 5.0)),
     ParamDef('sync.mode', 'lidar_triggered',
              'lidar_triggered (closest camera within max_camera_lidar_delay, waiting at most '
              'camera_wait) or approximate (message_filters ApproximateTimeSynchronizer '

@@ -28,6 +28,12 @@ such frame without a detection multiplies it by ``contradiction_decay``; 0: the 
 deletes it), or by :meth:`HazardTracker.drop`. A one-frame false positive
 therefore fades; a track out of every sensor's view keeps its confidence.
 
+Spread: each track keeps the mean squared distance of its detections (associated and
+duplicates) from its centre, smoothed like its position. With ``footprint_spread`` > 0 the
+map grows a lethal track's footprint by that RMS distance, at most ``footprint_spread``
+(:attr:`TrackSet.spread`): when a rock's detections join a neighbour's track (boulder
+fields, rocks 0.7-1 m apart), the footprint covers where they fell, not only their mean.
+
 Every deletion is recorded in :attr:`HazardTracker.removals` (bounded, newest last): ``(number,
 reason)`` with reason ``contradicted``, ``misses``, ``confidence``, ``cap``, ``reset`` or the
 reason given to :meth:`HazardTracker.drop` (``window``), for diagnostics and the planner's
@@ -63,14 +69,16 @@ class TrackerConfig:
     cap_order: str = 'distance'
     start_score: float = 0.0
     min_gain: float = 0.2
+    footprint_spread: float = 0.0
 
     def __post_init__(self):
         if self.gate <= 0 or self.duplicate_gate <= 0 or self.moving_gate <= 0 or \
                 self.max_tracks < 1 or \
                 self.clear_misses < 1 or not 0.0 < self.miss_decay <= 1.0 or \
-                not 0.0 <= self.contradiction_decay < 1.0:
+                not 0.0 <= self.contradiction_decay < 1.0 or self.footprint_spread < 0:
             raise ValueError('TrackerConfig: gates > 0, max_tracks >= 1, clear_misses >= 1, '
-                             'miss_decay in (0, 1], contradiction_decay in [0, 1)')
+                             'miss_decay in (0, 1], contradiction_decay in [0, 1), '
+                             'footprint_spread >= 0')
         if self.cap_order not in CAP_ORDERS:
             raise ValueError(f'TrackerConfig: cap_order must be one of {CAP_ORDERS}, got '
                              f'{self.cap_order!r}')
@@ -84,7 +92,9 @@ class TrackSet:
     ``ids``: ``(T,)`` string ids; ``numbers``: ``(T,)`` uint32; ``boxes``: ``(T, 7)``
     ``x, y, z, l, w, h, yaw``; ``names``: ``(T,)`` class names; ``confidence``: ``(T,)``;
     ``lethal``: ``(T,)`` bool (confidence >= ``lethal_confidence``); ``hits``: ``(T,)``
-    detections so far.
+    detections so far; ``spread``: ``(T,)`` metres the map grows each lethal footprint by
+    (the RMS distance of the track's detections from its centre, at most
+    ``footprint_spread``; zeros when that is 0; None: no growth).
     """
 
     ids: Tuple[str, ...]
@@ -94,6 +104,7 @@ class TrackSet:
     confidence: np.ndarray
     lethal: np.ndarray
     hits: np.ndarray
+    spread: np.ndarray = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -132,15 +143,17 @@ class HazardTracker:
         self._conf = np.zeros(0)
         self._hits = np.zeros(0, np.int64)
         self._misses = np.zeros(0, np.int64)
+        self._spread2 = np.zeros(0)
 
     def __len__(self) -> int:
         return len(self._numbers)
 
     def tracks(self) -> TrackSet:
         """Return a copy of the current tracks."""
+        spread = np.minimum(np.sqrt(self._spread2), self.cfg.footprint_spread)
         return TrackSet(tuple(str(n) for n in self._numbers), self._numbers.copy(),
                         self._boxes.copy(), tuple(self._names), self._conf.copy(),
-                        self._conf >= self.cfg.lethal_confidence, self._hits.copy())
+                        self._conf >= self.cfg.lethal_confidence, self._hits.copy(), spread)
 
     def update(self, boxes: np.ndarray, scores: np.ndarray, names: Sequence[str],
                visible: np.ndarray = None, contradicted: np.ndarray = None,
@@ -196,6 +209,7 @@ class HazardTracker:
         # their duplicates join them
         new = self._start(boxes, scores, codes, det_track, t)
         self._append(boxes[new], scores[new], [names[d] for d in new])
+        self._spread_update(boxes, det_track, t)
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
         keep = self._cap(keep0, rover_xy)
         self._log_removed(keep0 & ~keep, 'cap')
@@ -332,6 +346,25 @@ class HazardTracker:
         self._hits[k] += 1
         self._misses[k] = 0
 
+    def _spread_update(self, boxes: np.ndarray, det_track: np.ndarray, t: int) -> None:
+        """Smooth each track's mean squared detection distance with this frame's detections.
+
+        ``det_track (M,)``: each detection's track index (-1: none); tracks ``t`` and on were
+        started in this frame (their value is this frame's mean). Distances in the ground
+        plane, to the track's centre after the update.
+        """
+        on = det_track >= 0
+        if not on.any():
+            return
+        k = det_track[on]
+        d2 = (boxes[on, 0] - self._boxes[k, 0]) ** 2 + (boxes[on, 1] - self._boxes[k, 1]) ** 2
+        n = np.bincount(k, minlength=len(self._boxes))
+        got = np.nonzero(n)[0]
+        mean = np.bincount(k, d2, minlength=len(self._boxes))[got] / n[got]
+        gain = np.where(got >= t, 1.0,
+                        np.maximum(1.0 / np.maximum(self._hits[got], 1), self.cfg.min_gain))
+        self._spread2[got] += gain * (mean - self._spread2[got])
+
     def _append(self, boxes: np.ndarray, scores: np.ndarray, names: list) -> None:
         n = len(boxes)
         nums = (self._next - 1 + np.arange(n)) % MAX_TRACK_NUMBER + 1
@@ -342,6 +375,7 @@ class HazardTracker:
         self._conf = np.concatenate([self._conf, scores])
         self._hits = np.concatenate([self._hits, np.ones(n, np.int64)])
         self._misses = np.concatenate([self._misses, np.zeros(n, np.int64)])
+        self._spread2 = np.concatenate([self._spread2, np.zeros(n)])
 
     def _cap(self, keep: np.ndarray, rover_xy=None) -> np.ndarray:
         """Return ``keep`` limited to ``max_tracks`` tracks (see ``cap_order``).
@@ -370,3 +404,4 @@ class HazardTracker:
         self._conf = self._conf[keep]
         self._hits = self._hits[keep]
         self._misses = self._misses[keep]
+        self._spread2 = self._spread2[keep]

@@ -218,3 +218,36 @@ def test_contradictions_wear_a_confident_track_down_instead_of_deleting_it():
             assert tr.removals[-1][1] == 'contradicted'
     with pytest.raises(ValueError, match='contradiction_decay'):
         TrackerConfig(contradiction_decay=1.0)
+
+
+def test_a_track_fed_two_neighbouring_rocks_spreads_its_footprint_over_both():
+    """Detections alternating between two rocks 0.9 m apart (both within the gate) make one
+    track between them; its spread is their distance from its centre, capped by
+    footprint_spread, and the lethal footprint the map draws grows by it. A rock whose
+    detections fall on one spot keeps spread 0; footprint_spread 0 means no growth."""
+    from msg_adapters.hazards import HazardGridConfig
+    from scafusion_ros.map_raster import lethal_detections
+    cfg = TrackerConfig(footprint_spread=1.0, min_gain=0.2)
+    tr = HazardTracker(cfg)
+    for k in range(30):
+        tr.update([box(10.0 + 0.9 * (k % 2), 0.0), box(0.0, 8.0)], [0.5, 0.5],
+                  ['meteor', 'meteor'])
+    ts = tr.tracks()
+    assert len(ts) == 2
+    pair, alone = (0, 1) if ts.boxes[0, 1] < 4 else (1, 0)
+    assert 10.2 < ts.boxes[pair, 0] < 10.7
+    assert ts.spread[pair] == pytest.approx(0.45, abs=0.08)
+    assert ts.spread[alone] == 0.0
+    grid = HazardGridConfig(classes=None)
+    dets = lethal_detections(ts, np.eye(4), grid)
+    size = {round(float(b[1])): float(b[3]) for b in dets.boxes}
+    assert size[0] == pytest.approx(0.4 + 2 * ts.spread[pair])
+    assert size[8] == pytest.approx(0.4)
+    capped = HazardTracker(TrackerConfig(footprint_spread=0.2))
+    off = HazardTracker(TrackerConfig())
+    for k in range(30):
+        for t in (capped, off):
+            t.update([box(10.0 + 0.9 * (k % 2), 0.0)], [0.5], ['meteor'])
+    assert capped.tracks().spread[0] == pytest.approx(0.2)
+    assert off.tracks().spread[0] == 0.0
+    assert lethal_detections(off.tracks(), np.eye(4), grid).boxes[0, 3] == pytest.approx(0.4)
