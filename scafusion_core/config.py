@@ -16,8 +16,8 @@ Deviations from the paper, with reasons:
   everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 3 past sweeps, 64 proposals. The
   sparse encoder dominates CPU time and scales with the voxel count, hence the range and one
   SparseBasicBlock per encoder stage instead of two. The past sweeps were 1 until stop 24: 3
-  hit the near rocks that the newest sweeps miss, at about 1.4x the frame cost
-  (``docs/detection_quality.md``).
+  hit the near rocks that the newest sweeps miss, at 1.2-1.4x the frame cost in
+  ``bench/model.py`` (``docs/detection_quality.md``, ``docs/performance.md``).
   All four parts are kept (and switchable).
 """
 import dataclasses

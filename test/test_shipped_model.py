@@ -16,7 +16,8 @@ from scafusion_core.data import benchmark
 
 pytestmark = pytest.mark.slow
 
-#: Test-only scenes, 4 s each with 3 boulder fields (16 key frames, 475 hazard sightings).
+#: Test-only scenes, 4 s each with 3 boulder fields (16 key frames, 85 hazard rocks; 512
+#: sightings seen with the shipped file's 4 merged sweeps, 475 with the stop-18 file's 2).
 SEEDS = (7101, 7102)
 #: The shipped file (stop 24, 3 past sweeps) measured on exactly these scenes (the commands of
 #: the model card; ``tools/blank_camera.py`` for the blanked run): per-frame hazard recall
