@@ -41,7 +41,12 @@ lunar-lite only:
   backward, AdamW step, batch 2) times ``gemm_gflops``, per sample; the same on the torch-table
   path as ``train_cost_torch_table_gemm_gflop_per_sample`` and their ratio.
 - ``sim_frames``: the forward on real simulator frames (``scafusion sim`` scene, 32-beam,
-  640 x 400, replayed through the node's pipeline): median forward and frame cost.
+  640 x 400, replayed through the node's pipeline, the first ``sweeps + 1`` frames, whose past
+  sweeps are not all there yet, as warm-up): median forward and frame cost. With
+  ``--shipped-only`` the same runs for the shipped file (``--checkpoint``), and its
+  ``shipped_sim_frame_cost_gemm_gflop`` stands beside ``shipped_frame_cost_gemm_gflop``: the
+  synthetic batch's sweeps voxelise to more voxels than the simulator's (69 k against 42-51 k
+  at 3 past sweeps, docs/performance.md).
 
 ``sparse_kernels`` says which sparse-conv backend ran (``c`` or ``torch (<why>)``) and
 ``sparse_kernels_vector_path`` which vector path the C kernels were built with (``avx512``,
@@ -469,12 +474,13 @@ def run_train(repeats):
             'runs_each': repeats, 'batch_size': 2}
 
 
-def run_sim(frames):
-    """Child process: the shipped lite model on real simulator frames through the pipeline."""
+def run_sim(frames, path=None):
+    """Child process: the shipped lite model (or ``path``) on real simulator frames."""
     from scafusion_core.sim.record import record
     from scafusion_ros.runtime import load_model
     from scafusion_ros.replay import replay
-    model = load_model()
+    model = load_model(path) if path else load_model()
+    warm = int(model.cfg.data.sweeps) + 1       # until every past sweep is there
     probe = GemmProbe('cpu')
     times = []
     t0 = {}
@@ -490,14 +496,14 @@ def run_sim(frames):
     with tempfile.TemporaryDirectory() as tmp:
         bag = os.path.join(tmp, 'scene')
         record(bag, 9005, 3.0, 640, 400, 'mcap', False, 2.0, progress=False)
-        replay(bag, out=os.path.join(tmp, 'out'), model=model, max_frames=frames + 1,
+        replay(bag, out=os.path.join(tmp, 'out'), model=model, max_frames=frames + warm,
                progress=False, evaluate=False, plots=False, write_bag=False, verbose=False)
-    times = times[1:]          # the first frame warms up
+    times = times[warm:]
     fwd = statistics.median(times)
     gf = probe.gflops()
     return {'forward_s': round(fwd, 4), 'frames': len(times), 'gemm_gflops': round(gf, 1),
             'frame_cost_gemm_gflop': round(fwd * gf, 1), 'seed': 9005, 'image': [640, 400],
-            'lidar_beams': 32}
+            'lidar_beams': 32, 'sweeps': int(model.cfg.data.sweeps), 'warm_up_frames': warm}
 
 
 def run_ratio(repeats, placebo=False):
@@ -651,7 +657,7 @@ def main(argv=None):
         elif kind == 'train':
             res = run_train(int(arg))
         elif kind == 'sim':
-            res = run_sim(int(arg))
+            res = run_sim(int(arg), args.checkpoint or None)
         elif kind == 'placebo':
             res = run_ratio(int(arg), placebo=True)
         else:
@@ -675,6 +681,11 @@ def main(argv=None):
     ck_arg = ['--checkpoint', os.path.abspath(args.checkpoint)] if args.checkpoint else []
     result['shipped'] = _child(['--child', 'shipped', str(reps)] + dev_arg + ck_arg)
     if args.shipped_only:
+        if dev == 'cpu':
+            sim = _child(['--child', 'sim', str(3 if quick else 6)] + ck_arg)
+            result['shipped']['shipped_sim_frame_cost_gemm_gflop'] = \
+                sim['frame_cost_gemm_gflop']
+            result['shipped']['sim_frames'] = sim
         print(json.dumps(result['shipped']))
         return 0
     result['shipped_frame_cost_gemm_gflop'] = result['shipped']['shipped_frame_cost_gemm_gflop']
