@@ -16,8 +16,9 @@ Deviations from the paper, with reasons:
   everywhere, Swin-T at embed 48 with depths (2, 2, 2, 2), 3 past sweeps, 64 proposals. The
   sparse encoder dominates CPU time and scales with the voxel count, hence the range and one
   SparseBasicBlock per encoder stage instead of two. The past sweeps were 1 until stop 24: 3
-  hit the near rocks that the newest sweeps miss, at 1.2-1.4x the frame cost in
-  ``bench/model.py`` (``docs/detection_quality.md``, ``docs/performance.md``).
+  hit the near rocks that the newest sweeps miss, at 1.04x the forward on simulator frames
+  (1.2-1.4x on ``bench/model.py``'s denser synthetic batch; ``docs/detection_quality.md``,
+  ``docs/performance.md``).
   All four parts are kept (and switchable).
 """
 import dataclasses
