@@ -479,7 +479,7 @@ def run_sim(frames, path=None):
     from scafusion_core.sim.record import record
     from scafusion_ros.runtime import load_model
     from scafusion_ros.replay import replay
-    model = load_model(path) if path else load_model()
+    model = load_model(path or '')
     warm = int(model.cfg.data.sweeps) + 1       # until every past sweep is there
     probe = GemmProbe('cpu')
     times = []

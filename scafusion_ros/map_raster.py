@@ -31,7 +31,7 @@ def lethal_detections(ts: TrackSet, T_to: np.ndarray, grid: HazardGridConfig,
     """Return the lethal tracks as :class:`Detections` moved by ``T_to (4, 4)`` into ``frame``.
 
     Only hazard classes (``grid.classes``) and confidences >= ``grid.min_score``. Each box's
-    length and width grow by twice its track's ``spread`` (:class:`TrackSet`), if any.
+    length and width grow by twice its track's ``spread`` (:class:`TrackSet`).
     """
     keep = ts.lethal & (ts.confidence >= grid.min_score)
     if grid.classes is not None:
@@ -41,8 +41,7 @@ def lethal_detections(ts: TrackSet, T_to: np.ndarray, grid: HazardGridConfig,
     labels = np.array([names.index(n) for n in ts.names], np.int64).reshape(-1)[keep]
     boxes = np.zeros((int(keep.sum()), 9))
     boxes[:, :7] = boxes_to_frame(ts.boxes[keep], T_to)
-    if ts.spread is not None:
-        boxes[:, 3:5] += 2.0 * np.asarray(ts.spread, np.float64)[keep, None]
+    boxes[:, 3:5] += 2.0 * np.asarray(ts.spread, np.float64)[keep, None]
     return Detections(boxes, ts.confidence[keep], labels, names, frame)
 
 

@@ -94,7 +94,7 @@ class TrackSet:
     ``lethal``: ``(T,)`` bool (confidence >= ``lethal_confidence``); ``hits``: ``(T,)``
     detections so far; ``spread``: ``(T,)`` metres the map grows each lethal footprint by
     (the RMS distance of the track's detections from its centre, at most
-    ``footprint_spread``; zeros when that is 0; None: no growth).
+    ``footprint_spread``; zeros when that is 0).
     """
 
     ids: Tuple[str, ...]
@@ -104,7 +104,7 @@ class TrackSet:
     confidence: np.ndarray
     lethal: np.ndarray
     hits: np.ndarray
-    spread: np.ndarray = None
+    spread: np.ndarray
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -351,11 +351,12 @@ class HazardTracker:
 
         ``det_track (M,)``: each detection's track index (-1: none); tracks ``t`` and on were
         started in this frame (their value is this frame's mean). Distances in the ground
-        plane, to the track's centre after the update.
+        plane, to the track's centre after the update. Nothing to do with
+        ``footprint_spread`` 0 (the spreads stay 0).
         """
         on = det_track >= 0
-        if not on.any():
-            return
+        if self.cfg.footprint_spread <= 0 or not on.any():
+            return                              # off: the spread is never drawn
         k = det_track[on]
         d2 = (boxes[on, 0] - self._boxes[k, 0]) ** 2 + (boxes[on, 1] - self._boxes[k, 1]) ** 2
         n = np.bincount(k, minlength=len(self._boxes))
