@@ -23,7 +23,7 @@ Deviations from the paper, with reasons:
 """
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 from scafusion_core.data.categories import LUNAR_CLASSES, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from scafusion_core.models.attention import SCAConfig
@@ -318,6 +318,32 @@ def get_preset(name: str, **switches) -> SCAFusionConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset '{name}'; choose one of {sorted(PRESETS)}")
     return PRESETS[name](**switches)
+
+
+def with_camera_input(cfg: SCAFusionConfig, image_size: Sequence[int],
+                      resize: float) -> SCAFusionConfig:
+    """Return ``cfg`` reading a camera input of ``image_size`` (H, W) at test resize ``resize``.
+
+    The model input is the bottom-centre crop of the image resized by ``resize`` (BEVFusion's
+    crop), so an input lower than the resized image drops its top rows (the sky above a
+    rover's horizon) and keeps the near ground at the higher resolution. The training resize
+    range keeps the preset's relative spread around the new factor; the view transform's
+    frustum follows (feature size = image size / 8). No learned weight depends on the size.
+    """
+    h, w = (int(v) for v in image_size)
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise ValueError(f'camera input {h}x{w} (H x W): both must be positive multiples of 32 '
+                         '(the Swin backbone downsamples by 32)')
+    if not resize > 0:
+        raise ValueError(f'camera resize must be > 0, got {resize}')
+    d = cfg.data
+    lo, hi = d.resize_lim_train
+    scale = float(resize) / float(d.resize_test)
+    cfg.data = dataclasses.replace(d, image_size=(h, w), resize_test=float(resize),
+                                   resize_lim_train=(round(lo * scale, 6), round(hi * scale, 6)))
+    cfg.vtransform = dataclasses.replace(cfg.vtransform, image_size=(h, w),
+                                         feature_size=(h // 8, w // 8))
+    return cfg
 
 
 def table2_row(preset: str, row: str) -> SCAFusionConfig:

@@ -7,7 +7,7 @@ from typing import Optional, Sequence
 from scafusion_core.checkpoint import (check_checkpoint_path, CheckpointError,
                                        deploy_state_dict, load_into, read_safetensors,
                                        read_torch, save_safetensors)
-from scafusion_core.config import get_preset, SCAFusionConfig
+from scafusion_core.config import get_preset, SCAFusionConfig, with_camera_input
 from scafusion_core.data.input_spec import InputSpec, InputSpecError, spec_from_metadata, SPEC_KEY
 from scafusion_core.model import SCAFusion
 from scafusion_core.models.heads.point_refine import PointRefineConfig
@@ -51,7 +51,8 @@ def config_metadata(cfg: SCAFusionConfig) -> dict:
     """Metadata that rebuilds ``cfg``: the preset name, the four switches and the sweeps.
 
     ``data`` holds the input settings that change what the model reads (the number of past
-    LiDAR sweeps); ``head`` the decoder's query count (TransFusion ``num_proposals``, which
+    LiDAR sweeps; the camera input where it is not the preset's: :func:`data_metadata`);
+    ``head`` the decoder's query count (TransFusion ``num_proposals``, which
     ``scafusion refine --num-proposals`` may change). A file without either (written before)
     takes the preset's. ``point_refine`` (only when the model has the second stage) holds its
     :class:`PointRefineConfig`. ``input_spec`` is the
@@ -61,13 +62,53 @@ def config_metadata(cfg: SCAFusionConfig) -> dict:
     meta = {'preset': cfg.name,
             'switches': json.dumps({k: bool(getattr(cfg, k)) for k in SWITCHES}),
             'class_names': json.dumps(list(cfg.class_names)),
-            'data': json.dumps({'sweeps': int(cfg.data.sweeps)}),
+            'data': json.dumps(data_metadata(cfg)),
             'head': json.dumps(head_metadata(cfg)),
             SPEC_KEY: InputSpec.from_config(cfg).to_metadata(),
             'format': 'scafusion-deploy-1'}
     if cfg.point_refine is not None:
         meta['point_refine'] = json.dumps(dataclasses.asdict(cfg.point_refine))
     return meta
+
+
+def data_metadata(cfg: SCAFusionConfig) -> dict:
+    """Return the ``data`` metadata entry: the sweeps, and the camera input if not the preset's.
+
+    ``image_size`` (H, W) and ``resize`` are written only for a model trained on another camera
+    input than its preset (``scafusion train --image-size/--resize``), so that the files of the
+    preset's input keep the entry they always had.
+    """
+    out = {'sweeps': int(cfg.data.sweeps)}
+    try:
+        preset = get_preset(cfg.name).data
+    except ValueError:
+        preset = None
+    size = [int(v) for v in cfg.data.image_size]
+    if preset is None or (tuple(size) != tuple(preset.image_size)
+                          or float(cfg.data.resize_test) != float(preset.resize_test)):
+        out.update(image_size=size, resize=float(cfg.data.resize_test))
+    return out
+
+
+def camera_input_from_metadata(meta: dict, cfg: SCAFusionConfig,
+                               source: str) -> SCAFusionConfig:
+    """Apply the ``data`` entry's ``image_size`` / ``resize`` to ``cfg`` (absent: the preset's)."""
+    try:
+        obj = json.loads(meta.get('data', '{}'))
+    except (TypeError, ValueError):
+        obj = None
+    if not isinstance(obj, dict) or ('image_size' not in obj and 'resize' not in obj):
+        return cfg
+    size, resize = obj.get('image_size'), obj.get('resize')
+    ok = (isinstance(size, list) and len(size) == 2 and all(type(v) is int for v in size)
+          and isinstance(resize, (int, float)) and not isinstance(resize, bool))
+    if not ok:
+        raise CheckpointError(f'{source}: metadata "data" must hold "image_size" [H, W] '
+                              f'(integers) with "resize" (a number), got {meta.get("data")!r}')
+    try:
+        return with_camera_input(cfg, size, float(resize))
+    except ValueError as exc:
+        raise CheckpointError(f'{source}: metadata "data": {exc}') from exc
 
 
 def point_refine_from_metadata(text, source: str) -> PointRefineConfig:
@@ -109,6 +150,7 @@ def config_from_metadata(meta: dict, source: str = 'checkpoint') -> SCAFusionCon
                                         if k in SWITCHES})
     sweeps = _int_metadata(meta, 'data', 'sweeps', cfg.data.sweeps, 0, source)
     cfg.data = dataclasses.replace(cfg.data, sweeps=sweeps)
+    cfg = camera_input_from_metadata(meta, cfg, source)
     k = _int_metadata(meta, 'head', 'num_proposals', cfg.head.num_proposals, 1, source)
     small = json.loads(meta.get('head', '{}')).get('small_kernel_classes')
     if small is not None and not (isinstance(small, list)

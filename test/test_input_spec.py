@@ -129,3 +129,29 @@ def test_the_warning_says_when_the_trained_factor_would_not_cover():
     p = resize_for(_lite_spec(), 320, 200, 'front')
     assert p.rule == 'fit' and p.resize == 0.8
     assert '(the trained resize 0.4 would not cover the 256x160 model input)' in p.warning
+
+
+def test_a_camera_input_other_than_the_presets_is_carried_by_the_file():
+    from scafusion_core.config import with_camera_input
+    cfg = with_camera_input(get_preset('lunar-lite'), (160, 384), 0.6)
+    assert cfg.data.image_size == (160, 384) and cfg.data.resize_test == 0.6
+    assert cfg.data.resize_lim_train == pytest.approx((0.54, 0.66))     # the preset's spread
+    assert cfg.vtransform.image_size == (160, 384) and cfg.vtransform.feature_size == (20, 48)
+    meta = deploy.config_metadata(cfg)
+    assert json.loads(meta['data']) == {'sweeps': 3, 'image_size': [160, 384], 'resize': 0.6}
+    back = deploy.config_from_metadata(meta, 'f.safetensors')
+    assert back.data.image_size == (160, 384) and back.data.resize_test == 0.6
+    assert back.vtransform.feature_size == (20, 48)
+    # the resize rule crops the sky: 640x400 at 0.6 is 384x240, the bottom 160 rows are kept
+    plan = resize_for(InputSpec.from_config(back, (640, 400)), 640, 400)
+    assert plan.rule == 'trained' and plan.resized == (384, 240)
+    assert plan.crop == (0, 80, 384, 240) and plan.kept == pytest.approx(160 / 240)
+    # the preset's own input keeps the entry it always had
+    assert json.loads(deploy.config_metadata(get_preset('lunar-lite'))['data']) == {'sweeps': 3}
+    for bad in ({'sweeps': 3, 'image_size': [160], 'resize': 0.6},
+                {'sweeps': 3, 'image_size': [160, 384]},
+                {'sweeps': 3, 'image_size': [150, 384], 'resize': 0.6}):
+        with pytest.raises(deploy.CheckpointError, match='f.safetensors: metadata "data"'):
+            deploy.config_from_metadata(dict(meta, data=json.dumps(bad)), 'f.safetensors')
+    with pytest.raises(ValueError, match='multiples of 32'):
+        with_camera_input(get_preset('lunar-lite'), (100, 384), 0.6)

@@ -243,6 +243,26 @@ def test_resume_keeps_the_runs_sweeps_and_yaw_classes(root, tmp_path, capsys,
     assert json.loads(end['meta']['data']) == {'sweeps': 0} and end['yaw_period_pi'] == []
 
 
+def test_a_run_on_another_camera_input_stores_it_and_seeds_a_run_of_the_presets(
+        root, tmp_path, capsys, tiny_preset):  # noqa: F811
+    wide, plain = tmp_path / 'wide', tmp_path / 'plain'
+    common = ('--max-iters', '2', '--batch-size', '1', '--no-catb')
+    assert cli.main(_argv(root, wide, *common, '--stop-after', '1', '--image-size', '32', '96',
+                          '--resize', '1.0')) == 0
+    ck = read_torch(str(wide / 'latest.pt'))
+    assert json.loads(ck['meta']['data']) == {'sweeps': 1, 'image_size': [32, 96], 'resize': 1.0}
+    assert json.loads(ck['meta']['input_spec'])['image_size'] == [32, 96]
+    assert ck['model']['vtransform.frustum'].shape[1:3] == (4, 12)
+    # a resume cannot change the input; a new run loads every weight but the pixel grid
+    assert cli.main(_argv(root, wide, *common, '--image-size', '32', '64', '--resume',
+                          str(wide / 'latest.pt'))) != 0
+    assert 'trained on camera input (32, 96)' in capsys.readouterr().err
+    assert cli.main(_argv(root, plain, *common, '--stop-after', '1', '--load-from',
+                          str(wide / 'latest.pt'))) == 0
+    assert ', 1 new, 0 unused' in capsys.readouterr().err
+    assert read_torch(str(plain / 'latest.pt'))['model']['vtransform.frustum'].shape[1:3] == (4, 8)
+
+
 def _lrs(work):
     return [json.loads(s)['lr'] for s in (work / 'log.jsonl').read_text().splitlines()]
 

@@ -137,6 +137,13 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--sweeps', type=int, default=None,
                    help='past LiDAR sweeps fused with each key frame (default: the preset); '
                    'stored in the checkpoint, so eval and export read the same')
+    p.add_argument('--image-size', type=int, nargs=2, metavar=('H', 'W'), default=None,
+                   help='camera model input (H W, multiples of 32) after the resize and the '
+                        "bottom-centre crop (default: the preset's); with --resize; stored in "
+                        'the checkpoint, so eval, export and the node read the same')
+    p.add_argument('--resize', type=float, default=None,
+                   help="camera test resize factor for --image-size (default: the preset's); "
+                        'training samples around it with the preset\'s relative spread')
     p.add_argument('--no-yaw-canonical', action='store_true',
                    help="regress GT yaw over the full circle (drop the preset's "
                    'yaw_period_pi classes; an ablation)')
@@ -198,6 +205,10 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
         cfg.data = dataclasses.replace(cfg.data, sweeps=args.sweeps)
+    if args.image_size is not None or args.resize is not None:
+        cfg = config_mod.with_camera_input(
+            cfg, args.image_size if args.image_size is not None else cfg.data.image_size,
+            args.resize if args.resize is not None else cfg.data.resize_test)
     if args.no_yaw_canonical:
         cfg.data = dataclasses.replace(cfg.data, yaw_period_pi=())
     if args.mona_init:
@@ -249,6 +260,11 @@ def load_model_weights(model: torch.nn.Module, path: str) -> Dict[str, list]:
     else:
         src = ckpt_io.read_torch(path)
         state = src['model'] if isinstance(src, dict) and 'model' in src else src
+    # the view transform's frustum is the camera input's pixel grid, not a learned weight: a
+    # source trained on another input size (--image-size) keeps the model's own
+    own = model.state_dict()
+    state = {k: v for k, v in state.items()
+             if not (k.endswith('vtransform.frustum') and k in own and v.shape != own[k].shape)}
     report = ckpt_io.load_into(model, state, strict=False, source=path)
     if report['shape_mismatch']:
         raise ckpt_io.CheckpointError(f'{path}: shape mismatch {report["shape_mismatch"][:5]}')
@@ -417,10 +433,16 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
     if resume is not None:
         # switches and sweeps from the checkpoint's metadata, the yaw classes from its key
         yaw = tuple(resume.get('yaw_period_pi', cfg.data.yaw_period_pi))
+        asked = cfg
         cfg = config_from_metadata(resume['meta'], args.resume)
         if args.sweeps is not None and args.sweeps != cfg.data.sweeps:
             raise ValueError(f'--sweeps {args.sweeps}: {args.resume} was trained with '
                              f'{cfg.data.sweeps} sweeps')
+        if (args.image_size is not None or args.resize is not None) and (
+                tuple(cfg.data.image_size) != tuple(asked.data.image_size)
+                or cfg.data.resize_test != asked.data.resize_test):
+            raise ValueError(f'--image-size/--resize: {args.resume} was trained on camera '
+                             f'input {tuple(cfg.data.image_size)} at {cfg.data.resize_test}')
         cfg.data = dataclasses.replace(cfg.data, yaw_period_pi=yaw)
         saved_lr = resume.get('train_cfg', {}).get('lr')
         if saved_lr is not None:
