@@ -11,6 +11,7 @@ from scafusion_core.config import get_preset, SCAFusionConfig, with_camera_input
 from scafusion_core.data.input_spec import InputSpec, InputSpecError, spec_from_metadata, SPEC_KEY
 from scafusion_core.model import SCAFusion
 from scafusion_core.models.heads.point_refine import PointRefineConfig
+from scafusion_core.models.vtransform import DepthLSSTransform
 
 SWITCHES = ('use_mona', 'use_cam', 'use_catb', 'use_sca')
 
@@ -230,6 +231,36 @@ def rewrite_decoding(path: str, out: str, num_proposals: Optional[int] = None,
     head = head_metadata(cfg)
     save_safetensors(out, state, dict(meta, head=json.dumps(head)))
     return head
+
+
+def rewrite_camera_input(path: str, out: str, image_size: Sequence[int],
+                         resize: float) -> InputSpec:
+    """Copy the deploy file ``path`` to ``out`` reading another camera input; return its spec.
+
+    The weights are copied unchanged; the view transform's frustum (the input's pixel grid,
+    not a learned weight) is rebuilt for ``image_size`` (H, W) and the ``data`` and
+    ``input_spec`` metadata name the new input (:func:`~scafusion_core.config.
+    with_camera_input`). No retraining: a crop of the sky keeps the same pixels of the ground,
+    another resize shows the backbone objects at a scale it was not trained on, so measure
+    the copy before using it.
+    """
+    state, meta = read_safetensors(path)
+    cfg = config_from_metadata(meta, path)
+    try:
+        cfg = with_camera_input(cfg, image_size, resize)
+    except ValueError as exc:
+        raise CheckpointError(f'{path}: {exc}') from exc
+    key = 'vtransform.frustum'
+    if key not in state:
+        raise CheckpointError(f'{path} holds no {key}: not a SCAFusion deploy file')
+    state = dict(state, **{key: DepthLSSTransform(cfg.vtransform).frustum.detach().to(
+        state[key].dtype).contiguous()})
+    spec = dataclasses.replace(spec_from_metadata(meta, config_from_metadata(meta, path), path),
+                               image_size=tuple(cfg.data.image_size),
+                               resize=float(cfg.data.resize_test))
+    save_safetensors(out, state, dict(meta, data=json.dumps(data_metadata(cfg)),
+                                      **{SPEC_KEY: spec.to_metadata()}))
+    return spec
 
 
 def read_deploy_state(path: str):

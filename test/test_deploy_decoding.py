@@ -60,3 +60,29 @@ def test_rewrite_keeps_tensors_and_cli(tmp_path):
     assert export.main([src, '--out', cli_out, '--small-kernel-classes', 'rover']) == 2
     with pytest.raises(SystemExit):
         export.main([src, '--out', cli_out])        # a deploy file needs a decoding flag
+
+
+def test_a_deploy_copy_reads_another_camera_input_with_the_same_weights(tmp_path):
+    from scafusion_core.data.input_spec import InputSpec, resize_for
+    src = model_checkpoint(tmp_path)
+    out = str(tmp_path / 'sky.safetensors')
+    assert export.main([src, '--out', out, '--image-size', '96', '256', '--resize', '0.4']) == 0
+    a, ma = read_safetensors(src)
+    b, mb = read_safetensors(out)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a if k != 'vtransform.frustum')
+    assert b['vtransform.frustum'].shape == (a['vtransform.frustum'].shape[0], 12, 32, 3)
+    assert json.loads(mb['data']) == {'sweeps': 3, 'image_size': [96, 256], 'resize': 0.4}
+    spec = InputSpec.from_metadata(mb['input_spec'])
+    assert spec.image_size == (96, 256) and spec.resize == 0.4
+    m = load_deploy(out)
+    assert m.cfg.data.image_size == (96, 256) and m.cfg.vtransform.feature_size == (12, 32)
+    # the frustum is the one a model built for that input has
+    assert torch.equal(m.vtransform.frustum, b['vtransform.frustum'])
+    plan = resize_for(InputSpec.from_config(m.cfg, (640, 400)), 640, 400)
+    assert plan.resized == (256, 160) and plan.crop == (0, 64, 256, 160)   # the top 64 rows go
+    assert export.main([src, '--out', out, '--image-size', '100', '256', '--resize', '0.4']) == 2
+    for bad in (['--image-size', '96', '256'], ['--image-size', '96', '256', '--resize', '0.4',
+                                                '--num-proposals', '8']):
+        with pytest.raises(SystemExit):
+            export.main([src, '--out', out, *bad])

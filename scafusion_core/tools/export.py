@@ -34,7 +34,32 @@ def main(argv=None) -> int:
                     help='classes whose heatmap peaks skip the 3x3 local-maximum suppression '
                     "('' = none; default: the checkpoint's); with a deploy CKPT (.safetensors) "
                     'and these two flags only, the file is copied with the new decoding')
+    ap.add_argument('--image-size', type=int, nargs=2, metavar=('H', 'W'), default=None,
+                    help='with a deploy CKPT (.safetensors) and --resize: copy it reading '
+                    'another camera input (the bottom-centre crop of the image resized by '
+                    '--resize; the same weights, the frustum rebuilt); measure it before use')
+    ap.add_argument('--resize', type=float, default=None,
+                    help='camera test resize factor of --image-size')
     args = ap.parse_args(argv)
+    if (args.image_size is None) != (args.resize is None):
+        ap.error('--image-size and --resize go together')
+    if args.image_size is not None:
+        if not (args.checkpoint.endswith('.safetensors') and args.out) or args.onnx or any(
+                v is not None for v in (args.num_proposals, args.small_kernel_classes)) \
+                or args.half or args.precise_bn:
+            ap.error('--image-size/--resize copy a deploy checkpoint (.safetensors) to --out '
+                     'and take no other option (train on another input with scafusion train '
+                     '--image-size/--resize)')
+        from scafusion_core.deploy import rewrite_camera_input
+        try:
+            spec = rewrite_camera_input(args.checkpoint, args.out, args.image_size, args.resize)
+        except CheckpointError as exc:
+            print(f'scafusion export: {exc}', file=sys.stderr)
+            return 2
+        print(f'scafusion export: wrote {args.out} (camera input {spec.image_size[0]}x'
+              f'{spec.image_size[1]} at resize {spec.resize:g}, the same weights)',
+              file=sys.stderr)
+        return 0
     small = None if args.small_kernel_classes is None else [
         c.strip() for c in args.small_kernel_classes.split(',') if c.strip()]
     if args.checkpoint.endswith('.safetensors') and args.out and not args.onnx:
