@@ -432,6 +432,8 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                               max_tracks=int(p['tracks.max']),
                               cap_order=str(p['tracks.cap_order']),
                               start_score=float(p['tracks.start_score']),
-                              footprint_spread=float(p['tracks.footprint_spread'])),
+                              footprint_spread=float(p['tracks.footprint_spread']),
+                              satellite_gate=float(p['tracks.satellite_gate']),
+                              satellite_max=int(p['tracks.satellite_max'])),
         clear_rays=int(p['hazard.clear_rays']),
         miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

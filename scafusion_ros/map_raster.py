@@ -31,7 +31,8 @@ def lethal_detections(ts: TrackSet, T_to: np.ndarray, grid: HazardGridConfig,
     """Return the lethal tracks as :class:`Detections` moved by ``T_to (4, 4)`` into ``frame``.
 
     Only hazard classes (``grid.classes``) and confidences >= ``grid.min_score``. Each box's
-    length and width grow by twice its track's ``spread`` (:class:`TrackSet`).
+    length and width grow by twice its track's ``spread`` (:class:`TrackSet`); each satellite
+    of a kept track follows as a box of its own, with the track's confidence and class.
     """
     keep = ts.lethal & (ts.confidence >= grid.min_score)
     if grid.classes is not None:
@@ -42,7 +43,20 @@ def lethal_detections(ts: TrackSet, T_to: np.ndarray, grid: HazardGridConfig,
     boxes = np.zeros((int(keep.sum()), 9))
     boxes[:, :7] = boxes_to_frame(ts.boxes[keep], T_to)
     boxes[:, 3:5] += 2.0 * np.asarray(ts.spread, np.float64)[keep, None]
-    return Detections(boxes, ts.confidence[keep], labels, names, frame)
+    scores = ts.confidence[keep]
+    sats = np.asarray(ts.satellites, np.float64).reshape(-1, 8)
+    if len(sats):
+        of = sats[:, 0].astype(np.int64)
+        sats = sats[keep[of]]
+        if len(sats):
+            of = sats[:, 0].astype(np.int64)
+            extra = np.zeros((len(sats), 9))
+            extra[:, :7] = boxes_to_frame(sats[:, 1:8], T_to)
+            all_labels = np.array([names.index(n) for n in ts.names], np.int64).reshape(-1)
+            boxes = np.concatenate([boxes, extra])
+            scores = np.concatenate([scores, ts.confidence[of]])
+            labels = np.concatenate([labels, all_labels[of]])
+    return Detections(boxes, scores, labels, names, frame)
 
 
 def draw_lethal(grid: np.ndarray, geom: GridGeometry, dets: Detections,

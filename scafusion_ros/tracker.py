@@ -34,13 +34,24 @@ map grows a lethal track's footprint by that RMS distance, at most ``footprint_s
 (:attr:`TrackSet.spread`): when a rock's detections join a neighbour's track (boulder
 fields, rocks 0.7-1 m apart), the footprint covers where they fell, not only their mean.
 
+Satellites (``satellite_gate`` > 0; 0 = off): a detection that joins a static track (associated
+or a duplicate) more than ``satellite_gate`` from its centre is remembered beside it, with its
+own box, and the map draws it as a lethal footprint of that track (:attr:`TrackSet.
+satellites`): the rock whose detections joined a neighbour's track keeps a footprint where
+they fell, without growing every footprint as ``footprint_spread`` does. A later detection of
+the track within ``satellite_gate`` of a satellite refreshes it (position smoothed like a
+track's); a track keeps at most ``satellite_max`` (the least recently refreshed goes). A
+satellite lives while its track does; it goes after ``clear_misses`` frames in which its track
+was seen (detected, or ``visible``) with no detection near it, so one out of every sensor's
+view (the blind zone) stays.
+
 Every deletion is recorded in :attr:`HazardTracker.removals` (bounded, newest last): ``(number,
 reason)`` with reason ``contradicted``, ``misses``, ``confidence``, ``cap``, ``reset`` or the
 reason given to :meth:`HazardTracker.drop` (``window``), for diagnostics and the planner's
 benchmark.
 """
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence, Tuple
 
 import numpy as np
@@ -70,15 +81,18 @@ class TrackerConfig:
     start_score: float = 0.0
     min_gain: float = 0.2
     footprint_spread: float = 0.0
+    satellite_gate: float = 0.0
+    satellite_max: int = 3
 
     def __post_init__(self):
         if self.gate <= 0 or self.duplicate_gate <= 0 or self.moving_gate <= 0 or \
                 self.max_tracks < 1 or \
                 self.clear_misses < 1 or not 0.0 < self.miss_decay <= 1.0 or \
-                not 0.0 <= self.contradiction_decay < 1.0 or self.footprint_spread < 0:
+                not 0.0 <= self.contradiction_decay < 1.0 or self.footprint_spread < 0 or \
+                self.satellite_gate < 0 or self.satellite_max < 1:
             raise ValueError('TrackerConfig: gates > 0, max_tracks >= 1, clear_misses >= 1, '
                              'miss_decay in (0, 1], contradiction_decay in [0, 1), '
-                             'footprint_spread >= 0')
+                             'footprint_spread >= 0, satellite_gate >= 0, satellite_max >= 1')
         if self.cap_order not in CAP_ORDERS:
             raise ValueError(f'TrackerConfig: cap_order must be one of {CAP_ORDERS}, got '
                              f'{self.cap_order!r}')
@@ -94,7 +108,9 @@ class TrackSet:
     ``lethal``: ``(T,)`` bool (confidence >= ``lethal_confidence``); ``hits``: ``(T,)``
     detections so far; ``spread``: ``(T,)`` metres the map grows each lethal footprint by
     (the RMS distance of the track's detections from its centre, at most
-    ``footprint_spread``; zeros when that is 0).
+    ``footprint_spread``; zeros when that is 0); ``satellites``: ``(S, 8)`` the footprints
+    drawn beside the tracks (module docstring), each ``track index, x, y, z, l, w, h, yaw``
+    (none when ``satellite_gate`` is 0).
     """
 
     ids: Tuple[str, ...]
@@ -105,6 +121,7 @@ class TrackSet:
     lethal: np.ndarray
     hits: np.ndarray
     spread: np.ndarray
+    satellites: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -144,6 +161,11 @@ class HazardTracker:
         self._hits = np.zeros(0, np.int64)
         self._misses = np.zeros(0, np.int64)
         self._spread2 = np.zeros(0)
+        self._sat_num = np.zeros(0, np.uint32)       # the satellite's track number
+        self._sat_box = np.zeros((0, 7))
+        self._sat_hits = np.zeros(0, np.int64)
+        self._sat_misses = np.zeros(0, np.int64)
+        self._sat_age = np.zeros(0, np.int64)         # updates since it was refreshed
 
     def __len__(self) -> int:
         return len(self._numbers)
@@ -151,9 +173,15 @@ class HazardTracker:
     def tracks(self) -> TrackSet:
         """Return a copy of the current tracks."""
         spread = np.minimum(np.sqrt(self._spread2), self.cfg.footprint_spread)
+        sats = np.zeros((0, 8))
+        if len(self._sat_num):
+            order = np.argsort(self._numbers, kind='stable')
+            at = order[np.searchsorted(self._numbers[order], self._sat_num)]
+            sats = np.c_[at.astype(np.float64), self._sat_box]
         return TrackSet(tuple(str(n) for n in self._numbers), self._numbers.copy(),
                         self._boxes.copy(), tuple(self._names), self._conf.copy(),
-                        self._conf >= self.cfg.lethal_confidence, self._hits.copy(), spread)
+                        self._conf >= self.cfg.lethal_confidence, self._hits.copy(), spread,
+                        sats)
 
     def update(self, boxes: np.ndarray, scores: np.ndarray, names: Sequence[str],
                visible: np.ndarray = None, contradicted: np.ndarray = None,
@@ -210,6 +238,7 @@ class HazardTracker:
         new = self._start(boxes, scores, codes, det_track, t)
         self._append(boxes[new], scores[new], [names[d] for d in new])
         self._spread_update(boxes, det_track, t)
+        self._satellite_update(boxes, det_track, matched_t | visible, t)
         keep0 = np.concatenate([keep, np.ones(len(new), bool)])
         keep = self._cap(keep0, rover_xy)
         self._log_removed(keep0 & ~keep, 'cap')
@@ -366,6 +395,71 @@ class HazardTracker:
                         np.maximum(1.0 / np.maximum(self._hits[got], 1), self.cfg.min_gain))
         self._spread2[got] += gain * (mean - self._spread2[got])
 
+    def _satellite_update(self, boxes: np.ndarray, det_track: np.ndarray, seen: np.ndarray,
+                          t: int) -> None:
+        """Refresh, add and age the satellites with this frame's detections (docstring).
+
+        ``det_track (M,)``: each detection's track index (-1: none); ``seen (t,)``: the tracks
+        (before this frame's new ones) a sensor looked at or that matched a detection. Distances
+        in the ground plane, to the track's centre after the update.
+        """
+        g = self.cfg.satellite_gate
+        if g <= 0:
+            return
+        static = np.array([n not in self.cfg.moving_classes for n in self._names], bool)
+        on = np.nonzero(det_track >= 0)[0]
+        on = on[static[det_track[on]]]
+        k = det_track[on]
+        far = np.hypot(boxes[on, 0] - self._boxes[k, 0], boxes[on, 1] - self._boxes[k, 1]) > g
+        on, k = on[far], k[far]
+        num = self._numbers[k]
+        self._sat_age += 1
+        refreshed = np.zeros(len(self._sat_num), bool)
+        new_rows = []
+        for d, n in zip(on.tolist(), num.tolist()):
+            mine = np.nonzero(self._sat_num == n)[0]
+            if len(mine):
+                dist = np.hypot(self._sat_box[mine, 0] - boxes[d, 0],
+                                self._sat_box[mine, 1] - boxes[d, 1])
+                j = int(np.argmin(dist))
+                if dist[j] <= g:
+                    i = mine[j]
+                    gain = max(1.0 / (self._sat_hits[i] + 1), self.cfg.min_gain)
+                    self._sat_box[i, :6] += gain * (boxes[d, :6] - self._sat_box[i, :6])
+                    self._sat_box[i, 6] = boxes[d, 6]
+                    self._sat_hits[i] += 1
+                    self._sat_misses[i] = 0
+                    self._sat_age[i] = 0
+                    refreshed[i] = True
+                    continue
+            self._sat_num = np.append(self._sat_num, np.uint32(n))
+            self._sat_box = np.vstack([self._sat_box, boxes[d:d + 1, :7]])
+            self._sat_hits = np.append(self._sat_hits, 1)
+            self._sat_misses = np.append(self._sat_misses, 0)
+            self._sat_age = np.append(self._sat_age, 0)
+            refreshed = np.append(refreshed, True)
+            new_rows.append(len(self._sat_num) - 1)
+        # a seen track's satellites that no detection came near count a miss
+        seen_nums = self._numbers[:t][np.asarray(seen, bool)]
+        missed = ~refreshed & np.isin(self._sat_num, seen_nums)
+        self._sat_misses[missed] += 1
+        keep = self._sat_misses < self.cfg.clear_misses
+        # at most satellite_max per track: the most recently refreshed stay
+        order = np.lexsort((self._sat_age, self._sat_num))
+        nums_sorted = self._sat_num[order]
+        first = np.searchsorted(nums_sorted, nums_sorted)
+        rank = np.arange(len(order)) - first
+        over = np.zeros(len(order), bool)
+        over[order] = rank >= self.cfg.satellite_max
+        self._sat_keep(keep & ~over)
+
+    def _sat_keep(self, keep: np.ndarray) -> None:
+        self._sat_num = self._sat_num[keep]
+        self._sat_box = self._sat_box[keep]
+        self._sat_hits = self._sat_hits[keep]
+        self._sat_misses = self._sat_misses[keep]
+        self._sat_age = self._sat_age[keep]
+
     def _append(self, boxes: np.ndarray, scores: np.ndarray, names: list) -> None:
         n = len(boxes)
         nums = (self._next - 1 + np.arange(n)) % MAX_TRACK_NUMBER + 1
@@ -406,3 +500,5 @@ class HazardTracker:
         self._hits = self._hits[keep]
         self._misses = self._misses[keep]
         self._spread2 = self._spread2[keep]
+        if len(self._sat_num):                 # a satellite goes with its track
+            self._sat_keep(np.isin(self._sat_num, self._numbers))

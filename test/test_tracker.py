@@ -251,3 +251,52 @@ def test_a_track_fed_two_neighbouring_rocks_spreads_its_footprint_over_both():
     assert capped.tracks().spread[0] == pytest.approx(0.2)
     assert off.tracks().spread[0] == 0.0
     assert lethal_detections(off.tracks(), np.eye(4), grid).boxes[0, 3] == pytest.approx(0.4)
+
+
+def test_a_rock_whose_detections_join_a_neighbours_track_keeps_a_satellite_footprint():
+    """A rock 0.9 m from a tracked neighbour, detected in the frames that miss the neighbour:
+    its detections join the neighbour's track (within the gate), and with satellite_gate set
+    the map draws a
+    footprint where they fell, with the rock's own box, which stays while the track is out
+    of view and goes after clear_misses looks with no detection near it. Off (0) or a rock
+    whose detections fall on one spot: no satellite."""
+    from msg_adapters.hazards import HazardGridConfig
+    from scafusion_ros.map_raster import lethal_detections
+    grid = HazardGridConfig(classes=None)
+    tr = HazardTracker(TrackerConfig(satellite_gate=0.5, clear_misses=4))
+    off = HazardTracker(TrackerConfig())
+    for k in range(12):
+        b = [box(10.9, 0.0)] if k % 3 == 2 else [box(10.0, 0.0)]
+        for t in (tr, off):
+            t.update(b, [0.6] * len(b), ['meteor'] * len(b))
+    ts = tr.tracks()
+    assert len(ts) == 1 and 10.0 <= ts.boxes[0, 0] < 10.45    # one track, nearer the first rock
+    assert ts.satellites.shape == (1, 8) and ts.satellites[0, 0] == 0
+    assert ts.satellites[0, 1] == pytest.approx(10.9, abs=0.05)
+    dets = lethal_detections(ts, np.eye(4), grid)
+    assert len(dets) == 2
+    assert sorted(dets.boxes[:, 0]) == pytest.approx([ts.boxes[0, 0], ts.satellites[0, 1]])
+    assert np.allclose(dets.scores, ts.confidence[0])
+    assert len(off.tracks().satellites) == 0 and len(lethal_detections(
+        off.tracks(), np.eye(4), grid)) == 1
+    for _ in range(10):                       # out of every sensor's view: it stays
+        tr.update(np.zeros((0, 7)), [], [])
+    assert len(tr.tracks().satellites) == 1
+    for _ in range(3):                        # looked at, detected at the track only
+        tr.update([box(10.0, 0.0)], [0.6], ['meteor'])
+    assert len(tr.tracks().satellites) == 1
+    tr.update([box(10.0, 0.0)], [0.6], ['meteor'])
+    assert len(tr.tracks().satellites) == 0   # the 4th look without it
+    # one spot, scatter within the gate: none; the cap of satellites per track holds
+    one = HazardTracker(TrackerConfig(satellite_gate=0.5, satellite_max=2))
+    for k in range(20):
+        one.update([box(5.0 + 0.1 * (k % 3), 0.0)], [0.6], ['meteor'])
+    assert len(one.tracks().satellites) == 0
+    for k in range(9):
+        one.update([box(5.0, 0.0), box(5.0 + 0.6 * np.cos(k), 0.6 * np.sin(k))], [0.6, 0.6],
+                   ['meteor', 'meteor'])
+    assert 1 <= len(one.tracks().satellites) <= 2
+    one.drop(np.ones(1, bool))
+    assert len(one.tracks().satellites) == 0  # they go with their track
+    with pytest.raises(ValueError, match='satellite_gate >= 0'):
+        TrackerConfig(satellite_gate=-1.0)
