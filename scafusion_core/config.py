@@ -329,6 +329,7 @@ def with_camera_input(cfg: SCAFusionConfig, image_size: Sequence[int],
     rover's horizon) and keeps the near ground at the higher resolution. The training resize
     range keeps the preset's relative spread around the new factor; the view transform's
     frustum follows (feature size = image size / 8). No learned weight depends on the size.
+    ``cfg`` itself is not changed.
     """
     h, w = (int(v) for v in image_size)
     if h <= 0 or w <= 0 or h % 32 or w % 32:
@@ -339,11 +340,11 @@ def with_camera_input(cfg: SCAFusionConfig, image_size: Sequence[int],
     d = cfg.data
     lo, hi = d.resize_lim_train
     scale = float(resize) / float(d.resize_test)
-    cfg.data = dataclasses.replace(d, image_size=(h, w), resize_test=float(resize),
-                                   resize_lim_train=(round(lo * scale, 6), round(hi * scale, 6)))
-    cfg.vtransform = dataclasses.replace(cfg.vtransform, image_size=(h, w),
-                                         feature_size=(h // 8, w // 8))
-    return cfg
+    data = dataclasses.replace(d, image_size=(h, w), resize_test=float(resize),
+                               resize_lim_train=(round(lo * scale, 6), round(hi * scale, 6)))
+    vtransform = dataclasses.replace(cfg.vtransform, image_size=(h, w),
+                                     feature_size=(h // 8, w // 8))
+    return dataclasses.replace(cfg, data=data, vtransform=vtransform)
 
 
 def table2_row(preset: str, row: str) -> SCAFusionConfig:

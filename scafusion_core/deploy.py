@@ -245,9 +245,9 @@ def rewrite_camera_input(path: str, out: str, image_size: Sequence[int],
     the copy before using it.
     """
     state, meta = read_safetensors(path)
-    cfg = config_from_metadata(meta, path)
+    old = config_from_metadata(meta, path)
     try:
-        cfg = with_camera_input(cfg, image_size, resize)
+        cfg = with_camera_input(old, image_size, resize)
     except ValueError as exc:
         raise CheckpointError(f'{path}: {exc}') from exc
     key = 'vtransform.frustum'
@@ -255,7 +255,7 @@ def rewrite_camera_input(path: str, out: str, image_size: Sequence[int],
         raise CheckpointError(f'{path} holds no {key}: not a SCAFusion deploy file')
     state = dict(state, **{key: DepthLSSTransform(cfg.vtransform).frustum.detach().to(
         state[key].dtype).contiguous()})
-    spec = dataclasses.replace(spec_from_metadata(meta, config_from_metadata(meta, path), path),
+    spec = dataclasses.replace(spec_from_metadata(meta, old, path),
                                image_size=tuple(cfg.data.image_size),
                                resize=float(cfg.data.resize_test))
     save_safetensors(out, state, dict(meta, data=json.dumps(data_metadata(cfg)),
