@@ -39,23 +39,21 @@ def lethal_detections(ts: TrackSet, T_to: np.ndarray, grid: HazardGridConfig,
         allowed = set(grid.classes)
         keep &= np.array([n in allowed for n in ts.names], bool)
     names = tuple(sorted(set(ts.names))) or ('hazard',)
-    labels = np.array([names.index(n) for n in ts.names], np.int64).reshape(-1)[keep]
+    all_labels = np.array([names.index(n) for n in ts.names], np.int64).reshape(-1)
+    labels = all_labels[keep]
     boxes = np.zeros((int(keep.sum()), 9))
     boxes[:, :7] = boxes_to_frame(ts.boxes[keep], T_to)
     boxes[:, 3:5] += 2.0 * np.asarray(ts.spread, np.float64)[keep, None]
     scores = ts.confidence[keep]
     sats = np.asarray(ts.satellites, np.float64).reshape(-1, 8)
+    sats = sats[keep[sats[:, 0].astype(np.int64)]]
     if len(sats):
         of = sats[:, 0].astype(np.int64)
-        sats = sats[keep[of]]
-        if len(sats):
-            of = sats[:, 0].astype(np.int64)
-            extra = np.zeros((len(sats), 9))
-            extra[:, :7] = boxes_to_frame(sats[:, 1:8], T_to)
-            all_labels = np.array([names.index(n) for n in ts.names], np.int64).reshape(-1)
-            boxes = np.concatenate([boxes, extra])
-            scores = np.concatenate([scores, ts.confidence[of]])
-            labels = np.concatenate([labels, all_labels[of]])
+        extra = np.zeros((len(sats), 9))
+        extra[:, :7] = boxes_to_frame(sats[:, 1:8], T_to)
+        boxes = np.concatenate([boxes, extra])
+        scores = np.concatenate([scores, ts.confidence[of]])
+        labels = np.concatenate([labels, all_labels[of]])
     return Detections(boxes, scores, labels, names, frame)
 
 

@@ -415,7 +415,6 @@ class HazardTracker:
         num = self._numbers[k]
         self._sat_age += 1
         refreshed = np.zeros(len(self._sat_num), bool)
-        new_rows = []
         for d, n in zip(on.tolist(), num.tolist()):
             mine = np.nonzero(self._sat_num == n)[0]
             if len(mine):
@@ -438,7 +437,6 @@ class HazardTracker:
             self._sat_misses = np.append(self._sat_misses, 0)
             self._sat_age = np.append(self._sat_age, 0)
             refreshed = np.append(refreshed, True)
-            new_rows.append(len(self._sat_num) - 1)
         # a seen track's satellites that no detection came near count a miss
         seen_nums = self._numbers[:t][np.asarray(seen, bool)]
         missed = ~refreshed & np.isin(self._sat_num, seen_nums)
