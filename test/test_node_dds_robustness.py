@@ -89,6 +89,20 @@ def _setup(ctx, model, overrides, ns):
     return node, got, pubs, close
 
 
+def _wait_quiet(count, quiet, timeout):
+    """Wait until ``count()`` has not changed for ``quiet`` s (False after ``timeout`` s)."""
+    end = time.monotonic() + timeout
+    last, changed = count(), time.monotonic()
+    while time.monotonic() < end:
+        time.sleep(0.02)
+        now, n = time.monotonic(), count()
+        if n != last:
+            last, changed = n, now
+        elif now - changed >= quiet:
+            return True
+    return False
+
+
 def _levels(got, since=0.0):
     out = []
     for t, m in got['diag']:
@@ -159,12 +173,15 @@ def test_watchdog_and_diagnostics_run_without_clock(ctx):
     try:
         assert node.get_clock().now().nanoseconds == 0      # no /clock at all
         _stream(pubs, 1_700_000_000 * NS, 0.5)
-        # a delivery gap under load may time out mid-stream (then clouds resume): judge only
-        # the diagnostics sent once the last cloud is older than the timeout
-        after = time.monotonic() + 0.3 + 0.2
+        # Under load DDS delivers late, and a delivery gap may time out mid-stream (then
+        # clouds resume). So wait until no cloud has come in for twice the timeout, and judge
+        # only the diagnostics received one period after that: the last cloud is then older
+        # than the timeout, and a status computed before it fired has arrived.
+        assert _wait_quiet(lambda: node.driver.stats.received['cloud'], 0.6, 10.0)
         assert _wait(lambda: node.driver.stats.timeouts >= 1, 5.0)
+        after = time.monotonic() + 0.2
         assert _wait(lambda: len(_levels(got, since=after)) >= 3, 5.0)
-        assert _levels(got, since=after)[-1][0] == b'\x02'
+        assert _levels(got, since=after)[-1][0] == b'\x02', _levels(got, since=after)
     finally:
         close()
 
