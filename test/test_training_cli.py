@@ -339,3 +339,34 @@ def test_train_refuses_a_random_frozen_backbone(root, tmp_path, capsys, tiny_pre
     assert cli.main(argv + ['--allow-random-frozen-swin']) == 0
     assert cli.main(argv_for(tmp_path / 'w2', '--load-from', str(tmp_path / 'w' / 'latest.pt'))
                     ) == 0
+
+
+def test_train_backbone_trains_the_swin_beside_mona_and_a_resume_keeps_it(
+        root, tmp_path, capsys, tiny_preset):  # noqa: F811
+    common = ('--max-iters', '2', '--batch-size', '1', '--no-catb', '--no-cam')
+    frozen, whole = tmp_path / 'frozen', tmp_path / 'whole'
+    assert cli.main(_argv(root, frozen, *common, '--stop-after', '1')) == 0
+    start = read_torch(str(frozen / 'latest.pt'))
+    n_frozen = int(capsys.readouterr().err.split(' parameters trainable')[0].split()[-3]
+                   .replace(',', ''))
+    assert cli.main(_argv(root, whole, *common, '--stop-after', '1', '--load-from',
+                          str(frozen / 'latest.pt'), '--train-backbone')) == 0
+    n_whole = int(capsys.readouterr().err.split(' parameters trainable')[0].split()[-3]
+                  .replace(',', ''))
+    ck = read_torch(str(whole / 'latest.pt'))
+    assert ck['train_cfg']['train_backbone'] is True
+    swin = [k for k in ck['model'] if k.startswith('backbone.') and 'mona' not in k
+            and ck['model'][k].is_floating_point() and 'weight' in k]
+    mona = [k for k in ck['model'] if k.startswith('backbone.') and 'mona' in k]
+    assert swin and mona and n_whole > n_frozen
+    # one step moved Swin weights (frozen in the first run: there they stay as loaded)
+    assert any(not ck['model'][k].equal(start['model'][k]) for k in swin)
+    assert all(read_torch(str(frozen / 'latest.pt'))['model'][k].equal(start['model'][k])
+               for k in swin)
+    # a resume must keep the setting (the optimizer holds the Swin's parameters)
+    assert cli.main(_argv(root, whole, *common, '--resume', str(whole / 'latest.pt'))) != 0
+    assert 'trained with it' in capsys.readouterr().err
+    assert cli.main(_argv(root, whole, *common, '--resume', str(whole / 'latest.pt'),
+                          '--train-backbone')) == 0
+    assert cli.main(_argv(root, tmp_path / 'x', *common, '--train-backbone',
+                          '--freeze-backbone')) != 0

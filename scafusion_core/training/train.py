@@ -151,6 +151,10 @@ def make_parser() -> argparse.ArgumentParser:
                    help='backbone weights: a training checkpoint of this project or a Swin file')
     p.add_argument('--freeze-backbone', action='store_true',
                    help='freeze every non-Mona Swin weight')
+    p.add_argument('--train-backbone', action='store_true',
+                   help='train every Swin weight as well, Mona on (with --stage full: the '
+                   'adapters and the backbone train together); the recipe freezes the Swin '
+                   'because Mona assumes a pretrained one, which this project trains itself')
     p.add_argument('--allow-random-frozen-swin', action='store_true',
                    help='accept a frozen camera backbone that is randomly initialised (Mona on '
                    'or --freeze-backbone without --pretrained-swin; refused otherwise)')
@@ -184,6 +188,8 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
         switches = dict(use_mona=mona, use_cam=cam, use_catb=catb, use_sca=sca)
     else:
         switches = off
+    if args.train_backbone and args.freeze_backbone:
+        raise ValueError('--train-backbone and --freeze-backbone are exclusive')
     if args.stage == 'camera':
         switches['use_mona'] = False
     elif args.stage == 'full':
@@ -444,6 +450,11 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
             raise ValueError(f'--image-size/--resize: {args.resume} was trained on camera '
                              f'input {tuple(cfg.data.image_size)} at {cfg.data.resize_test}')
         cfg.data = dataclasses.replace(cfg.data, yaw_period_pi=yaw)
+        saved_tb = bool(resume.get('train_cfg', {}).get('train_backbone', False))
+        if saved_tb != bool(args.train_backbone):
+            raise ValueError(f'--train-backbone: {args.resume} was trained '
+                             f'{"with" if saved_tb else "without"} it, and its optimizer holds '
+                             'those parameters; resume with the same setting')
         saved_lr = resume.get('train_cfg', {}).get('lr')
         if saved_lr is not None:
             if args.lr is not None and float(args.lr) != float(saved_lr):
@@ -500,7 +511,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         if args.pretrained_swin:
             load_backbone(model.backbone, args.pretrained_swin)
             backbone_init = args.pretrained_swin
-    if args.freeze_backbone or args.stage == 'full':
+    if args.train_backbone:
+        model.backbone.requires_grad_(True)
+    elif args.freeze_backbone or args.stage == 'full':
         model.backbone.freeze_non_mona()
     if resume is None and backbone_init is None and not args.allow_random_frozen_swin:
         check_backbone_init(model, cfg)
@@ -528,6 +541,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      schedule=[list(s) for s in segments],
                      world_size=info.world_size, seed=args.seed, split=args.split,
                      dataroot=str(args.dataroot), version=args.version, stage=args.stage,
+                     train_backbone=bool(args.train_backbone),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir
     log = None
