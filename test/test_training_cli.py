@@ -370,3 +370,27 @@ def test_train_backbone_trains_the_swin_beside_mona_and_a_resume_keeps_it(
                           '--train-backbone')) == 0
     assert cli.main(_argv(root, tmp_path / 'x', *common, '--train-backbone',
                           '--freeze-backbone')) != 0
+
+
+def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
+        root, tmp_path, capsys, tiny_preset):  # noqa: F811
+    """A resume rebuilds its config from deploy metadata without them: train_cfg holds them."""
+    work = tmp_path / 'w'
+    common = ('--max-iters', '2', '--batch-size', '1', '--no-cam')
+    assert cli.main(_argv(root, work, *common, '--stop-after', '1', '--catb-weight', '0.5',
+                          '--object-point-dropout', '0.3')) == 0
+    mid = read_torch(str(work / 'latest.pt'))['train_cfg']
+    assert (mid['catb_weight'], mid['object_point_dropout']) == (0.5, 0.3)
+    assert cli.main(_argv(root, work, *common, '--catb-weight', '0.05', '--resume',
+                          str(work / 'latest.pt'))) != 0
+    assert '--catb-weight 0.05' in capsys.readouterr().err
+    assert cli.main(_argv(root, work, *common, '--object-point-dropout', '0', '--resume',
+                          str(work / 'latest.pt'))) != 0
+    assert 'trained with 0.3' in capsys.readouterr().err
+    assert cli.main(_argv(root, work, *common, '--resume', str(work / 'latest.pt'))) == 0
+    end = read_torch(str(work / 'latest.pt'))
+    assert end['iter'] == 2
+    assert (end['train_cfg']['catb_weight'],
+            end['train_cfg']['object_point_dropout']) == (0.5, 0.3)
+    assert json.loads((work / 'config.json').read_text())['model']['catb']['weight'] == 0.5
+    assert cli.main(_argv(root, tmp_path / 'bad', *common, '--catb-weight', '-1')) != 0

@@ -151,6 +151,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help='backbone weights: a training checkpoint of this project or a Swin file')
     p.add_argument('--freeze-backbone', action='store_true',
                    help='freeze every non-Mona Swin weight')
+    p.add_argument('--catb-weight', type=float, default=None, metavar='W',
+                   help="scale of every CATB loss (default: the preset's, 0.05 as the spec); "
+                   'the camera-only branch trains the camera BEV through it')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '
@@ -207,6 +210,10 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
             raise ValueError(f'--object-point-dropout must be in [0, 1], got '
                              f'{args.object_point_dropout}')
         cfg.data = dataclasses.replace(cfg.data, object_point_dropout=args.object_point_dropout)
+    if args.catb_weight is not None:
+        if not args.catb_weight >= 0.0:
+            raise ValueError(f'--catb-weight must be >= 0, got {args.catb_weight}')
+        cfg.catb = dataclasses.replace(cfg.catb, weight=float(args.catb_weight))
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
@@ -455,6 +462,21 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
             raise ValueError(f'--train-backbone: {args.resume} was trained '
                              f'{"with" if saved_tb else "without"} it, and its optimizer holds '
                              'those parameters; resume with the same setting')
+        # training-only settings the deploy metadata does not hold: from the run's train_cfg
+        saved = resume.get('train_cfg', {})
+        for flag, key, value in (('--catb-weight', 'catb_weight', args.catb_weight),
+                                 ('--object-point-dropout', 'object_point_dropout',
+                                  args.object_point_dropout)):
+            if saved.get(key) is None:
+                continue
+            if value is not None and float(value) != float(saved[key]):
+                raise ValueError(f'{flag} {value}: {args.resume} was trained with '
+                                 f'{saved[key]}; resume continues it')
+        if saved.get('catb_weight') is not None:
+            cfg.catb = dataclasses.replace(cfg.catb, weight=float(saved['catb_weight']))
+        if saved.get('object_point_dropout') is not None:
+            cfg.data = dataclasses.replace(
+                cfg.data, object_point_dropout=float(saved['object_point_dropout']))
         saved_lr = resume.get('train_cfg', {}).get('lr')
         if saved_lr is not None:
             if args.lr is not None and float(args.lr) != float(saved_lr):
@@ -542,6 +564,8 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      world_size=info.world_size, seed=args.seed, split=args.split,
                      dataroot=str(args.dataroot), version=args.version, stage=args.stage,
                      train_backbone=bool(args.train_backbone),
+                     catb_weight=float(cfg.catb.weight),
+                     object_point_dropout=float(cfg.data.object_point_dropout),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir
     log = None
