@@ -38,6 +38,7 @@ from scafusion_core.models.voxelize import VoxelizationConfig
 from scafusion_core.models.vtransform import DepthLSSConfig
 from scafusion_core.training_only.cam import CAMConfig
 from scafusion_core.training_only.catb import CATBConfig, LUNAR_TASKS
+from scafusion_core.training_only.depth_supervision import DepthSupervisionConfig
 
 
 @dataclass(frozen=True)
@@ -174,6 +175,8 @@ class SCAFusionConfig:
     head: TransFusionHeadConfig = field(default_factory=TransFusionHeadConfig)
     cam: CAMConfig = field(default_factory=CAMConfig)
     catb: CATBConfig = field(default_factory=CATBConfig)
+    # training only, off in every preset (the spec's recipe): training_only/depth_supervision.py
+    depth_supervision: DepthSupervisionConfig = field(default_factory=DepthSupervisionConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     # Second-stage point score refinement (models/heads/point_refine.py). No preset sets it:
     # it is fitted after training (``scafusion refine``) and comes with the deploy file.

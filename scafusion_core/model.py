@@ -63,7 +63,8 @@ class SCAFusion(nn.Module):
             self.point_refiner = PointScoreRefiner(cfg.point_refine, cfg.class_names)
         # training only (never part of a deploy checkpoint)
         self.training_branches: Optional[TrainingBranches] = None
-        if build_training_branches and (cfg.use_cam or cfg.use_catb):
+        if build_training_branches and (cfg.use_cam or cfg.use_catb
+                                        or cfg.depth_supervision.weight > 0):
             self.training_branches = TrainingBranches(cfg)
         if cfg.use_mona:
             self.backbone.freeze_non_mona()

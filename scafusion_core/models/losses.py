@@ -25,8 +25,9 @@ class TrainingOutput:
 
     Attributes:
         losses: ``loss/<branch>/<name>`` -> scalar tensor, already weighted; ``branch`` is
-            ``object`` (TransFusion head), ``cam`` (contrastive alignment) or ``catb``
-            (camera auxiliary branch). Their sum is the training loss.
+            ``object`` (TransFusion head), ``cam`` (contrastive alignment), ``catb``
+            (camera auxiliary branch) or ``depth`` (depth supervision). Their sum is the
+            training loss.
         stats: ``<branch>/<name>`` -> detached scalar tensor (e.g. ``object/matched_ious``);
             logged as ``stat/<branch>/<name>``, never part of the loss.
     """

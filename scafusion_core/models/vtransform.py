@@ -249,7 +249,8 @@ class DepthLSSTransform(nn.Module):
             lidar_aug_matrix: ``(B, 4, 4)`` or None (identity).
             camera_mask: ``(B, N)``, 1 = use, 0 = drop that camera's lifted features.
             return_intermediates: also return ``{'img_feat': (BN, C_in, fH, fW),
-                'depth_feat': (BN, 64, fH, fW), 'depth': (B, N, D, fH, fW)}``.
+                'depth_feat': (BN, 64, fH, fW), 'depth': (B, N, D, fH, fW),
+                'depth_image': (B, N, 1, H, W)}`` (the LiDAR depth image).
 
         Returns:
             cam BEV ``(B, C_out, X/ds, Y/ds)`` (and the dict when asked).
@@ -264,5 +265,5 @@ class DepthLSSTransform(nn.Module):
         bev = self.downsample(self.bev_pool(geom, depth, ctx))
         if return_intermediates:
             return bev, {'img_feat': img_feat.reshape(b * n, c, fh, fw),
-                         'depth_feat': dfeat, 'depth': depth}
+                         'depth_feat': dfeat, 'depth': depth, 'depth_image': dimg}
         return bev

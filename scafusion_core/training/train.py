@@ -154,6 +154,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--catb-weight', type=float, default=None, metavar='W',
                    help="scale of every CATB loss (default: the preset's, 0.05 as the spec); "
                    'the camera-only branch trains the camera BEV through it')
+    p.add_argument('--depth-loss-weight', type=float, default=None, metavar='W',
+                   help='supervise the view transform\'s depth with the LiDAR depth image '
+                   '(BEVDepth\'s loss, training only; default 0 = off, the spec\'s recipe): '
+                   'scafusion_core/training_only/depth_supervision.py')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '
@@ -214,6 +218,11 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
         if not args.catb_weight >= 0.0:
             raise ValueError(f'--catb-weight must be >= 0, got {args.catb_weight}')
         cfg.catb = dataclasses.replace(cfg.catb, weight=float(args.catb_weight))
+    if args.depth_loss_weight is not None:
+        if not args.depth_loss_weight >= 0.0:
+            raise ValueError(f'--depth-loss-weight must be >= 0, got {args.depth_loss_weight}')
+        cfg.depth_supervision = dataclasses.replace(cfg.depth_supervision,
+                                                    weight=float(args.depth_loss_weight))
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
@@ -465,6 +474,8 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         # training-only settings the deploy metadata does not hold: from the run's train_cfg
         saved = resume.get('train_cfg', {})
         for flag, key, value in (('--catb-weight', 'catb_weight', args.catb_weight),
+                                 ('--depth-loss-weight', 'depth_loss_weight',
+                                  args.depth_loss_weight),
                                  ('--object-point-dropout', 'object_point_dropout',
                                   args.object_point_dropout)):
             if saved.get(key) is None:
@@ -474,6 +485,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                                  f'{saved[key]}; resume continues it')
         if saved.get('catb_weight') is not None:
             cfg.catb = dataclasses.replace(cfg.catb, weight=float(saved['catb_weight']))
+        if saved.get('depth_loss_weight') is not None:
+            cfg.depth_supervision = dataclasses.replace(
+                cfg.depth_supervision, weight=float(saved['depth_loss_weight']))
         if saved.get('object_point_dropout') is not None:
             cfg.data = dataclasses.replace(
                 cfg.data, object_point_dropout=float(saved['object_point_dropout']))
@@ -565,6 +579,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      dataroot=str(args.dataroot), version=args.version, stage=args.stage,
                      train_backbone=bool(args.train_backbone),
                      catb_weight=float(cfg.catb.weight),
+                     depth_loss_weight=float(cfg.depth_supervision.weight),
                      object_point_dropout=float(cfg.data.object_point_dropout),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir

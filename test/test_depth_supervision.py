@@ -1,0 +1,110 @@
+"""Depth supervision of the view transform (training only): targets, loss, gradients."""
+import math
+
+import pytest
+import torch
+
+from scafusion_core.config import get_preset
+from scafusion_core.model import SCAFusion
+from scafusion_core.testing.fixtures import synthetic_batch
+from scafusion_core.training_only.depth_supervision import depth_loss, depth_targets
+
+DBOUND = (1.0, 5.0, 1.0)        # bins [1, 2), [2, 3), [3, 4), [4, 5)
+
+
+def _depth_image():
+    """(1, 1, 1, 4, 4): stride 2 over 2 x 2 feature cells."""
+    d = torch.zeros(1, 1, 1, 4, 4)
+    d[0, 0, 0, 0, 0], d[0, 0, 0, 1, 1] = 3.5, 1.2      # cell (0, 0): nearest 1.2 -> bin 0
+    d[0, 0, 0, 0, 3] = 4.9                               # cell (0, 1): bin 3
+    d[0, 0, 0, 3, 3] = 7.0                               # cell (1, 1): beyond the bins
+    return d                                             # cell (1, 0): no point
+
+
+def test_targets_take_the_nearest_point_of_each_cell_and_skip_the_rest():
+    t, valid = depth_targets(_depth_image(), (2, 2), DBOUND)
+    assert valid.tolist() == [[[True, True], [False, False]]]
+    assert t[0, :, 0, 0].tolist() == [1, 0, 0, 0] and t[0, :, 0, 1].tolist() == [0, 0, 0, 1]
+    with pytest.raises(ValueError, match='stride'):
+        depth_targets(torch.zeros(1, 1, 1, 4, 5), (2, 2), DBOUND)
+
+
+def test_the_loss_prefers_the_lidar_depth_and_ignores_unsupervised_cells():
+    img = _depth_image()
+    right = torch.full((1, 1, 4, 2, 2), 0.01)
+    right[0, 0, 0, 0, 0] = right[0, 0, 3, 0, 1] = 0.97
+    flat = torch.full((1, 1, 4, 2, 2), 0.25)
+    # what the two unsupervised cells predict does not matter
+    other = right.clone()
+    other[0, 0, :, 1, :] = torch.tensor([0.97, 0.01, 0.01, 0.01]).view(4, 1)
+    assert depth_loss(right, img, DBOUND) < depth_loss(flat, img, DBOUND)
+    assert depth_loss(other, img, DBOUND) == pytest.approx(depth_loss(right, img, DBOUND).item())
+    # the flat prediction: per cell -log(0.25) for the true bin, 3 x -log(0.75) for the others
+    want = -math.log(0.25) - 3 * math.log(0.75)
+    assert depth_loss(flat, img, DBOUND).item() == pytest.approx(want, rel=1e-5)
+    assert depth_loss(flat, torch.zeros_like(img), DBOUND).item() == 0.0
+
+
+def test_the_training_model_reports_the_loss_and_its_gradient_reaches_the_depth_net():
+    cfg = get_preset('lunar-lite', use_cam=False, use_catb=False)
+    assert cfg.depth_supervision.weight == 0.0                    # off in the presets
+    off = SCAFusion(cfg, build_training_branches=True)
+    assert off.training_branches is None
+    cfg.depth_supervision.weight = 3.0
+    torch.manual_seed(0)
+    model = SCAFusion(cfg, build_training_branches=True).train()
+    batch = synthetic_batch(cfg, batch_size=1, n_points=4000, n_boxes=2)
+    out = model(batch).losses
+    assert 'loss/depth/bce' in out and out['loss/depth/bce'].item() > 0
+    out['loss/depth/bce'].backward()
+    g = model.vtransform.depthnet[-1].weight.grad
+    assert g is not None and g.abs().sum() > 0
+
+
+def test_the_depth_probe_tool_reads_a_model_on_a_dataroot(tmp_path, monkeypatch):
+    """``tools/depth_probe.py``: a flat depth net reads as flat; a depth net that copies the
+    LiDAR depth reads as exact."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
+    import depth_probe
+    from scafusion_core.data.dataset import build_dataset
+    from test_training_utils import make_dataroot, tiny_config
+    root = make_dataroot(tmp_path, n_scans=11)
+    cfg = tiny_config()
+    model = SCAFusion(cfg).eval()
+    ds = build_dataset(cfg, root, 'v1.0-lunar', 'train')
+    last = model.vtransform.depthnet[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()                   # every bin equally likely
+    flat = depth_probe.probe(model, ds, every=1)
+    assert flat['max_bin_probability'] == pytest.approx(flat['flat_max_bin_probability'], abs=1e-4)
+    assert flat['normalised_entropy'] == pytest.approx(1.0, abs=1e-4)
+    assert flat['supervised_cells'] > 0
+    # a depth net that puts all mass on the nearest point's bin: the probe's error is within
+    # the bin (the frustum samples each bin at its near edge)
+    from scafusion_core.training_only.depth_supervision import depth_targets
+    vt = model.vtransform
+
+    def exact(_m, _a, out):
+        b = exact.batch
+        dimg = vt.depth_image(b['points'], b['lidar2image'], b['img_aug_matrix'],
+                              b['lidar_aug_matrix'])
+        t, _ = depth_targets(dimg, out.shape[-2:], vt.cfg.dbound)
+        out = out.clone()
+        out[:, :vt.D] = t * 50.0
+        return out
+    orig = model.forward
+
+    def fwd(batch):
+        exact.batch = batch
+        return orig(batch)
+    monkeypatch.setattr(model, 'forward', fwd)        # the hook reads the batch it runs on
+    h = last.register_forward_hook(exact)
+    try:
+        sharp = depth_probe.probe(model, ds, every=1)
+    finally:
+        h.remove()
+    assert sharp['normalised_entropy'] < 0.2 and sharp['max_bin_probability'] > 0.9
+    assert sharp['median_abs_error_argmax_m'] <= vt.cfg.dbound[2]
