@@ -23,9 +23,11 @@ SEEDS = (7101, 7102)
 #: the model card; ``tools/blank_camera.py`` for the blanked run): per-frame hazard recall
 #: 0.842 (camera images blanked: 0.834), camera-only recall 0.18 (blanked: 0.14; 22 sightings,
 #: fewer than the stop-18 file's 32 because the older sweeps hit more rocks), precision 0.969
-#: (0.957), devkit mAP 0.697 (0.706). The camera branch still adds little on these scenes (4
-#: camera-only hits against 3), so no floor here can tell a broken camera path from a working
-#: one (docs/detection_quality.md); the floors catch a detector that lost a tenth of its hazard
+#: (0.957), devkit mAP 0.697 (0.706). The camera branch adds nothing a floor could hold: with
+#: every LiDAR point of the rocks removed (tools/strip_object_points.py) the file catches 18 of
+#: 632 boulder-field validation sightings with the images and the same 18 with them blanked
+#: (docs/detection_quality.md, "The camera path alone"), so no floor here can tell a broken
+#: camera path from this one; the floors catch a detector that lost a tenth of its hazard
 #: recall or its precision. (The stop-18 file: 0.777 / 0.25 / 0.951 / 0.694.)
 FLOORS = {'recall': 0.75, 'camera_only': 0.10, 'precision': 0.90, 'map': 0.60}
 #: The shipped decoding (metadata ``head``): 256 queries, rock peaks without the 3 x 3
