@@ -359,10 +359,15 @@ def test_train_backbone_trains_the_swin_beside_mona_and_a_resume_keeps_it(
             and ck['model'][k].is_floating_point() and 'weight' in k]
     mona = [k for k in ck['model'] if k.startswith('backbone.') and 'mona' in k]
     assert swin and mona and n_whole > n_frozen
-    # one step moved Swin weights (frozen in the first run: there they stay as loaded)
+    # one step from the same start moved Swin weights with the flag and none without it
     assert any(not ck['model'][k].equal(start['model'][k]) for k in swin)
-    assert all(read_torch(str(frozen / 'latest.pt'))['model'][k].equal(start['model'][k])
-               for k in swin)
+    again = tmp_path / 'again'
+    assert cli.main(_argv(root, again, *common, '--stop-after', '1', '--load-from',
+                          str(frozen / 'latest.pt'))) == 0
+    capsys.readouterr()
+    still = read_torch(str(again / 'latest.pt'))['model']
+    assert all(still[k].equal(start['model'][k]) for k in swin)
+    assert any(not still[k].equal(start['model'][k]) for k in mona)
     # a resume must keep the setting (the optimizer holds the Swin's parameters)
     assert cli.main(_argv(root, whole, *common, '--resume', str(whole / 'latest.pt'))) != 0
     assert 'trained with it' in capsys.readouterr().err

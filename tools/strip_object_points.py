@@ -14,7 +14,8 @@ Every LiDAR file (key frames and sweeps) loses the points inside the boxes of ``
 (default ``meteor``), each box grown by ``--margin`` (0.1 m) on every side, so the past sweeps
 a model merges are stripped too. A file takes the boxes of the key frame nearest to it in
 time, in the global frame of the tables: a rock's annotated box moves there between key
-frames (a median 0.3 m over a 10 s scene of the boulder-field validation set), so each file is
+frames (a median 0.3 m over a 10 s scene of the boulder-field validation set; the tool prints
+it), so each file is
 cut with the boxes of its own moment, not one box per rock. The
 stripped annotations get ``num_lidar_pts`` 0 and ``num_lidar_pts_sweeps`` all 0, so the
 ``seen`` rule keeps them only where a camera shows them (``camera_visible_pixels``) and
@@ -36,17 +37,18 @@ def _table(vdir, name):
     return json.loads((vdir / f'{name}.json').read_text())
 
 
-def sample_boxes(vdir, classes):
+def sample_boxes(vdir, classes, anns):
     """Global boxes of detection classes ``classes`` per key frame, and the stripped annotations.
 
-    Returns ``{sample_token: (centres (K, 3), half_sizes (K, 3) along the box axes (length,
-    width, height), global_to_box rotations (K, 3, 3))}`` and the set of annotation tokens.
+    ``anns``: the ``sample_annotation`` table. Returns ``{sample_token: (centres (K, 3),
+    half_sizes (K, 3) along the box axes (length, width, height), global_to_box rotations
+    (K, 3, 3))}`` and the set of annotation tokens.
     """
     category = {c['token']: c['name'] for c in _table(vdir, 'category')}
     wanted = {i['token'] for i in _table(vdir, 'instance')
               if detection_name(category.get(i['category_token'], '')) in classes}
     per_sample, tokens = {}, set()
-    for a in _table(vdir, 'sample_annotation'):
+    for a in anns:
         if a['instance_token'] not in wanted:
             continue
         tokens.add(a['token'])
@@ -102,11 +104,12 @@ def main(argv=None) -> int:
     shutil.copytree(src, out)
     vdir = out / vdirs[0].name
     classes = [c for c in args.classes.split(',') if c]
-    boxes, stripped = sample_boxes(vdir, classes)
-    samples = {}
+    anns = _table(vdir, 'sample_annotation')
+    boxes, stripped = sample_boxes(vdir, classes, anns)
+    samples, scene_of = {}, {}
     for smp in _table(vdir, 'sample'):
         samples.setdefault(smp['scene_token'], []).append((smp['timestamp'], smp['token']))
-    scene_of = {smp['token']: smp['scene_token'] for smp in _table(vdir, 'sample')}
+        scene_of[smp['token']] = smp['scene_token']
     calib = {c['token']: c for c in _table(vdir, 'calibrated_sensor')}
     sensor = {s['token']: s for s in _table(vdir, 'sensor')}
     pose = {e['token']: e for e in _table(vdir, 'ego_pose')}
@@ -118,8 +121,8 @@ def main(argv=None) -> int:
         path = out / sd['filename']
         if not path.exists():
             continue
-        # the key frame nearest in time: its boxes are in the odometry frame of that moment,
-        # as this file's pose is (a sweep lies within half a key-frame interval of it)
+        # the boxes of the key frame nearest in time (a sweep lies within half a key-frame
+        # interval of it): a rock's annotated box moves between key frames (drift below)
         key = nearest_sample(samples, scene_of[sd['sample_token']], sd['timestamp'])
         if key not in boxes:
             continue
@@ -133,15 +136,20 @@ def main(argv=None) -> int:
         n_files += 1
         n_removed += int(hit.sum())
         n_points += len(pts)
-    anns = _table(vdir, 'sample_annotation')
+    where = {}
     for a in anns:
         if a['token'] in stripped:
             a['num_lidar_pts'] = 0
             if 'num_lidar_pts_sweeps' in a:
                 a['num_lidar_pts_sweeps'] = [0] * len(a['num_lidar_pts_sweeps'])
+            where.setdefault(a['instance_token'], []).append(a['translation'])
     (vdir / 'sample_annotation.json').write_text(json.dumps(anns))
+    # how far an instance's annotated centre moves over its key frames (the tables' frame)
+    drift = [float(np.linalg.norm(np.ptp(np.asarray(v, float), axis=0)))
+             for v in where.values() if len(v) > 1]
     print(f'stripped {len(stripped)} {"/".join(classes)} annotations: removed {n_removed} of '
-          f'{n_points} points from {n_files} LiDAR files in {out}')
+          f'{n_points} points from {n_files} LiDAR files in {out}; annotated centres move by '
+          f'a median {np.median(drift) if drift else 0.0:.2f} m across key frames')
     return 0
 
 
