@@ -7,7 +7,8 @@ item from live sensor data (:mod:`scafusion_core.data.frames`) and assembles it 
 holds ``cameras`` (names), ``images`` ``(N, 3, H, W)`` (optional), the per-camera matrices
 ``(N, 4, 4)`` of :data:`CAMERA_MATRICES` (absent ones: identity), ``camera_mask`` ``(N,)``,
 ``points`` ``(P, 5)``, optional ``lidar_aug_matrix`` / ``lidar2ego`` / ``ego2global`` (4, 4)
-(default identity), ``gt_boxes`` ``(M, 9)`` / ``gt_labels`` (default none) and the meta keys
+(default identity), ``gt_boxes`` ``(M, 9)`` / ``gt_labels`` / ``gt_camera_visible`` (default
+none; the last defaults to all True) and the meta keys
 of :data:`META_KEYS`. When items carry different camera sets (a camera skipped in one
 sample), the batch uses the union of camera names in first-seen order; a missing camera gets
 a zero image, identity matrices and ``camera_mask = 0``.
@@ -63,6 +64,9 @@ def collate(items):
                          for it in items]
     batch['gt_labels'] = [_t(it.get('gt_labels', np.zeros(0)), torch.int64).reshape(-1)
                           for it in items]
+    batch['gt_camera_visible'] = [
+        _t(it['gt_camera_visible'], torch.bool).reshape(-1) if 'gt_camera_visible' in it
+        else torch.ones(len(gb), dtype=torch.bool) for it, gb in zip(items, batch['gt_boxes'])]
     batch['metas'] = [dict({k: it[k] for k in META_KEYS if k in it}, batch_cameras=list(names))
                       for it in items]
     return batch

@@ -231,13 +231,15 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return (np.asarray(last['translation']) - np.asarray(first['translation'])) / dt
 
     def load_boxes(self, sample_token, lidar_sd):
-        """GT ``(M, 9)`` in the LiDAR frame, names, labels, camera-seen flags ``(M,)``.
+        """GT ``(M, 9)`` in the LiDAR frame, names, labels, camera flags ``(M,)`` ``(M,)``.
 
-        The flags (:meth:`GTFilter.camera_seen`) say which boxes some camera shows; the
-        training reader's object point dropout reads them.
+        ``camera_seen`` (:meth:`GTFilter.camera_seen`) says which boxes some camera shows;
+        the training reader's object point dropout reads it. ``camera_visible`` is the same
+        where the annotation records visible pixels and True where it does not (nothing is
+        known then); the image-plane targets of ``--stage image`` read it.
         """
         glob2lidar = geo.inv_transform(self._sensor2global(lidar_sd))
-        boxes, names, camera_seen = [], [], []
+        boxes, names, camera_seen, camera_visible = [], [], [], []
         for a in self.sample_anns.get(sample_token, []):
             name = detection_name(self._category_name(a))
             if name not in self.class_names:
@@ -245,6 +247,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             if not self.gt_filter.keep(a):
                 continue
             camera_seen.append(self.gt_filter.camera_seen(a))
+            camera_visible.append(camera_seen[-1] or 'camera_visible_pixels' not in a)
             c = glob2lidar[:3, :3] @ np.asarray(a['translation']) + glob2lidar[:3, 3]
             r = glob2lidar[:3, :3] @ geo.quat_to_rot(a['rotation'])
             v = glob2lidar[:3, :3] @ np.nan_to_num(self.box_velocity(a), nan=0.0)
@@ -253,7 +256,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
             names.append(name)
         boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 9)
         labels = np.array([self.class_names.index(n) for n in names], dtype=np.int64)
-        return boxes, names, labels, np.asarray(camera_seen, bool)
+        return (boxes, names, labels, np.asarray(camera_seen, bool),
+                np.asarray(camera_visible, bool))
 
     # ----------------------------------------------------------------- item
     def _rng(self, index):
@@ -287,7 +291,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             mats['camera2ego'].append(self._sensor2ego(sd))
             for k in frames.CAMERA_MATRIX_KEYS:
                 mats[k].append(m[k])
-        boxes, names, labels, camera_seen = self.load_boxes(tok, lidar_sd)
+        boxes, names, labels, camera_seen, camera_visible = self.load_boxes(tok, lidar_sd)
         scene = self.scene.get(sample['scene_token'], {})
         item = {'sample_token': tok, 'timestamp': sample['timestamp'],
                 'scene_name': scene.get('name', ''), 'lidar_path': str(
@@ -295,7 +299,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
                 'image_paths': [str(self.root / sd['filename']) for sd in cam_sds],
                 'cameras': cams, 'lidar2ego': lidar2ego, 'ego2global': ego2global,
                 'gt_boxes': boxes, 'gt_names': names, 'gt_labels': labels,
-                'gt_camera_seen': camera_seen, '_lidar_sd': lidar_sd}
+                'gt_camera_seen': camera_seen, 'gt_camera_visible': camera_visible,
+                '_lidar_sd': lidar_sd}
         for k, v in mats.items():
             item[k] = np.asarray(v, dtype=np.float64).reshape(-1, 4, 4)
         return item
@@ -341,6 +346,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             boxes = augment.canonical_yaw(boxes, half_turn)
         item['gt_boxes'] = boxes.astype(np.float32)
         item['gt_labels'] = item['gt_labels'][keep]
+        item['gt_camera_visible'] = item['gt_camera_visible'][keep]
         item['lidar_aug_matrix'] = lidar_m
         item['camera_mask'] = np.ones(len(item['cameras']), dtype=np.float32)
         return item

@@ -111,6 +111,13 @@ def _train_argv(args, row: str, work: str, resume: Optional[str]) -> List[str]:
     return argv
 
 
+def _real_paths(value) -> List[str]:
+    """Return a path or list of paths (``train --load-from`` takes several) as real paths."""
+    if not value:
+        return []
+    return [os.path.realpath(v) for v in ([value] if isinstance(value, str) else value)]
+
+
 def _state(path: str, args) -> Optional[bool]:
     """Return True if finished, False if resumable, None if there is no checkpoint.
 
@@ -130,7 +137,7 @@ def _state(path: str, args) -> Optional[bool]:
             argv = json.load(f).get('argv', {})
         for k in ('load_from', 'pretrained_swin'):
             have, asked = argv.get(k), getattr(args, k)
-            if (have and os.path.realpath(have)) != (asked and os.path.realpath(asked)):
+            if _real_paths(have) != _real_paths(asked):
                 diff[k] = (have, asked)
     if diff:
         text = ', '.join(f'{k} {have} (asked {v})' for k, (have, v) in diff.items())

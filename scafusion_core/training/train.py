@@ -66,6 +66,7 @@ from scafusion_core.models.mona import LINEAR_INITS
 from scafusion_core.progress import LineGuard
 from scafusion_core.training import distributed as dist_mod
 from scafusion_core.training.schedule import build_scheduler, extend_schedule
+from scafusion_core.training_only.image_pretrain import ImagePretrainer, perspective_config
 
 CKPT_FORMAT = 'scafusion-train-1'
 
@@ -125,8 +126,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--stop-after', type=int, default=None,
                    help='stop this run after N iterations (schedule unchanged)')
     p.add_argument('--resume', default=None, metavar='CKPT', help='continue a training run')
-    p.add_argument('--load-from', default=None, metavar='CKPT',
-                   help='initialise matching weights from a checkpoint (not the optimiser)')
+    p.add_argument('--load-from', default=None, metavar='CKPT', nargs='+',
+                   help='initialise matching weights from checkpoints (not the optimiser); '
+                   'with several, later files win where they share a tensor (e.g. a detector '
+                   'file, then a --stage image checkpoint for the Swin and neck)')
     p.add_argument('--row', default=None, choices=sorted(config_mod.TABLE2_ROWS),
                    help="the paper's Table II row (switch set)")
     for name in ('mona', 'cam', 'catb', 'sca'):
@@ -168,9 +171,13 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--mona-init', choices=LINEAR_INITS, default=None,
                    help="Mona Linear init: 'trunc_normal' (default: std 0.02, zero bias, as "
                    "the Mona reference code) or 'torch' (PyTorch's default, as SCAFusion's code)")
-    p.add_argument('--stage', choices=('camera', 'full'), default=None,
+    p.add_argument('--stage', choices=('camera', 'full', 'image'), default=None,
                    help='recipe stage: camera (Mona off, the whole Swin trains) or full (Mona '
-                   'on, needs --pretrained-swin; the Swin is frozen); see the recipe below')
+                   'on, needs --pretrained-swin; the Swin is frozen); see the recipe below. '
+                   'image: pretrain the camera stream alone (Swin + neck, Mona off) on '
+                   'image-plane targets, the projected GT centres and their depth '
+                   '(scafusion_core/training_only/image_pretrain.py); no view transform, '
+                   'LiDAR branch or BEV, and a fraction of a detector iteration\'s cost')
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
     p.add_argument('--amp', action='store_true', help='mixed precision (CUDA only)')
     p.add_argument('--sync-bn', action='store_true', help='SyncBatchNorm under DDP (CUDA)')
@@ -197,7 +204,7 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
         switches = off
     if args.train_backbone and args.freeze_backbone:
         raise ValueError('--train-backbone and --freeze-backbone are exclusive')
-    if args.stage == 'camera':
+    if args.stage in ('camera', 'image'):
         switches['use_mona'] = False
     elif args.stage == 'full':
         if switches.get('use_mona', True) is False:
@@ -449,6 +456,13 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
     device_type = 'cuda' if device.startswith('cuda') else 'cpu'
     seed_everything(args.seed + info.rank)
     resume = ckpt_io.read_torch(args.resume) if args.resume else None
+    stage = args.stage
+    if resume is not None:
+        saved_stage = resume.get('train_cfg', {}).get('stage')
+        if 'image' in (saved_stage, stage) and args.stage is not None and saved_stage != stage:
+            raise ValueError(f'--stage {stage}: {args.resume} is a --stage {saved_stage} run; '
+                             'resume it with the same stage')
+        stage = saved_stage if args.stage is None else stage
     if resume is not None and resume.get('meta', {}).get('preset') != cfg.name:
         raise ckpt_io.CheckpointError(f'{args.resume} was trained with preset '
                                       f'{resume.get("meta", {}).get("preset")!r}')
@@ -530,26 +544,29 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                   'cosine from the learning rate reached down to the floor at '
                   f'{total} (no jump; scafusion_core/training/schedule.py)', file=sys.stderr)
 
-    model = SCAFusion(cfg, build_training_branches=True)
+    if stage == 'image':
+        model = ImagePretrainer(cfg.backbone, cfg.neck, perspective_config(cfg))
+    else:
+        model = SCAFusion(cfg, build_training_branches=True)
     backbone_init = None
     if resume is None:
-        if args.load_from:
-            rep = load_model_weights(model, args.load_from)
+        for path in args.load_from or ():
+            rep = load_model_weights(model, path)
             if any(k.startswith('backbone.') and 'mona' not in k and k not in rep['missing']
                    for k in model.state_dict()):
-                backbone_init = args.load_from
+                backbone_init = path
             if info.is_main:
                 n_model = len(model.state_dict())
-                print(f'scafusion train: --load-from {args.load_from}: '
+                print(f'scafusion train: --load-from {path}: '
                       f'{n_model - len(rep["missing"])} of {n_model} tensors loaded, '
                       f'{len(rep["missing"])} new, {len(rep["unexpected"])} unused',
                       file=sys.stderr)
         if args.pretrained_swin:
             load_backbone(model.backbone, args.pretrained_swin)
             backbone_init = args.pretrained_swin
-    if args.train_backbone:
+    if args.train_backbone or stage == 'image':
         model.backbone.requires_grad_(True)
-    elif args.freeze_backbone or args.stage == 'full':
+    elif args.freeze_backbone or stage == 'full':
         model.backbone.freeze_non_mona()
     if resume is None and backbone_init is None and not args.allow_random_frozen_swin:
         check_backbone_init(model, cfg)
@@ -576,7 +593,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
     train_cfg = dict(dataclasses.asdict(tcfg), max_iters=total, iters_per_epoch=ipe,
                      schedule=[list(s) for s in segments],
                      world_size=info.world_size, seed=args.seed, split=args.split,
-                     dataroot=str(args.dataroot), version=args.version, stage=args.stage,
+                     dataroot=str(args.dataroot), version=args.version, stage=stage,
                      train_backbone=bool(args.train_backbone),
                      catb_weight=float(cfg.catb.weight),
                      depth_loss_weight=float(cfg.depth_supervision.weight),
