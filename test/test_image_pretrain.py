@@ -1,5 +1,8 @@
 """``--stage image``: projected GT centres, perspective targets and losses, the CLI stage."""
+import json
 import math
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,6 +13,9 @@ from scafusion_core.models.vtransform import DepthLSSConfig, DepthLSSTransform
 from scafusion_core.training_only.image_pretrain import (PerspectiveConfig, PerspectiveHead,
                                                          perspective_targets, project_boxes)
 from test_training_utils import make_dataroot, tiny_preset  # noqa: F401  (fixture)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'tools'))
+import perspective_probe  # noqa: E402
 
 H, W = 64, 176
 
@@ -173,6 +179,15 @@ def test_stage_image_trains_the_camera_stream_and_seeds_a_detector(root, tmp_pat
     assert got[conv].equal(ck['model'][conv])       # from the image stage (lr 0)
     head_w = next(k for k in got if k.startswith('head.') and k.endswith('weight'))
     assert got[head_w].equal(start_det[head_w])     # from the detector file
+    # the probe scores an image-stage file and refuses a detector's
+    assert perspective_probe.main([str(img / 'latest.pt'), '--dataroot', str(root),
+                                   '--version', 'v1.0-lunar', '--every', '1']) == 0
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rep['frames'] == 3 and set(rep['classes']) == {'meteor', 'platform'}
+    assert all(0.0 <= (c['recall'] or 0.0) <= 1.0 for c in rep['classes'].values())
+    assert perspective_probe.main([str(det / 'latest.pt'), '--dataroot', str(root),
+                                   '--version', 'v1.0-lunar']) == 1
+    assert 'not a --stage image checkpoint' in capsys.readouterr().out
     # a resume keeps the stage
     assert cli.main(_argv(root, img, '--stage', 'camera', '--resume',
                           str(img / 'latest.pt'))) != 0
