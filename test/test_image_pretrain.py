@@ -162,10 +162,19 @@ def test_stage_image_trains_the_camera_stream_and_seeds_a_detector(root, tmp_pat
     assert ck['train_cfg']['stage'] == 'image'
     lines = [ln for ln in (img / 'log.jsonl').read_text().splitlines() if ln]
     assert 'loss/perspective/heatmap' in lines[-1]
+    # --freeze-backbone: a probe of the Swin's features, only the neck and head train
+    probe_dir = tmp_path / 'probe'
+    assert cli.main(_argv(root, probe_dir, '--stage', 'image', '--stop-after', '1',
+                          '--freeze-backbone', '--load-from', str(img / 'latest.pt'))) == 0
+    pk = read_torch(str(probe_dir / 'latest.pt'))['model']
+    floats = [k for k in pk if pk[k].is_floating_point() and k.endswith('weight')]
+    assert all(pk[k].equal(ck['model'][k]) for k in floats if k.startswith('backbone.'))
+    assert any(not pk[k].equal(ck['model'][k]) for k in floats if k.startswith('neck.'))
     # a detector from a detector file, then the image-stage file: later wins on shared keys
     det = tmp_path / 'det'
     assert cli.main(_argv(root, det, '--stage', 'camera', '--stop-after', '1',
                           '--no-catb', '--no-cam')) == 0
+    capsys.readouterr()
     both = tmp_path / 'both'
     assert cli.main(_argv(root, both, '--stage', 'camera', '--stop-after', '1', '--lr', '0',
                           '--no-catb', '--no-cam', '--load-from', str(det / 'latest.pt'),

@@ -259,7 +259,7 @@ def test_a_run_on_another_camera_input_stores_it_and_seeds_a_run_of_the_presets(
     assert 'trained on camera input (32, 96)' in capsys.readouterr().err
     assert cli.main(_argv(root, plain, *common, '--stop-after', '1', '--load-from',
                           str(wide / 'latest.pt'))) == 0
-    assert ', 1 new, 0 unused' in capsys.readouterr().err
+    assert ', 1 new so far, 0 unused' in capsys.readouterr().err
     assert read_torch(str(plain / 'latest.pt'))['model']['vtransform.frustum'].shape[1:3] == (4, 8)
 
 

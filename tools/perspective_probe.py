@@ -6,9 +6,10 @@ projected GT centres of :func:`~scafusion_core.training_only.image_pretrain.pers
 (camera-visible boxes only). Prints one JSON line: the heatmap and depth losses as training
 logs them, and per class the share of GT centre cells with a predicted score >= ``--thr``
 within one cell (recall), the share of predicted 3x3 peaks >= ``--thr`` with a GT centre of
-that class within one cell (precision), and the median relative depth error at the GT
-centres. A constant map scores recall 0 or precision near 0; a camera stream that sees the
-objects scores both::
+that class within one cell (precision; ``chance_precision`` is the share of all cells within
+one cell of such a centre, the precision of peaks placed at random), and the median relative
+depth error at the GT centres. A constant map scores recall 0 or precision at chance; a
+camera stream that sees the objects scores both::
 
     python tools/perspective_probe.py work/img/latest.pt --dataroot data/lunar18_val_b \\
         --version v1.0-lunar --split lunar_val
@@ -46,6 +47,7 @@ def probe(model, dataset, class_names, every: int = 5, thr: float = 0.3) -> dict
     """Perspective-head statistics of ``model`` over every ``every``-th sample of ``dataset``."""
     k = len(class_names)
     hits, gts, tps, preds = np.zeros(k), np.zeros(k), np.zeros(k), np.zeros(k)
+    near_cells, cells = np.zeros(k), 0
     rel_err = [[] for _ in range(k)]
     hm_loss, d_loss, frames = [], [], 0
     head = model.perspective_head
@@ -65,12 +67,14 @@ def probe(model, dataset, class_names, every: int = 5, thr: float = 0.3) -> dict
         is_peak = (score == near) & (score >= thr)
         gt_centre = heat == 1.0
         gt_near = F.max_pool2d(gt_centre.float(), 3, 1, 1) > 0
+        cells += gt_near[:, 0].numel()
         for c in range(k):
             g = gt_centre[:, c]
             gts[c] += int(g.sum())
             hits[c] += int((near[:, c][g] >= thr).sum())
             preds[c] += int(is_peak[:, c].sum())
             tps[c] += int((is_peak[:, c] & gt_near[:, c]).sum())
+            near_cells[c] += int(gt_near[:, c].sum())
             if g.any():
                 z = depth[:, 0][g].exp()
                 zp = out['depth'][:, 0][g].exp()
@@ -84,6 +88,7 @@ def probe(model, dataset, class_names, every: int = 5, thr: float = 0.3) -> dict
         e = np.concatenate(rel_err[c]) if rel_err[c] else np.zeros(0)
         per_class[name] = {'gt_centres': int(gts[c]), 'recall': share(hits[c], gts[c]),
                            'peaks': int(preds[c]), 'precision': share(tps[c], preds[c]),
+                           'chance_precision': share(near_cells[c], cells),
                            'median_relative_depth_error': round(float(np.median(e)), 4)
                            if e.size else None}
     return {'frames': frames, 'threshold': thr,

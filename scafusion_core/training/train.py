@@ -177,7 +177,9 @@ def make_parser() -> argparse.ArgumentParser:
                    'image: pretrain the camera stream alone (Swin + neck, Mona off) on '
                    'image-plane targets, the projected GT centres and their depth '
                    '(scafusion_core/training_only/image_pretrain.py); no view transform, '
-                   'LiDAR branch or BEV, and a fraction of a detector iteration\'s cost')
+                   'LiDAR branch or BEV, and a fraction of a detector iteration\'s cost. '
+                   'With --freeze-backbone only the neck and head train: a probe of what '
+                   'a Swin\'s features hold')
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
     p.add_argument('--amp', action='store_true', help='mixed precision (CUDA only)')
     p.add_argument('--sync-bn', action='store_true', help='SyncBatchNorm under DDP (CUDA)')
@@ -550,21 +552,26 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         model = SCAFusion(cfg, build_training_branches=True)
     backbone_init = None
     if resume is None:
+        n_model = len(model.state_dict())
+        never = set(model.state_dict())     # tensors no --load-from file supplied
         for path in args.load_from or ():
             rep = load_model_weights(model, path)
             if any(k.startswith('backbone.') and 'mona' not in k and k not in rep['missing']
                    for k in model.state_dict()):
                 backbone_init = path
+            never &= set(rep['missing'])
             if info.is_main:
-                n_model = len(model.state_dict())
                 print(f'scafusion train: --load-from {path}: '
                       f'{n_model - len(rep["missing"])} of {n_model} tensors loaded, '
-                      f'{len(rep["missing"])} new, {len(rep["unexpected"])} unused',
+                      f'{len(never)} new so far, {len(rep["unexpected"])} unused',
                       file=sys.stderr)
         if args.pretrained_swin:
             load_backbone(model.backbone, args.pretrained_swin)
             backbone_init = args.pretrained_swin
-    if args.train_backbone or stage == 'image':
+    if stage == 'image':
+        # the whole Swin trains, or (--freeze-backbone) none of it: a probe of its features
+        model.backbone.requires_grad_(not args.freeze_backbone)
+    elif args.train_backbone:
         model.backbone.requires_grad_(True)
     elif args.freeze_backbone or stage == 'full':
         model.backbone.freeze_non_mona()
@@ -609,7 +616,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         log = open(os.path.join(work, 'log.jsonl'), 'a')
         n_train = sum(p.numel() for p in params)
         n_all = sum(p.numel() for p in model.parameters())
-        print(f'scafusion train: {cfg.name} {dict((k, getattr(cfg, k)) for k in SWITCHES)}, '
+        parts = ('camera stream + perspective head (--stage image)' if stage == 'image'
+                 else dict((k, getattr(cfg, k)) for k in SWITCHES))
+        print(f'scafusion train: {cfg.name} {parts}, '
               f'{len(dataset)} samples, {ipe} it/epoch, {total} iterations, '
               f'{n_train:,} / {n_all:,} parameters trainable, start at {it}', file=sys.stderr)
 
