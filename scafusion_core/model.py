@@ -31,6 +31,7 @@ from scafusion_core.models.neck import GeneralizedLSSFPN
 from scafusion_core.models.voxelize import Voxelization
 from scafusion_core.models.vtransform import DepthLSSTransform
 from scafusion_core.training_only.branches import TrainingBranches
+from scafusion_core.training_only.depth_supervision import depth_input_keep
 
 
 class SCAFusion(nn.Module):
@@ -108,6 +109,14 @@ class SCAFusion(nn.Module):
         feats, coords, _ = self.voxelize(points)
         return self.lidar_encoder(feats, coords, len(points))
 
+    def depth_input_keep(self, img_feat: torch.Tensor) -> Optional[torch.Tensor]:
+        """Training-only LiDAR depth input dropout mask ``(B, N, 1, fH, fW)``, else None."""
+        p = float(self.cfg.depth_supervision.input_dropout)
+        if not (self.training and p > 0):
+            return None
+        b, n, _, fh, fw = img_feat.shape
+        return depth_input_keep(b, n, (fh, fw), p, img_feat.device)
+
     # ------------------------------------------------------------------ forward
     def forward(self, batch: Dict):
         """Run the pipeline.
@@ -127,7 +136,8 @@ class SCAFusion(nn.Module):
         cam_out = self.vtransform(
             img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
             batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'],
-            camera_mask=batch.get('camera_mask'), return_intermediates=need_intermediates)
+            camera_mask=batch.get('camera_mask'), return_intermediates=need_intermediates,
+            depth_input_keep=self.depth_input_keep(img_feat))
         cam_bev, intermediates = cam_out if need_intermediates else (cam_out, None)
         lidar_bev = self.extract_lidar_features(batch['points'])
         x = self.fuser([cam_bev, lidar_bev])

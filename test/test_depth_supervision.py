@@ -61,6 +61,35 @@ def test_the_training_model_reports_the_loss_and_its_gradient_reaches_the_depth_
     assert g is not None and g.abs().sum() > 0
 
 
+def test_depth_input_dropout_hides_cells_from_the_depth_net_and_keeps_the_target():
+    cfg = get_preset('lunar-lite', use_cam=False, use_catb=False)
+    assert cfg.depth_supervision.input_dropout == 0.0             # off in the presets
+    torch.manual_seed(0)
+    model = SCAFusion(cfg, build_training_branches=False)
+    batch = synthetic_batch(cfg, batch_size=1, n_points=4000, n_boxes=2)
+    vt = model.vtransform.eval()
+    with torch.no_grad():
+        feat = model.extract_camera_features(batch['img'])
+        args = (feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
+                batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'])
+        fh, fw = feat.shape[-2:]
+        whole, got = vt(*args, return_intermediates=True)
+        ones = torch.ones(1, 1, 1, fh, fw)
+        same = vt(*args, depth_input_keep=ones)
+        hidden, got_h = vt(*args, return_intermediates=True, depth_input_keep=ones * 0)
+        no_points = vt(feat, [p[:0] for p in batch['points']], *args[2:])
+    assert torch.equal(same, whole)
+    assert not torch.equal(hidden, whole)
+    assert torch.allclose(hidden, no_points, atol=1e-6)     # every cell hidden = no LiDAR
+    assert torch.equal(got_h['depth_image'], got['depth_image'])   # the target stays whole
+    # the model draws the mask only in training, with the configured share
+    cfg.depth_supervision.input_dropout = 0.5
+    model = SCAFusion(cfg, build_training_branches=False)
+    assert model.eval().depth_input_keep(feat) is None
+    keep = model.train().depth_input_keep(feat)
+    assert keep.shape == (1, 1, 1, fh, fw) and 0.3 < float(keep.mean()) < 0.7
+
+
 def test_the_depth_probe_tool_reads_a_model_on_a_dataroot(tmp_path, monkeypatch):
     """``tools/depth_probe.py``: a flat depth net reads as flat; a depth net that copies the
     LiDAR depth reads as exact."""

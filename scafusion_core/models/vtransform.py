@@ -239,7 +239,8 @@ class DepthLSSTransform(nn.Module):
                 camera2lidar: torch.Tensor, camera_intrinsics: torch.Tensor,
                 img_aug_matrix: torch.Tensor, lidar_aug_matrix: Optional[torch.Tensor],
                 lidar2image: torch.Tensor, camera_mask: Optional[torch.Tensor] = None,
-                return_intermediates: bool = False):
+                return_intermediates: bool = False,
+                depth_input_keep: Optional[torch.Tensor] = None):
         """Lift and splat.
 
         Args:
@@ -251,6 +252,10 @@ class DepthLSSTransform(nn.Module):
             return_intermediates: also return ``{'img_feat': (BN, C_in, fH, fW),
                 'depth_feat': (BN, 64, fH, fW), 'depth': (B, N, D, fH, fW),
                 'depth_image': (B, N, 1, H, W)}`` (the LiDAR depth image).
+            depth_input_keep: ``(B, N, 1, fH, fW)`` 1 = the depth net sees that feature cell's
+                LiDAR depth, 0 = it does not (training-only input dropout,
+                :func:`~scafusion_core.training_only.depth_supervision.depth_input_keep`); the
+                returned ``depth_image`` stays whole. None: every cell.
 
         Returns:
             cam BEV ``(B, C_out, X/ds, Y/ds)`` (and the dict when asked).
@@ -259,7 +264,12 @@ class DepthLSSTransform(nn.Module):
         dimg = self.depth_image(points, lidar2image, img_aug_matrix, lidar_aug_matrix)
         geom = self.pool_geometry(camera2lidar, camera_intrinsics, img_aug_matrix,
                                   lidar_aug_matrix)
-        depth, ctx, dfeat = self.get_cam_feats(img_feat, dimg)
+        dimg_in = dimg
+        if depth_input_keep is not None:
+            s = dimg.shape[-2] // fh
+            keep = depth_input_keep.to(dimg.dtype).repeat_interleave(s, -2)
+            dimg_in = dimg * keep.repeat_interleave(s, -1)
+        depth, ctx, dfeat = self.get_cam_feats(img_feat, dimg_in)
         if camera_mask is not None:
             ctx = ctx * camera_mask.to(ctx.dtype).view(b, n, 1, 1, 1)
         bev = self.downsample(self.bev_pool(geom, depth, ctx))

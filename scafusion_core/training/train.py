@@ -161,6 +161,11 @@ def make_parser() -> argparse.ArgumentParser:
                    help='supervise the view transform\'s depth with the LiDAR depth image '
                    '(BEVDepth\'s loss, training only; default 0 = off, the spec\'s recipe): '
                    'scafusion_core/training_only/depth_supervision.py')
+    p.add_argument('--depth-input-dropout', type=float, default=None, metavar='P',
+                   help='in training, hide each feature cell\'s LiDAR depth from the view '
+                   'transform\'s depth net with probability P (the depth loss still uses it), '
+                   'so that depth is learned from the image where the LiDAR has no point; '
+                   'default 0 (off)')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '
@@ -232,6 +237,12 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
             raise ValueError(f'--depth-loss-weight must be >= 0, got {args.depth_loss_weight}')
         cfg.depth_supervision = dataclasses.replace(cfg.depth_supervision,
                                                     weight=float(args.depth_loss_weight))
+    if args.depth_input_dropout is not None:
+        if not 0.0 <= args.depth_input_dropout < 1.0:
+            raise ValueError(f'--depth-input-dropout must be in [0, 1), got '
+                             f'{args.depth_input_dropout}')
+        cfg.depth_supervision = dataclasses.replace(
+            cfg.depth_supervision, input_dropout=float(args.depth_input_dropout))
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
@@ -493,7 +504,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                                  ('--depth-loss-weight', 'depth_loss_weight',
                                   args.depth_loss_weight),
                                  ('--object-point-dropout', 'object_point_dropout',
-                                  args.object_point_dropout)):
+                                  args.object_point_dropout),
+                                 ('--depth-input-dropout', 'depth_input_dropout',
+                                  args.depth_input_dropout)):
             if saved.get(key) is None:
                 continue
             if value is not None and float(value) != float(saved[key]):
@@ -504,6 +517,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         if saved.get('depth_loss_weight') is not None:
             cfg.depth_supervision = dataclasses.replace(
                 cfg.depth_supervision, weight=float(saved['depth_loss_weight']))
+        if saved.get('depth_input_dropout') is not None:
+            cfg.depth_supervision = dataclasses.replace(
+                cfg.depth_supervision, input_dropout=float(saved['depth_input_dropout']))
         if saved.get('object_point_dropout') is not None:
             cfg.data = dataclasses.replace(
                 cfg.data, object_point_dropout=float(saved['object_point_dropout']))
@@ -604,6 +620,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      train_backbone=bool(args.train_backbone),
                      catb_weight=float(cfg.catb.weight),
                      depth_loss_weight=float(cfg.depth_supervision.weight),
+                     depth_input_dropout=float(cfg.depth_supervision.input_dropout),
                      object_point_dropout=float(cfg.data.object_point_dropout),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir

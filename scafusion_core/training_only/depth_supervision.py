@@ -23,9 +23,24 @@ import torch.nn.functional as F
 
 @dataclass
 class DepthSupervisionConfig:
-    """``weight``: scale of the loss (0 = off, the spec's recipe; BEVDepth uses 3)."""
+    """``weight``: scale of the loss (0 = off, the spec's recipe; BEVDepth uses 3).
+
+    ``input_dropout``: in training, the probability that a feature cell's LiDAR depth is
+    hidden from the depth net's input (the loss still uses it). DepthLSS reads the LiDAR depth
+    image as an input, so where the loss has a target the input already holds the answer, and
+    depth supervised only there teaches the net to copy it; a rock the LiDAR missed has no
+    depth input at all. Hiding cells makes the net infer their depth from the image.
+    """
 
     weight: float = 0.0
+    input_dropout: float = 0.0
+
+
+def depth_input_keep(batch: int, cameras: int, feature_size: Sequence[int], p: float,
+                     device=None) -> torch.Tensor:
+    """Random keep mask ``(B, N, 1, fH, fW)`` of the depth net's LiDAR input (1 = keep)."""
+    fh, fw = int(feature_size[0]), int(feature_size[1])
+    return (torch.rand(batch, cameras, 1, fh, fw, device=device) >= p).float()
 
 
 def nearest_depth(depth_image: torch.Tensor, feature_size: Sequence[int]) -> torch.Tensor:
