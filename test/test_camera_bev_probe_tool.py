@@ -1,4 +1,4 @@
-"""``tools/camera_bev_probe.py``: rock-cell energy of the camera BEV against the ground at range."""
+"""``tools/camera_bev_probe.py``: camera-BEV energy at rock cells against the ground at range."""
 import sys
 from pathlib import Path
 
