@@ -39,6 +39,7 @@ from scafusion_core.models.vtransform import DepthLSSConfig
 from scafusion_core.training_only.cam import CAMConfig
 from scafusion_core.training_only.catb import CATBConfig, LUNAR_TASKS
 from scafusion_core.training_only.depth_supervision import DepthSupervisionConfig
+from scafusion_core.training_only.modality_dropout import ModalityDropoutConfig
 
 
 @dataclass(frozen=True)
@@ -177,6 +178,8 @@ class SCAFusionConfig:
     catb: CATBConfig = field(default_factory=CATBConfig)
     # training only, off in every preset (the spec's recipe): training_only/depth_supervision.py
     depth_supervision: DepthSupervisionConfig = field(default_factory=DepthSupervisionConfig)
+    # training only, off in every preset: training_only/modality_dropout.py
+    modality_dropout: ModalityDropoutConfig = field(default_factory=ModalityDropoutConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     # Second-stage point score refinement (models/heads/point_refine.py). No preset sets it:
     # it is fitted after training (``scafusion refine``) and comes with the deploy file.

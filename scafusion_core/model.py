@@ -32,6 +32,7 @@ from scafusion_core.models.voxelize import Voxelization
 from scafusion_core.models.vtransform import DepthLSSTransform
 from scafusion_core.training_only.branches import TrainingBranches
 from scafusion_core.training_only.depth_supervision import depth_input_keep
+from scafusion_core.training_only.modality_dropout import lidar_keep
 
 
 class SCAFusion(nn.Module):
@@ -109,13 +110,21 @@ class SCAFusion(nn.Module):
         feats, coords, _ = self.voxelize(points)
         return self.lidar_encoder(feats, coords, len(points))
 
-    def depth_input_keep(self, img_feat: torch.Tensor) -> Optional[torch.Tensor]:
-        """Training-only LiDAR depth input dropout mask ``(B, N, 1, fH, fW)``, else None."""
+    def depth_input_keep(self, img_feat: torch.Tensor,
+                         keep_lidar: Optional[torch.Tensor] = None) -> Optional[torch.Tensor]:
+        """Training-only mask ``(B, N, 1, fH, fW)`` of the depth net's LiDAR input, else None.
+
+        Cells hidden by ``depth_supervision.input_dropout``, and every cell of a sample whose
+        ``keep_lidar`` ``(B,)`` flag is 0 (LiDAR dropout).
+        """
         p = float(self.cfg.depth_supervision.input_dropout)
-        if not (self.training and p > 0):
+        if not self.training or (p <= 0 and keep_lidar is None):
             return None
         b, n, _, fh, fw = img_feat.shape
-        return depth_input_keep(b, n, (fh, fw), p, img_feat.device)
+        keep = depth_input_keep(b, n, (fh, fw), max(p, 0.0), img_feat.device)
+        if keep_lidar is not None:
+            keep = keep * keep_lidar.view(b, 1, 1, 1, 1).to(keep.dtype)
+        return keep
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: Dict):
@@ -133,13 +142,17 @@ class SCAFusion(nn.Module):
         """
         need_intermediates = self.training and self.training_branches is not None
         img_feat = self.extract_camera_features(batch['img'])
+        keep_lidar = lidar_keep(img_feat.shape[0], self.cfg.modality_dropout.lidar,
+                                img_feat.device) if self.training else None
         cam_out = self.vtransform(
             img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
             batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'],
             camera_mask=batch.get('camera_mask'), return_intermediates=need_intermediates,
-            depth_input_keep=self.depth_input_keep(img_feat))
+            depth_input_keep=self.depth_input_keep(img_feat, keep_lidar))
         cam_bev, intermediates = cam_out if need_intermediates else (cam_out, None)
         lidar_bev = self.extract_lidar_features(batch['points'])
+        if keep_lidar is not None:       # training-only LiDAR dropout (modality_dropout.py)
+            lidar_bev = lidar_bev * keep_lidar.view(-1, 1, 1, 1).to(lidar_bev.dtype)
         x = self.fuser([cam_bev, lidar_bev])
         if self.attention is not None:
             x = self.attention(x)

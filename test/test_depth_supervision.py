@@ -90,6 +90,33 @@ def test_depth_input_dropout_hides_cells_from_the_depth_net_and_keeps_the_target
     assert keep.shape == (1, 1, 1, fh, fw) and 0.3 < float(keep.mean()) < 0.7
 
 
+def test_lidar_dropout_zeroes_the_samples_lidar_bev_and_depth_input(monkeypatch):
+    import scafusion_core.model as model_mod
+    cfg = get_preset('lunar-lite', use_cam=False, use_catb=False)
+    assert cfg.modality_dropout.lidar == 0.0                      # off in the presets
+    cfg.modality_dropout.lidar = 0.5
+    torch.manual_seed(0)
+    model = SCAFusion(cfg, build_training_branches=False).train()
+    batch = synthetic_batch(cfg, batch_size=2, n_points=4000, n_boxes=2)
+    # sample 0 loses its LiDAR, sample 1 keeps it
+    monkeypatch.setattr(model_mod, 'lidar_keep', lambda b, p, device=None: torch.tensor([0., 1.]))
+    seen = {}
+    model.fuser.register_forward_hook(lambda _m, a, _o: seen.__setitem__('in', a[0]))
+    model.vtransform.register_forward_hook(
+        lambda _m, a, kw, _o: seen.__setitem__('keep', kw.get('depth_input_keep')),
+        with_kwargs=True)
+    model(batch)
+    cam, lidar = seen['in']
+    assert float(lidar[0].abs().sum()) == 0.0 and float(lidar[1].abs().sum()) > 0.0
+    keep = seen['keep']
+    assert float(keep[0].sum()) == 0.0 and float(keep[1].min()) == 1.0
+    # eval: nothing dropped
+    model.eval()
+    with torch.no_grad():
+        model(batch)
+    assert seen['keep'] is None and float(seen['in'][1][0].abs().sum()) > 0.0
+
+
 def test_the_depth_probe_tool_reads_a_model_on_a_dataroot(tmp_path, monkeypatch):
     """``tools/depth_probe.py``: a flat depth net reads as flat; a depth net that copies the
     LiDAR depth reads as exact."""

@@ -383,10 +383,11 @@ def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
     work = tmp_path / 'w'
     common = ('--max-iters', '2', '--batch-size', '1', '--no-cam')
     assert cli.main(_argv(root, work, *common, '--stop-after', '1', '--catb-weight', '0.5',
-                          '--object-point-dropout', '0.3', '--depth-input-dropout', '0.4')) == 0
+                          '--object-point-dropout', '0.3', '--depth-input-dropout', '0.4',
+                          '--lidar-dropout', '0.2')) == 0
     mid = read_torch(str(work / 'latest.pt'))['train_cfg']
     assert (mid['catb_weight'], mid['object_point_dropout'],
-            mid['depth_input_dropout']) == (0.5, 0.3, 0.4)
+            mid['depth_input_dropout'], mid['lidar_dropout']) == (0.5, 0.3, 0.4, 0.2)
     assert cli.main(_argv(root, work, *common, '--depth-input-dropout', '0.1', '--resume',
                           str(work / 'latest.pt'))) != 0
     assert 'trained with 0.4' in capsys.readouterr().err
@@ -403,5 +404,7 @@ def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
             end['train_cfg']['object_point_dropout']) == (0.5, 0.3)
     assert json.loads((work / 'config.json').read_text())['model']['catb']['weight'] == 0.5
     assert end['train_cfg']['depth_input_dropout'] == 0.4
+    assert end['train_cfg']['lidar_dropout'] == 0.2
+    assert cli.main(_argv(root, tmp_path / 'bad3', *common, '--lidar-dropout', '-0.1')) != 0
     assert cli.main(_argv(root, tmp_path / 'bad2', *common, '--depth-input-dropout', '1')) != 0
     assert cli.main(_argv(root, tmp_path / 'bad', *common, '--catb-weight', '-1')) != 0

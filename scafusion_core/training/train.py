@@ -166,6 +166,10 @@ def make_parser() -> argparse.ArgumentParser:
                    'transform\'s depth net with probability P (the depth loss still uses it), '
                    'so that depth is learned from the image where the LiDAR has no point; '
                    'default 0 (off)')
+    p.add_argument('--lidar-dropout', type=float, default=None, metavar='P',
+                   help='in training, zero a sample\'s LiDAR BEV and hide its LiDAR depth from '
+                   'the depth net with probability P (the targets stay: the head must find the '
+                   'boxes from the camera); default 0 (off)')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '
@@ -243,6 +247,11 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
                              f'{args.depth_input_dropout}')
         cfg.depth_supervision = dataclasses.replace(
             cfg.depth_supervision, input_dropout=float(args.depth_input_dropout))
+    if args.lidar_dropout is not None:
+        if not 0.0 <= args.lidar_dropout < 1.0:
+            raise ValueError(f'--lidar-dropout must be in [0, 1), got {args.lidar_dropout}')
+        cfg.modality_dropout = dataclasses.replace(cfg.modality_dropout,
+                                                   lidar=float(args.lidar_dropout))
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
@@ -506,7 +515,8 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                                  ('--object-point-dropout', 'object_point_dropout',
                                   args.object_point_dropout),
                                  ('--depth-input-dropout', 'depth_input_dropout',
-                                  args.depth_input_dropout)):
+                                  args.depth_input_dropout),
+                                 ('--lidar-dropout', 'lidar_dropout', args.lidar_dropout)):
             if saved.get(key) is None:
                 continue
             if value is not None and float(value) != float(saved[key]):
@@ -517,6 +527,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         if saved.get('depth_loss_weight') is not None:
             cfg.depth_supervision = dataclasses.replace(
                 cfg.depth_supervision, weight=float(saved['depth_loss_weight']))
+        if saved.get('lidar_dropout') is not None:
+            cfg.modality_dropout = dataclasses.replace(
+                cfg.modality_dropout, lidar=float(saved['lidar_dropout']))
         if saved.get('depth_input_dropout') is not None:
             cfg.depth_supervision = dataclasses.replace(
                 cfg.depth_supervision, input_dropout=float(saved['depth_input_dropout']))
@@ -621,6 +634,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      catb_weight=float(cfg.catb.weight),
                      depth_loss_weight=float(cfg.depth_supervision.weight),
                      depth_input_dropout=float(cfg.depth_supervision.input_dropout),
+                     lidar_dropout=float(cfg.modality_dropout.lidar),
                      object_point_dropout=float(cfg.data.object_point_dropout),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir
