@@ -69,3 +69,11 @@ def test_visible_cells_follow_the_camera(setup):
     seen = camera_bev_probe.visible_cells(b, gx, gx, 0.0)
     # the camera looks along +x: some cells ahead are seen and none straight behind
     assert seen[gx > 2].any() and not seen[gx < -2].any()
+
+
+def test_the_image_checks_see_a_blank_image_and_the_left_half(setup):
+    model, ds = setup
+    rep = camera_bev_probe.probe(model, ds, model.cfg.class_names.index('meteor'), every=1,
+                                 near=0.5, far=40.0)
+    assert rep['camera_bev_change_blank_image'] > 0.0
+    assert rep['left_half_blank_change_at_left'] > 0.5     # the fixture camera looks along +x

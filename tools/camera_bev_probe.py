@@ -7,7 +7,11 @@ of ``--class`` with the mean at the other cells the camera sees (cell centres at
 that project inside the image) at the same range (within one cell), between ``--near`` and
 ``--far`` metres. Prints one JSON line: the median over frames of the mean ratio (1: the camera
 BEV does not tell rock cells from the ground at their range; above 1: rocks stand out), the
-frames scored, and the mean absolute camera and LiDAR BEV values::
+frames scored, the mean absolute camera and LiDAR BEV values, and two checks that the image
+reaches the BEV where it should: the relative L2 change of the camera BEV when the image is
+blanked (0: the image does not matter), and the share of the change from blanking the image's
+left half that lands on the LiDAR's left (``y > 0``; about 1 for a camera looking along ``+x``,
+0 for a mirrored lift)::
 
     python tools/camera_bev_probe.py CKPT --dataroot data/strip_vb --version v1.0-lunar \\
         --split lunar_val
@@ -46,13 +50,21 @@ def probe(model, dataset, label: int, every: int = 10, near: float = 1.0,
              model.lidar_encoder.register_forward_hook(
                  lambda _m, _a, o: got.__setitem__('lidar', o))]
     pcr = model.cfg.geometry.point_cloud_range
-    ratios, cam_abs, lidar_abs = [], [], []
+    ratios, cam_abs, lidar_abs, blank_change, left_share = [], [], [], [], []
     try:
         for i in range(0, len(dataset), every):
             b = collate([dataset[i]])
             with torch.inference_mode():
+                model(dict(b, img=torch.zeros_like(b['img'])))
+                blank = got['cam'][0].float().clone()
+                half = b['img'].clone()
+                half[..., :half.shape[-1] // 2] = 0         # the image's left half
+                model(dict(b, img=half))
+                no_left = got['cam'][0].float().clone()
                 model(b)
             cam = got['cam'][0].float()
+            blank_change.append(float((cam - blank).norm() / cam.norm().clamp(min=1e-12)))
+            left = (cam - no_left).pow(2).sum(0).sqrt()
             cam_abs.append(float(cam.abs().mean()))
             lidar_abs.append(float(got['lidar'][0].abs().mean()))
             nx, ny = cam.shape[-2:]
@@ -60,6 +72,7 @@ def probe(model, dataset, label: int, every: int = 10, near: float = 1.0,
             gx = (torch.arange(nx) + 0.5) * sx + pcr[0]
             gy = (torch.arange(ny) + 0.5) * sy + pcr[1]
             dist = torch.sqrt(gx[:, None] ** 2 + gy[None] ** 2)
+            left_share.append(float(left[:, gy > 0].sum() / left.sum().clamp(min=1e-12)))
             seen = visible_cells(b, gx, gy, 0.0) & (dist >= near) & (dist <= far)
             rock = torch.zeros(nx, ny, dtype=torch.bool)
             for box, lab in zip(b['gt_boxes'][0], b['gt_labels'][0]):
@@ -83,6 +96,10 @@ def probe(model, dataset, label: int, every: int = 10, near: float = 1.0,
     return {'frames': len(ratios),
             'median_rock_over_other_energy': round(float(np.median(ratios)), 4)
             if ratios else None,
+            'camera_bev_change_blank_image': round(float(np.median(blank_change)), 4)
+            if blank_change else None,
+            'left_half_blank_change_at_left': round(float(np.median(left_share)), 4)
+            if left_share else None,
             'mean_abs_camera_bev': round(float(np.mean(cam_abs)), 5) if cam_abs else None,
             'mean_abs_lidar_bev': round(float(np.mean(lidar_abs)), 5) if lidar_abs else None}
 
