@@ -45,6 +45,8 @@ NO_FMA = ('-ffp-contract=off',)   # the 'no-fma' variant, on both sides
 GROUPS = ('rulebook', 'conv', 'voxelize', 'sca', 'pointcloud2', 'coverage')
 RTOL, ATOL = 1e-6, 1e-5      # test_lidar_sparse_native's float32 tolerance for these sums
 THREADS = 2
+#: the offset-major kernel's C_out step on NEON (KM_NV * KM_VW / 4 in csrc/sparse_conv.c)
+NEON_KMAJOR_STEP = 8
 
 _CTYPES = {ctypes.c_void_p: 'void *', ctypes.c_int64: 'int64_t', ctypes.c_int: 'int',
            ctypes.c_double: 'double'}
@@ -196,8 +198,12 @@ def _sparse_calls(t, rng):
     kptr2 = np.zeros(nch2 * (K + 1), np.int64)
     kpairs2 = np.zeros((npairs2, 2), np.int32)
     t.call('rulebook', 'scaf_kmajor', row_ptr2, pairs2, m2, K, nch2, kptr2, kpairs2, THREADS)
-    for co in (8, 12, 16, 40, 56, 64):
+    for co in (8, 12, 16, 40, 56, 64, 80, 112):
         t.call('conv', 'scaf_kmajor_width', co)
+    # the offset-major kernel's C_out step is the x86 build's vector path (16 on AVX-512, 8 on
+    # AVX2; 8 on NEON): C_out values that cover its full, half and quarter tiles on this host
+    wide = not t.call('conv', 'scaf_kmajor_width', 8)
+    co_a, co_b = (112, 80) if wide else (56, 40)
     t.call('conv', 'scaf_uses_openmp')
 
     def out(*shape):
@@ -215,15 +221,16 @@ def _sparse_calls(t, rng):
            5, inv_ptr, inv_pairs, n, out(n, 5), None, None, 0, THREADS)
     t.call('conv', 'scaf_conv_weight_grad', x5, 5, g12, 12, K, row_ptr, pairs, n,
            out(K, 5, 12), THREADS)
-    # offset-major kernels: C_out 56 = full + half + quarter tile, C_in 13 = 2 x 6 + 1
-    x13, w56 = _randn(rng, n, 13), _randn(rng, K, 13, 56)
-    t.call('conv', 'scaf_conv_kmajor', x13, 13, w56, 56, kptr, kpairs, K, nch, n, out(n, 56),
-           _randn(rng, 56), _randn(rng, n, 56), 1, THREADS)
-    w40 = _randn(rng, K, 13, 40)
-    t.call('conv', 'scaf_conv_kmajor', x13, 13, w40, 40, kptr2, kpairs2, K, nch2, m2,
-           out(m2, 40), None, None, 0, THREADS)
-    t.call('conv', 'scaf_conv_weight_grad_kmajor', x13, 13, _randn(rng, n, 56), 56, K, kptr,
-           kpairs, nch, out(K, 13, 56), THREADS)
+    # offset-major kernels: C_out 56 (AVX-512: 112) = full + half + quarter tile, C_in 13 =
+    # 2 x 6 + 1
+    x13, wa = _randn(rng, n, 13), _randn(rng, K, 13, co_a)
+    t.call('conv', 'scaf_conv_kmajor', x13, 13, wa, co_a, kptr, kpairs, K, nch, n,
+           out(n, co_a), _randn(rng, co_a), _randn(rng, n, co_a), 1, THREADS)
+    wb = _randn(rng, K, 13, co_b)
+    t.call('conv', 'scaf_conv_kmajor', x13, 13, wb, co_b, kptr2, kpairs2, K, nch2, m2,
+           out(m2, co_b), None, None, 0, THREADS)
+    t.call('conv', 'scaf_conv_weight_grad_kmajor', x13, 13, _randn(rng, n, co_a), co_a, K,
+           kptr, kpairs, nch, out(K, 13, co_a), THREADS)
 
 
 def _voxel_calls(t, rng):
@@ -538,11 +545,14 @@ def test_aarch64_equals_x86(replayed, group, variant):
     traces, runs = replayed
     t = traces[variant]
     _, rets, bufs = runs[variant]
-    for (g, name, _, want), got in zip(t.calls, rets):
+    for (g, name, args, want), got in zip(t.calls, rets):
         if g != group:
             continue
         if name == 'scaf_uses_openmp':
             want = int(variant != 'pthreads')
+        if name == 'scaf_kmajor_width':     # NEON's step is 8 whatever the x86 host's was
+            co = args[0][1]
+            want = int(co > 0 and co % NEON_KMAJOR_STEP == 0)
         assert got == want, f'{name}: aarch64 returned {got}, x86 {want}'
     checked = 0
     for (arr, _, g, tolerant), got in zip(t.bufs, bufs):
