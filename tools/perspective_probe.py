@@ -56,12 +56,12 @@ def probe(model, dataset, class_names, every: int = 5, thr: float = 0.3) -> dict
         with torch.inference_mode():
             x = model.neck(model.backbone(b['img'].flatten(0, 1)))[0]
             out = head(x)
-            losses = head.loss(out, b).losses
+            targets = perspective_targets(b, out['heatmap'].shape[-2:], head.cfg)
+            losses = head.loss(out, b, targets).losses
         hm_loss.append(float(losses['loss/perspective/heatmap']))
         d_loss.append(float(losses['loss/perspective/depth']))
         frames += 1
-        fh, fw = out['heatmap'].shape[-2:]
-        heat, depth, peak = perspective_targets(b, (fh, fw), head.cfg)
+        heat, depth, peak = targets
         score = out['heatmap'].sigmoid()
         near = F.max_pool2d(score, 3, 1, 1)                         # best score within a cell
         is_peak = (score == near) & (score >= thr)

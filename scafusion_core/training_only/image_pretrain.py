@@ -170,10 +170,14 @@ class PerspectiveHead(nn.Module):
         y = self.shared(x)
         return {'heatmap': self.heatmap(y), 'depth': self.depth(y)}
 
-    def loss(self, preds: Dict[str, torch.Tensor], batch: Dict) -> TrainingOutput:
-        """Unit-weighted heatmap and depth losses, and the number of peaks as a statistic."""
-        fh, fw = preds['heatmap'].shape[-2:]
-        heat, depth, peak = perspective_targets(batch, (fh, fw), self.cfg)
+    def loss(self, preds: Dict[str, torch.Tensor], batch: Dict, targets=None) -> TrainingOutput:
+        """Unit-weighted heatmap and depth losses, and the number of peaks as a statistic.
+
+        ``targets``: :func:`perspective_targets` of ``batch`` if the caller has them already.
+        """
+        if targets is None:
+            targets = perspective_targets(batch, preds['heatmap'].shape[-2:], self.cfg)
+        heat, depth, peak = targets
         dev = preds['heatmap'].device
         heat, depth, peak = heat.to(dev), depth.to(dev), peak.to(dev)
         n_peaks = float(peak.sum())
