@@ -7,7 +7,9 @@ interleaved in the same process), so it holds on a machine whose absolute speed 
 Per preset (``presets.<name>``, each in a fresh process):
 
 - ``forward_s``: median eval forward, batch 1 (``torch.inference_mode``), over ``runs`` (>= 5).
-- ``gemm_gflops``: a 2048 x 2048 fp32 GEMM timed before every forward, median.
+- ``gemm_gflops``: a 2048 x 2048 fp32 GEMM timed before every forward, median; on the CPU
+  the faster of MKL and oneDNN at each call (:class:`GemmProbe`), each library's median in
+  ``gemm_gflops_by_library``.
 - ``frame_cost_gemm_gflop = forward_s * gemm_gflops``: what one frame costs in units of this
   machine's GEMM roof (machine-independent; 50 on lunar-lite means 5 Hz at 250 GFLOP/s).
 - ``useful_gflop``: dense FLOPs (``torch.utils.flop_counter``) plus sparse-conv FLOPs over the
@@ -150,7 +152,16 @@ def _sync(device):
 
 
 class GemmProbe:
-    """A 2048^2 fp32 GEMM on ``device``: this machine's dense roof, measured between forwards."""
+    """A 2048^2 fp32 GEMM on ``device``: this machine's dense roof, measured between forwards.
+
+    On the CPU each call times the GEMM in both libraries torch carries, MKL (``torch.mm``)
+    and oneDNN (``torch.ops.mkldnn._linear_pointwise``, where this torch build has it), and
+    keeps the faster: the host's best fp32 GEMM. The two differ by 2x on some hosts: MKL runs
+    its generic path on AMD CPUs, so on an AVX-512 Zen 5 ``torch.mm`` reached 104 GFLOP/s
+    against oneDNN's 228-279 (stop 28), and a roof taken from MKL alone let the model's own
+    convolutions run "faster than the roof" (``roof_fraction`` 1.69). ``gflops_by_library()``
+    gives each library's median.
+    """
 
     def __init__(self, device='cpu', n=2048):
         g = torch.Generator().manual_seed(0)
@@ -159,19 +170,48 @@ class GemmProbe:
         self.flop = 2.0 * n ** 3
         self.device = device
         self.samples = []
+        self.by_library = {'mkl' if str(device) == 'cpu' else str(device): []}
+        if str(device) == 'cpu' and _onednn_gemm_available():
+            self.b_t = self.b.t().contiguous()     # oneDNN's linear takes (N, K) weights
+            self.by_library['onednn'] = []
         self()
 
-    def __call__(self):
+    def _time(self, fn):
         _sync(self.device)
         t0 = time.perf_counter()
-        torch.mm(self.a, self.b)
+        fn()
         _sync(self.device)
-        dt = time.perf_counter() - t0
-        self.samples.append(self.flop / dt / 1e9)
+        return self.flop / (time.perf_counter() - t0) / 1e9
+
+    def __call__(self):
+        rates = {}
+        for lib in self.by_library:
+            if lib == 'onednn':
+                rates[lib] = self._time(lambda: torch.ops.mkldnn._linear_pointwise(
+                    self.a, self.b_t, None, 'none', [], ''))
+            else:
+                rates[lib] = self._time(lambda: torch.mm(self.a, self.b))
+            self.by_library[lib].append(rates[lib])
+        self.samples.append(max(rates.values()))
         return self.samples[-1]
 
     def gflops(self):
         return statistics.median(self.samples[1:] or self.samples)
+
+    def gflops_by_library(self):
+        """Median GFLOP/s of each library's GEMM (``mkl``, ``onednn``; ``cuda`` on a GPU)."""
+        return {lib: round(statistics.median(v[1:] or v), 1)
+                for lib, v in self.by_library.items() if v}
+
+
+def _onednn_gemm_available():
+    """Whether this torch build runs oneDNN's fp32 linear on the CPU."""
+    try:
+        a = torch.ones(4, 4)
+        y = torch.ops.mkldnn._linear_pointwise(a, a, None, 'none', [], '')
+        return bool(torch.allclose(y, a @ a))
+    except (RuntimeError, AttributeError):
+        return False
 
 
 class StageTimer:
@@ -271,10 +311,9 @@ def run_shipped(repeats, device, path=None):
     (a hook around it, as the Mona overhead is taken), ``refiner_share`` that over the
     detector's time (the forward minus the refiner).
     """
-    from scafusion_core.deploy import load_deploy
-    from scafusion_ros.runtime import default_checkpoint
+    from scafusion_ros.runtime import default_checkpoint, load_model
     path = path or default_checkpoint()
-    model = load_deploy(path, device=device)
+    model = load_model(path, device, log=lambda _t: None)   # the node's loader
     cfg = model.cfg
     batch = to_device(preset_batch(cfg), device)
     refiner = getattr(model, 'point_refiner', None)
@@ -301,10 +340,12 @@ def run_shipped(repeats, device, path=None):
     fwd = statistics.median(times)
     gf = probe.gflops()
     res = {'checkpoint': os.path.relpath(path), 'forward_s': round(fwd, 4),
-           'gemm_gflops': round(gf, 1), 'shipped_frame_cost_gemm_gflop': round(fwd * gf, 1),
+           'gemm_gflops': round(gf, 1), 'gemm_gflops_by_library': probe.gflops_by_library(),
+           'shipped_frame_cost_gemm_gflop': round(fwd * gf, 1),
            'sweeps': int(cfg.data.sweeps), 'image_size': list(cfg.data.image_size),
            'num_proposals': int(cfg.head.num_proposals),
-           'points': int(batch['points'][0].shape[0]), 'runs': len(times)}
+           'points': int(batch['points'][0].shape[0]), 'runs': len(times),
+           'linear_backend': getattr(model, 'linear_backend', 'torch')}
     if refiner is not None and ms:
         r = statistics.median(ms)
         res['refiner_ms'] = round(r, 2)
@@ -343,6 +384,7 @@ def run_preset(name, repeats, device):
     useful = (dense + sparse) / 1e9
     cost = fwd * gf
     res = {'forward_s': round(fwd, 4), 'runs': len(times), 'gemm_gflops': round(gf, 1),
+           'gemm_gflops_by_library': probe.gflops_by_library(),
            'frame_cost_gemm_gflop': round(cost, 1), 'useful_gflop': round(useful, 2),
            'sparse_gflop': round(sparse / 1e9, 2), 'roof_fraction': round(useful / cost, 3),
            'stages_ms': stages, 'peak_rss_gib': round(_peak_gib(), 3),
@@ -471,6 +513,7 @@ def run_train(repeats):
             'train_cost_gemm_gflop_per_sample': round(tn * gf / 2, 1),
             'train_cost_torch_table_gemm_gflop_per_sample': round(to * gf / 2, 1),
             'train_cost_ratio': round(tn / to, 3), 'gemm_gflops': round(gf, 1),
+            'gemm_gflops_by_library': probe.gflops_by_library(),
             'runs_each': repeats, 'batch_size': 2}
 
 
@@ -479,7 +522,7 @@ def run_sim(frames, path=None):
     from scafusion_core.sim.record import record
     from scafusion_ros.runtime import load_model
     from scafusion_ros.replay import replay
-    model = load_model(path or '')
+    model = load_model(path or '', log=lambda _t: None)
     warm = int(model.cfg.data.sweeps) + 1       # until every past sweep is there
     probe = GemmProbe('cpu')
     times = []
@@ -502,6 +545,8 @@ def run_sim(frames, path=None):
     fwd = statistics.median(times)
     gf = probe.gflops()
     return {'forward_s': round(fwd, 4), 'frames': len(times), 'gemm_gflops': round(gf, 1),
+            'gemm_gflops_by_library': probe.gflops_by_library(),
+            'linear_backend': getattr(model, 'linear_backend', 'torch'),
             'frame_cost_gemm_gflop': round(fwd * gf, 1), 'seed': 9005, 'image': [640, 400],
             'lidar_beams': 32, 'sweeps': int(model.cfg.data.sweeps), 'warm_up_frames': warm}
 

@@ -95,8 +95,12 @@ def export_onnx(model: SCAFusion, out_dir: str, batch: Dict, opset: int = 18) ->
     """Write ``camera.onnx``, ``trunk.onnx`` and ``onnx_meta.json`` into ``out_dir``.
 
     ``batch`` (batch size 1) fixes the graphs' static input shapes. Returns the metadata.
+    The linear layers go back to ``nn.Linear`` first (a oneDNN linear has no ONNX form:
+    :mod:`scafusion_core.models.linear_backend`).
     """
+    from scafusion_core.models.linear_backend import apply_linear_backend
     model.prepare_for_inference()
+    model.linear_backend = apply_linear_backend(model, 'torch')
     os.makedirs(out_dir, exist_ok=True)
     with torch.inference_mode():
         img, dimg, geom = camera_inputs(model, batch)

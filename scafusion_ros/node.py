@@ -74,7 +74,8 @@ class ScafusionNode(Node):
         retain_freed_memory()
         self.model = model if model is not None else load_model(
             self.p['checkpoint'], self.p['device'], self.p['preset'], self.p['runtime'],
-            self.p['onnx_dir'], log=self.get_logger().info)
+            self.p['onnx_dir'], log=self.get_logger().info,
+            linear_backend=self.p['linear_backend'])
         names = tuple(self.model.cfg.class_names)
         for c in names:
             self.p[f'score_threshold.{c}'] = ros_io.declare(

@@ -95,6 +95,10 @@ PARAMS: List[ParamDef] = [
              'see scafusion_core/onnx_deploy.py)', True),
     ParamDef('onnx_dir', '', 'runtime onnxruntime: folder of "scafusion export CKPT --onnx '
              'DIR" (empty = exported into a cache folder on first start, about 25 s)', True),
+    ParamDef('linear_backend', 'auto', 'runtime torch on the CPU: library of the linear layers: '
+             'auto (oneDNN where it times >= 10 % faster than MKL on the model\'s layers at '
+             'load; MKL runs its generic path on AMD CPUs), torch (MKL) or onednn '
+             '(scafusion_core/models/linear_backend.py)', True),
     ParamDef('threads', 0, 'torch CPU threads for inference: 0 = torch\'s default (one per '
              'physical core; fastest on a quiet 2-core machine), 1 when the cores are shared '
              'with busy processes (2-core lite: 0.30 -> 0.40 s quiet, 0.63 -> 0.40 s beside '
@@ -246,6 +250,7 @@ PARAMS: List[ParamDef] = [
 CONSTRAINTS: Dict[str, Dict[str, Any]] = {
     'image_resize': {'choices': ('model', 'fit', 'preset', '<number>')},
     'runtime': {'choices': ('torch', 'onnxruntime')},
+    'linear_backend': {'choices': ('auto', 'torch', 'onednn')},
     'threads': {'range': (0, 1024)},
     'score_threshold.default': {'range': (0.0, 1.0)},
     'max_camera_lidar_delay': {'range': (0.0, 10.0)},
@@ -458,6 +463,9 @@ def validate(p: Dict[str, Any]) -> None:
         raise ValueError(f'sync.mode must be one of {SYNC_MODES}, got {p["sync.mode"]!r}')
     if p['runtime'] not in ('torch', 'onnxruntime'):
         raise ValueError(f'runtime must be torch or onnxruntime, got {p["runtime"]!r}')
+    if p['linear_backend'] not in ('auto', 'torch', 'onednn'):
+        raise ValueError('linear_backend must be auto, torch or onednn, got '
+                         f'{p["linear_backend"]!r}')
     if not isinstance(p['threads'], int) or isinstance(p['threads'], bool) or p['threads'] < 0:
         raise ValueError(f'threads must be an integer >= 0, got {p["threads"]!r}')
     if str(p['device']).split(':')[0] not in DEVICES:

@@ -132,7 +132,8 @@ def replay(bag, checkpoint: str = '', out: Optional[str] = None, params_file: Op
     if model is None:
         try:
             model = load_model(checkpoint or p['checkpoint'], p['device'], p['preset'],
-                               p['runtime'], p['onnx_dir'])
+                               p['runtime'], p['onnx_dir'], log=lambda t: log('info', t),
+                               linear_backend=p['linear_backend'])
         except BaseException:
             reader.close()
             raise

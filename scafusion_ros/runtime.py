@@ -61,11 +61,15 @@ RUNTIMES = ('torch', 'onnxruntime')
 
 
 def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = '',
-               runtime: str = 'torch', onnx_dir: str = '', log=print):
+               runtime: str = 'torch', onnx_dir: str = '', log=print,
+               linear_backend: str = 'auto'):
     """Load a deploy checkpoint (default: the shipped one); check its preset if given.
 
     ``runtime='onnxruntime'`` runs the dense parts on onnxruntime (CPU) from the graphs in
     ``onnx_dir`` (exported there, or into a cache folder when empty, on first use).
+    ``linear_backend`` (runtime torch on the CPU): the library of the linear layers
+    (:func:`scafusion_core.models.linear_backend.apply_linear_backend`; the choice is logged
+    and kept in ``model.linear_backend``).
     """
     from scafusion_core.deploy import load_deploy
     if runtime not in RUNTIMES:
@@ -78,6 +82,10 @@ def load_model(checkpoint: str = '', device: str = 'cpu', preset: str = '',
         model = load_onnx_detector(path, onnx_dir, torch_threads(), log)
     else:
         model = load_deploy(path, device)
+        if str(device) == 'cpu':
+            from scafusion_core.models.linear_backend import apply_linear_backend
+            model.linear_backend = apply_linear_backend(model, linear_backend)
+            log(f'linear layers on {model.linear_backend} (linear_backend {linear_backend})')
     if preset and model.cfg.name != preset:
         raise ValueError(f'{path} holds preset {model.cfg.name!r}, parameter preset is '
                          f'{preset!r}')
