@@ -10,7 +10,9 @@ TransFusion decoder's ``linear1`` / ``linear2``):
 - ``fp32``: the shipped model;
 - ``int8`` / ``int8_x86`` / ``int8_onednn``: dynamic int8 (per-channel int8 weights, inputs
   quantized per call) packed by the ``fbgemm`` / ``x86`` / ``onednn`` engine;
-- ``fp16w``: float16-stored weights on fbgemm's fp16 GEMM (float32 arithmetic).
+- ``fp16w``: float16-stored weights on fbgemm's fp16 GEMM (float32 arithmetic);
+- ``fp32_onednn``: float32, every plain linear on oneDNN instead of MKL (the node's
+  ``linear_backend``, :mod:`scafusion_core.models.linear_backend`); ``fp32`` is MKL.
 
 All sides run the same synthetic batch (``bench/model.py``'s), alternating in a rotating
 order, in one process; per stage (forward hooks) and ``total`` the median milliseconds, and
@@ -131,7 +133,8 @@ def quantize_linear(model: nn.Module, engine: str = 'fbgemm',
 
 
 VARIANTS = {'fp32': None, 'int8': ('fbgemm', torch.qint8), 'int8_x86': ('x86', torch.qint8),
-            'int8_onednn': ('onednn', torch.qint8), 'fp16w': ('fbgemm', torch.float16)}
+            'int8_onednn': ('onednn', torch.qint8), 'fp16w': ('fbgemm', torch.float16),
+            'fp32_onednn': 'onednn'}
 
 
 class _CastLinear(nn.Module):
@@ -191,6 +194,7 @@ def main(argv=None):
     clock = time.thread_time if clock_name == 'cpu' else time.perf_counter
     from bench.model import preset_batch, STAGES
     from scafusion_core.deploy import load_deploy
+    from scafusion_core.models.linear_backend import apply_linear_backend
     from scafusion_ros.runtime import default_checkpoint
     base = load_deploy(default_checkpoint(), device='cpu')
     names = quantizable_linears(base)
@@ -199,7 +203,9 @@ def main(argv=None):
     models = {}
     for v in variants:
         m = copy.deepcopy(base)
-        if VARIANTS[v] is not None:
+        if VARIANTS[v] == 'onednn':
+            apply_linear_backend(m, 'onednn')
+        elif VARIANTS[v] is not None:
             quantize_linear(m, engine=VARIANTS[v][0], dtype=VARIANTS[v][1])
         models[v] = m
     ms, t0 = {}, {}
