@@ -19,6 +19,11 @@ Per file (``files.<name>``):
 - ``stages_ms``: median per top-level stage (forward hooks; ``camera`` = backbone + neck +
   view transform); ``image_size``, ``sweeps``, ``voxels`` (median).
 
+Every timed forward runs the camera stream on its frame's image (the node's reuse of the last
+image's features, ``model.camera_cache``, is off here: the rounds repeat each frame); a frame
+that the node pairs with no image (the camera at 2 Hz, ``max_camera_lidar_delay``) skips it, as
+in the node.
+
 Run it on a quiet machine; say what else was running.
 """
 import argparse
@@ -54,6 +59,10 @@ def capture_inputs(path, bag, frames):
         replay(bag, out=os.path.join(tmp, 'out'), model=model, max_frames=frames + warm,
                progress=False, evaluate=False, plots=False, write_bag=False, verbose=False)
     handle.remove()
+    # the rounds run each frame again: with the node's camera reuse the repeats would time a
+    # LiDAR-only frame, so every timed forward runs the camera stream on its image (a frame
+    # with no image near enough still skips it, as in the node)
+    model.camera_cache = None
     return model, batches[warm:]
 
 

@@ -68,6 +68,7 @@ def main(argv=None):
         raise SystemExit(f'the C kernels are not built here: {sn.load_error()}')
     old_lib = _old_library(args.old_ref)
     model = load_deploy(default_checkpoint(), device='cpu')
+    model.camera_cache = None   # one repeated batch: every forward runs the camera stream
     batch = preset_batch(model.cfg)
     ms, t0 = {}, {}
     for name in STAGES:

@@ -87,6 +87,7 @@ def time_against_forward(frames, warmup: int, threads: int):
     if threads:
         torch.set_num_threads(threads)
     model = load_deploy(default_checkpoint(), device='cpu')
+    model.camera_cache = None     # one repeated batch: time every forward as a new image
     batch = preset_batch(model.cfg)
     hm = HazardMap(HazardMapConfig())
     cam = CameraView(*front_camera())

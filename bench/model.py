@@ -44,7 +44,9 @@ lunar-lite only:
   path as ``train_cost_torch_table_gemm_gflop_per_sample`` and their ratio.
 - ``sim_frames``: the forward on real simulator frames (``scafusion sim`` scene, 32-beam,
   640 x 400, replayed through the node's pipeline, the first ``sweeps + 1`` frames, whose past
-  sweeps are not all there yet, as warm-up): median forward and frame cost. With
+  sweeps are not all there yet, as warm-up): median, mean and max forward and frame cost, with
+  the node's camera reuse (``camera_reuse``: hits and misses) and without it
+  (``no_camera_reuse``, the same frames; ``mean_no_reuse_over_reuse``). With
   ``--shipped-only`` the same runs for the shipped file (``--checkpoint``), and its
   ``shipped_sim_frame_cost_gemm_gflop`` stands beside ``shipped_frame_cost_gemm_gflop``: the
   synthetic batch's sweeps voxelise to more voxels than the simulator's (69 k against 42-51 k
@@ -285,7 +287,20 @@ class SparsePairCounter:
         self.le.apply_table = self.orig
 
 
+def _new_image(model):
+    """Forget the deploy graph's camera features, so the next forward runs as on a new image.
+
+    The timed batches repeat one frame; the node's camera reuse (``model.camera_cache``) would
+    otherwise return the first forward's features and time a LiDAR-only frame. ``run_sim``
+    times the real stream, hits included.
+    """
+    cache = getattr(model, 'camera_cache', None)
+    if cache is not None:
+        cache.clear()
+
+
 def _forward_s(model, batch, device):
+    _new_image(model)
     _sync(device)
     t0 = time.perf_counter()
     with torch.inference_mode():
@@ -297,6 +312,7 @@ def _forward_s(model, batch, device):
 def useful_flop(model, batch):
     """(dense FLOPs counted by torch, sparse FLOPs over real pairs) of one eval forward."""
     from torch.utils.flop_counter import FlopCounterMode
+    _new_image(model)
     with SparsePairCounter() as sp, FlopCounterMode(display=False) as fc, \
             torch.inference_mode():
         model(batch)
@@ -518,11 +534,19 @@ def run_train(repeats):
 
 
 def run_sim(frames, path=None):
-    """Child process: the shipped lite model (or ``path``) on real simulator frames."""
+    """Child process: the shipped lite model (or ``path``) on real simulator frames.
+
+    One recorded scene replayed twice through the node's pipeline, in this process: with the
+    deploy graph's camera reuse (``model.camera_cache``, what the node runs; the camera runs at
+    2 Hz against the LiDAR's 10 Hz, so most frames repeat an image or have none near enough)
+    and with it off (every frame runs the camera stream). ``forward_s`` / ``forward_mean_s`` /
+    ``forward_max_s`` are the first; ``no_camera_reuse`` holds the second's.
+    """
     from scafusion_core.sim.record import record
     from scafusion_ros.runtime import load_model
     from scafusion_ros.replay import replay
     model = load_model(path or '', log=lambda _t: None)
+    cache = model.camera_cache
     warm = int(model.cfg.data.sweeps) + 1       # until every past sweep is there
     probe = GemmProbe('cpu')
     times = []
@@ -536,18 +560,41 @@ def run_sim(frames, path=None):
         times.append(time.perf_counter() - t0['t'])
     model.register_forward_pre_hook(pre)
     model.register_forward_hook(post)
+    runs = {}
     with tempfile.TemporaryDirectory() as tmp:
         bag = os.path.join(tmp, 'scene')
         record(bag, 9005, 3.0, 640, 400, 'mcap', False, 2.0, progress=False)
-        replay(bag, out=os.path.join(tmp, 'out'), model=model, max_frames=frames + warm,
-               progress=False, evaluate=False, plots=False, write_bag=False, verbose=False)
-    times = times[warm:]
-    fwd = statistics.median(times)
+        for arm in ('reuse', 'no_reuse'):
+            times.clear()
+            model.camera_cache = cache if arm == 'reuse' else None
+            if cache is not None:
+                cache.clear()
+            h0, m0 = cache.counts() if cache is not None else (0, 0)
+            replay(bag, out=os.path.join(tmp, 'out_' + arm), model=model,
+                   max_frames=frames + warm, progress=False, evaluate=False, plots=False,
+                   write_bag=False, verbose=False)
+            t = times[warm:]
+            n_timed = len(t)
+            runs[arm] = {'median_s': round(statistics.median(t), 4),
+                         'mean_s': round(statistics.fmean(t), 4), 'max_s': round(max(t), 4)}
+            if arm == 'reuse' and cache is not None:
+                h, m = cache.counts()
+                runs[arm]['camera_reuse_hits'] = h - h0   # warm-up frames included
+                runs[arm]['camera_misses'] = m - m0
+    model.camera_cache = cache
+    fwd = runs['reuse']['median_s']
     gf = probe.gflops()
-    return {'forward_s': round(fwd, 4), 'frames': len(times), 'gemm_gflops': round(gf, 1),
+    return {'forward_s': fwd, 'forward_mean_s': runs['reuse']['mean_s'],
+            'forward_max_s': runs['reuse']['max_s'], 'frames': n_timed,
+            'camera_reuse': runs['reuse'], 'no_camera_reuse': runs['no_reuse'],
+            'mean_no_reuse_over_reuse': round(runs['no_reuse']['mean_s']
+                                              / runs['reuse']['mean_s'], 3),
+            'gemm_gflops': round(gf, 1),
             'gemm_gflops_by_library': probe.gflops_by_library(),
             'linear_backend': getattr(model, 'linear_backend', 'torch'),
-            'frame_cost_gemm_gflop': round(fwd * gf, 1), 'seed': 9005, 'image': [640, 400],
+            'frame_cost_gemm_gflop': round(fwd * gf, 1),
+            'mean_frame_cost_gemm_gflop': round(runs['reuse']['mean_s'] * gf, 1),
+            'seed': 9005, 'image': [640, 400], 'camera_hz': 2.0,
             'lidar_beams': 32, 'sweeps': int(model.cfg.data.sweeps), 'warm_up_frames': warm}
 
 
@@ -727,7 +774,7 @@ def main(argv=None):
     result['shipped'] = _child(['--child', 'shipped', str(reps)] + dev_arg + ck_arg)
     if args.shipped_only:
         if dev == 'cpu':
-            sim = _child(['--child', 'sim', str(3 if quick else 6)] + ck_arg)
+            sim = _child(['--child', 'sim', str(10 if quick else 20)] + ck_arg)
             result['shipped']['shipped_sim_frame_cost_gemm_gflop'] = \
                 sim['frame_cost_gemm_gflop']
             result['shipped']['sim_frames'] = sim
@@ -752,7 +799,7 @@ def main(argv=None):
         result['train'] = _child(['--child', 'train', str(2 if quick else 3)])
         result['train_cost_gemm_gflop_per_sample'] = \
             result['train']['train_cost_gemm_gflop_per_sample']
-        result['sim_frames'] = _child(['--child', 'sim', str(3 if quick else 6)])
+        result['sim_frames'] = _child(['--child', 'sim', str(10 if quick else 20)])
         result.update(_child(['--child', 'ratio', str(2 if quick else 15)]))
         # the same with the baseline against itself: the noise floor of those ratios
         placebo = _child(['--child', 'placebo', str(2 if quick else 15)])

@@ -50,6 +50,7 @@ def main(argv=None):
     from scafusion_ros.runtime import default_checkpoint
     path = args.checkpoint or default_checkpoint()
     model = load_deploy(path)
+    model.camera_cache = None     # one repeated batch: time every forward as a new image
     refiner = model.point_refiner
     if refiner is None:
         raise SystemExit(f'{path} has no point refiner')
@@ -57,6 +58,8 @@ def main(argv=None):
     batch['points'] = [lunar_points()]
     timed = Timed(refiner)
     other = load_deploy(args.against) if args.against else None
+    if other is not None:
+        other.camera_cache = None
     with torch.inference_mode():
         for _ in range(2):
             model(batch)

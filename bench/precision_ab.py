@@ -12,7 +12,9 @@ TransFusion decoder's ``linear1`` / ``linear2``):
   quantized per call) packed by the ``fbgemm`` / ``x86`` / ``onednn`` engine;
 - ``fp16w``: float16-stored weights on fbgemm's fp16 GEMM (float32 arithmetic);
 - ``fp32_onednn``: float32, every plain linear on oneDNN instead of MKL (the node's
-  ``linear_backend``, :mod:`scafusion_core.models.linear_backend`); ``fp32`` is MKL.
+  ``linear_backend``, :mod:`scafusion_core.models.linear_backend`); ``fp32`` is MKL;
+- ``channels_last``: float32 on MKL, the dense BEV stages (fuser, SCA, SECOND, SECONDFPN) in
+  channels-last memory layout (:func:`to_channels_last`), back to NCHW before the head.
 
 All sides run the same synthetic batch (``bench/model.py``'s), alternating in a rotating
 order, in one process; per stage (forward hooks) and ``total`` the median milliseconds, and
@@ -134,7 +136,33 @@ def quantize_linear(model: nn.Module, engine: str = 'fbgemm',
 
 VARIANTS = {'fp32': None, 'int8': ('fbgemm', torch.qint8), 'int8_x86': ('x86', torch.qint8),
             'int8_onednn': ('onednn', torch.qint8), 'fp16w': ('fbgemm', torch.float16),
-            'fp32_onednn': 'onednn'}
+            'fp32_onednn': 'onednn', 'channels_last': 'channels_last'}
+
+# the dense BEV stages between the two BEVs and the head (``fp32`` runs them NCHW)
+DENSE_BEV_STAGES = ('fuser', 'attention', 'bev_backbone', 'bev_neck')
+
+
+def to_channels_last(model: nn.Module) -> nn.Module:
+    """Run ``model``'s dense BEV stages in channels-last (NHWC) memory layout, in place.
+
+    Their weights are converted, the fused BEV enters them channels-last (a pre-hook on the
+    fuser) and leaves them contiguous NCHW again before the head (whose decoder flattens the
+    map with ``view``). The values are the same; the convolutions choose other kernels.
+    """
+    for name in DENSE_BEV_STAGES:
+        mod = getattr(model, name, None)
+        if mod is not None:
+            mod.to(memory_format=torch.channels_last)
+
+    def nhwc(_m, args):
+        (feats,) = args
+        return ([f.contiguous(memory_format=torch.channels_last) for f in feats],)
+
+    def nchw(_m, args):
+        return tuple(a.contiguous() if torch.is_tensor(a) else a for a in args)
+    model.fuser.register_forward_pre_hook(nhwc)
+    model.head.register_forward_pre_hook(nchw)
+    return model
 
 
 class _CastLinear(nn.Module):
@@ -197,6 +225,7 @@ def main(argv=None):
     from scafusion_core.models.linear_backend import apply_linear_backend
     from scafusion_ros.runtime import default_checkpoint
     base = load_deploy(default_checkpoint(), device='cpu')
+    base.camera_cache = None   # one repeated batch: every forward runs the camera stream
     names = quantizable_linears(base)
     batch = preset_batch(base.cfg)
     variants = ['fp32'] + [v for v in args.variants.split(',') if v != 'fp32']
@@ -205,6 +234,8 @@ def main(argv=None):
         m = copy.deepcopy(base)
         if VARIANTS[v] == 'onednn':
             apply_linear_backend(m, 'onednn')
+        elif VARIANTS[v] == 'channels_last':
+            to_channels_last(m)
         elif VARIANTS[v] is not None:
             quantize_linear(m, engine=VARIANTS[v][0], dtype=VARIANTS[v][1])
         models[v] = m

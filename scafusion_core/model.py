@@ -23,6 +23,7 @@ from scafusion_core.config import SCAFusionConfig
 from scafusion_core.models.attention import SectionAwareCoordAttention
 from scafusion_core.models.backbone import SwinTransformer
 from scafusion_core.models.bev_backbone import SECOND, SECONDFPN
+from scafusion_core.models.camera_cache import CameraFeatureCache
 from scafusion_core.models.fuser import ConvFuser
 from scafusion_core.models.heads.point_refine import PointScoreRefiner
 from scafusion_core.models.heads.transfusion import TransFusionHead
@@ -71,22 +72,28 @@ class SCAFusion(nn.Module):
         if cfg.use_mona:
             self.backbone.freeze_non_mona()
         self.inference_prepared = False
+        # deploy graph only (prepare_for_inference): neck features of the last images
+        self.camera_cache: Optional[CameraFeatureCache] = None
 
     def prepare_for_inference(self) -> 'SCAFusion':
         """Turn this model into the lean deploy graph, in place; returns ``self``.
 
         Eval mode, no gradients, every BatchNorm folded into its conv / linear
         (:func:`~scafusion_core.models.fuse.fold_batchnorm`), the SparseEncoder's ReLUs and
-        residual adds fused into its convolutions (:func:`~.models.fuse.fuse_sparse_relu`).
-        Outputs equal the unprepared eval model's to float rounding; the state dict changes
-        (BatchNorms gone, conv biases added), so a prepared model is never exported or trained
-        again.
+        residual adds fused into its convolutions (:func:`~.models.fuse.fuse_sparse_relu`),
+        and the camera stream's work reused across frames (:attr:`camera_cache`, a
+        :class:`~.models.camera_cache.CameraFeatureCache`: the neck features of images equal to
+        the last ones; a batch whose cameras are all masked skips the camera stream, see
+        :meth:`forward`). Outputs equal the unprepared eval model's to float rounding; the state
+        dict changes (BatchNorms gone, conv biases added), so a prepared model is never
+        exported or trained again.
         """
         if not self.inference_prepared:
             from scafusion_core.models.fuse import fold_batchnorm, fuse_sparse_relu
             self.eval().requires_grad_(False)
             self.folded_batchnorms = fold_batchnorm(self)
             self.fused_sparse_relus = fuse_sparse_relu(self)
+            self.camera_cache = CameraFeatureCache()
             self.inference_prepared = True
         return self
 
@@ -99,7 +106,17 @@ class SCAFusion(nn.Module):
 
     # ------------------------------------------------------------------ stages
     def extract_camera_features(self, img: torch.Tensor) -> torch.Tensor:
-        """Images ``(B, N, 3, H, W)`` -> neck feature ``(B, N, C, fH, fW)``."""
+        """Images ``(B, N, 3, H, W)`` -> neck feature ``(B, N, C, fH, fW)``.
+
+        In eval mode with a :attr:`camera_cache` (the deploy graph), images equal to the last
+        call's return its features without running the Swin and the neck.
+        """
+        if self.camera_cache is not None and not self.training:
+            return self.camera_cache.get(img, self.compute_camera_features)
+        return self.compute_camera_features(img)
+
+    def compute_camera_features(self, img: torch.Tensor) -> torch.Tensor:
+        """Images ``(B, N, 3, H, W)`` -> neck feature ``(B, N, C, fH, fW)``, never cached."""
         b, n = img.shape[:2]
         x = self.backbone(img.flatten(0, 1))
         x = self.neck(x)[0]
@@ -141,15 +158,20 @@ class SCAFusion(nn.Module):
             eval: list of B :class:`Detections` in the LiDAR frame (gravity-centre z).
         """
         need_intermediates = self.training and self.training_branches is not None
-        img_feat = self.extract_camera_features(batch['img'])
-        keep_lidar = lidar_keep(img_feat.shape[0], self.cfg.modality_dropout.lidar,
-                                img_feat.device) if self.training else None
-        cam_out = self.vtransform(
-            img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
-            batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'],
-            camera_mask=batch.get('camera_mask'), return_intermediates=need_intermediates,
-            depth_input_keep=self.depth_input_keep(img_feat, keep_lidar))
-        cam_bev, intermediates = cam_out if need_intermediates else (cam_out, None)
+        keep_lidar = lidar_keep(batch['img'].shape[0], self.cfg.modality_dropout.lidar,
+                                batch['img'].device) if self.training else None
+        if self.cameras_all_masked(batch):
+            # the camera BEV of masked cameras, without the camera stream (same values)
+            cam_bev, intermediates = self.vtransform.masked_bev(
+                batch['img'].shape[0], batch['img'].dtype, batch['img'].device), None
+        else:
+            img_feat = self.extract_camera_features(batch['img'])
+            cam_out = self.vtransform(
+                img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
+                batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'],
+                camera_mask=batch.get('camera_mask'), return_intermediates=need_intermediates,
+                depth_input_keep=self.depth_input_keep(img_feat, keep_lidar))
+            cam_bev, intermediates = cam_out if need_intermediates else (cam_out, None)
         lidar_bev = self.extract_lidar_features(batch['points'])
         if keep_lidar is not None:       # training-only LiDAR dropout (modality_dropout.py)
             lidar_bev = lidar_bev * keep_lidar.view(-1, 1, 1, 1).to(lidar_bev.dtype)
@@ -166,6 +188,17 @@ class SCAFusion(nn.Module):
                     intermediates, cam_bev, batch['gt_boxes'], batch['gt_labels']))
             return losses
         return self.decode(preds, batch)
+
+    def cameras_all_masked(self, batch: Dict) -> bool:
+        """Eval only: whether ``batch['camera_mask']`` drops every camera of every sample.
+
+        The view transform multiplies a masked camera's context by 0 before pooling, so such a
+        batch's camera BEV is the downsample of an all-zero BEV
+        (:meth:`~.models.vtransform.DepthLSSTransform.masked_bev`), whatever the image.
+        """
+        mask = batch.get('camera_mask')
+        return (not self.training and mask is not None and mask.numel() > 0
+                and not bool(mask.any()))
 
     def decode(self, preds, batch: Dict) -> List[Detections]:
         """Head output -> boxes (refined scores if the model has a point refiner)."""

@@ -42,7 +42,7 @@ class CameraGraph(nn.Module):
         self.m = model
 
     def forward(self, img: torch.Tensor, depth_image: torch.Tensor):
-        feat = self.m.extract_camera_features(img)
+        feat = self.m.compute_camera_features(img)    # a graph holds no cache
         depth, ctx, _ = self.m.vtransform.get_cam_feats(feat, depth_image)
         return depth, ctx
 

@@ -70,6 +70,18 @@ def _to_bev(flat: torch.Tensor, batch: int, nx: tuple) -> torch.Tensor:
     return torch.cat(out.unbind(dim=2), 1)
 
 
+def empty_bev(batch: int, nx, channels: int, dtype: torch.dtype = torch.float32,
+              device=None) -> torch.Tensor:
+    """All-zero pooled BEV ``(B, Z*C, X, Y)`` in the memory layout both pools return.
+
+    The layout matters to what follows: the convolutions choose their algorithm by the input's
+    strides, and a different algorithm rounds differently.
+    """
+    nxt = _nx_tuple(nx)
+    flat = torch.zeros(batch * nxt[0] * nxt[1] * nxt[2], channels, dtype=dtype, device=device)
+    return _to_bev(flat, batch, nxt)
+
+
 def bev_pool_reference(geom: torch.Tensor, x: torch.Tensor, bx: torch.Tensor,
                        dx: torch.Tensor, nx) -> torch.Tensor:
     """Straightforward pooling of the materialised ``x (B, N, D, fH, fW, C)``.

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from scafusion_core.models.bev_pool import (bev_pool_lean, bev_pool_reference, compute_ranks,
-                                            PoolRanks)
+                                            empty_bev, PoolRanks)
 
 
 @dataclass
@@ -234,6 +234,16 @@ class DepthLSSTransform(nn.Module):
         ranks = compute_ranks(self.get_geometry(*matrices), self.bx, self.dx, self.nx)
         self._ranks_cache = None if key is None else (key, ranks)
         return ranks
+
+    def masked_bev(self, batch_size: int, dtype: torch.dtype,
+                   device: torch.device) -> torch.Tensor:
+        """Camera BEV ``(B, C_out, X/ds, Y/ds)`` of cameras that are all masked.
+
+        :meth:`forward` zeroes a masked camera's context before pooling, so its pooled BEV
+        ``(B, Z*C, X, Y)`` is all zero (:func:`~.bev_pool.empty_bev`, in the pools' memory
+        layout) and the result is :attr:`downsample` of it.
+        """
+        return self.downsample(empty_bev(batch_size, self.nx, self.C, dtype, device))
 
     def forward(self, img_feat: torch.Tensor, points: List[torch.Tensor],
                 camera2lidar: torch.Tensor, camera_intrinsics: torch.Tensor,
