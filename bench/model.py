@@ -24,6 +24,10 @@ point refiner (``refiner_ms`` inside the same forwards, ``refiner_share`` over t
 ``--checkpoint FILE`` times another deploy file there instead (a candidate: its sweeps and
 input size), under the same keys.
 
+The presets' deploy models take the node's library for their linear layers (``linear_backend``
+auto: oneDNN where it times faster than MKL on their layers at load,
+``scafusion_core/models/linear_backend.py``; the key says which), as the shipped file does.
+
 Every child process keeps freed memory for reuse as the node, replay, eval and training do
 (:func:`scafusion_core.allocator.retain_freed_memory`; ``retain_freed_memory`` in each child's
 JSON says whether it took effect).
@@ -377,6 +381,10 @@ def run_preset(name, repeats, device):
     cfg = get_preset(name)
     model = SCAFusion(cfg, build_training_branches=False).eval().to(device)
     model.prepare_for_inference()
+    backend = 'torch'
+    if device == 'cpu':      # the node's choice of library for the linear layers (runtime.py)
+        from scafusion_core.models.linear_backend import apply_linear_backend
+        backend = apply_linear_backend(model, 'auto')
     batch = to_device(preset_batch(cfg), device)
     with torch.inference_mode():
         n_vox = model.voxelize(batch['points'])[0].shape[0]
@@ -406,7 +414,7 @@ def run_preset(name, repeats, device):
            'stages_ms': stages, 'peak_rss_gib': round(_peak_gib(), 3),
            'page_faults_per_forward': int(statistics.median(faults)),
            'points': int(batch['points'][0].shape[0]), 'voxels': int(n_vox),
-           'target_frame_cost': TARGETS.get(name)}
+           'linear_backend': backend, 'target_frame_cost': TARGETS.get(name)}
     if name == 'lunar-lite' and device == 'cpu':
         res.update(torch_table_comparison(model, batch, probe, repeats))
         res.update(onnxruntime_comparison(model, batch, probe, repeats))
@@ -536,11 +544,14 @@ def run_train(repeats):
 def run_sim(frames, path=None):
     """Child process: the shipped lite model (or ``path``) on real simulator frames.
 
-    One recorded scene replayed twice through the node's pipeline, in this process: with the
+    One recorded scene replayed four times through the node's pipeline, in this process
+    (A B B A, so a drift of the host's speed moves both arms alike): with the
     deploy graph's camera reuse (``model.camera_cache``, what the node runs; the camera runs at
     2 Hz against the LiDAR's 10 Hz, so most frames repeat an image or have none near enough)
     and with it off (every frame runs the camera stream). ``forward_s`` / ``forward_mean_s`` /
-    ``forward_max_s`` are the first; ``no_camera_reuse`` holds the second's.
+    ``forward_max_s`` are the first over its two replays; ``no_camera_reuse`` holds the
+    second's. Per replay, ``camera_reuse_hits`` / ``camera_misses`` / ``camera_skipped``
+    (every camera masked) count the frames, warm-up included.
     """
     from scafusion_core.sim.record import record
     from scafusion_ros.runtime import load_model
@@ -564,7 +575,8 @@ def run_sim(frames, path=None):
     with tempfile.TemporaryDirectory() as tmp:
         bag = os.path.join(tmp, 'scene')
         record(bag, 9005, 3.0, 640, 400, 'mcap', False, 2.0, progress=False)
-        for arm in ('reuse', 'no_reuse'):
+        per_arm = {'reuse': [], 'no_reuse': []}
+        for arm in ('reuse', 'no_reuse', 'no_reuse', 'reuse'):   # ABBA: drift cancels
             times.clear()
             model.camera_cache = cache if arm == 'reuse' else None
             if cache is not None:
@@ -573,14 +585,17 @@ def run_sim(frames, path=None):
             replay(bag, out=os.path.join(tmp, 'out_' + arm), model=model,
                    max_frames=frames + warm, progress=False, evaluate=False, plots=False,
                    write_bag=False, verbose=False)
-            t = times[warm:]
-            n_timed = len(t)
-            runs[arm] = {'median_s': round(statistics.median(t), 4),
-                         'mean_s': round(statistics.fmean(t), 4), 'max_s': round(max(t), 4)}
+            per_arm[arm] += times[warm:]
+            n_timed = len(times) - warm
             if arm == 'reuse' and cache is not None:
                 h, m = cache.counts()
-                runs[arm]['camera_reuse_hits'] = h - h0   # warm-up frames included
-                runs[arm]['camera_misses'] = m - m0
+                hits, misses = h - h0, m - m0             # warm-up frames included
+    for arm, t in per_arm.items():
+        runs[arm] = {'median_s': round(statistics.median(t), 4),
+                     'mean_s': round(statistics.fmean(t), 4), 'max_s': round(max(t), 4)}
+    if cache is not None:
+        runs['reuse'].update(camera_reuse_hits=hits, camera_misses=misses,
+                             camera_skipped=n_timed + warm - hits - misses)
     model.camera_cache = cache
     fwd = runs['reuse']['median_s']
     gf = probe.gflops()
