@@ -23,7 +23,12 @@ the shipped lunar-lite checkpoint (``scafusion_core/weights/lunar_lite.safetenso
   comes round on the playback clock to its outputs built, of the published frames; median
   and 99th percentile (ms). ``dropped_10hz``: clouds fed that were never published (replaced
   in the worker's queue while it was busy, refused, failed); ``published_10hz`` and
-  ``clouds_10hz`` the counts, ``forward_10hz_ms_p50`` the forward's median in that phase.
+  ``clouds_10hz`` / ``images_10hz`` the counts, ``forward_10hz_ms_p50`` / ``_mean`` the
+  forward's median and mean in that phase. The same keys ending ``_camera_2hz`` (``--camera-hz``)
+  come from the phase run again with the images at the lunar rig's 2 Hz (the first image of
+  each half second of bag time): the node pairs each cloud with the nearest image within
+  ``max_camera_lidar_delay``, so clouds repeat an image (the deploy graph reuses its camera
+  features) or have none near enough (the camera stream is skipped).
 - ``replay_over_forward``: offline replay wall time / sum of forward times (goal <= 1.10).
 - ``soak_rss_growth``: ``--soak-minutes`` of bag time (the bag looped with shifted stamps:
   10 Hz cloud + camera, 20 Hz odometry) through deserialisation, the pipeline with the real
@@ -33,8 +38,8 @@ the shipped lunar-lite checkpoint (``scafusion_core/weights/lunar_lite.safetenso
 Every phase runs the node's default frame consumers (the hazard map and tracker, unless
 ``hazard.memory`` is false). About three minutes with the defaults on a 2-core CPU.
 
-Usage: ``python bench/node.py [--frames 3] [--latency-seconds 10] [--soak-minutes 1]`` (CPU by
-default).
+Usage: ``python bench/node.py [--frames 3] [--latency-seconds 10] [--camera-hz 2]
+[--soak-minutes 1]`` (CPU by default).
 """
 import argparse
 import json
@@ -65,8 +70,13 @@ def stamp_ns(msg) -> int:
     return int(msg.header.stamp.sec) * NS + int(msg.header.stamp.nanosec)
 
 
-def latency_10hz(seconds, raw_msgs, types, sources, new_driver, clock, deserialize):
-    """The 10 Hz phase (see the module docstring): its keys."""
+def latency_10hz(seconds, raw_msgs, types, sources, new_driver, clock, deserialize,
+                 camera_hz=None, suffix=''):
+    """The 10 Hz phase (see the module docstring): its keys, each name ending in ``suffix``.
+
+    ``camera_hz``: feed the images at this rate instead of the bag's (the first image of each
+    ``1 / camera_hz`` slot of bag time); None: every image.
+    """
     from scafusion_ros.worker import InferenceWorker
     drv = new_driver()
     t_first, t_last = raw_msgs[0][1], raw_msgs[-1][1]
@@ -84,11 +94,17 @@ def latency_10hz(seconds, raw_msgs, types, sources, new_driver, clock, deseriali
         return time.perf_counter() - due, o.result.timings_ms['inference']
     w = InferenceWorker(work, lambda x: x is not None and (lat.append(x[0] * 1e3),
                                                            fwd.append(x[1])))
-    clouds = 0
+    clouds, images, slot = 0, 0, None
     start = time.perf_counter()
     for loop in range(n_loops):
         shift = loop * loop_ns
         for topic, t, raw in raw_msgs:
+            if camera_hz and sources[topic].kind == 'image':
+                this = (t + shift - t_first) * camera_hz // NS
+                if this == slot:
+                    continue                       # not this camera rate's image
+                slot = this
+            images += sources[topic].kind == 'image'
             # each message when its bag time comes round (real time, no faster)
             time.sleep(max(0.0, start + (t + shift - t_first) / NS - time.perf_counter()))
             m = deserialize(raw, types[topic])
@@ -100,12 +116,14 @@ def latency_10hz(seconds, raw_msgs, types, sources, new_driver, clock, deseriali
                 w.submit(f)
     _drain(drv, w)
     q = statistics.quantiles(lat, n=100, method='inclusive') if len(lat) > 1 else lat * 99
-    return {'latency_10hz_ms_p50': round(statistics.median(lat), 1) if lat else None,
+    keys = {'latency_10hz_ms_p50': round(statistics.median(lat), 1) if lat else None,
             'latency_10hz_ms_p99': round(q[98], 1) if lat else None,
             'dropped_10hz': clouds - len(lat), 'published_10hz': len(lat),
-            'clouds_10hz': clouds,
+            'clouds_10hz': clouds, 'images_10hz': images,
             'forward_10hz_ms_p50': round(statistics.median(fwd), 1) if fwd else None,
+            'forward_10hz_ms_mean': round(statistics.fmean(fwd), 1) if fwd else None,
             'input_seconds_10hz': round(n_loops * loop_ns / NS, 1)}
+    return {k + suffix: v for k, v in keys.items()}
 
 
 def main(argv=None):
@@ -113,6 +131,9 @@ def main(argv=None):
     ap.add_argument('--frames', type=int, default=3)
     ap.add_argument('--latency-seconds', type=float, default=10.0,
                     help='input seconds of the 10 Hz latency phase (0: skip it)')
+    ap.add_argument('--camera-hz', type=float, default=2.0,
+                    help='also run the 10 Hz phase with the images at this rate (the lunar '
+                    "rig's 2 Hz; the bag's camera runs at 10 Hz); 0: skip it")
     ap.add_argument('--soak-minutes', type=float, default=1.0)
     ap.add_argument('--device', default='cpu')
     args = ap.parse_args(argv)
@@ -234,6 +255,10 @@ def main(argv=None):
     if args.latency_seconds > 0:
         out.update(latency_10hz(args.latency_seconds, raw_msgs, types, sources, new_driver,
                                 clock, deserialize_message))
+        if args.camera_hz > 0:      # the lunar rig's camera rate
+            out.update(latency_10hz(args.latency_seconds, raw_msgs, types, sources, new_driver,
+                                    clock, deserialize_message, camera_hz=args.camera_hz,
+                                    suffix=f'_camera_{args.camera_hz:g}hz'))
         print(f'latency: {out}', file=sys.stderr, flush=True)
     # ------------------------------------------------------------- offline replay
     s = replay(bag, out=str(tmp / 'replay'), model=model, max_frames=args.frames,

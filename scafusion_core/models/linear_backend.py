@@ -1,12 +1,14 @@
 """Which library runs the deploy model's fp32 linear layers on the CPU: MKL or oneDNN.
 
 torch's ``nn.Linear`` on the CPU calls MKL's GEMM. MKL takes its generic code path on AMD
-CPUs, so on an AVX-512 AMD EPYC (Zen 5, stop 28) it ran the Swin's layer shapes at 110-170
-GFLOP/s where oneDNN, which torch also carries and uses for its convolutions, ran them at
-210-320 (``bench/model.py``'s ``gemm_gflops_by_library``). On Intel CPUs and on AVX2 hosts the
-two are close. :func:`choose_linear_backend` therefore times both on the model's own layer
-shapes, once at load, and :func:`apply_linear_backend` swaps each ``nn.Linear`` for a
-:class:`OneDNNLinear` (the same weight tensors) where oneDNN was faster.
+CPUs: on a 2-core AVX-512 AMD EPYC (Zen 5, stop 28) its 2048^2 fp32 GEMM ran at 121-210 GFLOP/s
+where oneDNN, which torch also carries and uses for its convolutions, ran it at 254-464
+(``bench/model.py``'s ``gemm_gflops_by_library``), and the lite forward's 53 Swin, Mona and
+decoder linears took 14.7 ms on MKL against 10.6 on oneDNN (``bench/precision_ab.py``).
+:func:`choose_linear_backend` therefore times both on the model's own layer shapes, once at
+load, and :func:`apply_linear_backend` swaps each ``nn.Linear`` for a :class:`OneDNNLinear`
+(the same weight tensors) where oneDNN was at least ``MIN_GAIN`` faster; elsewhere (MKL's
+tuned path on Intel CPUs, say) the layers stay on MKL.
 
 Inference only: :class:`OneDNNLinear` falls back to ``F.linear`` whenever autograd would need
 the graph, on non-CPU or non-float32 tensors, and where this torch build lacks the oneDNN op.
