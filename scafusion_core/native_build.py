@@ -14,6 +14,10 @@ Environment:
   ``~/.cache/scafusion``; a per-user folder in the temp dir when that is not writable).
 - ``SCAFUSION_NATIVE=0``: never build or load any native library.
 - ``CC``: the compiler (default ``cc``).
+- ``SCAFUSION_MARCH``: build for this ``-march`` target instead of ``native`` (the flag
+  ``-march=native`` of every library is replaced), e.g. ``x86-64-v3`` (AVX2 + FMA, no
+  AVX-512) to run and time the kernels' AVX2 path on an AVX-512 host. torch's own kernels are
+  not affected.
 """
 import ctypes
 import hashlib
@@ -26,6 +30,7 @@ import threading
 from typing import Dict, Optional, Sequence, Tuple, Union
 
 DISABLE_ENV = 'SCAFUSION_NATIVE'
+MARCH_ENV = 'SCAFUSION_MARCH'
 Sources = Union[str, Sequence[str]]
 
 
@@ -78,12 +83,31 @@ def library_path(source: Sources, stem: str, flags: Sequence[str], cc: str) -> s
     return os.path.join(cache_dir(), f'{stem}_{h.hexdigest()[:16]}.so')
 
 
+def target_flags(flags: Sequence[str]) -> Tuple[str, ...]:
+    """``flags`` with ``-march=native`` replaced by ``-march=$SCAFUSION_MARCH`` when that is set.
+
+    Raises:
+        ValueError: ``SCAFUSION_MARCH`` is not a plain target name.
+    """
+    march = os.environ.get(MARCH_ENV, '').strip()
+    if not march:
+        return tuple(flags)
+    if not all(c.isalnum() or c in '-_.' for c in march):
+        raise ValueError(f'{MARCH_ENV}={march!r}: not a -march target name '
+                         '(e.g. native, x86-64-v3, znver3, armv8.2-a)')
+    return tuple(f'-march={march}' if f == '-march=native' else f for f in flags)
+
+
 def build(source: Sources, stem: str, flags: Sequence[str], cc: Optional[str] = None) -> str:
     """Compile ``source`` (if not cached) and return the shared library's path.
 
+    ``flags`` go through :func:`target_flags` (``SCAFUSION_MARCH``).
+
     Raises:
         RuntimeError: no compiler, or the compiler failed (its message included).
+        ValueError: a malformed ``SCAFUSION_MARCH``.
     """
+    flags = target_flags(flags)
     cc = cc or os.environ.get('CC', 'cc')
     if shutil.which(cc) is None:
         raise RuntimeError(f'no C compiler {cc!r} on PATH')
@@ -142,7 +166,7 @@ class NativeLibrary:
 
     def library_path(self, cc: str) -> str:
         """Cache path of the library built with compiler ``cc`` on this CPU."""
-        return library_path(self.source, self.stem, self.flags, cc)
+        return library_path(self.source, self.stem, target_flags(self.flags), cc)
 
     def build(self, cc: Optional[str] = None, flags: Optional[Sequence[str]] = None) -> str:
         """Compile (if not cached) and return the library's path (RuntimeError on failure)."""
@@ -171,7 +195,7 @@ class NativeLibrary:
                         errors.append(str(exc) if len(self.flag_sets) == 1 else
                                       f'{" ".join(flags)}: {exc}')
                         continue
-                    self._lib, self.loaded_flags = lib, tuple(flags)
+                    self._lib, self.loaded_flags = lib, target_flags(flags)
                     break
                 if self._lib is None:
                     self._error = '; '.join(errors)

@@ -1,5 +1,6 @@
 """``scafusion_core.native_build``: C source -> per-user cache -> ctypes, with honest fallbacks."""
 import ctypes
+import os
 import platform
 import shutil
 
@@ -111,6 +112,7 @@ def _expected_vector_path():
 
 
 @pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+@pytest.mark.skipif(bool(os.environ.get(NB.MARCH_ENV)), reason='SCAFUSION_MARCH is set')
 def test_kernels_report_the_vector_path_of_this_host(cache):
     """-march=native builds the path the CPU has; both libraries say which (bench JSON keys)."""
     from msg_adapters import pointcloud2
@@ -120,3 +122,32 @@ def test_kernels_report_the_vector_path_of_this_host(cache):
     want = _expected_vector_path()
     assert sparse_native.vector_path() == want
     assert pointcloud2.native_decoder_vector_path() == want
+
+
+@pytest.mark.skipif(not HAVE_CC, reason='no C compiler')
+@pytest.mark.skipif(platform.machine() != 'x86_64' or 'avx2' not in NB.cpu_signature().split(),
+                    reason='needs an x86-64 host with AVX2')
+def test_scafusion_march_builds_another_target(cache, monkeypatch):
+    """SCAFUSION_MARCH=x86-64-v3 builds the AVX2 path, on an AVX-512 host too (for timing it)."""
+    import msg_adapters.pointcloud2 as pc2
+    src = os.path.join(os.path.dirname(pc2.__file__), 'csrc', 'pointcloud2.c')
+    flags = ('-O3', '-march=native', '-fPIC', '-shared', '-std=gnu99')
+    sig = {'scaf_pc2_vector_path': ([], ctypes.c_char_p)}
+    monkeypatch.setenv(NB.MARCH_ENV, 'x86-64-v3')
+    lib = NB.NativeLibrary(src, 'pc2_march', flags, sig)
+    assert lib.load() is not None, lib.load_error()
+    assert lib.load().scaf_pc2_vector_path().decode() == 'avx2'
+    assert '-march=x86-64-v3' in lib.loaded_flags and '-march=native' not in lib.loaded_flags
+    monkeypatch.delenv(NB.MARCH_ENV)
+    native = NB.NativeLibrary(src, 'pc2_march', flags, sig)
+    assert native.load().scaf_pc2_vector_path().decode() == _expected_vector_path()
+
+
+def test_scafusion_march_must_be_a_target_name(monkeypatch):
+    monkeypatch.setenv(NB.MARCH_ENV, 'native -O0; rm')
+    with pytest.raises(ValueError, match='SCAFUSION_MARCH'):
+        NB.target_flags(('-O3', '-march=native'))
+    monkeypatch.setenv(NB.MARCH_ENV, 'znver3')
+    assert NB.target_flags(('-O3', '-march=native')) == ('-O3', '-march=znver3')
+    monkeypatch.delenv(NB.MARCH_ENV)
+    assert NB.target_flags(('-O3', '-march=native')) == ('-O3', '-march=native')
