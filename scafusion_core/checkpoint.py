@@ -27,7 +27,11 @@ def _short(keys: Iterable[str], limit: int = 20) -> str:
 def check_state_dict(model: nn.Module, state: Dict[str, torch.Tensor],
                      ignore_prefixes: Tuple[str, ...] = ()) -> Dict[str, list]:
     """Compare ``state`` against ``model``; return missing / unexpected / shape-mismatch keys."""
-    own = model.state_dict()
+    return _compare(model.state_dict(), state, ignore_prefixes)
+
+
+def _compare(own: Dict[str, torch.Tensor], state: Dict[str, torch.Tensor],
+             ignore_prefixes: Tuple[str, ...]) -> Dict[str, list]:
     missing = [k for k in own if k not in state and not k.startswith(ignore_prefixes)]
     unexpected = [k for k in state if k not in own]
     mismatched = [f'{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}'
@@ -39,16 +43,16 @@ def load_into(model: nn.Module, state: Dict[str, torch.Tensor], strict: bool = T
               ignore_prefixes: Tuple[str, ...] = (), source: str = 'checkpoint'
               ) -> Dict[str, list]:
     """Load ``state`` into ``model``; with ``strict`` any mismatch raises naming the keys."""
-    report = check_state_dict(model, state, ignore_prefixes)
+    own = model.state_dict()
+    report = _compare(own, state, ignore_prefixes)
     if strict and any(report.values()):
         parts = []
         for kind in ('missing', 'unexpected', 'shape_mismatch'):
             if report[kind]:
                 parts.append(f'{kind} keys ({len(report[kind])}): {_short(report[kind])}')
         raise CheckpointError(f'{source} does not match the model: ' + '; '.join(parts))
-    usable = {k: v for k, v in state.items()
-              if k in model.state_dict() and k not in
-              {m.split(':')[0] for m in report['shape_mismatch']}}
+    bad_shape = {m.split(':')[0] for m in report['shape_mismatch']}
+    usable = {k: v for k, v in state.items() if k in own and k not in bad_shape}
     model.load_state_dict(usable, strict=False)
     return report
 
