@@ -793,6 +793,8 @@ def main(argv=None):
             result['shipped']['shipped_sim_frame_cost_gemm_gflop'] = \
                 sim['frame_cost_gemm_gflop']
             result['shipped']['sim_frames'] = sim
+        for key in ('sparse_kernels', 'sparse_kernels_vector_path'):
+            result['shipped'][key] = result[key]
         print(json.dumps(result['shipped']))
         return 0
     result['shipped_frame_cost_gemm_gflop'] = result['shipped']['shipped_frame_cost_gemm_gflop']
