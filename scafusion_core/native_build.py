@@ -84,7 +84,7 @@ def library_path(source: Sources, stem: str, flags: Sequence[str], cc: str) -> s
 
 
 def target_flags(flags: Sequence[str]) -> Tuple[str, ...]:
-    """``flags`` with ``-march=native`` replaced by ``-march=$SCAFUSION_MARCH`` when that is set.
+    """Return ``flags`` with ``-march=native`` replaced by ``-march=$SCAFUSION_MARCH`` if set.
 
     Raises:
         ValueError: ``SCAFUSION_MARCH`` is not a plain target name.
