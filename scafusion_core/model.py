@@ -194,7 +194,7 @@ class SCAFusion(nn.Module):
 
         The view transform multiplies a masked camera's context by 0 before pooling, so such a
         batch's camera BEV is the downsample of an all-zero BEV
-        (:meth:`~.models.vtransform.DepthLSSTransform.masked_bev`), whatever the image.
+        (:meth:`~.models.vtransform.DepthLSSTransform.masked_bev`), whatever the (finite) image.
         """
         mask = batch.get('camera_mask')
         return (not self.training and mask is not None and mask.numel() > 0
