@@ -27,8 +27,14 @@ IDENTITY16 = [float(v) for v in np.eye(4).reshape(-1)]
 
 
 def steady(reasons):
-    """Frame reasons less those that depend on which image a node holds."""
-    return sorted(r for r in reasons if r.split(':')[0] not in ('stale_image', 'no_image'))
+    """Frame reasons less those that depend on which image or camera_info a node holds.
+
+    Which of them a node has when a cloud arrives depends on DDS delivery order across
+    topics, which differs between two nodes under load (seen in CI: one node's first frame
+    built before its first camera_info, ``no_camera_info:front``, the other's after).
+    """
+    return sorted(r for r in reasons
+                  if r.split(':')[0] not in ('stale_image', 'no_image', 'no_camera_info'))
 
 
 def comparable(frames_a, frames_b):
