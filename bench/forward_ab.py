@@ -41,17 +41,17 @@ from scafusion_core.allocator import retain_freed_memory  # noqa: E402
 
 def _old_library(ref, march=None):
     from scafusion_core.models import sparse_native as sn
-    rel = os.path.relpath(sn._SOURCES[0], ROOT)
+    rel = os.path.relpath(sn.SOURCES[0], ROOT)
     src = subprocess.run(['git', '-C', ROOT, 'show', f'{ref}:{rel}'], check=True,
                          capture_output=True, text=True).stdout
     tmp = tempfile.mkdtemp(prefix='scaf_ab_')
     c_path, so_path = os.path.join(tmp, 'sparse_conv.c'), os.path.join(tmp, 'old.so')
     with open(c_path, 'w') as f:
         f.write(src)
-    flags = sn._LIBRARY.loaded_flags or sn._flags(True)
+    flags = sn.library_flags()
     if march:                       # the same kernels built for another target
         flags = tuple(f'-march={march}' if f.startswith('-march=') else f for f in flags)
-    subprocess.run([os.environ.get('CC', 'cc'), *flags, c_path, *sn._SOURCES[1:], '-o',
+    subprocess.run([os.environ.get('CC', 'cc'), *flags, c_path, *sn.SOURCES[1:], '-o',
                     so_path], check=True)
     return sn.open_library(so_path)
 
@@ -110,7 +110,7 @@ def main(argv=None):
         lib = old_lib if side == 'old' else new_lib
         sn.load = lambda: lib
         if side == 'old' and not args.old_march:
-            model.vtransform._ranks_cache = None
+            model.vtransform.clear_geometry_cache()
         ms.clear()
         t = clock()
         out = model(batch)

@@ -72,7 +72,9 @@ def library_path(source: Sources, stem: str, flags: Sequence[str], cc: str) -> s
     """Cache path ``<cache>/<stem>_<key>.so`` of ``source`` built with ``cc`` and ``flags``.
 
     ``source``: one ``.c`` file or several (compiled into one library, hashed in order).
+    ``flags`` go through :func:`target_flags` (``SCAFUSION_MARCH``), as :func:`build`'s do.
     """
+    flags = target_flags(flags)
     h = hashlib.sha256()
     for path in _sources(source):
         with open(path, 'rb') as f:
@@ -166,7 +168,7 @@ class NativeLibrary:
 
     def library_path(self, cc: str) -> str:
         """Cache path of the library built with compiler ``cc`` on this CPU."""
-        return library_path(self.source, self.stem, target_flags(self.flags), cc)
+        return library_path(self.source, self.stem, self.flags, cc)
 
     def build(self, cc: Optional[str] = None, flags: Optional[Sequence[str]] = None) -> str:
         """Compile (if not cached) and return the library's path (RuntimeError on failure)."""

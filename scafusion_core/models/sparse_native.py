@@ -68,6 +68,16 @@ def _flags(openmp: bool) -> tuple:
     return _FLAGS + _OPENMP_FLAGS if openmp else _FLAGS
 
 
+#: the C sources of the kernel library, in build order (public for benches and tests that
+#: rebuild the kernels another way: an earlier commit's source, another target)
+SOURCES = _SOURCES
+
+
+def library_flags(openmp: bool = True) -> tuple:
+    """Compiler flags of the kernel library as loaded, else its production flags."""
+    return _LIBRARY.loaded_flags or native_build.target_flags(_flags(openmp))
+
+
 def library_path(cc: str, openmp: bool = True, extra_flags: Sequence[str] = ()) -> str:
     """Cache path of the built kernels for compiler ``cc`` on this CPU."""
     return native_build.library_path(_SOURCES, 'sparse_conv',

@@ -235,6 +235,10 @@ class DepthLSSTransform(nn.Module):
         self._ranks_cache = None if key is None else (key, ranks)
         return ranks
 
+    def clear_geometry_cache(self) -> None:
+        """Forget the pooling ranks of the last geometry (the next frame recomputes them)."""
+        self._ranks_cache = None
+
     def masked_bev(self, batch_size: int, dtype: torch.dtype,
                    device: torch.device) -> torch.Tensor:
         """Camera BEV ``(B, C_out, X/ds, Y/ds)`` of cameras that are all masked.
