@@ -27,14 +27,18 @@ IDENTITY16 = [float(v) for v in np.eye(4).reshape(-1)]
 
 
 def steady(reasons):
-    """Frame reasons less those that depend on which image or camera_info a node holds.
+    """Frame reasons less those that say which inputs a node held when the cloud came.
 
-    Which of them a node has when a cloud arrives depends on DDS delivery order across
-    topics, which differs between two nodes under load (seen in CI: one node's first frame
-    built before its first camera_info, ``no_camera_info:front``, the other's after).
+    Which odometry, camera_info or image a node has when a cloud arrives depends on DDS
+    delivery order across topics, which differs between two nodes under load (seen in CI:
+    one node's frame built before its first camera_info, ``no_camera_info:front``, or before
+    the odometry of its stamp, ``no_odometry``, the other's after). What stays must agree.
     """
-    return sorted(r for r in reasons
-                  if r.split(':')[0] not in ('stale_image', 'no_image', 'no_camera_info'))
+    return sorted(r for r in reasons if r.split(':')[0] not in INPUT_ORDER_REASONS)
+
+
+INPUT_ORDER_REASONS = ('no_odometry', 'no_camera_info', 'no_image', 'stale_image',
+                       'future_image')
 
 
 def comparable(frames_a, frames_b):
