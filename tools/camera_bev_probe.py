@@ -16,7 +16,6 @@ left half that lands on the LiDAR's left (``y > 0``; about 1 for a camera lookin
     python tools/camera_bev_probe.py CKPT --dataroot data/strip_vb --version v1.0-lunar \\
         --split lunar_val
 """
-import argparse
 import json
 
 import numpy as np
@@ -25,6 +24,8 @@ import torch
 from scafusion_core.data.collate import collate
 from scafusion_core.data.dataset import build_dataset
 from scafusion_core.deploy import load_deploy
+
+from probe_cli import probe_parser  # tools/probe_cli.py (this folder)
 
 
 def visible_cells(batch, grid_x, grid_y, z: float) -> torch.Tensor:
@@ -106,14 +107,8 @@ def probe(model, dataset, label: int, every: int = 10, near: float = 1.0,
 
 def main(argv=None) -> int:
     """Run the tool."""
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('checkpoint')
-    p.add_argument('--dataroot', required=True)
-    p.add_argument('--version', required=True)
-    p.add_argument('--split', default=None)
+    p = probe_parser(__doc__, every=10)
     p.add_argument('--class', dest='cls', default='meteor', help='GT class of the rocks')
-    p.add_argument('--every', type=int, default=10, help='probe every N-th key frame')
     p.add_argument('--near', type=float, default=1.0)
     p.add_argument('--far', type=float, default=15.0)
     args = p.parse_args(argv)

@@ -10,7 +10,6 @@ median distance of the most likely and of the expected depth from the nearest po
     python tools/depth_probe.py CKPT --dataroot data/lunar18_val_b --version v1.0-lunar \\
         --split lunar_val
 """
-import argparse
 import json
 
 import numpy as np
@@ -20,6 +19,8 @@ from scafusion_core.data.collate import collate
 from scafusion_core.data.dataset import build_dataset
 from scafusion_core.deploy import load_deploy
 from scafusion_core.training_only.depth_supervision import depth_loss, nearest_depth
+
+from probe_cli import probe_parser  # tools/probe_cli.py (this folder)
 
 
 def probe(model, dataset, every: int = 15) -> dict:
@@ -70,13 +71,7 @@ def probe(model, dataset, every: int = 15) -> dict:
 
 def main(argv=None) -> int:
     """Run the tool."""
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('checkpoint')
-    p.add_argument('--dataroot', required=True)
-    p.add_argument('--version', required=True)
-    p.add_argument('--split', default=None)
-    p.add_argument('--every', type=int, default=15, help='probe every N-th key frame')
+    p = probe_parser(__doc__, every=15)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     model = load_deploy(args.checkpoint)

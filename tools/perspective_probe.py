@@ -14,7 +14,6 @@ camera stream that sees the objects scores both::
     python tools/perspective_probe.py work/img/latest.pt --dataroot data/lunar18_val_b \\
         --version v1.0-lunar --split lunar_val
 """
-import argparse
 import json
 
 import numpy as np
@@ -27,6 +26,8 @@ from scafusion_core.data.dataset import build_dataset
 from scafusion_core.deploy import config_from_metadata
 from scafusion_core.training_only.image_pretrain import (ImagePretrainer, perspective_config,
                                                          perspective_targets)
+
+from probe_cli import probe_parser  # tools/probe_cli.py (this folder)
 
 
 def load_pretrainer(path: str):
@@ -99,13 +100,7 @@ def probe(model, dataset, class_names, every: int = 5, thr: float = 0.3) -> dict
 
 def main(argv=None) -> int:
     """Run the tool."""
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('checkpoint')
-    p.add_argument('--dataroot', required=True)
-    p.add_argument('--version', required=True)
-    p.add_argument('--split', default=None)
-    p.add_argument('--every', type=int, default=5, help='probe every N-th key frame')
+    p = probe_parser(__doc__, every=5)
     p.add_argument('--thr', type=float, default=0.3, help='heatmap score threshold')
     p.add_argument('--threads', type=int, default=1)
     args = p.parse_args(argv)
