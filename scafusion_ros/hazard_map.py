@@ -29,6 +29,8 @@ from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_gr
                                     odom_points_native)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
+from scafusion_ros.obstacle_layer import (draw_marks, mark_cells, ObstacleConfig,
+                                          obstacle_cells, update_marks)
 from scafusion_ros.rolling_grid import (boxes_cells, GridGeometry, RollingWindow,
                                         transform_points)
 from scafusion_ros.tracker import HazardTracker, TrackerConfig, TrackSet
@@ -66,6 +68,8 @@ class HazardMapConfig:
     (rad/s), ``jump_distance`` (m) and ``jump_angle`` (rad): an odometry step beyond
     ``max * dt + jump`` is a jump.
     ``clock_jump`` (s): a stamp this far before the last one is a clock jump.
+    ``obstacles``: the LiDAR obstacle marks (:mod:`scafusion_ros.obstacle_layer`; ``sensors``
+    coverage only).
     """
 
     map_frame: str = 'odom'
@@ -75,6 +79,7 @@ class HazardMapConfig:
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
     clear_rays: int = 3
     clear_core: float = 0.5
     miss_min_range: float = 4.0
@@ -135,6 +140,7 @@ class HazardMap:
         self._window = RollingWindow(cfg.grid.resolution, cfg.window_cells(), step=k)
         self._window.add_layer('free_ns', np.int64, NEVER)
         self._window.add_layer('ground', np.float32, np.nan, factor=k)
+        self._window.add_layer('obstacles', np.uint8, 0)
         self._last: Optional[Tuple[int, np.ndarray]] = None
         self._pending_reason = ''
         self._odom_buffer: Optional[np.ndarray] = None
@@ -169,7 +175,10 @@ class HazardMap:
         win.recentre(T[0, 3], T[1, 3])
         geom = win.geometry()
         self._drop_outside(geom)
-        observed, camera_seen, counts = self._coverage(points, T, cameras, geom)
+        observed, camera_seen, counts, marked = self._coverage(points, T, cameras, geom)
+        if marked is not None:
+            update_marks(win.layer('obstacles'), marked, counts[0].reshape(geom.shape),
+                         counts[1].reshape(geom.shape), self.cfg.obstacles.min_frames)
         free = win.layer('free_ns')
         free[observed] = np.maximum(free[observed], stamp_ns)
         if counts is not None:
@@ -254,18 +263,20 @@ class HazardMap:
             self.tracker.drop(~inside)
 
     def _coverage(self, points, T: np.ndarray, cameras, geom: GridGeometry):
-        """``observed (rows, cols)``, ``camera_seen (rows, cols)``, ``counts``.
+        """``observed (rows, cols)``, ``camera_seen (rows, cols)``, ``counts``, ``marked``.
 
         ``points (N, 3+)``: the frame's returns in the LiDAR frame (``range`` mode does not
         look at them). ``counts``: per flat cell ``(crossed, obstacle)``: low rays to a ground
-        return beyond it, obstacle returns (None in ``range`` mode).
+        return beyond it, obstacle returns (None in ``range`` mode). ``marked (rows, cols)``:
+        the cells a LiDAR obstacle return marks (None in ``range`` mode or when
+        ``obstacles.enabled`` is off).
         """
         c = self.cfg
         if c.coverage.mode == 'range':
             xs, ys = geom.centres()
             near = np.hypot(xs[None, :] - T[0, 3], ys[:, None] - T[1, 3]) <= \
                 float(c.grid.sensor_range)
-            return near, near, None
+            return near, near, None, None
         k = int(c.ground.cell_factor)
         # returns that cannot lie in the window (the LiDAR is within a step of its centre)
         # take part in nothing below: dropped as they are moved into the odom frame
@@ -297,8 +308,10 @@ class HazardMap:
                             c.coverage, out=camera_seen, raise_obstacles=raise_obstacles)
         n = geom.rows * geom.cols
         counts = (crossed, np.bincount(est.flat_cell[est.is_obstacle], minlength=n))
+        marked = obstacle_cells(pts, est, ground, geom, k, T[:3, 3], c.obstacles) \
+            if c.obstacles.enabled else None
         return (observed | camera_seen) & ~(counts[1].reshape(geom.shape) > 0), \
-            camera_seen, counts
+            camera_seen, counts, marked
 
     def _evidence(self, ts: TrackSet, geom: GridGeometry, camera_seen: np.ndarray, counts,
                   T: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -357,6 +370,12 @@ class HazardMap:
         draw_lethal(grid, geom, lethal_detections(ts, np.eye(4), c.grid, c.map_frame),
                     c.grid.inflation_radius)
         lidar = lidar_frame_grid(grid, geom, T, ts, c.grid)
+        if c.obstacles.enabled:
+            marks = mark_cells(self._window.layer('obstacles'), geom, c.obstacles)
+            draw_marks(grid, geom, marks, np.eye(4), c.grid.inflation_radius)
+            lidar_geom = GridGeometry(c.grid.x_min, c.grid.y_min, c.grid.resolution,
+                                      *lidar.shape)
+            draw_marks(lidar, lidar_geom, marks, np.linalg.inv(T), c.grid.inflation_radius)
         reason, self._pending_reason = self._pending_reason, ''
         return HazardMapOutput(stamp_ns, c.map_frame, grid, (geom.x0, geom.y0), geom.resolution,
                                lidar, (c.grid.x_min, c.grid.y_min), ids, nums, conf, ts,
@@ -435,5 +454,10 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                               footprint_spread=float(p['tracks.footprint_spread']),
                               satellite_gate=float(p['tracks.satellite_gate']),
                               satellite_max=int(p['tracks.satellite_max'])),
+        obstacles=ObstacleConfig(enabled=bool(p['hazard.lidar_obstacles']),
+                                 min_height=float(p['hazard.lidar_obstacle_height']),
+                                 min_range=float(p['hazard.lidar_obstacle_min_range']),
+                                 max_range=float(p['hazard.lidar_obstacle_range']),
+                                 min_frames=int(p['hazard.lidar_obstacle_frames'])),
         clear_rays=int(p['hazard.clear_rays']),
         miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

@@ -162,6 +162,20 @@ PARAMS: List[ParamDef] = [
     ParamDef('hazard.clear_rays', 3, 'low LiDAR rays across the core of a hazard\'s footprint '
              'to the ground beyond it (and no obstacle return in it) that clear the hazard',
              True, range=(1, 1_000_000)),
+    ParamDef('hazard.lidar_obstacles', False, 'mark as lethal the cells where a LiDAR return '
+             'stands hazard.lidar_obstacle_height or more above the ground model, in '
+             'hazard.lidar_obstacle_frames frames, beside the detector\'s tracks; kept out of '
+             'view like tracks; each low LiDAR ray across the cell takes a frame off '
+             '(sensors coverage only)',
+             True),
+    ParamDef('hazard.lidar_obstacle_height', 0.15, 'metres above the local ground a return '
+             'must stand to mark its cell', True, range=(0.01, 5.0)),
+    ParamDef('hazard.lidar_obstacle_min_range', 1.0, 'metres; nearer returns (the rover\'s own '
+             'body) mark nothing', True, range=(0.0, 200.0)),
+    ParamDef('hazard.lidar_obstacle_range', 10.0, 'metres; farther returns mark nothing '
+             '(sparse rings, uncertain ground)', True, range=(0.1, 200.0)),
+    ParamDef('hazard.lidar_obstacle_frames', 2, 'frames a cell must be marked in before it '
+             'is lethal', True, range=(1, 127)),
     ParamDef('hazard.miss_min_range', 4.0, 'metres; a camera looking at a track nearer to '
              'the LiDAR than this is no miss (the LiDAR\'s blind zone; the detector\'s recall '
              'is not measured there)', True, range=(0.0, 200.0)),

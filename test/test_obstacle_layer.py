@@ -1,0 +1,132 @@
+"""LiDAR obstacle marks in the hazard map (``hazard.lidar_obstacles``), without DDS.
+
+Flat ground (z = 0 in odom) scanned by the synthetic 32-beam LiDAR 1.6 m high
+(``scafusion_core.testing.lunar_scan``); no detections: every lethal cell here comes from the
+LiDAR's geometry alone.
+"""
+import numpy as np
+import pytest
+
+from msg_adapters.hazards import FREE, LETHAL
+from scafusion_core.structures import Detections
+from scafusion_core.testing.lunar_scan import pose, scan
+from scafusion_ros.hazard_map import HazardMap, HazardMapConfig
+from scafusion_ros.obstacle_layer import _disc, ObstacleConfig
+
+NONE = Detections(np.zeros((0, 9)), np.zeros(0), np.zeros(0, np.int64), ('meteor',))
+
+
+def cell(out, x, y, lidar=False, T=None):
+    """Value of the cell holding odom ``(x, y)`` (``lidar``: of the LiDAR-frame grid)."""
+    if lidar:
+        p = np.linalg.inv(T) @ np.array([x, y, 0.0, 1.0])
+        x, y = p[0], p[1]
+        (ox, oy), g = out.lidar_origin, out.lidar_grid
+    else:
+        (ox, oy), g = out.origin, out.grid
+    return int(g[int((y - oy) // out.resolution), int((x - ox) // out.resolution)])
+
+
+def marking_map(**kw):
+    return HazardMap(HazardMapConfig(obstacles=ObstacleConfig(enabled=True, **kw)))
+
+
+def test_off_by_default_no_detection_no_lethal_cell():
+    rock = (8.0, 0.0, 0.4, 0.4, 0.3)
+    hm = HazardMap()
+    T = pose(0.0, 0.0)
+    for k in range(3):
+        out = hm.on_frame(k * 100_000_000, T, scan(T, [rock], n_azimuth=900), NONE)
+    assert not (out.grid == LETHAL).any()
+
+
+def test_a_rock_the_lidar_hits_is_lethal_through_the_blind_zone():
+    rock = (10.0, 0.0, 0.4, 0.4, 0.3)
+    hm = marking_map()
+    for k, x in enumerate(np.arange(0.0, 9.6, 0.25)):
+        T = pose(x, 0.0)
+        out = hm.on_frame(k * 250_000_000, T, scan(T, [rock], n_azimuth=900), NONE)
+        dist = rock[0] - x
+        if k == 0:
+            # beyond lidar_obstacle_range (10 m): no mark yet
+            assert cell(out, *rock[:2]) != LETHAL
+        if dist <= 8.5:
+            # the beams hit the rock's face 0.15 m or more up from about 9 m on; marked in two
+            # frames: lethal, and it stays so in the blind zone (nearer than ~3.4 m no beam
+            # reaches the rock or the ground around it)
+            assert cell(out, *rock[:2]) == LETHAL, f'rock {dist:.2f} m ahead not lethal'
+            assert cell(out, *rock[:2], lidar=True, T=T) == LETHAL
+    # the footprint is grown by the inflation radius (0.5 m) beside the rock, not beyond
+    assert cell(out, rock[0], rock[1] + 0.55) == LETHAL
+    assert cell(out, rock[0], rock[1] + 1.0) != LETHAL
+    assert not len(out.tracks)
+
+
+def approach(hm, rocks, xs, yaw=0.0, t0=0, extra=None):
+    """Drive the rover along x through ``xs`` (0.1 s a frame); return the last output, pose."""
+    for k, x in enumerate(xs):
+        T = pose(x, 0.0, yaw=yaw)
+        cloud = scan(T, rocks, n_azimuth=900)
+        if extra is not None:
+            cloud = np.concatenate([cloud, extra])
+        out = hm.on_frame(t0 + k * 100_000_000, T, cloud, NONE)
+    return out, T
+
+
+def test_marks_need_min_frames_and_low_rays_clear_them():
+    rock = [(9.0, 1.5, 0.4, 0.4, 0.3)]
+    xs = np.arange(0.0, 3.0, 0.1)
+    out, _ = approach(marking_map(min_frames=100), rock, xs)
+    assert not (out.grid == LETHAL).any()                 # marked in fewer than 100 frames
+    hm = marking_map()
+    out, _ = approach(hm, rock, xs)
+    assert cell(out, 9.0, 1.5) == LETHAL
+    # the rock is gone (a false mark): as the rover drives past again, rings that land just
+    # beyond its cells cross them low and clear them
+    out, _ = approach(hm, [], xs, t0=10 ** 10)
+    assert cell(out, 9.0, 1.5) != LETHAL
+
+
+def test_a_low_rock_and_the_rovers_own_returns_mark_nothing():
+    low = [(7.0, 0.0, 0.4, 0.4, 0.1)]         # below lidar_obstacle_height 0.15
+    body = np.array([[0.6, 0.0, -1.0], [0.5, 0.2, -0.9]])   # the rover itself, LiDAR frame
+    out, _ = approach(marking_map(), low, np.arange(0.0, 3.0, 0.1), extra=body)
+    assert not (out.grid == LETHAL).any()
+
+
+def test_the_marks_follow_the_lidar_frame_and_a_reset_drops_them():
+    hm = marking_map()
+    rock = [(7.0, -1.0, 0.4, 0.4, 0.4)]
+    out, T = approach(hm, rock, np.arange(0.0, 2.0, 0.1), yaw=0.2)
+    assert cell(out, 7.0, -1.0) == LETHAL and cell(out, 7.0, -1.0, lidar=True, T=T) == LETHAL
+    hm.on_reset('test')
+    out, _ = approach(hm, [], [2.0], yaw=0.2, t0=10 ** 10)
+    assert not (out.grid == LETHAL).any()
+
+
+def test_the_disc_grows_a_cell_by_the_radius():
+    dj, di = _disc(0.2, 0.5)
+    # the neighbours up to 0.5 m beside the cell's edge: 0.1 + 0.5 = 0.6 m = 3 cells
+    assert (0, 3) in set(zip(dj.tolist(), di.tolist()))
+    assert (0, 4) not in set(zip(dj.tolist(), di.tolist()))
+    assert (3, 3) not in set(zip(dj.tolist(), di.tolist()))      # rounded corner
+    assert (2, 2) in set(zip(dj.tolist(), di.tolist()))
+
+
+@pytest.mark.parametrize('kw', [dict(min_height=0.0), dict(min_range=5.0, max_range=4.0),
+                                dict(min_frames=0), dict(min_frames=128)])
+def test_a_bad_rule_is_refused(kw):
+    with pytest.raises(ValueError, match='ObstacleConfig'):
+        ObstacleConfig(**kw)
+
+
+def test_the_parameters_build_the_rule():
+    from msg_adapters.hazards import HazardGridConfig
+    from scafusion_ros import params as P
+    from scafusion_ros.hazard_map import hazard_map_config
+    grid = HazardGridConfig(size_x=51.2, size_y=51.2, x_min=-25.6, y_min=-25.6,
+                            sensor_range=25.6)
+    cfg = hazard_map_config(P.resolve({'hazard.lidar_obstacles': True,
+                                       'hazard.lidar_obstacle_height': 0.2,
+                                       'hazard.lidar_obstacle_frames': 3}), grid)
+    assert cfg.obstacles == ObstacleConfig(enabled=True, min_height=0.2, min_frames=3)
