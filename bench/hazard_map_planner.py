@@ -21,6 +21,14 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   rays, camera ``misses``, ``confidence`` below the drop level, ``window``, ``cap``,
   ``reset``);
   ``near_rocks_detected`` (the rest) and ``near_rocks_lethal_of_detected``;
+- ``near_rocks_approached`` / ``near_rocks_approached_lethal``: the same count and share for
+  the rocks that lay farther than ``--near`` at their first keyframe of the bag: the rocks the
+  map could catch before the rover came within ``--near`` (issue 26's "caught before 3 m"). A
+  rock that is already within ``--near`` when the bag begins (the scene starts beside it; on a
+  rover: a power-up or a dropped memory) was never in front of a sensor beyond it;
+  ``near_rocks_free_cell`` counts the near rock-keyframes, those included, whose centre cell
+  the map calls free: it must leave such a rock unknown, never free (must be 0; the box's
+  other cells may hold ground beside an irregular rock);
 - ``free_unobserved_share``: of the cells the map calls free, the share that no sensor could
   have observed in the window (``hazard.free_memory`` seconds back): a sensor-reach oracle from
   the ground truth's rig (``ground_truth.json`` ``lidar`` / ``camera`` / ``extrinsics``),
@@ -41,6 +49,10 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   frames can still correct;
 - ``map_ms_per_frame``, ``forward_ms_per_frame``, ``map_over_forward``: the consumer's cost
   and the model's forward in the same replay (target <= 0.10).
+- ``missed_rocks``: per near rock missed in a keyframe (``<bag>:<instance id>``): its height,
+  the keyframes it was missed in, how near it came, and the most LiDAR points (summed over the
+  merged sweeps) and camera pixels the ground truth gave it in any of them: whether a sensor
+  had it at all.
 
 Usage (held-out scenes, the shipped model; CPU)::
 
@@ -193,6 +205,10 @@ class PlannerProbe:
         self.free = [0, 0]              # free cells: unobserved, all
         self.false_lethal_m2, self.false_lethal_far_m2 = [], []
         self.false_lethal_far_bands = []    # per keyframe: (len(RANGE_BANDS),) m2
+        self.missed = {}                # instance id -> what the sensors had of a missed rock
+        self.first_dist = {}            # instance id -> distance at its first keyframe
+        self.approached = [0, 0]        # near rocks first seen beyond `near`: lethal, all
+        self.start_free = 0             # near rock-keyframes with a free cell under the rock
 
     def on_frame(self, frame):
         """Run the hazard consumer, then judge its map at a keyframe."""
@@ -256,6 +272,19 @@ class PlannerProbe:
             return 'low_confidence'
         return 'cleared_' + self.removed.get(max(numbers), 'unknown')
 
+    def _note_miss(self, gt: dict, dist: float) -> None:
+        """Record a missed near rock (``missed_rocks``): its height and what each sensor
+        had of it over the keyframes it was missed in."""
+        m = self.missed.setdefault(gt.get('instance_id', '?'), {
+            'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
+            'max_lidar_pts_sweeps': 0, 'max_camera_pixels': 0})
+        m['keyframes'] += 1
+        m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
+        m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
+                                        int(sum(gt.get('num_lidar_pts_sweeps', [0]))))
+        m['max_camera_pixels'] = max(m['max_camera_pixels'], int(max(
+            gt.get('camera_visible_pixels', {}).values() or [0])))
+
     def _judge(self, kf: dict, pose: np.ndarray, T: np.ndarray, out) -> None:
         rows, cols = out.grid.shape
         geom = GridGeometry(out.origin[0], out.origin[1], out.resolution, rows, cols)
@@ -265,14 +294,23 @@ class PlannerProbe:
         for r, (b, gt) in enumerate(zip(odom, kf['boxes'])):
             if gt['class'] != 'meteor' or gt['size'][2] < self.min_height:
                 continue
-            if np.hypot(*(b[:2] - pose[:2, 3])) - 0.5 * max(b[3], b[4]) > self.near:
+            gap = np.hypot(*(b[:2] - pose[:2, 3])) - 0.5 * max(b[3], b[4])
+            first = self.first_dist.setdefault(gt.get('instance_id', r), gap)
+            if gap > self.near:
                 continue
             j, i = box_cells(b, geom)
             self.rocks[1] += 1
-            if len(j) > 0 and (out.grid[j, i] == LETHAL).any():
+            lethal = len(j) > 0 and bool((out.grid[j, i] == LETHAL).any())
+            cj, ci, inside = geom.cell_of(b[:1], b[1:2])
+            self.start_free += int(bool(inside[0]) and out.grid[cj[0], ci[0]] == FREE)
+            if first > self.near:
+                self.approached[0] += int(lethal)
+                self.approached[1] += 1
+            if lethal:
                 self.rocks[0] += 1
             else:
                 self.misses[self._miss_cause(r, odom, out.tracks)] += 1
+                self._note_miss(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))))
         self.false_lethal_m2.append(false_lethal_m2(
             out.grid, geom, odom, self.cfg.hazard.inflation_radius + out.resolution))
         far = false_lethal_cells(out.grid, geom, odom, FAR_FROM_OBJECTS)
@@ -434,6 +472,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
     rocks = np.sum([p.rocks for p in probes], axis=0)
     misses = {k: int(sum(p.misses[k] for p in probes)) for k in MISS_CAUSES}
     detected = int(rocks[1]) - misses['detector_miss']
+    approached = np.sum([p.approached for p in probes], axis=0)
     free = np.sum([p.free for p in probes], axis=0)
     fl = [a for p in probes for a in p.false_lethal_m2]
     far = [a for p in probes for a in p.false_lethal_far_m2]
@@ -447,6 +486,10 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'near_rock_misses': misses,
             'near_rocks_detected': detected,
             'near_rocks_lethal_of_detected': float(rocks[0] / detected) if detected else None,
+            'near_rocks_approached': int(approached[1]),
+            'near_rocks_approached_lethal':
+                float(approached[0] / approached[1]) if approached[1] else None,
+            'near_rocks_free_cell': int(sum(p.start_free for p in probes)),
             'free_cells': int(free[1]),
             'free_unobserved_share': float(free[0] / free[1]) if free[1] else 0.0,
             'false_lethal_m2_per_frame': float(np.mean(fl)) if fl else None,
@@ -455,7 +498,9 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
                 dict(zip(names, np.mean(bands, axis=0).tolist())) if bands else None,
             'map_ms_per_frame': float(np.mean(map_ms)) if map_ms else None,
             'forward_ms_per_frame': forward_ms / frames if frames else None,
-            'map_over_forward': float(np.sum(map_ms) / forward_ms) if forward_ms else None}
+            'map_over_forward': float(np.sum(map_ms) / forward_ms) if forward_ms else None,
+            'missed_rocks': {f'{Path(bag).parent.name}/{Path(bag).name}:{k}': v
+                             for bag, p in zip(bags, probes) for k, v in p.missed.items()}}
 
 
 def main(argv=None) -> int:

@@ -170,3 +170,49 @@ def test_area_by_range_puts_each_cell_in_the_band_of_its_distance():
     got = area_by_range(mask, dist, 0.5, bands=(0.0, 5.0, 10.0, 15.0))
     np.testing.assert_allclose(got, np.array([2, 2, 2, 1]) * 0.25)
     assert area_by_range(np.zeros(dist.shape, bool), dist, 0.5).sum() == 0.0
+
+
+def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_named():
+    """``near_rocks_approached``: only the rocks that lay beyond ``--near`` at their first
+    keyframe (the ones a map can catch before the rover comes near); a rock the bag starts
+    beside is counted in ``near_rocks`` only. A near rock whose centre cell is free is counted
+    in ``near_rocks_free_cell``, and every missed near rock is listed in ``missed_rocks``."""
+    from types import SimpleNamespace
+    from bench.hazard_map_planner import PlannerProbe
+    from msg_adapters.hazards import LETHAL, UNKNOWN
+    from scafusion_core.testing.lunar_scan import front_camera
+    from scafusion_ros.rolling_grid import GridGeometry
+    from scafusion_ros.tracker import HazardTracker, TrackerConfig
+    K, Tc, w, h = front_camera(640, 400, 320.0)
+    cfg = SimpleNamespace(hazard=SimpleNamespace(inflation_radius=0.5))
+    probe = PlannerProbe(SimpleNamespace(), _rig_gt(Tc, K, w, h), cfg, 10.0, 3.0, 0.15)
+    ts = HazardTracker(TrackerConfig()).tracks()
+    geom = GridGeometry(-10.0, -10.0, 0.2, 100, 100)
+
+    def rock(iid, x, y):
+        return {'instance_id': iid, 'class': 'meteor', 'center': [x, y, 0.1],
+                'size': [0.3, 0.3, 0.2], 'yaw': 0.0, 'num_lidar_pts_sweeps': [4, 3],
+                'camera_visible_pixels': {'camera': 12}}
+
+    def out(cells):
+        grid = np.full(geom.shape, UNKNOWN, np.int8)
+        for (x, y), v in cells:
+            j, i, _ = geom.cell_of(np.array([x]), np.array([y]))
+            grid[j[0], i[0]] = v
+        return SimpleNamespace(grid=grid, origin=(geom.x0, geom.y0), resolution=0.2,
+                               tracks=ts)
+
+    T = np.eye(4)
+    # keyframe 1: A beside the rover (2 m) with its centre cell free, B 6 m ahead
+    probe._judge({'boxes': [rock('A', 0.0, 2.0), rock('B', 6.0, 0.0)]}, T, T,
+                 out([((0.0, 2.0), FREE)]))
+    # keyframe 2: both within 3 m; B lethal, A unknown
+    probe._judge({'boxes': [rock('A', 0.0, 2.0), rock('B', 2.5, 0.0)]}, T, T,
+                 out([((2.5, 0.0), LETHAL)]))
+    assert probe.rocks == [1, 3]
+    assert probe.approached == [1, 1]
+    assert probe.start_free == 1
+    assert set(probe.missed) == {'A'}
+    assert probe.missed['A']['keyframes'] == 2
+    assert probe.missed['A']['max_lidar_pts_sweeps'] == 7
+    assert probe.missed['A']['max_camera_pixels'] == 12
