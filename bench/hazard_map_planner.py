@@ -50,7 +50,7 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
 - ``map_ms_per_frame``, ``forward_ms_per_frame``, ``map_over_forward``: the consumer's cost
   and the model's forward in the same replay (target <= 0.10).
 - ``missed_rocks``: per near rock missed in a keyframe (``<bag>:<instance id>``): its height,
-  the keyframes it was missed in, how near it came, and the most LiDAR points (summed over the
+  the keyframes it was missed in and why (``causes``), how near it came, and the most LiDAR points (summed over the
   merged sweeps) and camera pixels the ground truth gave it in any of them: whether a sensor
   had it at all.
 
@@ -272,13 +272,14 @@ class PlannerProbe:
             return 'low_confidence'
         return 'cleared_' + self.removed.get(max(numbers), 'unknown')
 
-    def _note_miss(self, gt: dict, dist: float) -> None:
-        """Record a missed near rock (``missed_rocks``): its height and what each sensor
-        had of it over the keyframes it was missed in."""
+    def _note_miss(self, gt: dict, dist: float, cause: str) -> None:
+        """Record a missed near rock (``missed_rocks``): its height, the causes and what each
+        sensor had of it over the keyframes it was missed in."""
         m = self.missed.setdefault(gt.get('instance_id', '?'), {
             'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
-            'max_lidar_pts_sweeps': 0, 'max_camera_pixels': 0})
+            'max_lidar_pts_sweeps': 0, 'max_camera_pixels': 0, 'causes': {}})
         m['keyframes'] += 1
+        m['causes'][cause] = m['causes'].get(cause, 0) + 1
         m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
         m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
                                         int(sum(gt.get('num_lidar_pts_sweeps', [0]))))
@@ -309,8 +310,9 @@ class PlannerProbe:
             if lethal:
                 self.rocks[0] += 1
             else:
-                self.misses[self._miss_cause(r, odom, out.tracks)] += 1
-                self._note_miss(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))))
+                cause = self._miss_cause(r, odom, out.tracks)
+                self.misses[cause] += 1
+                self._note_miss(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))), cause)
         self.false_lethal_m2.append(false_lethal_m2(
             out.grid, geom, odom, self.cfg.hazard.inflation_radius + out.resolution))
         far = false_lethal_cells(out.grid, geom, odom, FAR_FROM_OBJECTS)

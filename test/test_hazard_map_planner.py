@@ -216,3 +216,4 @@ def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_nam
     assert probe.missed['A']['keyframes'] == 2
     assert probe.missed['A']['max_lidar_pts_sweeps'] == 7
     assert probe.missed['A']['max_camera_pixels'] == 12
+    assert probe.missed['A']['causes'] == {'detector_miss': 2}
