@@ -50,9 +50,9 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
 - ``map_ms_per_frame``, ``forward_ms_per_frame``, ``map_over_forward``: the consumer's cost
   and the model's forward in the same replay (target <= 0.10).
 - ``missed_rocks``: per near rock missed in a keyframe (``<bag>:<instance id>``): its height,
-  the keyframes it was missed in and why (``causes``), how near it came, and the most LiDAR points (summed over the
-  merged sweeps) and camera pixels the ground truth gave it in any of them: whether a sensor
-  had it at all.
+  the keyframes it was missed in and why (``causes``), how near it came, and the most LiDAR
+  points (summed over the merged sweeps) and camera pixels the ground truth gave it in any of
+  them: whether a sensor had it at all.
 
 Usage (held-out scenes, the shipped model; CPU)::
 

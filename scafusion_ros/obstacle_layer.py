@@ -103,8 +103,11 @@ def mark_cells(count: np.ndarray, geom: GridGeometry, cfg: ObstacleConfig) -> np
 
 
 def _disc(resolution: float, radius: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Cell offsets ``(dj, di)`` of the cells whose centre lies within ``radius`` of a cell
-    square of side ``resolution`` centred at the origin (the cell grown by ``radius``)."""
+    """Return the offsets ``(dj, di)`` of a cell square grown by ``radius``.
+
+    The cells whose centre lies within ``radius`` of a cell square of side ``resolution``
+    centred at the origin.
+    """
     n = int(np.ceil(radius / resolution)) + 1
     d = np.arange(-n, n + 1)
     dj, di = np.meshgrid(d, d, indexing='ij')

@@ -7,7 +7,7 @@ LiDAR's geometry alone.
 import numpy as np
 import pytest
 
-from msg_adapters.hazards import FREE, LETHAL
+from msg_adapters.hazards import LETHAL
 from scafusion_core.structures import Detections
 from scafusion_core.testing.lunar_scan import pose, scan
 from scafusion_ros.hazard_map import HazardMap, HazardMapConfig
