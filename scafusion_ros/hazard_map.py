@@ -140,7 +140,8 @@ class HazardMap:
         self._window = RollingWindow(cfg.grid.resolution, cfg.window_cells(), step=k)
         self._window.add_layer('free_ns', np.int64, NEVER)
         self._window.add_layer('ground', np.float32, np.nan, factor=k)
-        self._window.add_layer('obstacles', np.uint8, 0)
+        if cfg.obstacles.enabled:
+            self._window.add_layer('obstacles', np.uint8, 0)
         self._last: Optional[Tuple[int, np.ndarray]] = None
         self._pending_reason = ''
         self._odom_buffer: Optional[np.ndarray] = None
