@@ -448,6 +448,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
     from scafusion_ros.replay import replay
     from scafusion_ros.runtime import load_model
     probes, forward_ms, frames = [], 0.0, 0
+    names_of = []                   # per probe: the bag it judged (parent/name)
     # a checkpoint named as a node parameter is the one the replay loads
     checkpoint = checkpoint or next((v.split(':=', 1)[1] for v in params
                                      if v.split(':=')[0] == 'checkpoint'), '')
@@ -469,6 +470,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
                        write_bag=False, verbose=False, params=params)
         if cache:
             bag_model.save()
+        names_of += [f'{Path(bag).parent.name}/{Path(bag).name}'] * (len(probes) - len(names_of))
         forward_ms += s['forward_s'] * 1e3
         frames += s['frames']
     rocks = np.sum([p.rocks for p in probes], axis=0)
@@ -501,8 +503,8 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'map_ms_per_frame': float(np.mean(map_ms)) if map_ms else None,
             'forward_ms_per_frame': forward_ms / frames if frames else None,
             'map_over_forward': float(np.sum(map_ms) / forward_ms) if forward_ms else None,
-            'missed_rocks': {f'{Path(bag).parent.name}/{Path(bag).name}:{k}': v
-                             for bag, p in zip(bags, probes) for k, v in p.missed.items()}}
+            'missed_rocks': {f'{name}:{k}': v for name, p in zip(names_of, probes)
+                             for k, v in p.missed.items()}}
 
 
 def main(argv=None) -> int:
