@@ -27,6 +27,7 @@ from scafusion_core.structures import Detections
 from scafusion_core.testing.lunar_scan import front_camera, pose, scan
 from scafusion_ros.coverage import CoverageConfig
 from scafusion_ros.hazard_map import CameraView, HazardMap, HazardMapConfig
+from scafusion_ros.obstacle_layer import ObstacleConfig
 
 
 def make_frames(n_frames: int, n_azimuth: int = 1900, n_rocks: int = 20, seed: int = 0,
@@ -63,9 +64,10 @@ def make_frames(n_frames: int, n_azimuth: int = 1900, n_rocks: int = 20, seed: i
     return frames
 
 
-def time_map(frames, mode: str, warmup: int):
+def time_map(frames, mode: str, warmup: int, obstacles: bool = False):
     """Milliseconds per ``on_frame`` call after ``warmup`` frames: ``(median, p90)``."""
-    hm = HazardMap(HazardMapConfig(coverage=CoverageConfig(mode=mode)))
+    hm = HazardMap(HazardMapConfig(coverage=CoverageConfig(mode=mode),
+                                   obstacles=ObstacleConfig(enabled=obstacles)))
     cam = CameraView(*front_camera())
     ts = []
     for i, (stamp, T, pts, dets) in enumerate(frames):
@@ -76,7 +78,7 @@ def time_map(frames, mode: str, warmup: int):
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
-def time_against_forward(frames, warmup: int, threads: int):
+def time_against_forward(frames, warmup: int, threads: int, obstacles: bool = False):
     """``(map ms median, forward ms median)``, interleaved: one forward, one map frame."""
     import torch
 
@@ -89,7 +91,7 @@ def time_against_forward(frames, warmup: int, threads: int):
     model = load_deploy(default_checkpoint(), device='cpu')
     model.camera_cache = None     # one repeated batch: time every forward as a new image
     batch = preset_batch(model.cfg)
-    hm = HazardMap(HazardMapConfig())
+    hm = HazardMap(HazardMapConfig(obstacles=ObstacleConfig(enabled=obstacles)))
     cam = CameraView(*front_camera())
     fwd, ms = [], []
     for i, (stamp, T, pts, dets) in enumerate(frames):
@@ -115,18 +117,21 @@ def main(argv=None) -> int:
     ap.add_argument('--detections', type=int, default=20, help='boxes a frame: the 20 rocks, '
                     'then weak boxes (0.15-0.3) at new places on bare ground each frame (the '
                     'shipped model publishes 160-256 a frame at the node\'s thresholds)')
+    ap.add_argument('--lidar-obstacles', action='store_true',
+                    help='with the LiDAR obstacle marks (hazard.lidar_obstacles, off in the node)')
     args = ap.parse_args(argv)
     frames = make_frames(args.frames + args.warmup, n_detections=args.detections)
     out = {'points_per_frame': int(np.mean([len(f[2]) for f in frames])),
            'detections_per_frame': len(frames[0][3]), 'frames_timed': args.frames}
     for mode in ('sensors', 'range'):
-        med, p90 = time_map(frames, mode, args.warmup)
+        med, p90 = time_map(frames, mode, args.warmup, args.lidar_obstacles)
         out[f'hazard_map_{mode}_ms_median'] = round(med, 2)
         out[f'hazard_map_{mode}_ms_p90'] = round(p90, 2)
     if not args.no_forward:
-        med, fwd = time_against_forward(frames, args.warmup, args.threads)
+        med, fwd = time_against_forward(frames, args.warmup, args.threads, args.lidar_obstacles)
         out.update(interleaved_map_ms_median=round(med, 2), forward_ms_median=round(fwd, 2),
-                   map_over_forward=round(med / fwd, 3), torch_threads=args.threads)
+                   map_over_forward=round(med / fwd, 3), torch_threads=args.threads,
+                   lidar_obstacles=args.lidar_obstacles)
     print(json.dumps(out))
     return 0
 

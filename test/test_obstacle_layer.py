@@ -130,3 +130,10 @@ def test_the_parameters_build_the_rule():
                                        'hazard.lidar_obstacle_height': 0.2,
                                        'hazard.lidar_obstacle_frames': 3}), grid)
     assert cfg.obstacles == ObstacleConfig(enabled=True, min_height=0.2, min_frames=3)
+
+
+def test_the_map_benchmark_times_the_marks():
+    from bench.hazard_map import make_frames, time_map
+    frames = make_frames(3, n_detections=5)
+    med, p90 = time_map(frames, 'sensors', 1, obstacles=True)
+    assert 0 < med <= p90
