@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from msg_adapters.detections import Detections
+from scafusion_core.data.frames import sensor_to_sensor
 from scafusion_ros import params as P
 from test_node_pipeline import CFG, cloud, image, info, NS, odom, T0
 from scafusion_core.testing.fixtures import wait_until
@@ -41,13 +42,17 @@ INPUT_ORDER_REASONS = ('no_odometry', 'no_camera_info', 'no_image', 'stale_image
                        'future_image')
 
 
-def comparable(frames_a, frames_b):
+def comparable(frames_a, frames_b, static=None):
     """``[(frame_a, frame_b)]`` at the stamps where both nodes built from the same inputs.
 
-    Which image or past cloud a node holds when a cloud arrives depends on DDS delivery order,
-    which differs between two nodes under load (a lost best-effort message, a late image
-    that makes a frame wait for the next one); frames that differ there are not comparable.
-    Only frames with odometry and a camera count.
+    Which image, past cloud or odometry a node holds when a cloud arrives depends on DDS
+    delivery order, which differs between two nodes under load (a lost best-effort message, a
+    late image that makes a frame wait for the next one, the odometry at the image's stamp not
+    there yet); frames that differ there are not comparable. Only frames with odometry and a
+    camera count, and only where both nodes held the same pose at the cloud stamp and both did
+    or both did not have a pose at the image stamp (``camera2lidar`` is the static extrinsic
+    ``static`` without it; seen in CI: one node moved the camera by the ego motion, the other
+    held the static extrinsic).
     """
     fa = {f.stamp_ns: f for f in frames_a}
     fb = {f.stamp_ns: f for f in frames_b}
@@ -58,6 +63,13 @@ def comparable(frames_a, frames_b):
                 or [p[0] for p in ra.past] != [p[0] for p in rb.past]):
             continue
         if 'no_odometry' in ra.reasons or ra.camera_mask[0] == 0:
+            continue
+        if ra.pose is None or rb.pose is None or not np.allclose(ra.pose, rb.pose, rtol=0,
+                                                                 atol=1e-9):
+            continue
+        if static is not None and (np.allclose(ra.camera2lidar[0], static, rtol=0, atol=1e-12)
+                                   != np.allclose(rb.camera2lidar[0], static, rtol=0,
+                                                  atol=1e-12)):
             continue
         out.append((ra, rb))
     return out
@@ -141,6 +153,8 @@ def test_tf_publisher_and_parameters_agree(ctx):
     b = make_node(ctx, 'from_params', dict(common, **{
         'tf.enabled': False, 'T_base_lidar': [float(v) for v in T_bl.reshape(-1)],
         'cameras.front.T_base_camera': [float(v) for v in T_bc.reshape(-1)]}))
+    # camera2lidar of a frame whose image stamp has no pose: the static extrinsic
+    static = sensor_to_sensor(np.eye(4), T_bl, np.eye(4), T_bc)
     frames = {'a': [], 'b': []}
     # capture the frames (no inference needed here)
     a._submit = frames['a'].extend   # the frames each input made ready
@@ -171,7 +185,7 @@ def test_tf_publisher_and_parameters_agree(ctx):
 
         def enough():
             return (len(frames['a']) >= 8 and len(frames['b']) >= 8
-                    and len(comparable(list(frames['a']), list(frames['b']))) >= 4)
+                    and len(comparable(list(frames['a']), list(frames['b']), static)) >= 4)
         # Odometry runs one step ahead of the sensors: a node that got the cloud at t before
         # the odometry at t would hold the older pose (within pose_extrapolation_s) while the
         # other interpolates, and under load the two nodes' delivery orders differ.
@@ -208,7 +222,7 @@ def test_tf_publisher_and_parameters_agree(ctx):
     assert len(both) >= 6
     for s in both:
         assert steady(fa[s].reasons) == steady(fb[s].reasons)
-    pairs = comparable(frames['a'], frames['b'])
+    pairs = comparable(frames['a'], frames['b'], static)
     assert len(pairs) >= 4
     for ra, rb in pairs:
         np.testing.assert_allclose(ra.camera2lidar[0], rb.camera2lidar[0], rtol=0, atol=1e-9)
