@@ -28,7 +28,7 @@ from msg_adapters.hazards import LETHAL
 from scafusion_ros.coverage import GroundEstimate, sample_ground
 from scafusion_ros.rolling_grid import GridGeometry, transform_points
 
-MAX_COUNT = 127      # a count saturates at 2 * min_frames, within uint8
+MAX_COUNT = 127      # the largest min_frames: a count (up to 2 * min_frames) fits in uint8
 
 
 @dataclass
@@ -38,8 +38,8 @@ class ObstacleConfig:
     ``enabled``: mark at all. ``min_height`` (m): a return this far above the local ground
     marks its cell. ``min_range`` / ``max_range`` (m, horizontal from the LiDAR): returns
     nearer (the rover's own body) or farther (sparse rings over an uncertain ground) mark
-    nothing. ``min_frames``: frames a cell must be marked in before it is lethal (a one-frame
-    mark is most often a rock top read against a poor ground estimate).
+    nothing. ``min_frames``: frames a cell must be marked in before it is lethal (one frame's
+    mark may be terrain read against a poor ground estimate).
     """
 
     enabled: bool = False
