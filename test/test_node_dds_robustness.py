@@ -135,8 +135,9 @@ def _stream(pubs, t0, seconds, cam=True, frame='lidar', until=None):
 def test_diagnostics_level_bytes_over_dds(ctx):
     """Level bytes are exactly 0 / 1 / 2 on the wire and follow the sensors.
 
-    Each phase streams until its level shows (deadline 15 s), so a loaded machine that
-    delivers late changes how long a phase lasts, not the verdict.
+    Each phase streams until its level shows (deadline 15 s; 30 s for OK, which needs every
+    input on time at once: a clean-clone CI run once saw none in 15 s), so a loaded machine
+    that delivers late changes how long a phase lasts, not the verdict.
     """
     node, got, pubs, close = _setup(ctx, FakeModel(), {
         'diagnostics.period': 0.2, 'lidar_timeout': 0.4, 'camera_timeout': 0.5,
@@ -144,14 +145,21 @@ def test_diagnostics_level_bytes_over_dds(ctx):
 
     def seen(level, since, text=''):
         return [m for lv, m in _levels(got, since) if lv == level and text in m]
+
+    def distinct(since):
+        """Each (level, message) seen since ``since`` once, with its count."""
+        out = {}
+        for lv, m in _levels(got, since):
+            out[(lv, m)] = out.get((lv, m), 0) + 1
+        return sorted(out.items(), key=lambda kv: -kv[1])[:12]
     try:
         # nothing published yet: ERROR "no point cloud received"
         assert _wait(lambda: seen(b'\x02', 0.0), 10.0), _levels(got)
         assert all(len(lv) == 1 and lv[0] <= 2 for lv, _ in _levels(got))
         t = 1_700_000_000 * NS
         mark = time.monotonic()
-        t = _stream(pubs, t, 15.0, until=lambda: seen(b'\x00', mark))
-        assert seen(b'\x00', mark), _levels(got, mark)
+        t = _stream(pubs, t, 30.0, until=lambda: seen(b'\x00', mark))
+        assert seen(b'\x00', mark), distinct(mark)
         mark = time.monotonic()
         # camera outage: WARN, camera silent (the LiDAR keeps coming)
         t = _stream(pubs, t, 15.0, cam=False,
