@@ -208,7 +208,7 @@ class PlannerProbe:
         self.missed = {}                # instance id -> what the sensors had of a missed rock
         self.first_dist = {}            # instance id -> distance at its first keyframe
         self.approached = [0, 0]        # near rocks first seen beyond `near`: lethal, all
-        self.start_free = 0             # near rock-keyframes with a free cell under the rock
+        self.free_centre = 0            # near rock-keyframes whose centre cell is free
 
     def on_frame(self, frame):
         """Run the hazard consumer, then judge its map at a keyframe."""
@@ -303,7 +303,7 @@ class PlannerProbe:
             self.rocks[1] += 1
             lethal = len(j) > 0 and bool((out.grid[j, i] == LETHAL).any())
             cj, ci, inside = geom.cell_of(b[:1], b[1:2])
-            self.start_free += int(bool(inside[0]) and out.grid[cj[0], ci[0]] == FREE)
+            self.free_centre += int(bool(inside[0]) and out.grid[cj[0], ci[0]] == FREE)
             if first > self.near:
                 self.approached[0] += int(lethal)
                 self.approached[1] += 1
@@ -493,7 +493,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'near_rocks_approached': int(approached[1]),
             'near_rocks_approached_lethal':
                 float(approached[0] / approached[1]) if approached[1] else None,
-            'near_rocks_free_cell': int(sum(p.start_free for p in probes)),
+            'near_rocks_free_cell': int(sum(p.free_centre for p in probes)),
             'free_cells': int(free[1]),
             'free_unobserved_share': float(free[0] / free[1]) if free[1] else 0.0,
             'false_lethal_m2_per_frame': float(np.mean(fl)) if fl else None,

@@ -211,7 +211,7 @@ def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_nam
                  out([((2.5, 0.0), LETHAL)]))
     assert probe.rocks == [1, 3]
     assert probe.approached == [1, 1]
-    assert probe.start_free == 1
+    assert probe.free_centre == 1
     assert set(probe.missed) == {'A'}
     assert probe.missed['A']['keyframes'] == 2
     assert probe.missed['A']['max_lidar_pts_sweeps'] == 7
