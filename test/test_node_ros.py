@@ -42,7 +42,10 @@ def test_play_node_record(ros_context, tmp_path):
                             got['objects'].append, q)
     rec.create_subscription(DiagnosticArray, '/diagnostics', got['diag'].append, q)
     pnode = Node('scafusion_player', context=ros_context)
-    player = BagPlayer(pnode, str(bag), rate=1.0)
+    # half speed: the node takes clouds best-effort with depth 1, and under a loaded CI run
+    # at full speed it once took 4 of the bag's 20 (this test checks what it publishes for
+    # the clouds it takes, not its throughput)
+    player = BagPlayer(pnode, str(bag), rate=0.5)
     ex = MultiThreadedExecutor(num_threads=3, context=ros_context)
     for n in (node, rec, pnode):
         ex.add_node(n)
