@@ -144,6 +144,10 @@ class CoverageConfig:
     protruding 0.15 m or more lay on LiDAR-free cells in 0 of 10 rock-frames at 5-10 m, 1 of 11
     at 10-15 m, 10 of 24 at 15-20 m and 45 of 88 beyond).
     ``camera_range`` (m): the range up to which the detector's recall is measured.
+    ``camera_free_min_range`` (m): a camera observes nothing free nearer to the LiDAR than
+    this (0 = from the camera on): there the LiDAR does not confirm a rock and the detector's
+    recall is not measured, so a look without a detection is no evidence of free ground. The
+    tracker's camera looks keep their own limit (``HazardMapConfig.miss_min_range``).
     ``camera_margin_px``: the image border that does not count. ``azimuth_bin_deg``: width of
     one occlusion ray-march. ``occluder_raise_deg``: an obstacle return occludes as if it were
     this angle (seen from the LiDAR, about one beam gap) higher: the beams sample an obstacle's
@@ -157,6 +161,7 @@ class CoverageConfig:
     lidar_max_segment: float = 4.0
     lidar_free_range: float = 10.0
     camera_range: float = 25.6
+    camera_free_min_range: float = 4.0
     camera_margin_px: int = 8
     azimuth_bin_deg: float = 0.5
     occluder_raise_deg: float = 1.0

@@ -311,7 +311,11 @@ class HazardMap:
         counts = (crossed, np.bincount(est.flat_cell[est.is_obstacle], minlength=n))
         marked = obstacle_cells(pts, est, ground, geom, k, T[:3, 3], c.obstacles) \
             if c.obstacles.enabled else None
-        return (observed | camera_seen) & ~(counts[1].reshape(geom.shape) > 0), \
+        camera_free = camera_seen
+        if c.coverage.camera_free_min_range > 0 and len(cameras):
+            camera_free = camera_seen & ~geom.within(T[0, 3], T[1, 3],
+                                                     c.coverage.camera_free_min_range)
+        return (observed | camera_free) & ~(counts[1].reshape(geom.shape) > 0), \
             camera_seen, counts, marked
 
     def _evidence(self, ts: TrackSet, geom: GridGeometry, camera_seen: np.ndarray, counts,
@@ -439,6 +443,7 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                                 hazard_height=float(p['hazard.height']),
                                 camera_range=float(p['hazard.camera_range']) or
                                 float(grid.sensor_range),
+                                camera_free_min_range=float(p['hazard.camera_free_min_range']),
                                 free_memory=float(p['hazard.free_memory']),
                                 lidar_free_range=float(p['hazard.lidar_free_range'])),
         tracker=TrackerConfig(gate=float(p['tracks.gate']),
@@ -459,6 +464,9 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                                  min_height=float(p['hazard.lidar_obstacle_height']),
                                  min_range=float(p['hazard.lidar_obstacle_min_range']),
                                  max_range=float(p['hazard.lidar_obstacle_range']),
-                                 min_frames=int(p['hazard.lidar_obstacle_frames'])),
+                                 min_frames=int(p['hazard.lidar_obstacle_frames']),
+                                 reference=str(p['hazard.lidar_obstacle_reference']),
+                                 plane_radius=float(p['hazard.lidar_obstacle_plane_radius'])),
+        ground=GroundConfig(max_slope_deg=float(p['hazard.ground_max_slope'])),
         clear_rays=int(p['hazard.clear_rays']),
         miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

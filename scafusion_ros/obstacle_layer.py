@@ -8,7 +8,12 @@ the marks in its rolling odom-frame window (a ``uint8`` layer of frame counts) a
 functions below once per frame:
 
 - :func:`obstacle_cells`: the map cells holding a return at least ``min_height`` above the
-  local ground, between ``min_range`` and ``max_range`` of the LiDAR (this frame);
+  local ground, between ``min_range`` and ``max_range`` of the LiDAR (this frame). The local
+  ground is the map's ground model (``reference: ground``) or, for each return, a plane fitted
+  to the returns around it (``reference: plane``, :func:`plane_residuals`): the ground model
+  bounds the ground from below (the lowest return of a cell, a slope limit), the safe side for
+  free space and the unsafe one for marks, since on a slope every return above a cell's lowest
+  reads as raised;
 - :func:`update_marks`: a marked cell counts one more frame, up to twice ``min_frames``
   (so that a long-marked cell still clears in a few frames); each low ray to a ground return
   beyond that crosses a cell with no obstacle return in it this frame takes one frame off its
@@ -29,6 +34,13 @@ from scafusion_ros.coverage import GroundEstimate, sample_ground
 from scafusion_ros.rolling_grid import GridGeometry, transform_points
 
 MAX_COUNT = 127      # the largest min_frames: a count (up to 2 * min_frames) fits in uint8
+REFERENCES = ('ground', 'plane')
+# below this many returns in its window a cell gets no plane (its returns mark nothing)
+PLANE_MIN_RETURNS = 6
+# m2; added to the window's horizontal covariance: a window of one ring's arc fixes no slope
+# across the arc, and this keeps that slope bounded (it biases a fitted slope by about this over
+# the window's variance, 0.1 % in a 1.2 m window)
+PLANE_RIDGE = 1e-4
 
 
 @dataclass
@@ -39,7 +51,11 @@ class ObstacleConfig:
     marks its cell. ``min_range`` / ``max_range`` (m, horizontal from the LiDAR): returns
     nearer (the rover's own body) or farther (sparse rings over an uncertain ground) mark
     nothing. ``min_frames``: frames a cell must be marked in before it is lethal (one frame's
-    mark may be terrain read against a poor ground estimate).
+    mark may be terrain read against a poor ground estimate). ``reference``: what a return's
+    height is taken above, ``ground`` (the map's ground model) or ``plane`` (a local plane,
+    :func:`plane_residuals`, over the map cells within ``plane_radius`` m of the return's cell,
+    refitted ``plane_iterations`` times to the returns at most ``plane_inlier`` m above the
+    previous fit).
     """
 
     enabled: bool = False
@@ -47,11 +63,23 @@ class ObstacleConfig:
     min_range: float = 1.0
     max_range: float = 10.0
     min_frames: int = 2
+    reference: str = 'ground'
+    plane_radius: float = 0.6
+    plane_iterations: int = 3
+    plane_inlier: float = 0.05
+    plane_max_slope_deg: float = 30.0
 
     def __post_init__(self):
         if not (self.min_height > 0 and 0 <= self.min_range < self.max_range):
             raise ValueError('ObstacleConfig: min_height must be > 0 and '
                              '0 <= min_range < max_range')
+        if self.reference not in REFERENCES:
+            raise ValueError(f'ObstacleConfig: reference must be one of {REFERENCES}, got '
+                             f'{self.reference!r}')
+        if not (self.plane_radius > 0 and int(self.plane_iterations) >= 1 and
+                self.plane_inlier > 0):
+            raise ValueError('ObstacleConfig: plane_radius > 0, plane_iterations >= 1 and '
+                             'plane_inlier > 0')
         if not 1 <= int(self.min_frames) <= MAX_COUNT:
             raise ValueError(f'ObstacleConfig: min_frames must be in 1..{MAX_COUNT}')
 
@@ -76,11 +104,88 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
     cand, p = cand[near], p[near]
     if not len(cand):
         return out.reshape(geom.shape)
-    g = sample_ground(ground, geom.coarse(factor), p[:, 0], p[:, 1], bilinear=True)
+    if cfg.reference == 'plane':
+        d2 = (points[:, 0] - origin[0]) ** 2 + (points[:, 1] - origin[1]) ** 2
+        ctx = np.flatnonzero(d2 <= (cfg.max_range + cfg.plane_radius + geom.resolution) ** 2)
+        above = plane_residuals(points[ctx], origin, geom.resolution, cfg)
+        height = above[np.searchsorted(ctx, cand)]     # every candidate lies in the context
+    else:
+        height = p[:, 2] - sample_ground(ground, geom.coarse(factor), p[:, 0], p[:, 1],
+                                         bilinear=True)
     with np.errstate(invalid='ignore'):
-        high = p[:, 2] - g >= cfg.min_height          # NaN ground: no mark
+        high = height >= cfg.min_height          # NaN ground or no plane: no mark
     out[est.flat_cell[cand[high]]] = True
     return out.reshape(geom.shape)
+
+
+def plane_residuals(points: np.ndarray, origin: np.ndarray, cell: float,
+                    cfg: ObstacleConfig) -> np.ndarray:
+    """``(N,)`` height of each return above a plane fitted to the returns around it (NaN: none).
+
+    ``points (N, 3)`` odom, ``origin (3,)`` the LiDAR, ``cell`` (m) the grid the windows are
+    made of. Each cell of that grid gets the least-squares plane ``z = a x + b y + c`` of the
+    returns in the cells within ``cfg.plane_radius`` of it (a square of ``2 w + 1`` cells); a
+    return is measured against its cell's plane. The fit is repeated ``cfg.plane_iterations``
+    times with only the returns at most ``cfg.plane_inlier`` above the last fit, so that a rock
+    in the window pulls the plane up less each time. Moments are centred per window (float64).
+    """
+    n = len(points)
+    out = np.full(n, np.nan)
+    if not n:
+        return out
+    q = np.asarray(points, np.float64)[:, :3] - np.asarray(origin, np.float64)[:3]
+    lo = q[:, :2].min(axis=0)
+    ij = np.floor((q[:, :2] - lo) / cell).astype(np.int64)
+    cols, rows = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+    flat = ij[:, 1] * cols + ij[:, 0]
+    w = max(int(round(cfg.plane_radius / cell)), 1)
+    max_grad = np.tan(np.deg2rad(cfg.plane_max_slope_deg))
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    terms = (np.ones(n), x, y, z, x * x, x * y, y * y, x * z, y * z)
+    total = np.stack([np.bincount(flat, t, rows * cols) for t in terms])      # (9, cells)
+    removed = np.zeros_like(total)
+    inlier = np.ones(n, bool)
+    for _ in range(int(cfg.plane_iterations)):
+        # each cell's plane from its window's centred moments, then each return against its
+        # cell's plane: z - (a x + b y + c)
+        m = _window_sums((total - removed).reshape(9, rows, cols), w).reshape(9, -1)
+        ok = m[0] >= PLANE_MIN_RETURNS
+        cnt = np.where(ok, m[0], 1.0)
+        mx, my, mz = m[1] / cnt, m[2] / cnt, m[3] / cnt
+        cxx = m[4] / cnt - mx * mx + PLANE_RIDGE
+        cxy = m[5] / cnt - mx * my
+        cyy = m[6] / cnt - my * my + PLANE_RIDGE
+        cxz = m[7] / cnt - mx * mz
+        cyz = m[8] / cnt - my * mz
+        det = cxx * cyy - cxy * cxy
+        a = (cxz * cyy - cyz * cxy) / det
+        b = (cyz * cxx - cxz * cxy) / det
+        # no steeper than the ground can be: a plane that follows a rock's face reads its
+        # returns as ground
+        g = np.hypot(a, b)
+        shrink = np.minimum(1.0, max_grad / np.maximum(g, 1e-12))
+        a, b = a * shrink, b * shrink
+        c = np.where(ok, mz - a * mx - b * my, np.nan)
+        out = z - (a[flat] * x + b[flat] * y + c[flat])
+        now = ~(out > cfg.plane_inlier)             # no plane (NaN): stays in
+        if np.array_equal(now, inlier):
+            break
+        inlier = now
+        drop = ~inlier
+        removed = np.stack([np.bincount(flat[drop], t[drop], rows * cols) for t in terms])
+    return out
+
+
+def _window_sums(grids: np.ndarray, w: int) -> np.ndarray:
+    """Sum ``grids (K, rows, cols)`` over each cell's ``2 w + 1`` square (zeros outside)."""
+    k, rows, cols = grids.shape
+    c = np.zeros((k, rows + 1, cols + 1))
+    np.cumsum(np.cumsum(grids, axis=1), axis=2, out=c[:, 1:, 1:])
+    j0 = np.clip(np.arange(rows) - w, 0, rows)
+    j1 = np.clip(np.arange(rows) + w + 1, 0, rows)
+    i0 = np.clip(np.arange(cols) - w, 0, cols)
+    i1 = np.clip(np.arange(cols) + w + 1, 0, cols)
+    return c[:, j1][:, :, i1] - c[:, j0][:, :, i1] - c[:, j1][:, :, i0] + c[:, j0][:, :, i0]
 
 
 def update_marks(count: np.ndarray, marked: np.ndarray, crossed: np.ndarray,

@@ -154,6 +154,9 @@ PARAMS: List[ParamDef] = [
     ParamDef('hazard.camera_range', 0.0, 'metres; cameras observe cells up to this range, '
              'where the detector\'s recall is measured (0 = hazard.sensor_range)', True,
              range=(0.0, 200.0)),
+    ParamDef('hazard.camera_free_min_range', 4.0, 'metres; a camera observes nothing free '
+             'nearer to the LiDAR than this (the detector\'s recall is not measured there; '
+             '0 = from the camera on)', True, range=(0.0, 200.0)),
     ParamDef('hazard.lidar_free_range', 10.0, 'metres; LiDAR returns farther away observe '
              'nothing free and clear no hazard (between sparse rings a rock top reads as ground)',
              True, range=(0.0, 200.0)),
@@ -168,8 +171,17 @@ PARAMS: List[ParamDef] = [
              'view like tracks; each low LiDAR ray across the cell takes a frame off '
              '(sensors coverage only)',
              True),
+    ParamDef('hazard.ground_max_slope', 15.0, 'degrees; the steepest ground between '
+             'neighbouring ground cells of the map\'s ground model (a steeper rise is an '
+             'obstacle\'s face)', True, range=(1.0, 60.0)),
     ParamDef('hazard.lidar_obstacle_height', 0.15, 'metres above the local ground a return '
              'must stand to mark its cell', True, range=(0.01, 5.0)),
+    ParamDef('hazard.lidar_obstacle_reference', 'ground', 'ground: a return\'s height is '
+             'taken above the map\'s ground model; plane: above a plane fitted to the returns '
+             'within hazard.lidar_obstacle_plane_radius of it (docs/planner_interface.md)', True,
+             choices=('ground', 'plane')),
+    ParamDef('hazard.lidar_obstacle_plane_radius', 0.6, 'metres; the half-width of the '
+             'window of returns a plane reference is fitted to', True, range=(0.1, 10.0)),
     ParamDef('hazard.lidar_obstacle_min_range', 1.0, 'metres; nearer returns (the rover\'s own '
              'body) mark nothing', True, range=(0.0, 200.0)),
     ParamDef('hazard.lidar_obstacle_range', 10.0, 'metres; farther returns mark nothing '

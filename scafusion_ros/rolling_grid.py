@@ -42,6 +42,11 @@ class GridGeometry:
         inside = (i >= 0) & (i < self.cols) & (j >= 0) & (j < self.rows)
         return np.clip(j, 0, self.rows - 1), np.clip(i, 0, self.cols - 1), inside
 
+    def within(self, x: float, y: float, radius: float) -> np.ndarray:
+        """``(rows, cols)`` bool: the cells whose centre lies within ``radius`` of ``(x, y)``."""
+        xs, ys = self.centres()
+        return (xs[None, :] - x) ** 2 + (ys[:, None] - y) ** 2 <= radius * radius
+
     def coarse(self, factor: int) -> 'GridGeometry':
         """Return the same area in cells of ``factor`` x ``factor`` cells (shape divisible)."""
         if self.rows % factor or self.cols % factor:

@@ -330,6 +330,37 @@ def test_the_lidar_observes_free_only_within_lidar_free_range():
     assert reach[0] <= 10.0 + out.resolution and reach[1] > 20.0
 
 
+def test_the_camera_observes_nothing_free_within_camera_free_min_range():
+    """Cells 2.5-4 m ahead, between the LiDAR's rings and in the camera's view: with
+    ``camera_free_min_range`` 4 m the camera no longer frees them (they stay unknown), the
+    cells beyond stay free, and the tracker's camera looks are unchanged."""
+    T = pose(0.0, 0.0)
+    cloud = scan(T, [], n_azimuth=600)
+    outs = []
+    for rmin in (0.0, 4.0):
+        hm = HazardMap(HazardMapConfig(coverage=CoverageConfig(camera_free_min_range=rmin)))
+        outs.append(hm.on_frame(0, T, cloud, dets_lidar(T, []), [CAM]))
+    near = [(x, 0.0) for x in (2.6, 2.9, 3.8)]      # 3.2-3.5 m: a LiDAR ring frees it
+    assert all(cell(outs[0], x, y) == FREE for x, y in near)
+    assert all(cell(outs[1], x, y) == UNKNOWN for x, y in near)
+    free0, free1 = outs[0].grid == FREE, outs[1].grid == FREE
+    assert not (free1 & ~free0).any()                  # it only takes free cells away
+    j, i = np.nonzero(free0 & ~free1)
+    x = outs[0].origin[0] + (i + 0.5) * outs[0].resolution
+    y = outs[0].origin[1] + (j + 0.5) * outs[0].resolution
+    assert len(x) and np.hypot(x, y).max() <= 4.0      # and only within the range
+    assert cell(outs[1], 6.0, 0.0) == FREE
+    # a track the camera looks at 6 m out still decays without detections
+    for rmin in (0.0, 4.0):
+        hm = HazardMap(HazardMapConfig(coverage=CoverageConfig(camera_free_min_range=rmin)))
+        rock = (6.0, 0.0, 0.4, 0.4, 0.2)
+        first = hm.on_frame(0, T, scan(T, [], n_azimuth=600), dets_lidar(T, [rock], 0.5),
+                            [CAM])
+        later = hm.on_frame(100_000_000, T, scan(T, [], n_azimuth=600), dets_lidar(T, []),
+                            [CAM])
+        assert later.tracks.confidence[0] < first.tracks.confidence[0]
+
+
 def test_a_reset_drops_the_memory_and_says_why():
     rock = (9.0, 1.0, 0.4, 0.4, 0.3)
     hm = HazardMap()

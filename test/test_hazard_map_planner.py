@@ -39,8 +39,9 @@ def _rig_gt(T_lidar_camera, K, width, height):
                                             (8.0, True), (0.0, 'rim')])
 def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     """A rover rolled by 8 deg on flat ground: its LiDAR's lowest beam sweeps the ground on
-    the low side from about 2.2 m. The map calls those cells free (a low ray crossed them);
-    the oracle must find each free cell observable. The former oracle took the lowest beam's
+    the low side from about 2.2 m. With the camera's free observations from the camera on
+    (``camera_free_min_range`` 0) the map calls cells from 2.1 m free; the oracle must find
+    each free cell observable. The former oracle took the lowest beam's
     elevation from the horizontal (ground from 2.36 m at best) and failed here. ``slope``: the
     rover stands on an 8 deg slope (the ground follows its plane): on the high side the ground
     rises and the beams land nearer than on a horizontal plane. ``'rim'``: a level rover at the
@@ -51,7 +52,8 @@ def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
     cell."""
     from bench.hazard_map_planner import SensorReach
     from scafusion_core.testing.lunar_scan import front_camera, scan
-    from scafusion_ros.hazard_map import CameraView, HazardMap
+    from scafusion_ros.coverage import CoverageConfig
+    from scafusion_ros.hazard_map import CameraView, HazardMap, HazardMapConfig
     K, Tc, w, h = front_camera(640, 400, 320.0)
     r = np.deg2rad(roll_deg)
     T = np.eye(4)
@@ -68,7 +70,7 @@ def test_the_oracle_sees_every_free_cell_of_a_tilted_rover(roll_deg, slope):
         T_ground = np.eye(4)
         T_ground[2, 3] = 1.6
     pts = scan(T_ground, n_azimuth=1800)
-    hm = HazardMap()
+    hm = HazardMap(HazardMapConfig(coverage=CoverageConfig(camera_free_min_range=0.0)))
     out = hm.on_frame(0, T, pts, Detections.empty(('meteor',)), [CameraView(K, Tc, w, h)])
     rows, cols = out.grid.shape
     xs = out.origin[0] + (np.arange(cols) + 0.5) * out.resolution

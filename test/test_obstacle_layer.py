@@ -114,7 +114,8 @@ def test_the_disc_grows_a_cell_by_the_radius():
 
 
 @pytest.mark.parametrize('kw', [dict(min_height=0.0), dict(min_range=5.0, max_range=4.0),
-                                dict(min_frames=0), dict(min_frames=128)])
+                                dict(min_frames=0), dict(min_frames=128),
+                                dict(reference='lowest'), dict(plane_radius=0.0)])
 def test_a_bad_rule_is_refused(kw):
     with pytest.raises(ValueError, match='ObstacleConfig'):
         ObstacleConfig(**kw)
@@ -128,8 +129,13 @@ def test_the_parameters_build_the_rule():
                             sensor_range=25.6)
     cfg = hazard_map_config(P.resolve({'hazard.lidar_obstacles': True,
                                        'hazard.lidar_obstacle_height': 0.2,
-                                       'hazard.lidar_obstacle_frames': 3}), grid)
-    assert cfg.obstacles == ObstacleConfig(enabled=True, min_height=0.2, min_frames=3)
+                                       'hazard.lidar_obstacle_frames': 3,
+                                       'hazard.lidar_obstacle_reference': 'plane',
+                                       'hazard.lidar_obstacle_plane_radius': 1.2,
+                                       'hazard.ground_max_slope': 20.0}), grid)
+    assert cfg.obstacles == ObstacleConfig(enabled=True, min_height=0.2, min_frames=3,
+                                           reference='plane', plane_radius=1.2)
+    assert cfg.ground.max_slope_deg == 20.0
 
 
 def test_the_map_benchmark_times_the_marks():
@@ -137,3 +143,46 @@ def test_the_map_benchmark_times_the_marks():
     frames = make_frames(3, n_detections=5)
     med, p90 = time_map(frames, 'sensors', 1, obstacles=True)
     assert 0 < med <= p90
+
+
+def test_plane_residuals_measure_a_block_above_a_sloped_plane():
+    """Returns on the plane z = 0.3 x - 0.2 y + 0.4 (17 and 11 deg) on a 5 cm lattice, with a
+    0.4 m block 0.25 m high on it (its top only): the ground reads 0 above the plane, the
+    block's top reads 0.25 above the plane, the ground beside it is not pulled up, and a window
+    with too few returns gives NaN. (The ground's residuals are not 0 exactly: the ridge
+    term biases the fitted slopes by about 0.1 %.)"""
+    from scafusion_ros.obstacle_layer import plane_residuals
+    g = np.arange(-4.0, 4.0, 0.05)
+    X, Y = np.meshgrid(g, g)
+    x, y = X.ravel(), Y.ravel()
+    plane = 0.3 * x - 0.2 * y + 0.4
+    top = (np.abs(x - 1.0) <= 0.2) & (np.abs(y - 1.0) <= 0.2)
+    z = plane + np.where(top, 0.25, 0.0)
+    pts = np.stack([x, y, z], 1)
+    far_pt = np.array([[30.0, 30.0, 0.0]])                  # alone in its window
+    res = plane_residuals(np.vstack([pts, far_pt]), np.array([0.0, 0.0, 1.6]), 0.2,
+                          ObstacleConfig(reference='plane', plane_radius=0.6,
+                                         plane_iterations=5))
+    far = np.hypot(x - 1.0, y - 1.0) > 1.2
+    assert np.abs(res[:-1][far]).max() < 1e-3
+    assert np.abs(res[:-1][top] - 0.25).max() < 0.02
+    beside = ~top & ~far
+    assert np.abs(res[:-1][beside]).max() < 0.02
+    assert np.isnan(res[-1])
+
+
+def test_on_a_slope_the_plane_reference_marks_no_ground():
+    """A 20 deg slope (the rover and its LiDAR tilted with it), no rock: against the map's
+    ground model, whose slope limit is 15 deg, the slope's returns read raised and mark cells;
+    against a local plane none does."""
+    a = np.deg2rad(20.0)
+    R = np.eye(4)
+    R[:3, :3] = [[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]]
+    lethal = {}
+    for ref in ('ground', 'plane'):
+        hm = marking_map(reference=ref)
+        for k, x in enumerate(np.arange(0.0, 2.0, 0.25)):
+            T = pose(x, 0.0)
+            out = hm.on_frame(k * 250_000_000, R @ T, scan(T, [], n_azimuth=900), NONE)
+        lethal[ref] = int((out.grid == LETHAL).sum())
+    assert lethal['ground'] > 1000 and lethal['plane'] == 0
