@@ -64,10 +64,16 @@ def make_frames(n_frames: int, n_azimuth: int = 1900, n_rocks: int = 20, seed: i
     return frames
 
 
-def time_map(frames, mode: str, warmup: int, obstacles: bool = False):
+def _obstacles(obstacles) -> ObstacleConfig:
+    """``obstacles``: an :class:`ObstacleConfig`, or a bool (the default rule, on or off)."""
+    return obstacles if isinstance(obstacles, ObstacleConfig) else \
+        ObstacleConfig(enabled=bool(obstacles))
+
+
+def time_map(frames, mode: str, warmup: int, obstacles=False):
     """Milliseconds per ``on_frame`` call after ``warmup`` frames: ``(median, p90)``."""
     hm = HazardMap(HazardMapConfig(coverage=CoverageConfig(mode=mode),
-                                   obstacles=ObstacleConfig(enabled=obstacles)))
+                                   obstacles=_obstacles(obstacles)))
     cam = CameraView(*front_camera())
     ts = []
     for i, (stamp, T, pts, dets) in enumerate(frames):
@@ -78,7 +84,7 @@ def time_map(frames, mode: str, warmup: int, obstacles: bool = False):
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
-def time_against_forward(frames, warmup: int, threads: int, obstacles: bool = False):
+def time_against_forward(frames, warmup: int, threads: int, obstacles=False):
     """``(map ms median, forward ms median)``, interleaved: one forward, one map frame."""
     import torch
 
@@ -91,7 +97,7 @@ def time_against_forward(frames, warmup: int, threads: int, obstacles: bool = Fa
     model = load_deploy(default_checkpoint(), device='cpu')
     model.camera_cache = None     # one repeated batch: time every forward as a new image
     batch = preset_batch(model.cfg)
-    hm = HazardMap(HazardMapConfig(obstacles=ObstacleConfig(enabled=obstacles)))
+    hm = HazardMap(HazardMapConfig(obstacles=_obstacles(obstacles)))
     cam = CameraView(*front_camera())
     fwd, ms = [], []
     for i, (stamp, T, pts, dets) in enumerate(frames):
@@ -119,19 +125,24 @@ def main(argv=None) -> int:
                     'shipped model publishes 160-256 a frame at the node\'s thresholds)')
     ap.add_argument('--lidar-obstacles', action='store_true',
                     help='with the LiDAR obstacle marks (hazard.lidar_obstacles, off in the node)')
+    ap.add_argument('--obstacle-reference', default='ground', choices=('ground', 'plane'),
+                    help='what the marks measure a return\'s height above '
+                         '(hazard.lidar_obstacle_reference)')
     args = ap.parse_args(argv)
+    obstacles = ObstacleConfig(enabled=args.lidar_obstacles, reference=args.obstacle_reference)
     frames = make_frames(args.frames + args.warmup, n_detections=args.detections)
     out = {'points_per_frame': int(np.mean([len(f[2]) for f in frames])),
            'detections_per_frame': len(frames[0][3]), 'frames_timed': args.frames}
     for mode in ('sensors', 'range'):
-        med, p90 = time_map(frames, mode, args.warmup, args.lidar_obstacles)
+        med, p90 = time_map(frames, mode, args.warmup, obstacles)
         out[f'hazard_map_{mode}_ms_median'] = round(med, 2)
         out[f'hazard_map_{mode}_ms_p90'] = round(p90, 2)
     if not args.no_forward:
-        med, fwd = time_against_forward(frames, args.warmup, args.threads, args.lidar_obstacles)
+        med, fwd = time_against_forward(frames, args.warmup, args.threads, obstacles)
         out.update(interleaved_map_ms_median=round(med, 2), forward_ms_median=round(fwd, 2),
-                   map_over_forward=round(med / fwd, 3), torch_threads=args.threads,
-                   lidar_obstacles=args.lidar_obstacles)
+                   map_over_forward=round(med / fwd, 3), torch_threads=args.threads)
+    out.update(lidar_obstacles=args.lidar_obstacles,
+               lidar_obstacle_reference=args.obstacle_reference)
     print(json.dumps(out))
     return 0
 

@@ -10,7 +10,7 @@ functions below once per frame:
 - :func:`obstacle_cells`: the map cells holding a return at least ``min_height`` above the
   local ground, between ``min_range`` and ``max_range`` of the LiDAR (this frame). The local
   ground is the map's ground model (``reference: ground``) or, for each return, a plane fitted
-  to the returns around it (``reference: plane``, :func:`plane_residuals`): the ground model
+  to the returns around it (``reference: plane``, :func:`plane_heights`): the ground model
   bounds the ground from below (the lowest return of a cell, a slope limit), the safe side for
   free space and the unsafe one for marks, since on a slope every return above a cell's lowest
   reads as raised;
@@ -53,9 +53,9 @@ class ObstacleConfig:
     nothing. ``min_frames``: frames a cell must be marked in before it is lethal (one frame's
     mark may be terrain read against a poor ground estimate). ``reference``: what a return's
     height is taken above, ``ground`` (the map's ground model) or ``plane`` (a local plane,
-    :func:`plane_residuals`, over the map cells within ``plane_radius`` m of the return's cell,
+    :func:`plane_heights`, over the map cells within ``plane_radius`` m of the return's cell,
     refitted ``plane_iterations`` times to the returns at most ``plane_inlier`` m above the
-    previous fit).
+    previous fit, no steeper than ``plane_max_slope_deg``), from this frame's returns.
     """
 
     enabled: bool = False
@@ -95,6 +95,7 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
     it stands ``cfg.min_height`` or more above it.
     """
     out = np.zeros(geom.rows * geom.cols, bool)
+    above = plane_heights(points, geom, origin, cfg) if cfg.reference == 'plane' else None
     cand = np.flatnonzero(est.is_obstacle & (est.flat_cell >= 0))
     if not len(cand):
         return out.reshape(geom.shape)
@@ -104,11 +105,8 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
     cand, p = cand[near], p[near]
     if not len(cand):
         return out.reshape(geom.shape)
-    if cfg.reference == 'plane':
-        d2 = (points[:, 0] - origin[0]) ** 2 + (points[:, 1] - origin[1]) ** 2
-        ctx = np.flatnonzero(d2 <= (cfg.max_range + cfg.plane_radius + geom.resolution) ** 2)
-        above = plane_residuals(points[ctx], origin, geom.resolution, cfg)
-        height = above[np.searchsorted(ctx, cand)]     # every candidate lies in the context
+    if above is not None:
+        height = above[cand]
     else:
         height = p[:, 2] - sample_ground(ground, geom.coarse(factor), p[:, 0], p[:, 1],
                                          bilinear=True)
@@ -118,37 +116,60 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
     return out.reshape(geom.shape)
 
 
-def plane_residuals(points: np.ndarray, origin: np.ndarray, cell: float,
-                    cfg: ObstacleConfig) -> np.ndarray:
-    """``(N,)`` height of each return above a plane fitted to the returns around it (NaN: none).
+def plane_heights(points: np.ndarray, geom: GridGeometry, origin: np.ndarray,
+                  cfg: ObstacleConfig) -> np.ndarray:
+    """``(N,)`` height of each return above its local plane (:func:`plane_fit`; NaN: none).
 
-    ``points (N, 3)`` odom, ``origin (3,)`` the LiDAR, ``cell`` (m) the grid the windows are
-    made of. Each cell of that grid gets the least-squares plane ``z = a x + b y + c`` of the
-    returns in the cells within ``cfg.plane_radius`` of it (a square of ``2 w + 1`` cells); a
-    return is measured against its cell's plane. The fit is repeated ``cfg.plane_iterations``
-    times with only the returns at most ``cfg.plane_inlier`` above the last fit, so that a rock
-    in the window pulls the plane up less each time. Moments are centred per window (float64).
+    ``points (N, 3)`` odom; the planes are fitted on ``geom``'s cells within
+    ``cfg.max_range + cfg.plane_radius`` of ``origin`` (returns outside get NaN).
     """
     n = len(points)
     out = np.full(n, np.nan)
-    if not n:
+    reach = cfg.max_range + cfg.plane_radius + geom.resolution
+    r = geom.resolution
+    i0 = max(int(np.floor((origin[0] - reach - geom.x0) / r)), 0)
+    i1 = min(int(np.ceil((origin[0] + reach - geom.x0) / r)), geom.cols)
+    j0 = max(int(np.floor((origin[1] - reach - geom.y0) / r)), 0)
+    j1 = min(int(np.ceil((origin[1] + reach - geom.y0) / r)), geom.rows)
+    if not n or i0 >= i1 or j0 >= j1:
         return out
-    q = np.asarray(points, np.float64)[:, :3] - np.asarray(origin, np.float64)[:3]
-    lo = q[:, :2].min(axis=0)
-    ij = np.floor((q[:, :2] - lo) / cell).astype(np.int64)
-    cols, rows = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
-    flat = ij[:, 1] * cols + ij[:, 0]
+    p = np.asarray(points, np.float64)
+    i = np.floor((p[:, 0] - geom.x0) / r).astype(np.int64)
+    j = np.floor((p[:, 1] - geom.y0) / r).astype(np.int64)
+    sel = np.flatnonzero((i >= i0) & (i < i1) & (j >= j0) & (j < j1))
+    shape = (j1 - j0, i1 - i0)
+    flat = (j[sel] - j0) * shape[1] + (i[sel] - i0)
+    out[sel] = plane_fit(p[sel], flat, shape, cfg, r)
+    return out
+
+
+def plane_fit(points: np.ndarray, flat: np.ndarray, shape: Tuple[int, int],
+              cfg: ObstacleConfig, cell: float = 0.2) -> np.ndarray:
+    """Fit each cell's local plane; return each return's height above it ``(N,)``.
+
+    ``points (N, 3)`` odom, float64; ``flat (N,)`` their cells in a ``shape = (rows, cols)``
+    grid of ``cell`` m. Each cell gets the least-squares plane ``z = a x + b y + c`` of the returns in the
+    cells within ``cfg.plane_radius`` of it (a square of ``2 w + 1`` cells), no steeper than
+    ``cfg.plane_max_slope_deg``; a return's residual is its height above its cell's plane
+    (NaN where the window holds fewer than ``PLANE_MIN_RETURNS``). The fit is repeated
+    ``cfg.plane_iterations`` times with only the returns at most ``cfg.plane_inlier`` above
+    the last fit, so that a rock in the window pulls the plane up less each time. The moments
+    are centred per window in float64.
+    """
+    n = len(points)
+    cells = shape[0] * shape[1]
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    terms = (np.ones(n), x, y, z, x * x, x * y, y * y, x * z, y * z)
+    total = np.stack([np.bincount(flat, t, cells) for t in terms])      # (9, cells)
     w = max(int(round(cfg.plane_radius / cell)), 1)
     max_grad = np.tan(np.deg2rad(cfg.plane_max_slope_deg))
-    x, y, z = q[:, 0], q[:, 1], q[:, 2]
-    terms = (np.ones(n), x, y, z, x * x, x * y, y * y, x * z, y * z)
-    total = np.stack([np.bincount(flat, t, rows * cols) for t in terms])      # (9, cells)
+    out = np.full(n, np.nan)
     removed = np.zeros_like(total)
     inlier = np.ones(n, bool)
     for _ in range(int(cfg.plane_iterations)):
         # each cell's plane from its window's centred moments, then each return against its
         # cell's plane: z - (a x + b y + c)
-        m = _window_sums((total - removed).reshape(9, rows, cols), w).reshape(9, -1)
+        m = _window_sums((total - removed).reshape(9, *shape), w).reshape(9, -1)
         ok = m[0] >= PLANE_MIN_RETURNS
         cnt = np.where(ok, m[0], 1.0)
         mx, my, mz = m[1] / cnt, m[2] / cnt, m[3] / cnt
@@ -162,8 +183,7 @@ def plane_residuals(points: np.ndarray, origin: np.ndarray, cell: float,
         b = (cyz * cxx - cxz * cxy) / det
         # no steeper than the ground can be: a plane that follows a rock's face reads its
         # returns as ground
-        g = np.hypot(a, b)
-        shrink = np.minimum(1.0, max_grad / np.maximum(g, 1e-12))
+        shrink = np.minimum(1.0, max_grad / np.maximum(np.hypot(a, b), 1e-12))
         a, b = a * shrink, b * shrink
         c = np.where(ok, mz - a * mx - b * my, np.nan)
         out = z - (a[flat] * x + b[flat] * y + c[flat])
@@ -172,7 +192,7 @@ def plane_residuals(points: np.ndarray, origin: np.ndarray, cell: float,
             break
         inlier = now
         drop = ~inlier
-        removed = np.stack([np.bincount(flat[drop], t[drop], rows * cols) for t in terms])
+        removed = np.stack([np.bincount(flat[drop], t[drop], cells) for t in terms])
     return out
 
 

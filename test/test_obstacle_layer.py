@@ -143,32 +143,33 @@ def test_the_map_benchmark_times_the_marks():
     frames = make_frames(3, n_detections=5)
     med, p90 = time_map(frames, 'sensors', 1, obstacles=True)
     assert 0 < med <= p90
+    med, p90 = time_map(frames, 'sensors', 1, ObstacleConfig(enabled=True, reference='plane'))
+    assert 0 < med <= p90
 
 
-def test_plane_residuals_measure_a_block_above_a_sloped_plane():
+def test_plane_heights_measure_a_block_above_a_sloped_plane():
     """Returns on the plane z = 0.3 x - 0.2 y + 0.4 (17 and 11 deg) on a 5 cm lattice, with a
     0.4 m block 0.25 m high on it (its top only): the ground reads 0 above the plane, the
-    block's top reads 0.25 above the plane, the ground beside it is not pulled up, and a window
-    with too few returns gives NaN. (The ground's residuals are not 0 exactly: the ridge
-    term biases the fitted slopes by about 0.1 %.)"""
-    from scafusion_ros.obstacle_layer import plane_residuals
+    block's top 0.25, the ground beside it is not pulled up, and a window with too few returns
+    gives NaN. (The ground's heights are not 0 exactly: the ridge term biases the fitted
+    slopes by about 0.1 %.)"""
+    from scafusion_ros.obstacle_layer import plane_heights
+    from scafusion_ros.rolling_grid import GridGeometry
     g = np.arange(-4.0, 4.0, 0.05)
     X, Y = np.meshgrid(g, g)
     x, y = X.ravel(), Y.ravel()
     plane = 0.3 * x - 0.2 * y + 0.4
     top = (np.abs(x - 1.0) <= 0.2) & (np.abs(y - 1.0) <= 0.2)
-    z = plane + np.where(top, 0.25, 0.0)
-    pts = np.stack([x, y, z], 1)
-    far_pt = np.array([[30.0, 30.0, 0.0]])                  # alone in its window
-    res = plane_residuals(np.vstack([pts, far_pt]), np.array([0.0, 0.0, 1.6]), 0.2,
-                          ObstacleConfig(reference='plane', plane_radius=0.6,
-                                         plane_iterations=5))
+    pts = np.stack([x, y, plane + np.where(top, 0.25, 0.0)], 1)
+    alone = np.array([[5.5, 5.5, 0.0]])                     # 1.5 m from the lattice
+    geom = GridGeometry(-6.0, -6.0, 0.2, 60, 60)
+    h = plane_heights(np.vstack([pts, alone]), geom, np.array([0.0, 0.0, 1.6]),
+                      ObstacleConfig(reference='plane', plane_radius=0.6, plane_iterations=5))
     far = np.hypot(x - 1.0, y - 1.0) > 1.2
-    assert np.abs(res[:-1][far]).max() < 1e-3
-    assert np.abs(res[:-1][top] - 0.25).max() < 0.02
-    beside = ~top & ~far
-    assert np.abs(res[:-1][beside]).max() < 0.02
-    assert np.isnan(res[-1])
+    assert np.abs(h[:-1][far]).max() < 1e-3
+    assert np.abs(h[:-1][top] - 0.25).max() < 0.02
+    assert np.abs(h[:-1][~top & ~far]).max() < 0.02
+    assert np.isnan(h[-1])
 
 
 def test_on_a_slope_the_plane_reference_marks_no_ground():
