@@ -148,10 +148,10 @@ def plane_fit(points: np.ndarray, flat: np.ndarray, shape: Tuple[int, int],
     """Fit each cell's local plane; return each return's height above it ``(N,)``.
 
     ``points (N, 3)`` odom, float64; ``flat (N,)`` their cells in a ``shape = (rows, cols)``
-    grid of ``cell`` m. Each cell gets the least-squares plane ``z = a x + b y + c`` of the returns in the
-    cells within ``cfg.plane_radius`` of it (a square of ``2 w + 1`` cells), no steeper than
-    ``cfg.plane_max_slope_deg``; a return's residual is its height above its cell's plane
-    (NaN where the window holds fewer than ``PLANE_MIN_RETURNS``). The fit is repeated
+    grid of ``cell`` m. Each cell gets the least-squares plane ``z = a x + b y + c`` of the
+    returns in the cells within ``cfg.plane_radius`` of it (a square of ``2 w + 1`` cells),
+    no steeper than ``cfg.plane_max_slope_deg``; a return's height is taken above its cell's
+    plane (NaN where the window holds fewer than ``PLANE_MIN_RETURNS``). The fit is repeated
     ``cfg.plane_iterations`` times with only the returns at most ``cfg.plane_inlier`` above
     the last fit, so that a rock in the window pulls the plane up less each time. The moments
     are centred per window in float64.
