@@ -22,7 +22,10 @@ Per preset (``presets.<name>``, each in a fresh process):
 initialised preset), with every stage it runs in the node: its query count, its sweeps and its
 point refiner (``refiner_ms`` inside the same forwards, ``refiner_share`` over the detector).
 ``--checkpoint FILE`` times another deploy file there instead (a candidate: its sweeps and
-input size), under the same keys.
+input size), under the same keys. On the CPU also its ``useful_gflop`` and ``roof_fraction``
+(as for the presets), and ``sparse_layers``: each SparseEncoder convolution of one more
+forward (weight shape, sites, pairs, ms, GFLOP, and ``over_gemm``, its GFLOP/s over the GEMM
+rate probed just before it): which layers run near the roof and which are bound by memory.
 
 The presets' deploy models take the node's library for their linear layers (``linear_backend``
 auto: oneDNN where it times faster than MKL on their layers at load,
@@ -291,6 +294,48 @@ class SparsePairCounter:
         self.le.apply_table = self.orig
 
 
+class SparseLayerTimer:
+    """Times each SparseEncoder convolution of one forward (``apply_table``, wall ms).
+
+    ``layers``: per convolution, in order, ``(weight shape, input sites, output sites, pairs,
+    ms)``; its FLOPs are ``2 * pairs * C_in * C_out`` (as :class:`SparsePairCounter`).
+    """
+
+    def __init__(self):
+        import scafusion_core.models.lidar_encoder as le
+        self.le = le
+        self.orig = le.apply_table
+        self.layers = []
+
+    def __enter__(self):
+        def timed(feats, weight, rules, **kw):
+            t0 = time.perf_counter()
+            out = self.orig(feats, weight, rules, **kw)
+            ms = (time.perf_counter() - t0) * 1e3
+            self.layers.append((list(weight.shape), int(feats.shape[0]), int(out.shape[0]),
+                                int(rules.pairs()[1].shape[0]), ms))
+            return out
+        self.le.apply_table = timed
+        return self
+
+    def __exit__(self, *exc):
+        self.le.apply_table = self.orig
+
+
+def sparse_layers(model, batch, device, gflops: float) -> list:
+    """Per sparse convolution of one forward: shape, sites, pairs, ms, GFLOP and the share
+    of the GEMM rate ``gflops`` it reaches (``over_gemm``)."""
+    with SparseLayerTimer() as t:
+        _forward_s(model, batch, device)
+    rows = []
+    for w, n_in, n_out, pairs, ms in t.layers:
+        flop = 2.0 * pairs * w[0] * w[-1]
+        rows.append({'weight': w, 'sites_in': n_in, 'sites_out': n_out, 'pairs': pairs,
+                     'ms': round(ms, 2), 'gflop': round(flop / 1e9, 3),
+                     'over_gemm': round(flop / (ms * 1e-3) / 1e9 / gflops, 3)})
+    return rows
+
+
 def _new_image(model):
     """Forget the deploy graph's camera features, so the next forward runs as on a new image.
 
@@ -370,6 +415,12 @@ def run_shipped(repeats, device, path=None):
         r = statistics.median(ms)
         res['refiner_ms'] = round(r, 2)
         res['refiner_share'] = round(r / (fwd * 1e3 - r), 4)
+    if device == 'cpu':
+        dense, sparse = useful_flop(model, batch)
+        res['useful_gflop'] = round((dense + sparse) / 1e9, 2)
+        res['roof_fraction'] = round((dense + sparse) / 1e9 / (fwd * gf), 3)
+        probe()
+        res['sparse_layers'] = sparse_layers(model, batch, device, probe.gflops())
     return res
 
 
