@@ -11,9 +11,9 @@ functions below once per frame:
   local ground, between ``min_range`` and ``max_range`` of the LiDAR (this frame). The local
   ground is the map's ground model (``reference: ground``) or, for each return, a plane fitted
   to the returns around it (``reference: plane``, :func:`plane_heights`): the ground model
-  bounds the ground from below (the lowest return of a cell, a slope limit), the safe side for
-  free space and the unsafe one for marks, since on a slope every return above a cell's lowest
-  reads as raised;
+  (each cell's lowest return, carried to its neighbours with a slope limit) lies at or below
+  the true ground, the safe side for free space and the unsafe one for marks, since on a slope
+  every return above a cell's lowest reads as raised;
 - :func:`update_marks`: a marked cell counts one more frame, up to twice ``min_frames``
   (so that a long-marked cell still clears in a few frames); each low ray to a ground return
   beyond that crosses a cell with no obstacle return in it this frame takes one frame off its
