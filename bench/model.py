@@ -24,8 +24,8 @@ point refiner (``refiner_ms`` inside the same forwards, ``refiner_share`` over t
 ``--checkpoint FILE`` times another deploy file there instead (a candidate: its sweeps and
 input size), under the same keys. On the CPU also its ``useful_gflop`` and ``roof_fraction``
 (as for the presets), and ``sparse_layers``: each SparseEncoder convolution of one more
-forward (weight shape, sites, pairs, ms, GFLOP, and ``over_gemm``, its GFLOP/s over the GEMM
-rate probed just before it): which layers run near the roof and which are bound by memory.
+forward (weight shape, sites, pairs, ms, GFLOP, and ``over_gemm``, its GFLOP/s over the
+run's ``gemm_gflops``): which layers run near the roof and which are bound by memory.
 
 The presets' deploy models take the node's library for their linear layers (``linear_backend``
 auto: oneDNN where it times faster than MKL on their layers at load,
@@ -419,8 +419,7 @@ def run_shipped(repeats, device, path=None):
         dense, sparse = useful_flop(model, batch)
         res['useful_gflop'] = round((dense + sparse) / 1e9, 2)
         res['roof_fraction'] = round((dense + sparse) / 1e9 / (fwd * gf), 3)
-        probe()
-        res['sparse_layers'] = sparse_layers(model, batch, device, probe.gflops())
+        res['sparse_layers'] = sparse_layers(model, batch, device, gf)
     return res
 
 
