@@ -274,31 +274,10 @@ class ModuleTimer:
 
 
 class SparsePairCounter:
-    """Counts the SparseEncoder's real pairs and their FLOPs (``2 * pairs * C_in * C_out``)."""
-
-    def __init__(self):
-        import scafusion_core.models.lidar_encoder as le
-        self.le = le
-        self.orig = le.apply_table
-        self.flop = 0
-
-    def __enter__(self):
-        def counted(feats, weight, rules, **kw):
-            pairs = int(rules.pairs()[1].shape[0])
-            self.flop += 2 * pairs * weight.shape[0] * weight.shape[-1]
-            return self.orig(feats, weight, rules, **kw)
-        self.le.apply_table = counted
-        return self
-
-    def __exit__(self, *exc):
-        self.le.apply_table = self.orig
-
-
-class SparseLayerTimer:
-    """Times each SparseEncoder convolution of one forward (``apply_table``, wall ms).
+    """Records each SparseEncoder convolution: real pairs, FLOPs and wall time.
 
     ``layers``: per convolution, in order, ``(weight shape, input sites, output sites, pairs,
-    ms)``; its FLOPs are ``2 * pairs * C_in * C_out`` (as :class:`SparsePairCounter`).
+    ms)``; ``flop``: their FLOPs, ``2 * pairs * C_in * C_out`` summed.
     """
 
     def __init__(self):
@@ -307,15 +286,20 @@ class SparseLayerTimer:
         self.orig = le.apply_table
         self.layers = []
 
+    @property
+    def flop(self) -> int:
+        """FLOPs of the recorded convolutions."""
+        return sum(2 * pairs * w[0] * w[-1] for w, _, _, pairs, _ in self.layers)
+
     def __enter__(self):
-        def timed(feats, weight, rules, **kw):
+        def recorded(feats, weight, rules, **kw):
             t0 = time.perf_counter()
             out = self.orig(feats, weight, rules, **kw)
             ms = (time.perf_counter() - t0) * 1e3
             self.layers.append((list(weight.shape), int(feats.shape[0]), int(out.shape[0]),
                                 int(rules.pairs()[1].shape[0]), ms))
             return out
-        self.le.apply_table = timed
+        self.le.apply_table = recorded
         return self
 
     def __exit__(self, *exc):
@@ -325,7 +309,7 @@ class SparseLayerTimer:
 def sparse_layers(model, batch, device, gflops: float) -> list:
     """Per sparse convolution of one forward: shape, sites, pairs, ms, GFLOP and the share
     of the GEMM rate ``gflops`` it reaches (``over_gemm``)."""
-    with SparseLayerTimer() as t:
+    with SparsePairCounter() as t:
         _forward_s(model, batch, device)
     rows = []
     for w, n_in, n_out, pairs, ms in t.layers:

@@ -218,6 +218,22 @@ def fill_ground(height: np.ndarray, cells: int) -> np.ndarray:
     return h
 
 
+def remembered_ground(points: np.ndarray, geom: GridGeometry, cfg: GroundConfig,
+                      memory: np.ndarray) -> Tuple[GroundEstimate, np.ndarray]:
+    """One frame of the remembered ground model: ``(estimate, filled ground heights)``.
+
+    ``memory``: the window's ground-cell heights ``(rows // f, cols // f)`` (NaN: unknown), read
+    by :func:`estimate_ground` and updated in place with this frame's known cells; the second
+    value is that memory filled ``cfg.fill_distance`` into the cells without returns
+    (:func:`fill_ground`).
+    """
+    est = estimate_ground(points, geom, cfg, memory)
+    known = np.isfinite(est.height)
+    memory[known] = est.height[known]
+    return est, fill_ground(memory, int(np.ceil(cfg.fill_distance /
+                                                (geom.resolution * cfg.cell_factor))))
+
+
 def sample_ground(height: np.ndarray, geom: GridGeometry, x: np.ndarray, y: np.ndarray,
                   bilinear: bool = False) -> np.ndarray:
     """Ground height ``(N,)`` at ``x, y (N,)`` from ground cells ``height (rows, cols)``.

@@ -23,10 +23,9 @@ import numpy as np
 
 from msg_adapters.hazards import FREE, HazardGridConfig, UNKNOWN
 from scafusion_core.structures import Detections
-from scafusion_ros.coverage import (camera_coverage, CoverageConfig, estimate_ground,
-                                    fill_ground, GroundConfig, lidar_coverage,
-                                    native_coverage_available, occluders,
-                                    odom_points_native)
+from scafusion_ros.coverage import (camera_coverage, CoverageConfig, GroundConfig,
+                                    lidar_coverage, native_coverage_available, occluders,
+                                    odom_points_native, remembered_ground)
 from scafusion_ros.map_raster import (boxes_to_frame, draw_lethal, lethal_detections,
                                       lidar_frame_grid)
 from scafusion_ros.obstacle_layer import (draw_marks, mark_cells, ObstacleConfig,
@@ -290,11 +289,7 @@ class HazardMap:
         pts, n_finite = _odom_points(points, T, reach, self._odom_buffer)
         # without this frame's returns the camera's line of sight cannot be checked
         cameras = cameras if n_finite else ()
-        mem = self._window.layer('ground')
-        est = estimate_ground(pts, geom, c.ground, mem)
-        known = np.isfinite(est.height)
-        mem[known] = est.height[known]
-        ground = fill_ground(mem, int(np.ceil(c.ground.fill_distance / (geom.resolution * k))))
+        est, ground = remembered_ground(pts, geom, c.ground, self._window.layer('ground'))
         observed, crossed = lidar_coverage(pts, est, ground, geom, k, T[:3, 3], c.coverage)
         camera_seen = np.zeros(geom.shape, bool)
         # the C pass raises the obstacle returns itself, as it reads them; numpy once here

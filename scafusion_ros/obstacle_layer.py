@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Tuple
 
 import numpy as np
+from scipy.ndimage import uniform_filter
 
 from msg_adapters.hazards import LETHAL
 from scafusion_ros.coverage import GroundEstimate, sample_ground
@@ -169,7 +170,8 @@ def plane_fit(points: np.ndarray, flat: np.ndarray, shape: Tuple[int, int],
     for _ in range(int(cfg.plane_iterations)):
         # each cell's plane from its window's centred moments, then each return against its
         # cell's plane: z - (a x + b y + c)
-        m = _window_sums((total - removed).reshape(9, *shape), w).reshape(9, -1)
+        m = uniform_filter((total - removed).reshape(9, *shape), size=(1, 2 * w + 1, 2 * w + 1),
+                           mode='constant').reshape(9, -1) * (2 * w + 1) ** 2      # window sums
         ok = m[0] >= PLANE_MIN_RETURNS
         cnt = np.where(ok, m[0], 1.0)
         mx, my, mz = m[1] / cnt, m[2] / cnt, m[3] / cnt
@@ -194,18 +196,6 @@ def plane_fit(points: np.ndarray, flat: np.ndarray, shape: Tuple[int, int],
         drop = ~inlier
         removed = np.stack([np.bincount(flat[drop], t[drop], cells) for t in terms])
     return out
-
-
-def _window_sums(grids: np.ndarray, w: int) -> np.ndarray:
-    """Sum ``grids (K, rows, cols)`` over each cell's ``2 w + 1`` square (zeros outside)."""
-    k, rows, cols = grids.shape
-    c = np.zeros((k, rows + 1, cols + 1))
-    np.cumsum(np.cumsum(grids, axis=1), axis=2, out=c[:, 1:, 1:])
-    j0 = np.clip(np.arange(rows) - w, 0, rows)
-    j1 = np.clip(np.arange(rows) + w + 1, 0, rows)
-    i0 = np.clip(np.arange(cols) - w, 0, cols)
-    i1 = np.clip(np.arange(cols) + w + 1, 0, cols)
-    return c[:, j1][:, :, i1] - c[:, j0][:, :, i1] - c[:, j1][:, :, i0] + c[:, j0][:, :, i0]
 
 
 def update_marks(count: np.ndarray, marked: np.ndarray, crossed: np.ndarray,

@@ -37,13 +37,14 @@ GROW = 0.15          # m: a return this near a ground-truth box (in x, y) is the
 
 
 def inside_boxes(xy: np.ndarray, boxes: np.ndarray, grow: float) -> np.ndarray:
-    """``(N,)`` index of the first box ``(B, 7)`` (odom) holding each point, -1 for none."""
+    """``(N,)`` index of the first box ``(B, 7)`` (odom) whose footprint grown by ``grow``
+    holds each point ``(N, 2)``, -1 for none."""
+    from scafusion_core.geometry import points_in_box
     own = np.full(len(xy), -1, np.int64)
+    flat = np.c_[xy[:, :2], np.zeros(len(xy))]
     for k, b in enumerate(boxes):
-        c, s = np.cos(b[6]), np.sin(b[6])
-        dx, dy = xy[:, 0] - b[0], xy[:, 1] - b[1]
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        hit = (np.abs(u) <= b[3] / 2 + grow) & (np.abs(v) <= b[4] / 2 + grow) & (own < 0)
+        hit = points_in_box(flat, (b[0], b[1], 0.0), (b[3] + 2 * grow, b[4] + 2 * grow, np.inf),
+                            b[6]) & (own < 0)
         own[hit] = k
     return own
 
@@ -69,7 +70,7 @@ class HeightProbe:
 
     def on_frame(self, frame):
         """Update the ground model; at a keyframe, sort and measure the returns."""
-        from scafusion_ros.coverage import estimate_ground, fill_ground, sample_ground
+        from scafusion_ros.coverage import remembered_ground, sample_ground
         from scafusion_ros.map_raster import boxes_to_frame
         from scafusion_ros.obstacle_layer import plane_heights
         from scafusion_ros.rolling_grid import transform_points
@@ -81,15 +82,10 @@ class HeightProbe:
         self.window.recentre(T[0, 3], T[1, 3])
         geom = self.window.geometry()
         k = int(self.ground_cfg.cell_factor)
-        mem = self.window.layer('ground')
-        est = estimate_ground(pts, geom, self.ground_cfg, mem)
-        known = np.isfinite(est.height)
-        mem[known] = est.height[known]
+        _, ground = remembered_ground(pts, geom, self.ground_cfg, self.window.layer('ground'))
         near = [s for s in self.keyframes if abs(s - frame.stamp_ns) <= KEYFRAME_TOL_NS]
         if not near:
             return []
-        ground = fill_ground(mem, int(np.ceil(self.ground_cfg.fill_distance /
-                                              (geom.resolution * k))))
         o = T[:3, 3]
         d = np.hypot(pts[:, 0] - o[0], pts[:, 1] - o[1])
         sel = (d >= self.min_range) & (d <= self.max_range)
