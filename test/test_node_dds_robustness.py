@@ -112,9 +112,14 @@ def _levels(got, since=0.0):
     return out
 
 
-def _stream(pubs, t0, seconds, cam=True, frame='lidar', until=None):
+def _stream(pubs, t0, seconds, cam=True, frame='lidar', until=None, taken=None):
     """Publish a 10 Hz rig for ``seconds``, or until ``until()`` holds (then ``seconds`` is
-    the deadline); returns the next stamp."""
+    the deadline); returns the next stamp.
+
+    ``taken``: a count of the clouds the node took; when given, each cloud waits (up to 2 s)
+    until the node took the one before, so a loaded machine slows the stream instead of
+    overwriting the node's depth-1 queue (which the node rightly reports as clouds not taken).
+    """
     t = t0
     end = time.monotonic() + seconds
     k = 0
@@ -123,7 +128,10 @@ def _stream(pubs, t0, seconds, cam=True, frame='lidar', until=None):
         if cam:
             pubs['info'].publish(info(t))
             pubs['image'].publish(image(t))
+        n = taken() if taken is not None else 0
         pubs['cloud'].publish(cloud(t, seed=k, frame=frame))
+        if taken is not None:
+            _wait(lambda: taken() > n, 2.0)
         k += 1
         t += NS // 10
         time.sleep(0.1)
@@ -137,11 +145,16 @@ def test_diagnostics_level_bytes_over_dds(ctx):
 
     Each phase streams until its level shows (deadline 15 s; 30 s for OK, which needs every
     input on time at once: a clean-clone CI run once saw none in 15 s), so a loaded machine
-    that delivers late changes how long a phase lasts, not the verdict.
+    that delivers late changes how long a phase lasts, not the verdict. The clouds go in
+    lock step with the node (``taken``) and the timeouts are 1 s: a clean-clone CI run saw
+    the node take only half the clouds of a free-running 10 Hz stream, and warn so (correctly).
     """
     node, got, pubs, close = _setup(ctx, FakeModel(), {
-        'diagnostics.period': 0.2, 'lidar_timeout': 0.4, 'camera_timeout': 0.5,
+        'diagnostics.period': 0.2, 'lidar_timeout': 1.0, 'camera_timeout': 1.0,
         'evaluation_mode': True}, 'diaglvl')
+
+    def taken():
+        return node.driver.stats.received['cloud']
 
     def seen(level, since, text=''):
         return [m for lv, m in _levels(got, since) if lv == level and text in m]
@@ -158,11 +171,11 @@ def test_diagnostics_level_bytes_over_dds(ctx):
         assert all(len(lv) == 1 and lv[0] <= 2 for lv, _ in _levels(got))
         t = 1_700_000_000 * NS
         mark = time.monotonic()
-        t = _stream(pubs, t, 30.0, until=lambda: seen(b'\x00', mark))
+        t = _stream(pubs, t, 30.0, until=lambda: seen(b'\x00', mark), taken=taken)
         assert seen(b'\x00', mark), distinct(mark)
         mark = time.monotonic()
         # camera outage: WARN, camera silent (the LiDAR keeps coming)
-        t = _stream(pubs, t, 15.0, cam=False,
+        t = _stream(pubs, t, 15.0, cam=False, taken=taken,
                     until=lambda: seen(b'\x01', mark, 'camera front silent'))
         assert seen(b'\x01', mark, 'camera front silent'), _levels(got, mark)
         mark = time.monotonic()
