@@ -52,7 +52,10 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
 - ``missed_rocks``: per near rock missed in a keyframe (``<bag>:<instance id>``): its height,
   the keyframes it was missed in and why (``causes``), how near it came, and the most LiDAR
   points (summed over the merged sweeps) and camera pixels the ground truth gave it in any of
-  them: whether a sensor had it at all.
+  them: whether a sensor had it at all; ``nearest_detection_m``: the nearest (BEV centre
+  distance) any detection of the bag came to it up to those keyframes (null: the bag had no
+  detection yet): a detector miss with a detection just beyond ``MATCH_RADIUS`` is a
+  localisation error, one with none within metres a rock the detector does not propose.
 
 Usage (held-out scenes, the shipped model; CPU)::
 
@@ -272,13 +275,26 @@ class PlannerProbe:
             return 'low_confidence'
         return 'cleared_' + self.removed.get(max(numbers), 'unknown')
 
-    def _note_miss(self, gt: dict, dist: float, cause: str) -> None:
-        """Record a missed near rock (``missed_rocks``): its height, the causes and what each
-        sensor had of it over the keyframes it was missed in."""
+    def _nearest_detection(self, xy: np.ndarray) -> float:
+        """Distance (m) from ``xy (2,)`` in odom to the nearest detection of any frame so far
+        (inf without one): how near the detector came to a rock it missed."""
+        d = [float(np.min(np.hypot(p[:, 0] - xy[0], p[:, 1] - xy[1])))
+             for p, _ in self.dets if len(p)]
+        return min(d, default=float('inf'))
+
+    def _note_miss(self, gt: dict, dist: float, cause: str, det_dist: float) -> None:
+        """Record a missed near rock (``missed_rocks``): its height, the causes, what each
+        sensor had of it over the keyframes it was missed in, and the nearest any detection
+        came to it (``det_dist``, m; ``nearest_detection_m``, null if none ever)."""
         m = self.missed.setdefault(gt.get('instance_id', '?'), {
             'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
-            'max_lidar_pts_sweeps': 0, 'max_camera_pixels': 0, 'causes': {}})
+            'max_lidar_pts_sweeps': 0, 'max_camera_pixels': 0, 'causes': {},
+            'nearest_detection_m': None})
         m['keyframes'] += 1
+        if np.isfinite(det_dist):
+            prev = m['nearest_detection_m']
+            m['nearest_detection_m'] = round(det_dist if prev is None else min(prev, det_dist),
+                                             2)
         m['causes'][cause] = m['causes'].get(cause, 0) + 1
         m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
         m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
@@ -312,7 +328,8 @@ class PlannerProbe:
             else:
                 cause = self._miss_cause(r, odom, out.tracks)
                 self.misses[cause] += 1
-                self._note_miss(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))), cause)
+                self._note_miss(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))), cause,
+                                self._nearest_detection(b[:2]))
         self.false_lethal_m2.append(false_lethal_m2(
             out.grid, geom, odom, self.cfg.hazard.inflation_radius + out.resolution))
         far = false_lethal_cells(out.grid, geom, odom, FAR_FROM_OBJECTS)

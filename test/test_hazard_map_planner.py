@@ -205,12 +205,18 @@ def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_nam
                                tracks=ts)
 
     T = np.eye(4)
-    # keyframe 1: A beside the rover (2 m) with its centre cell free, B 6 m ahead
+    # keyframe 1: A beside the rover (2 m) with its centre cell free, B 6 m ahead; no
+    # detection yet
     probe._judge({'boxes': [rock('A', 0.0, 2.0), rock('B', 6.0, 0.0)]}, T, T,
                  out([((0.0, 2.0), FREE)]))
-    # keyframe 2: both within 3 m; B lethal, A unknown
+    assert probe.missed['A']['nearest_detection_m'] is None
+    # keyframe 2: both within 3 m; B lethal, A unknown; one frame had detections 1.4 m and
+    # 3 m from A (beyond the match radius: still a detector miss), and a later one 2 m
+    probe.dets.append((np.array([[0.0, 3.4], [3.0, 2.0]]), np.zeros(2, np.int64)))
+    probe.dets.append((np.array([[2.0, 2.0]]), np.zeros(1, np.int64)))
     probe._judge({'boxes': [rock('A', 0.0, 2.0), rock('B', 2.5, 0.0)]}, T, T,
                  out([((2.5, 0.0), LETHAL)]))
+    assert probe.missed['A']['nearest_detection_m'] == 1.4
     assert probe.rocks == [1, 3]
     assert probe.approached == [1, 1]
     assert probe.free_centre == 1
