@@ -197,11 +197,20 @@ def test_watchdog_and_diagnostics_run_without_clock(ctx):
         # Under load DDS delivers late, and a delivery gap may time out mid-stream (then
         # clouds resume). So wait until no cloud has come in for twice the timeout, and judge
         # only the diagnostics received one period after that: the last cloud is then older
-        # than the timeout, and a status computed before it fired has arrived.
-        assert _wait_quiet(lambda: node.driver.stats.received['cloud'], 0.6, 10.0)
-        assert _wait(lambda: node.driver.stats.timeouts >= 1, 5.0)
-        after = time.monotonic() + 0.2
-        assert _wait(lambda: len(_levels(got, since=after)) >= 3, 5.0)
+        # than the timeout, and a status computed before it fired has arrived. A cloud the
+        # executor takes even later (a clean-clone CI run: ERROR, then OK twice) starts the
+        # judgement again; only a window with no cloud in it is judged (3 tries).
+
+        def clouds():
+            return node.driver.stats.received['cloud']
+        for _ in range(3):
+            assert _wait_quiet(clouds, 0.6, 10.0)
+            assert _wait(lambda: node.driver.stats.timeouts >= 1, 5.0)
+            before, after = clouds(), time.monotonic() + 0.2
+            assert _wait(lambda: len(_levels(got, since=after)) >= 3, 5.0)
+            if clouds() == before:
+                break
+        assert clouds() == before, 'clouds kept arriving after the stream ended'
         assert _levels(got, since=after)[-1][0] == b'\x02', _levels(got, since=after)
     finally:
         close()
