@@ -461,7 +461,8 @@ def hazard_map_config(p: dict, grid: HazardGridConfig) -> HazardMapConfig:
                                  max_range=float(p['hazard.lidar_obstacle_range']),
                                  min_frames=int(p['hazard.lidar_obstacle_frames']),
                                  reference=str(p['hazard.lidar_obstacle_reference']),
-                                 plane_radius=float(p['hazard.lidar_obstacle_plane_radius'])),
+                                 plane_radius=float(p['hazard.lidar_obstacle_plane_radius']),
+                                 min_returns=int(p['hazard.lidar_obstacle_min_returns'])),
         ground=GroundConfig(max_slope_deg=float(p['hazard.ground_max_slope'])),
         clear_rays=int(p['hazard.clear_rays']),
         miss_min_range=float(p['hazard.miss_min_range']), max_speed=float(p['hazard.max_speed']))

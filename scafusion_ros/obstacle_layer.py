@@ -8,7 +8,8 @@ the marks in its rolling odom-frame window (a ``uint8`` layer of frame counts) a
 functions below once per frame:
 
 - :func:`obstacle_cells`: the map cells holding a return at least ``min_height`` above the
-  local ground, between ``min_range`` and ``max_range`` of the LiDAR (this frame). The local
+  local ground, between ``min_range`` and ``max_range`` of the LiDAR (this frame), with at
+  least ``min_returns`` such returns in the cell and its 8 neighbours. The local
   ground is the map's ground model (``reference: ground``) or, for each return, a plane fitted
   to the returns around it (``reference: plane``, :func:`plane_heights`): the ground model
   (each cell's lowest return, carried to its neighbours with a slope limit) lies at or below
@@ -57,6 +58,9 @@ class ObstacleConfig:
     :func:`plane_heights`, over the map cells within ``plane_radius`` m of the return's cell,
     refitted ``plane_iterations`` times to the returns at most ``plane_inlier`` m above the
     previous fit, no steeper than ``plane_max_slope_deg``), from this frame's returns.
+    ``min_returns``: marking returns a cell and its 8 neighbours must hold together in one
+    frame (a rock face the LiDAR hits gives many; a return of rough terrain read high
+    against its reference is mostly alone).
     """
 
     enabled: bool = False
@@ -69,6 +73,7 @@ class ObstacleConfig:
     plane_iterations: int = 3
     plane_inlier: float = 0.05
     plane_max_slope_deg: float = 30.0
+    min_returns: int = 1
 
     def __post_init__(self):
         if not (self.min_height > 0 and 0 <= self.min_range < self.max_range):
@@ -83,6 +88,8 @@ class ObstacleConfig:
                              'plane_inlier > 0')
         if not 1 <= int(self.min_frames) <= MAX_COUNT:
             raise ValueError(f'ObstacleConfig: min_frames must be in 1..{MAX_COUNT}')
+        if int(self.min_returns) < 1:
+            raise ValueError('ObstacleConfig: min_returns must be >= 1')
 
 
 def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
@@ -93,7 +100,8 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
     ``points (N, 3)``: the frame's odom returns (as given to the ground model ``est``);
     ``ground``: the filled ground-cell heights (``factor`` map cells per ground cell);
     ``origin (3,)``: the LiDAR in odom. A return marks when the ground under it is known and
-    it stands ``cfg.min_height`` or more above it.
+    it stands ``cfg.min_height`` or more above it, and its cell's 3 x 3 neighbourhood holds
+    ``cfg.min_returns`` or more such returns.
     """
     out = np.zeros(geom.rows * geom.cols, bool)
     above = plane_heights(points, geom, origin, cfg) if cfg.reference == 'plane' else None
@@ -113,7 +121,15 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
                                          bilinear=True)
     with np.errstate(invalid='ignore'):
         high = height >= cfg.min_height          # NaN ground or no plane: no mark
-    out[est.flat_cell[cand[high]]] = True
+    cells = est.flat_cell[cand[high]]
+    if int(cfg.min_returns) <= 1:
+        out[cells] = True
+        return out.reshape(geom.shape)
+    count = np.bincount(cells, minlength=geom.rows * geom.cols).reshape(geom.shape)
+    near = uniform_filter(count.astype(np.float64), size=3, mode='constant') * 9.0
+    keep = np.zeros(geom.rows * geom.cols, bool)
+    keep[cells] = True
+    out = keep & (near.reshape(-1) >= int(cfg.min_returns) - 0.5)
     return out.reshape(geom.shape)
 
 

@@ -188,6 +188,10 @@ PARAMS: List[ParamDef] = [
              '(sparse rings, uncertain ground)', True, range=(0.1, 200.0)),
     ParamDef('hazard.lidar_obstacle_frames', 2, 'frames a cell must be marked in before it '
              'is lethal', True, range=(1, 127)),
+    ParamDef('hazard.lidar_obstacle_min_returns', 1, 'returns standing '
+             'hazard.lidar_obstacle_height above the ground that a cell and its 8 neighbours '
+             'must hold in one frame for the cell to count that frame (1: any one)', True,
+             range=(1, 100000)),
     ParamDef('hazard.miss_min_range', 4.0, 'metres; a camera looking at a track nearer to '
              'the LiDAR than this is no miss (the LiDAR\'s blind zone; the detector\'s recall '
              'is not measured there)', True, range=(0.0, 200.0)),

@@ -94,6 +94,21 @@ def test_a_low_rock_and_the_rovers_own_returns_mark_nothing():
     assert not (out.grid == LETHAL).any()
 
 
+def test_min_returns_drops_a_lone_high_return_and_keeps_a_rock():
+    """One return 0.3 m above the flat ground, in every frame (rough terrain read high): marked
+    by the default rule (any one return), not with ``min_returns`` 3; a 0.3 m rock the beams
+    hit gives many returns around its cells and stays lethal with it."""
+    lone = np.array([[6.0, -1.0, -1.3]])           # LiDAR frame: 0.3 m above the ground
+    xs = np.zeros(6)                               # a standing rover
+    out, _ = approach(marking_map(), [], xs, extra=lone)
+    assert (out.grid == LETHAL).any()
+    out, _ = approach(marking_map(min_returns=3), [], xs, extra=lone)
+    assert not (out.grid == LETHAL).any()
+    rock = [(9.0, 1.5, 0.4, 0.4, 0.3)]
+    out, _ = approach(marking_map(min_returns=3), rock, np.arange(0.0, 3.0, 0.1))
+    assert cell(out, 9.0, 1.5) == LETHAL
+
+
 def test_the_marks_follow_the_lidar_frame_and_a_reset_drops_them():
     hm = marking_map()
     rock = [(7.0, -1.0, 0.4, 0.4, 0.4)]
@@ -115,7 +130,8 @@ def test_the_disc_grows_a_cell_by_the_radius():
 
 @pytest.mark.parametrize('kw', [dict(min_height=0.0), dict(min_range=5.0, max_range=4.0),
                                 dict(min_frames=0), dict(min_frames=128),
-                                dict(reference='lowest'), dict(plane_radius=0.0)])
+                                dict(reference='lowest'), dict(plane_radius=0.0),
+                                dict(min_returns=0)])
 def test_a_bad_rule_is_refused(kw):
     with pytest.raises(ValueError, match='ObstacleConfig'):
         ObstacleConfig(**kw)
@@ -132,9 +148,10 @@ def test_the_parameters_build_the_rule():
                                        'hazard.lidar_obstacle_frames': 3,
                                        'hazard.lidar_obstacle_reference': 'plane',
                                        'hazard.lidar_obstacle_plane_radius': 1.2,
+                                       'hazard.lidar_obstacle_min_returns': 4,
                                        'hazard.ground_max_slope': 20.0}), grid)
     assert cfg.obstacles == ObstacleConfig(enabled=True, min_height=0.2, min_frames=3,
-                                           reference='plane', plane_radius=1.2)
+                                           reference='plane', plane_radius=1.2, min_returns=4)
     assert cfg.ground.max_slope_deg == 20.0
 
 
