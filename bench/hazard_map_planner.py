@@ -28,7 +28,9 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   rover: a power-up or a dropped memory) was never in front of a sensor beyond it;
   ``near_rocks_free_cell`` counts the near rock-keyframes, those included, whose centre cell
   the map calls free: it must leave such a rock unknown, never free (must be 0; the box's
-  other cells may hold ground beside an irregular rock);
+  other cells may hold ground beside an irregular rock); ``free_centre_rocks`` names each
+  such rock (``<bag>:<instance id>``): its height, the keyframes, how many of them had a
+  lethal cell elsewhere in its footprint, how near it came and its most LiDAR points;
 - ``free_unobserved_share``: of the cells the map calls free, the share that no sensor could
   have observed in the window (``hazard.free_memory`` seconds back): a sensor-reach oracle from
   the ground truth's rig (``ground_truth.json`` ``lidar`` / ``camera`` / ``extrinsics``),
@@ -212,6 +214,7 @@ class PlannerProbe:
         self.first_dist = {}            # instance id -> distance at its first keyframe
         self.approached = [0, 0]        # near rocks first seen beyond `near`: lethal, all
         self.free_centre = 0            # near rock-keyframes whose centre cell is free
+        self.free_rocks = {}            # instance id -> [keyframes, nearest m, height, lethal]
 
     def on_frame(self, frame):
         """Run the hazard consumer, then judge its map at a keyframe."""
@@ -302,6 +305,17 @@ class PlannerProbe:
         m['max_camera_pixels'] = max(m['max_camera_pixels'], int(max(
             gt.get('camera_visible_pixels', {}).values() or [0])))
 
+    def _note_free(self, gt: dict, dist: float, lethal: bool) -> None:
+        """Record a near rock whose centre cell the map calls free (``free_centre_rocks``)."""
+        m = self.free_rocks.setdefault(gt.get('instance_id', '?'), {
+            'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
+            'lethal_keyframes': 0, 'max_lidar_pts_sweeps': 0})
+        m['keyframes'] += 1
+        m['lethal_keyframes'] += int(lethal)
+        m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
+        m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
+                                        int(sum(gt.get('num_lidar_pts_sweeps', [0]))))
+
     def _judge(self, kf: dict, pose: np.ndarray, T: np.ndarray, out) -> None:
         rows, cols = out.grid.shape
         geom = GridGeometry(out.origin[0], out.origin[1], out.resolution, rows, cols)
@@ -319,10 +333,13 @@ class PlannerProbe:
             self.rocks[1] += 1
             lethal = len(j) > 0 and bool((out.grid[j, i] == LETHAL).any())
             cj, ci, inside = geom.cell_of(b[:1], b[1:2])
-            self.free_centre += int(bool(inside[0]) and out.grid[cj[0], ci[0]] == FREE)
+            free_centre = bool(inside[0]) and out.grid[cj[0], ci[0]] == FREE
+            self.free_centre += int(free_centre)
             if first > self.near:
                 self.approached[0] += int(lethal)
                 self.approached[1] += 1
+            if free_centre:
+                self._note_free(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))), lethal)
             if lethal:
                 self.rocks[0] += 1
             else:
@@ -511,6 +528,8 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'near_rocks_approached_lethal':
                 float(approached[0] / approached[1]) if approached[1] else None,
             'near_rocks_free_cell': int(sum(p.free_centre for p in probes)),
+            'free_centre_rocks': {f'{name}:{k}': v for name, p in zip(names_of, probes)
+                                  for k, v in p.free_rocks.items()},
             'free_cells': int(free[1]),
             'free_unobserved_share': float(free[0] / free[1]) if free[1] else 0.0,
             'false_lethal_m2_per_frame': float(np.mean(fl)) if fl else None,

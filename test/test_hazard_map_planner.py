@@ -178,7 +178,8 @@ def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_nam
     """``near_rocks_approached``: only the rocks that lay beyond ``--near`` at their first
     keyframe (the ones a map can catch before the rover comes near); a rock the bag starts
     beside is counted in ``near_rocks`` only. A near rock whose centre cell is free is counted
-    in ``near_rocks_free_cell``, and every missed near rock is listed in ``missed_rocks``."""
+    in ``near_rocks_free_cell`` and named in ``free_centre_rocks``, and every missed near rock
+    is listed in ``missed_rocks``."""
     from types import SimpleNamespace
     from bench.hazard_map_planner import PlannerProbe
     from msg_adapters.hazards import LETHAL, UNKNOWN
@@ -220,6 +221,8 @@ def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_nam
     assert probe.rocks == [1, 3]
     assert probe.approached == [1, 1]
     assert probe.free_centre == 1
+    assert probe.free_rocks == {'A': {'height': 0.2, 'keyframes': 1, 'nearest_m': 2.0,
+                                      'lethal_keyframes': 0, 'max_lidar_pts_sweeps': 7}}
     assert set(probe.missed) == {'A'}
     assert probe.missed['A']['keyframes'] == 2
     assert probe.missed['A']['max_lidar_pts_sweeps'] == 7
