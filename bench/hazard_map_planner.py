@@ -26,6 +26,11 @@ LiDAR frame at the scan stamp; the frame's pose maps them into odom). Prints one
   map could catch before the rover came within ``--near`` (issue 26's "caught before 3 m"). A
   rock that is already within ``--near`` when the bag begins (the scene starts beside it; on a
   rover: a power-up or a dropped memory) was never in front of a sensor beyond it;
+  ``near_rocks_sensed`` / ``near_rocks_sensed_lethal``: the same for the near rock-keyframes
+  of rocks that some sensor had at this or an earlier ground-truth keyframe of the bag (the
+  GT's ``seen`` rule: a LiDAR point in the merged sweeps or 16 camera pixels): what a map
+  could know of. A rock that no sensor had by then (beside the rover since the bag began, in
+  the LiDAR's blind zone and out of the camera's view) no perception catches;
   ``near_rocks_free_cell`` counts the near rock-keyframes, those included, whose centre cell
   the map calls free: it must leave such a rock unknown, never free (must be 0; the box's
   other cells may hold ground beside an irregular rock); ``free_centre_rocks`` names each
@@ -81,6 +86,7 @@ import tempfile
 import numpy as np
 
 from msg_adapters.hazards import FREE, LETHAL
+from scafusion_core.data.gt_filter import GTFilter
 from scafusion_core.structures import Detections
 from scafusion_ros.hazard_consumer import hazard_consumers
 from scafusion_ros.map_raster import boxes_to_frame, draw_lethal
@@ -93,6 +99,9 @@ GROUND_RADIUS_CELLS = 2
 # the ground well inside it on any terrain the rover drives)
 GROUND_POINTS_RANGE = 8.0
 MATCH_RADIUS = 1.0      # m, BEV centre distance of a detection to a rock (docs/hazard_metric.md)
+# near_rocks_sensed: the GT's `seen` rule over every sweep its LiDAR counts list (a point in
+# the merged sweeps, or DEFAULT_MIN_VISIBLE_PIXELS camera pixels)
+SENSED = GTFilter('seen', sweeps=1_000)
 # m; lethal area farther than this from every object is open ground (false_lethal_far_...)
 FAR_FROM_OBJECTS = 1.5
 # m from the rover; bands of false_lethal_far_by_range_m2_per_frame (the last one is open)
@@ -213,6 +222,8 @@ class PlannerProbe:
         self.missed = {}                # instance id -> what the sensors had of a missed rock
         self.first_dist = {}            # instance id -> distance at its first keyframe
         self.approached = [0, 0]        # near rocks first seen beyond `near`: lethal, all
+        self.sensed = [0, 0]            # near rocks some sensor had by then: lethal, all
+        self.sensed_ids = set()         # rocks some sensor had at a keyframe so far
         self.free_centre = 0            # near rock-keyframes whose centre cell is free
         self.free_rocks = {}            # instance id -> [keyframes, nearest m, height, lethal]
 
@@ -325,6 +336,8 @@ class PlannerProbe:
         for r, (b, gt) in enumerate(zip(odom, kf['boxes'])):
             if gt['class'] != 'meteor' or gt['size'][2] < self.min_height:
                 continue
+            if SENSED.keep(gt):
+                self.sensed_ids.add(gt.get('instance_id', r))
             gap = np.hypot(*(b[:2] - pose[:2, 3])) - 0.5 * max(b[3], b[4])
             first = self.first_dist.setdefault(gt.get('instance_id', r), gap)
             if gap > self.near:
@@ -338,6 +351,9 @@ class PlannerProbe:
             if first > self.near:
                 self.approached[0] += int(lethal)
                 self.approached[1] += 1
+            if gt.get('instance_id', r) in self.sensed_ids:
+                self.sensed[0] += int(lethal)
+                self.sensed[1] += 1
             if free_centre:
                 self._note_free(gt, float(np.hypot(*(b[:2] - pose[:2, 3]))), lethal)
             if lethal:
@@ -511,6 +527,7 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
     misses = {k: int(sum(p.misses[k] for p in probes)) for k in MISS_CAUSES}
     detected = int(rocks[1]) - misses['detector_miss']
     approached = np.sum([p.approached for p in probes], axis=0)
+    sensed = np.sum([p.sensed for p in probes], axis=0)
     free = np.sum([p.free for p in probes], axis=0)
     fl = [a for p in probes for a in p.false_lethal_m2]
     far = [a for p in probes for a in p.false_lethal_far_m2]
@@ -527,6 +544,8 @@ def evaluate(bags, checkpoint: str = '', model=None, max_frames: int = 0, params
             'near_rocks_approached': int(approached[1]),
             'near_rocks_approached_lethal':
                 float(approached[0] / approached[1]) if approached[1] else None,
+            'near_rocks_sensed': int(sensed[1]),
+            'near_rocks_sensed_lethal': float(sensed[0] / sensed[1]) if sensed[1] else None,
             'near_rocks_free_cell': int(sum(p.free_centre for p in probes)),
             'free_centre_rocks': {f'{name}:{k}': v for name, p in zip(names_of, probes)
                                   for k, v in p.free_rocks.items()},

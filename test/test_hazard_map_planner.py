@@ -228,3 +228,39 @@ def test_rocks_first_seen_within_near_are_counted_apart_and_their_free_cells_nam
     assert probe.missed['A']['max_lidar_pts_sweeps'] == 7
     assert probe.missed['A']['max_camera_pixels'] == 12
     assert probe.missed['A']['causes'] == {'detector_miss': 2}
+
+
+def test_near_rocks_sensed_counts_only_rocks_some_sensor_had_by_then():
+    """A rock beside the rover that no sensor had (no LiDAR point, no camera pixels) counts in
+    ``near_rocks`` but not in ``near_rocks_sensed``; from the keyframe on where a sensor has it
+    (a LiDAR point in the merged sweeps, or 16 pixels) it counts, in later keyframes too."""
+    from types import SimpleNamespace
+    from bench.hazard_map_planner import PlannerProbe
+    from msg_adapters.hazards import LETHAL, UNKNOWN
+    from scafusion_core.testing.lunar_scan import front_camera
+    from scafusion_ros.rolling_grid import GridGeometry
+    from scafusion_ros.tracker import HazardTracker, TrackerConfig
+    K, Tc, w, h = front_camera(640, 400, 320.0)
+    cfg = SimpleNamespace(hazard=SimpleNamespace(inflation_radius=0.5))
+    probe = PlannerProbe(SimpleNamespace(), _rig_gt(Tc, K, w, h), cfg, 10.0, 3.0, 0.15)
+    ts = HazardTracker(TrackerConfig()).tracks()
+    geom = GridGeometry(-10.0, -10.0, 0.2, 100, 100)
+
+    def rock(points, pixels):
+        return {'instance_id': 'C', 'class': 'meteor', 'center': [0.0, -2.0, 0.1],
+                'size': [0.3, 0.3, 0.2], 'yaw': 0.0, 'num_lidar_pts_sweeps': points,
+                'camera_visible_pixels': {'camera': pixels}}
+
+    def out(value):
+        grid = np.full(geom.shape, UNKNOWN, np.int8)
+        j, i, _ = geom.cell_of(np.array([0.0]), np.array([-2.0]))
+        grid[j[0], i[0]] = value
+        return SimpleNamespace(grid=grid, origin=(geom.x0, geom.y0), resolution=0.2,
+                               tracks=ts)
+
+    T = np.eye(4)
+    probe._judge({'boxes': [rock([0, 0], 15)]}, T, T, out(UNKNOWN))   # 15 px: not seen
+    assert probe.rocks == [0, 1] and probe.sensed == [0, 0]
+    probe._judge({'boxes': [rock([0, 1], 0)]}, T, T, out(LETHAL))     # a past sweep's point
+    probe._judge({'boxes': [rock([0, 0], 0)]}, T, T, out(UNKNOWN))    # had before: counts
+    assert probe.rocks == [1, 3] and probe.sensed == [1, 2]
