@@ -221,7 +221,7 @@ PARAMS: List[ParamDef] = [
              True, range=(0.0, 1.0)),
     ParamDef('tracks.max', 256, 'cap on tracks (which go first: tracks.cap_order)', True,
              range=(1, 100000)),
-    ParamDef('tracks.cap_order', 'distance', 'confidence: the cap keeps the most confident '
+    ParamDef('tracks.cap_order', 'nearest', 'confidence: the cap keeps the most confident '
              'tracks; distance: the lethal tracks nearest the rover, then the others nearest '
              'the rover; nearest: the tracks nearest the rover, lethal or not', True,
              choices=('confidence', 'distance', 'nearest')),

@@ -14,9 +14,9 @@ comes as several boxes); the others scored ``start_score`` or more start tracks,
 confident first, and their own duplicates join them (a weaker one that joins nothing stays
 untracked: a weak detection may confirm a rock, not start one). One rock is one track,
 duplicates do not fill the cap, and a neighbouring rock farther than ``duplicate_gate`` keeps
-a track of its own. The cap (``max_tracks``) keeps the most confident tracks, or with
-``cap_order='distance'`` the lethal ones and then the others, nearest the rover first, or
-with ``'nearest'`` the nearest the rover, lethal or not.
+a track of its own. The cap (``max_tracks``) keeps, with ``cap_order='nearest'`` (the
+default), the tracks nearest the rover, lethal or not; with ``'distance'`` the lethal ones and
+then the others, nearest the rover first; with ``'confidence'`` the most confident.
 
 Confidence: a new track starts at its detection's score; each further detection raises it
 (``c <- 1 - (1 - c) (1 - score)``); each frame in which a sensor looked at the track (the caller
@@ -77,7 +77,7 @@ class TrackerConfig:
     contradiction_decay: float = 0.5
     clear_misses: int = 15
     max_tracks: int = 256
-    cap_order: str = 'distance'
+    cap_order: str = 'nearest'
     start_score: float = 0.0
     min_gain: float = 0.2
     footprint_spread: float = 0.0
