@@ -225,7 +225,7 @@ class PlannerProbe:
         self.sensed = [0, 0]            # near rocks some sensor had by then: lethal, all
         self.sensed_ids = set()         # rocks some sensor had at a keyframe so far
         self.free_centre = 0            # near rock-keyframes whose centre cell is free
-        self.free_rocks = {}            # instance id -> [keyframes, nearest m, height, lethal]
+        self.free_rocks = {}            # instance id -> what the map had of a free-centre rock
 
     def on_frame(self, frame):
         """Run the hazard consumer, then judge its map at a keyframe."""
