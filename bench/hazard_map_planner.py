@@ -224,7 +224,6 @@ class PlannerProbe:
         self.approached = [0, 0]        # near rocks first seen beyond `near`: lethal, all
         self.sensed = [0, 0]            # near rocks some sensor had by then: lethal, all
         self.sensed_ids = set()         # rocks some sensor had at a keyframe so far
-        self.free_centre = 0            # near rock-keyframes whose centre cell is free
         self.free_rocks = {}            # instance id -> what the map had of a free-centre rock
 
     def on_frame(self, frame):
@@ -289,6 +288,24 @@ class PlannerProbe:
             return 'low_confidence'
         return 'cleared_' + self.removed.get(max(numbers), 'unknown')
 
+    @property
+    def free_centre(self) -> int:
+        """Near rock-keyframes whose centre cell the map calls free."""
+        return sum(m['keyframes'] for m in self.free_rocks.values())
+
+    @staticmethod
+    def _rock_record(store: dict, gt: dict, dist: float, **fields) -> dict:
+        """The record of rock ``gt`` in ``store`` (new ones with ``fields``), counted one
+        keyframe more: its height, keyframes, nearest distance and most LiDAR points."""
+        m = store.setdefault(gt.get('instance_id', '?'), {
+            'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
+            'max_lidar_pts_sweeps': 0, **fields})
+        m['keyframes'] += 1
+        m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
+        m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
+                                        int(sum(gt.get('num_lidar_pts_sweeps', [0]))))
+        return m
+
     def _nearest_detection(self, xy: np.ndarray) -> float:
         """Distance (m) from ``xy (2,)`` in odom to the nearest detection of any frame so far
         (inf without one): how near the detector came to a rock it missed."""
@@ -300,32 +317,20 @@ class PlannerProbe:
         """Record a missed near rock (``missed_rocks``): its height, the causes, what each
         sensor had of it over the keyframes it was missed in, and the nearest any detection
         came to it (``det_dist``, m; ``nearest_detection_m``, null if none ever)."""
-        m = self.missed.setdefault(gt.get('instance_id', '?'), {
-            'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
-            'max_lidar_pts_sweeps': 0, 'max_camera_pixels': 0, 'causes': {},
-            'nearest_detection_m': None})
-        m['keyframes'] += 1
+        m = self._rock_record(self.missed, gt, dist, max_camera_pixels=0, causes={},
+                              nearest_detection_m=None)
         if np.isfinite(det_dist):
             prev = m['nearest_detection_m']
             m['nearest_detection_m'] = round(det_dist if prev is None else min(prev, det_dist),
                                              2)
         m['causes'][cause] = m['causes'].get(cause, 0) + 1
-        m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
-        m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
-                                        int(sum(gt.get('num_lidar_pts_sweeps', [0]))))
         m['max_camera_pixels'] = max(m['max_camera_pixels'], int(max(
             gt.get('camera_visible_pixels', {}).values() or [0])))
 
     def _note_free(self, gt: dict, dist: float, lethal: bool) -> None:
         """Record a near rock whose centre cell the map calls free (``free_centre_rocks``)."""
-        m = self.free_rocks.setdefault(gt.get('instance_id', '?'), {
-            'height': round(float(gt['size'][2]), 3), 'keyframes': 0, 'nearest_m': dist,
-            'lethal_keyframes': 0, 'max_lidar_pts_sweeps': 0})
-        m['keyframes'] += 1
+        m = self._rock_record(self.free_rocks, gt, dist, lethal_keyframes=0)
         m['lethal_keyframes'] += int(lethal)
-        m['nearest_m'] = round(min(m['nearest_m'], dist), 2)
-        m['max_lidar_pts_sweeps'] = max(m['max_lidar_pts_sweeps'],
-                                        int(sum(gt.get('num_lidar_pts_sweeps', [0]))))
 
     def _judge(self, kf: dict, pose: np.ndarray, T: np.ndarray, out) -> None:
         rows, cols = out.grid.shape
@@ -347,7 +352,6 @@ class PlannerProbe:
             lethal = len(j) > 0 and bool((out.grid[j, i] == LETHAL).any())
             cj, ci, inside = geom.cell_of(b[:1], b[1:2])
             free_centre = bool(inside[0]) and out.grid[cj[0], ci[0]] == FREE
-            self.free_centre += int(free_centre)
             if first > self.near:
                 self.approached[0] += int(lethal)
                 self.approached[1] += 1

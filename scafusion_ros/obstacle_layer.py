@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Tuple
 
 import numpy as np
-from scipy.ndimage import uniform_filter
+from scipy.ndimage import convolve, uniform_filter
 
 from msg_adapters.hazards import LETHAL
 from scafusion_ros.coverage import GroundEstimate, sample_ground
@@ -126,11 +126,9 @@ def obstacle_cells(points: np.ndarray, est: GroundEstimate, ground: np.ndarray,
         out[cells] = True
         return out.reshape(geom.shape)
     count = np.bincount(cells, minlength=geom.rows * geom.cols).reshape(geom.shape)
-    near = uniform_filter(count.astype(np.float64), size=3, mode='constant') * 9.0
-    keep = np.zeros(geom.rows * geom.cols, bool)
-    keep[cells] = True
-    out = keep & (near.reshape(-1) >= int(cfg.min_returns) - 0.5)
-    return out.reshape(geom.shape)
+    near = convolve(count, np.ones((3, 3), count.dtype), mode='constant')   # exact sums
+    out[cells] = True
+    return out.reshape(geom.shape) & (near >= int(cfg.min_returns))
 
 
 def plane_heights(points: np.ndarray, geom: GridGeometry, origin: np.ndarray,
