@@ -231,7 +231,7 @@ PARAMS: List[ParamDef] = [
     ParamDef('tracks.footprint_spread', 0.0, 'metres; the most a lethal track\'s footprint '
              'grows by the RMS distance of its detections from its centre (a neighbour\'s '
              'detections that joined it; 0: no growth)', True, range=(0.0, 5.0)),
-    ParamDef('tracks.satellite_gate', 0.0, 'metres; a detection joining a static track farther '
+    ParamDef('tracks.satellite_gate', 0.5, 'metres; a detection joining a static track farther '
              'than this from its centre is kept beside it as a lethal footprint of that track '
              '(a neighbouring rock whose detections joined it; 0: off)', True,
              range=(0.0, 5.0)),

@@ -81,7 +81,7 @@ class TrackerConfig:
     start_score: float = 0.0
     min_gain: float = 0.2
     footprint_spread: float = 0.0
-    satellite_gate: float = 0.0
+    satellite_gate: float = 0.5
     satellite_max: int = 3
 
     def __post_init__(self):

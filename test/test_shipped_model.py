@@ -19,16 +19,17 @@ pytestmark = pytest.mark.slow
 #: Test-only scenes, 4 s each with 3 boulder fields (16 key frames, 85 hazard rocks; 512
 #: sightings seen with the shipped file's 4 merged sweeps, 475 with the stop-18 file's 2).
 SEEDS = (7101, 7102)
-#: The shipped file (stop 24, 3 past sweeps) measured on exactly these scenes (the commands of
-#: the model card; ``tools/blank_camera.py`` for the blanked run): per-frame hazard recall
-#: 0.842 (camera images blanked: 0.834), camera-only recall 0.18 (blanked: 0.14; 22 sightings,
-#: fewer than the stop-18 file's 32 because the older sweeps hit more rocks), precision 0.969
-#: (0.957), devkit mAP 0.697 (0.706). The camera branch adds nothing a floor could hold: with
-#: every LiDAR point of the rocks removed (tools/strip_object_points.py) the file catches 18 of
-#: 632 boulder-field validation sightings with the images and the same 18 with them blanked
-#: (docs/detection_quality.md, "The camera path alone"), so no floor here can tell a broken
-#: camera path from this one; the floors catch a detector that lost a tenth of its hazard
-#: recall or its precision. (The stop-18 file: 0.777 / 0.25 / 0.951 / 0.694.)
+#: The shipped file (stop 33: the stop-24 file plus 600 iterations on scenes whose rocks come
+#: within 1 m of the rover's path) measured on exactly these scenes (the commands of the model
+#: card): per-frame hazard recall 0.867, camera-only recall 0.18 (4 of 22 sightings), precision
+#: 0.965, devkit mAP 0.729. The stop-24 file: 0.842 (camera images blanked: 0.834), 0.18
+#: (blanked: 0.14; ``tools/blank_camera.py``), 0.969 (0.957), 0.697 (0.706). The camera branch
+#: adds nothing a floor could hold: with every LiDAR point of the rocks removed
+#: (tools/strip_object_points.py) the stop-24 file catches 18 of 632 boulder-field validation
+#: sightings with the images and the same 18 with them blanked (docs/detection_quality.md, "The
+#: camera path alone"), so no floor here can tell a broken camera path from this one; the
+#: floors catch a detector that lost a tenth of its hazard recall or its precision. (The
+#: stop-18 file: 0.777 / 0.25 / 0.951 / 0.694.)
 FLOORS = {'recall': 0.75, 'camera_only': 0.10, 'precision': 0.90, 'map': 0.60}
 #: The shipped decoding (metadata ``head``): 256 queries, rock peaks without the 3 x 3
 #: local-maximum suppression, no point refiner.
@@ -38,8 +39,9 @@ SHIPPED_DECODING = {'num_proposals': 256, 'small_kernel_classes': (0,), 'point_r
 def test_seeds_are_test_only():
     lo, hi = benchmark.TRAIN_SEED_RANGE
     assert not set(SEEDS) & benchmark.HELD_OUT_SEEDS
-    # training used seeds 1-56 and 101-106, validation 5001-5004 and 5101-5106
-    assert all(s not in range(1, 200) and s not in range(5001, 5200) for s in SEEDS)
+    # training used seeds 1-56, 101-106, 201-212 and 301-312, validation 5001-5004, 5101-5106
+    # and the planner validation bags 5201-5248
+    assert all(s not in range(1, 400) and s not in range(5001, 5300) for s in SEEDS)
     assert all(lo <= s < hi for s in SEEDS)
 
 

@@ -256,15 +256,14 @@ def test_a_track_fed_two_neighbouring_rocks_spreads_its_footprint_over_both():
 def test_a_rock_whose_detections_join_a_neighbours_track_keeps_a_satellite_footprint():
     """A rock 0.9 m from a tracked neighbour, detected in the frames that miss the neighbour:
     its detections join the neighbour's track (within the gate), and with satellite_gate set
-    the map draws a
-    footprint where they fell, with the rock's own box, which stays while the track is out
-    of view and goes after clear_misses looks with no detection near it. Off (0) or a rock
-    whose detections fall on one spot: no satellite."""
+    (0.5 m, the default) the map draws a footprint where they fell, with the rock's own box,
+    which stays while the track is out of view and goes after clear_misses looks with no
+    detection near it. Off (0) or a rock whose detections fall on one spot: no satellite."""
     from msg_adapters.hazards import HazardGridConfig
     from scafusion_ros.map_raster import lethal_detections
     grid = HazardGridConfig(classes=None)
     tr = HazardTracker(TrackerConfig(satellite_gate=0.5, clear_misses=4))
-    off = HazardTracker(TrackerConfig())
+    off = HazardTracker(TrackerConfig(satellite_gate=0.0))
     for k in range(12):
         b = [box(10.9, 0.0)] if k % 3 == 2 else [box(10.0, 0.0)]
         for t in (tr, off):
