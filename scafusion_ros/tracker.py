@@ -34,16 +34,16 @@ map grows a lethal track's footprint by that RMS distance, at most ``footprint_s
 (:attr:`TrackSet.spread`): when a rock's detections join a neighbour's track (boulder
 fields, rocks 0.7-1 m apart), the footprint covers where they fell, not only their mean.
 
-Satellites (``satellite_gate`` > 0; 0 = off): a detection that joins a static track (associated
-or a duplicate) more than ``satellite_gate`` from its centre is remembered beside it, with its
-own box, and the map draws it as a lethal footprint of that track (:attr:`TrackSet.
-satellites`): the rock whose detections joined a neighbour's track keeps a footprint where
-they fell, without growing every footprint as ``footprint_spread`` does. A later detection of
-the track within ``satellite_gate`` of a satellite refreshes it (position smoothed like a
-track's); a track keeps at most ``satellite_max`` (the least recently refreshed goes). A
-satellite lives while its track does; it goes after ``clear_misses`` frames in which its track
-was seen (detected, or ``visible``) with no detection near it, so one out of every sensor's
-view (the blind zone) stays.
+Satellites (``satellite_gate`` > 0, 0.5 m by default; 0 = off): a detection that joins a
+static track (associated or a duplicate) more than ``satellite_gate`` from its centre is
+remembered beside it, with its own box, and the map draws it as a lethal footprint of that
+track (:attr:`TrackSet.satellites`): the rock whose detections joined a neighbour's track
+keeps a footprint where they fell, without growing every footprint as ``footprint_spread``
+does. A later detection of the track within ``satellite_gate`` of a satellite refreshes it
+(position smoothed like a track's); a track keeps at most ``satellite_max`` (the least
+recently refreshed goes). A satellite lives while its track does; it goes after
+``clear_misses`` frames in which its track was seen (detected, or ``visible``) with no
+detection near it, so one out of every sensor's view (the blind zone) stays.
 
 Every deletion is recorded in :attr:`HazardTracker.removals` (bounded, newest last): ``(number,
 reason)`` with reason ``contradicted``, ``misses``, ``confidence``, ``cap``, ``reset`` or the
