@@ -25,7 +25,11 @@ def test_sparse_layers_time_every_convolution_and_count_its_flops():
         co, ci = r['weight'][0], r['weight'][-1]
         assert r['pairs'] > 0 and r['ms'] > 0
         assert r['gflop'] == pytest.approx(2 * r['pairs'] * ci * co / 1e9, abs=1e-3)
-        assert r['over_gemm'] == pytest.approx(r['gflop'] / (r['ms'] * 1e-3) / 100.0, rel=0.02)
+        # the row's gflop (3 decimals), ms (2) and over_gemm (3) are rounded; over_gemm comes
+        # from the unrounded values, so allow exactly what the three roundings can move it by
+        expected = r['gflop'] / (r['ms'] * 1e-3) / 100.0
+        rounding = 5e-4 + expected * (5e-4 / max(r['gflop'], 5e-4) + 5e-3 / r['ms'])
+        assert abs(r['over_gemm'] - expected) <= rounding * 1.01, (r, expected, rounding)
     # submanifold layers keep their sites; the first strided one changes them
     assert rows[0]['sites_in'] == rows[0]['sites_out']
     assert rows[3]['sites_in'] != rows[3]['sites_out']

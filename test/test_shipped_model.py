@@ -19,10 +19,11 @@ pytestmark = pytest.mark.slow
 #: Test-only scenes, 4 s each with 3 boulder fields (16 key frames, 85 hazard rocks; 512
 #: sightings seen with the shipped file's 4 merged sweeps, 475 with the stop-18 file's 2).
 SEEDS = (7101, 7102)
-#: The shipped file (stop 33: the stop-24 file plus 600 iterations on scenes whose rocks come
+#: The shipped file (stop 34: the stop-24 file plus 1,200 iterations on scenes whose rocks come
 #: within 1 m of the rover's path) measured on exactly these scenes (the commands of the model
-#: card): per-frame hazard recall 0.867, camera-only recall 0.18 (4 of 22 sightings), precision
-#: 0.965, devkit mAP 0.729. The stop-24 file: 0.842 (camera images blanked: 0.834), 0.18
+#: card): per-frame hazard recall 0.893, camera-only recall 0.23 (5 of 22 sightings), precision
+#: 0.950, devkit mAP 0.734. The stop-33 file (600 of those iterations): 0.867, 0.18, 0.965,
+#: 0.729. The stop-24 file: 0.842 (camera images blanked: 0.834), 0.18
 #: (blanked: 0.14; ``tools/blank_camera.py``), 0.969 (0.957), 0.697 (0.706). The camera branch
 #: adds nothing a floor could hold: with every LiDAR point of the rocks removed
 #: (tools/strip_object_points.py) the stop-24 file catches 18 of 632 boulder-field validation

@@ -455,8 +455,8 @@ def make_parser() -> argparse.ArgumentParser:
                    'LiDAR-point filter and without it (two separate tables)')
     p.add_argument('--recall-score-threshold', type=float, default=0.3,
                    help='score threshold of the hazard recall (default 0.3, the parameter '
-                   'table\'s score_threshold.default; the shipped lunar parameter file uses 0.1 '
-                   'for meteor and platform)')
+                   'table\'s score_threshold.default; the per-class thresholds of the shipped '
+                   'lunar parameter file are in config/scafusion_node.yaml)')
     add_hazard_arguments(p)
     return p
 
