@@ -3,9 +3,10 @@
 Two short scenes with boulder fields are simulated from test-only seeds (neither training,
 validation nor held-out benchmark seeds, and never used to choose anything), converted with
 ``scafusion bag2nus`` and scored with ``scafusion eval --checkpoint --hazards``: the planner's
-metric at the node's thresholds (``config/scafusion_node.yaml``) and the devkit mAP. Each floor
-sits about a tenth below what the shipped model measured on exactly these scenes, so it fails
-on a real regression, not on noise (the measured values are beside the floors).
+metric at the node's thresholds (``config/scafusion_node.yaml``) and the devkit mAP. The recall
+and mAP floors sit about a tenth below what the shipped model measured on exactly these scenes,
+so they fail on a real regression, not on noise; the precision floor is issue 24's 0.90 (the
+measured values are beside the floors).
 """
 import json
 import os
@@ -29,9 +30,10 @@ SEEDS = (7101, 7102)
 #: (tools/strip_object_points.py) the stop-24 file catches 18 of 632 boulder-field validation
 #: sightings with the images and the same 18 with them blanked (docs/detection_quality.md, "The
 #: camera path alone"), so no floor here can tell a broken camera path from this one; the
-#: floors catch a detector that lost a tenth of its hazard recall or its precision. (The
-#: stop-18 file: 0.777 / 0.25 / 0.951 / 0.694.)
-FLOORS = {'recall': 0.75, 'camera_only': 0.10, 'precision': 0.90, 'map': 0.60}
+#: floors catch a detector that lost a tenth of its hazard recall (0.80; the stop-18 file,
+#: 0.777 / 0.25 / 0.951 / 0.694, fails it) or of its devkit mAP (0.66), or whose precision fell
+#: below issue 24's 0.90.
+FLOORS = {'recall': 0.80, 'camera_only': 0.10, 'precision': 0.90, 'map': 0.66}
 #: The shipped decoding (metadata ``head``): 256 queries, rock peaks without the 3 x 3
 #: local-maximum suppression, no point refiner.
 SHIPPED_DECODING = {'num_proposals': 256, 'small_kernel_classes': (0,), 'point_refiner': False}
