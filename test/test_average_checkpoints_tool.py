@@ -1,4 +1,4 @@
-"""tools/average_checkpoints.py: weighted averages, integer buffers, refusals that name the fault."""
+"""tools/average_checkpoints.py: weighted averages, integer buffers, refusals naming the fault."""
 import os
 import sys
 
