@@ -33,7 +33,7 @@ from scafusion_core.models.voxelize import Voxelization
 from scafusion_core.models.vtransform import DepthLSSTransform
 from scafusion_core.training_only.branches import TrainingBranches
 from scafusion_core.training_only.depth_supervision import depth_input_keep
-from scafusion_core.training_only.modality_dropout import lidar_keep
+from scafusion_core.training_only.modality_dropout import blank_images, lidar_keep
 
 
 class SCAFusion(nn.Module):
@@ -165,7 +165,10 @@ class SCAFusion(nn.Module):
             cam_bev, intermediates = self.vtransform.masked_bev(
                 batch['img'].shape[0], batch['img'].dtype, batch['img'].device), None
         else:
-            img_feat = self.extract_camera_features(batch['img'])
+            img = batch['img']
+            if self.training:            # training-only image blanking (modality_dropout.py)
+                img = blank_images(img, self.cfg.modality_dropout.camera)
+            img_feat = self.extract_camera_features(img)
             cam_out = self.vtransform(
                 img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
                 batch['img_aug_matrix'], batch['lidar_aug_matrix'], batch['lidar2image'],

@@ -1,6 +1,7 @@
 """Depth supervision of the view transform (training only): targets, loss, gradients."""
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -115,6 +116,36 @@ def test_lidar_dropout_zeroes_the_samples_lidar_bev_and_depth_input(monkeypatch)
     with torch.no_grad():
         model(batch)
     assert seen['keep'] is None and float(seen['in'][1][0].abs().sum()) > 0.0
+
+
+def test_camera_dropout_blanks_training_images_only():
+    from scafusion_core.data.transforms import normalize_image
+    from scafusion_core.training_only.modality_dropout import blank_images
+    img = torch.randn(2, 3, 3, 4, 5)
+    assert blank_images(img, 0.0) is img
+    torch.manual_seed(0)
+    out = blank_images(img, 0.5)
+    black = normalize_image(np.zeros((4, 5, 3), np.uint8))
+    blanked = [bool(torch.allclose(out[b, n], black, atol=1e-6))
+               for b in range(2) for n in range(3)]
+    kept = [bool(out[b, n].equal(img[b, n])) for b in range(2) for n in range(3)]
+    assert all(x != y for x, y in zip(blanked, kept)) and any(blanked) and any(kept)
+    assert not torch.allclose(img[0, 0], black)          # the input is not modified
+    # in the model: every image blanked in training, none in eval
+    cfg = get_preset('lunar-lite', use_cam=False, use_catb=False)
+    assert cfg.modality_dropout.camera == 0.0                     # off in the presets
+    cfg.modality_dropout.camera = 0.999999
+    model = SCAFusion(cfg, build_training_branches=False).train()
+    batch = synthetic_batch(cfg, batch_size=1, n_points=2000, n_boxes=1)
+    seen = {}
+    model.backbone.register_forward_hook(lambda _m, a, _o: seen.__setitem__('img', a[0]))
+    model(batch)
+    black_rows = black.view(1, 3, *black.shape[1:])[..., :1, :1]
+    assert torch.allclose(seen['img'], black_rows.expand_as(seen['img']), atol=1e-6)
+    model.eval()
+    with torch.no_grad():
+        model(batch)
+    assert torch.allclose(seen['img'], batch['img'].flatten(0, 1))
 
 
 def test_the_depth_probe_tool_reads_a_model_on_a_dataroot(tmp_path, monkeypatch):

@@ -384,8 +384,9 @@ def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
     common = ('--max-iters', '2', '--batch-size', '1', '--no-cam')
     assert cli.main(_argv(root, work, *common, '--stop-after', '1', '--catb-weight', '0.5',
                           '--object-point-dropout', '0.3', '--depth-input-dropout', '0.4',
-                          '--lidar-dropout', '0.2')) == 0
+                          '--lidar-dropout', '0.2', '--camera-dropout', '0.25')) == 0
     mid = read_torch(str(work / 'latest.pt'))['train_cfg']
+    assert mid['camera_dropout'] == 0.25
     assert (mid['catb_weight'], mid['object_point_dropout'],
             mid['depth_input_dropout'], mid['lidar_dropout']) == (0.5, 0.3, 0.4, 0.2)
     assert cli.main(_argv(root, work, *common, '--depth-input-dropout', '0.1', '--resume',
@@ -405,6 +406,13 @@ def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
     assert json.loads((work / 'config.json').read_text())['model']['catb']['weight'] == 0.5
     assert end['train_cfg']['depth_input_dropout'] == 0.4
     assert end['train_cfg']['lidar_dropout'] == 0.2
+    assert end['train_cfg']['camera_dropout'] == 0.25
+    assert json.loads((work / 'config.json').read_text())['model']['modality_dropout'] == {
+        'lidar': 0.2, 'camera': 0.25}
+    assert cli.main(_argv(root, work, *common, '--camera-dropout', '0.5', '--resume',
+                          str(work / 'latest.pt'))) != 0
+    assert 'trained with 0.25' in capsys.readouterr().err
+    assert cli.main(_argv(root, tmp_path / 'bad4', *common, '--camera-dropout', '1')) != 0
     assert cli.main(_argv(root, tmp_path / 'bad3', *common, '--lidar-dropout', '-0.1')) != 0
     assert cli.main(_argv(root, tmp_path / 'bad2', *common, '--depth-input-dropout', '1')) != 0
     assert cli.main(_argv(root, tmp_path / 'bad', *common, '--catb-weight', '-1')) != 0

@@ -1,8 +1,10 @@
 """``scafusion refine``: fit the point score refiner of a trained detector; write a deploy file.
 
 The detector stays frozen. Its proposals on ``--split`` (the training split: the benchmark
-and validation scenes are never used) are labelled by greedy matching to the GT that has a
-key-sweep LiDAR point, and one MLP per ``--classes`` class learns the refined score from the
+and validation scenes are never used) are labelled by greedy matching to the GT that the
+detector's own GT rule keeps (``data.gt_filter`` of its file: ``seen`` for the lunar presets,
+a LiDAR point in the merged sweeps or enough visible camera pixels; ``lidar`` for nuScenes,
+the devkit's), and one MLP per ``--classes`` class learns the refined score from the
 points around each box (:mod:`scafusion_core.models.heads.point_refine`). The output is a
 deploy checkpoint (detector + refiner) that eval, export, replay and the node load as any
 other.

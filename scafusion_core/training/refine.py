@@ -3,10 +3,11 @@
 The engine of ``scafusion refine``. After the detector is trained it stays frozen; this
 runs it over a training split, computes the point features of every proposal of the
 refined classes, labels each proposal by greedy matching (by head score, as the devkit) to
-the GT boxes within ``match_distance`` metres (BEV centre distance; GT without a LiDAR
-point are already dropped by the reader, as in training), fits the class's networks
-(``PointRefineConfig.ensemble`` of them, seeds ``seed``, ``seed + 1``, ...) with binary
-cross-entropy and writes a deploy file holding the detector and the refiner.
+the GT boxes within ``match_distance`` metres (BEV centre distance; the reader has already
+dropped the GT that the detector's rule, ``data.gt_filter``, does not keep, as in
+training), fits the class's networks (``PointRefineConfig.ensemble`` of them, seeds
+``seed``, ``seed + 1``, ...) with binary cross-entropy and writes a deploy file holding the
+detector and the refiner.
 
 Before fitting, the positives (proposals matched to a GT box) of every refined class are
 reported; below :data:`MIN_POSITIVES` (100) per class it warns that the fit is not to be

@@ -170,6 +170,11 @@ def make_parser() -> argparse.ArgumentParser:
                    help='in training, zero a sample\'s LiDAR BEV and hide its LiDAR depth from '
                    'the depth net with probability P (the targets stay: the head must find the '
                    'boxes from the camera); default 0 (off)')
+    p.add_argument('--camera-dropout', type=float, default=None, metavar='P',
+                   help='in training, blank each image (black, as tools/blank_camera.py) with '
+                   'probability P; the LiDAR, its depth input and the targets stay, so a '
+                   'camera branch that invents objects on an empty image is penalised; '
+                   'default 0 (off)')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '
@@ -252,6 +257,11 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
             raise ValueError(f'--lidar-dropout must be in [0, 1), got {args.lidar_dropout}')
         cfg.modality_dropout = dataclasses.replace(cfg.modality_dropout,
                                                    lidar=float(args.lidar_dropout))
+    if args.camera_dropout is not None:
+        if not 0.0 <= args.camera_dropout < 1.0:
+            raise ValueError(f'--camera-dropout must be in [0, 1), got {args.camera_dropout}')
+        cfg.modality_dropout = dataclasses.replace(cfg.modality_dropout,
+                                                   camera=float(args.camera_dropout))
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
@@ -516,7 +526,8 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                                   args.object_point_dropout),
                                  ('--depth-input-dropout', 'depth_input_dropout',
                                   args.depth_input_dropout),
-                                 ('--lidar-dropout', 'lidar_dropout', args.lidar_dropout)):
+                                 ('--lidar-dropout', 'lidar_dropout', args.lidar_dropout),
+                                 ('--camera-dropout', 'camera_dropout', args.camera_dropout)):
             if saved.get(key) is None:
                 continue
             if value is not None and float(value) != float(saved[key]):
@@ -530,6 +541,9 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         if saved.get('lidar_dropout') is not None:
             cfg.modality_dropout = dataclasses.replace(
                 cfg.modality_dropout, lidar=float(saved['lidar_dropout']))
+        if saved.get('camera_dropout') is not None:
+            cfg.modality_dropout = dataclasses.replace(
+                cfg.modality_dropout, camera=float(saved['camera_dropout']))
         if saved.get('depth_input_dropout') is not None:
             cfg.depth_supervision = dataclasses.replace(
                 cfg.depth_supervision, input_dropout=float(saved['depth_input_dropout']))
@@ -635,6 +649,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      depth_loss_weight=float(cfg.depth_supervision.weight),
                      depth_input_dropout=float(cfg.depth_supervision.input_dropout),
                      lidar_dropout=float(cfg.modality_dropout.lidar),
+                     camera_dropout=float(cfg.modality_dropout.camera),
                      object_point_dropout=float(cfg.data.object_point_dropout),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir

@@ -30,8 +30,9 @@ and a max-pool (PointNet's). Per class, ``ensemble`` networks (fitted with diffe
 map features and pooled points to the refined score, the mean of their ``sigmoid``; classes not in
 ``classes`` keep the head's score, and boxes never change. It is fitted after the detector
 (``scafusion refine``, :mod:`scafusion_core.training.refine`) on the training split's
-proposals, labelled by greedy centre-distance matching to the GT that has a key-sweep point
-(the devkit's positives), and ships in the deploy file.
+proposals, labelled by greedy centre-distance matching to the GT that the detector's GT rule
+keeps (``data.gt_filter``: ``seen`` on the lunar presets, the devkit's ``lidar`` on nuScenes),
+and ships in the deploy file.
 
 Points are the model input ``(P, 5)``: x, y, z, intensity, time lag (0 = key sweep).
 """
