@@ -172,9 +172,9 @@ def make_parser() -> argparse.ArgumentParser:
                    'boxes from the camera); default 0 (off)')
     p.add_argument('--camera-dropout', type=float, default=None, metavar='P',
                    help='in training, blank each image (black, as tools/blank_camera.py) with '
-                   'probability P; the LiDAR, its depth input and the targets stay, so a '
-                   'camera branch that invents objects on an empty image is penalised; '
-                   'default 0 (off)')
+                   'probability P; the LiDAR, its depth input and the targets (camera-only '
+                   'ones included) stay. On the lunar recipe 0.3 raised the false positives '
+                   '(docs/detection_quality.md); default 0 (off)')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '

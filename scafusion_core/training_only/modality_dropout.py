@@ -10,10 +10,11 @@ Not part of the spec's SCAFusion or BEVFusion recipes. The deploy model carries 
 - ``camera``: with probability ``camera`` per training image, the image is replaced by a black
   one (after ImageNet normalisation, the value a black pixel takes), as
   ``tools/blank_camera.py`` does to a dataroot; the LiDAR, its depth input and the targets
-  stay. A camera branch that invents objects where its image shows nothing (measured: a
-  blank image fills the near ground in front of the rover with false rocks,
-  ``docs/detection_quality.md``, "What the false positives fire on") is then penalised for
-  it, while the boxes the LiDAR sees stay positives.
+  stay, camera-only boxes included. Meant against a camera branch that invents objects where
+  its image shows nothing (measured: a blank image fills the near ground in front of the
+  rover with false rocks, ``docs/detection_quality.md``, "What the false positives fire
+  on"); on the lunar recipe 0.3 made those false positives more frequent, because a blanked
+  image keeps its camera-only targets (the same document, stop 35).
 """
 from dataclasses import dataclass
 from typing import Optional
