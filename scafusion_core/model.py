@@ -33,7 +33,8 @@ from scafusion_core.models.voxelize import Voxelization
 from scafusion_core.models.vtransform import DepthLSSTransform
 from scafusion_core.training_only.branches import TrainingBranches
 from scafusion_core.training_only.depth_supervision import depth_input_keep
-from scafusion_core.training_only.modality_dropout import blank_images, lidar_keep
+from scafusion_core.training_only.modality_dropout import (blank_images, lidar_keep,
+                                                           lidar_targets_of_blanked)
 
 
 class SCAFusion(nn.Module):
@@ -158,6 +159,7 @@ class SCAFusion(nn.Module):
             eval: list of B :class:`Detections` in the LiDAR frame (gravity-centre z).
         """
         need_intermediates = self.training and self.training_branches is not None
+        blanked = None
         keep_lidar = lidar_keep(batch['img'].shape[0], self.cfg.modality_dropout.lidar,
                                 batch['img'].device) if self.training else None
         if self.cameras_all_masked(batch):
@@ -167,7 +169,7 @@ class SCAFusion(nn.Module):
         else:
             img = batch['img']
             if self.training:            # training-only image blanking (modality_dropout.py)
-                img = blank_images(img, self.cfg.modality_dropout.camera)
+                img, blanked = blank_images(img, self.cfg.modality_dropout.camera)
             img_feat = self.extract_camera_features(img)
             cam_out = self.vtransform(
                 img_feat, batch['points'], batch['camera2lidar'], batch['camera_intrinsics'],
@@ -185,10 +187,14 @@ class SCAFusion(nn.Module):
         preds = self.head(x)
 
         if self.training:
-            losses = self.head.loss(preds, batch['gt_boxes'], batch['gt_labels'])
+            gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
+            if blanked is not None and self.cfg.modality_dropout.camera_targets == 'lidar':
+                gt_boxes, gt_labels = lidar_targets_of_blanked(gt_boxes, gt_labels,
+                                                               batch['points'], blanked)
+            losses = self.head.loss(preds, gt_boxes, gt_labels)
             if self.training_branches is not None:
-                losses.update(self.training_branches(
-                    intermediates, cam_bev, batch['gt_boxes'], batch['gt_labels']))
+                losses.update(self.training_branches(intermediates, cam_bev, gt_boxes,
+                                                     gt_labels))
             return losses
         return self.decode(preds, batch)
 

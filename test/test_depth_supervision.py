@@ -122,14 +122,15 @@ def test_camera_dropout_blanks_training_images_only():
     from scafusion_core.data.transforms import normalize_image
     from scafusion_core.training_only.modality_dropout import blank_images
     img = torch.randn(2, 3, 3, 4, 5)
-    assert blank_images(img, 0.0) is img
+    assert blank_images(img, 0.0) == (img, None)
     torch.manual_seed(0)
-    out = blank_images(img, 0.5)
+    out, drawn = blank_images(img, 0.5)
     black = normalize_image(np.zeros((4, 5, 3), np.uint8))
     blanked = [bool(torch.allclose(out[b, n], black, atol=1e-6))
                for b in range(2) for n in range(3)]
     kept = [bool(out[b, n].equal(img[b, n])) for b in range(2) for n in range(3)]
     assert all(x != y for x, y in zip(blanked, kept)) and any(blanked) and any(kept)
+    assert drawn.flatten().tolist() == blanked
     assert not torch.allclose(img[0, 0], black)          # the input is not modified
     # in the model: every image blanked in training, none in eval
     cfg = get_preset('lunar-lite', use_cam=False, use_catb=False)
@@ -146,6 +147,53 @@ def test_camera_dropout_blanks_training_images_only():
     with torch.no_grad():
         model(batch)
     assert torch.allclose(seen['img'], batch['img'].flatten(0, 1))
+
+
+def test_points_in_boxes_follows_yaw_and_height():
+    from scafusion_core.training_only.modality_dropout import points_in_boxes
+    boxes = torch.tensor([[5.0, 0.0, 0.0, 2.0, 0.4, 1.0, math.pi / 2, 0.0, 0.0],
+                          [0.0, 0.0, 0.0, 0.2, 0.2, 0.2, 0.0, 0.0, 0.0]])
+    along_y = torch.tensor([[5.0, 0.9, 0.0, 1.0, 0.0]])        # inside box 0 only
+    along_x = torch.tensor([[5.9, 0.0, 0.0, 1.0, 0.0]])        # beyond box 0's half-width
+    above = torch.tensor([[5.0, 0.0, 0.6, 1.0, 0.0]])          # over box 0's top
+    assert points_in_boxes(along_y, boxes).tolist() == [True, False]
+    assert points_in_boxes(torch.cat([along_x, above]), boxes).tolist() == [False, False]
+    assert points_in_boxes(torch.zeros(0, 5), boxes).tolist() == [False, False]
+
+
+def test_camera_dropout_lidar_targets_drop_camera_only_boxes_of_blanked_samples(monkeypatch):
+    from scafusion_core.training_only.modality_dropout import lidar_targets_of_blanked
+    hit = torch.tensor([[2.0, 0.0, 0.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0]])
+    miss = torch.tensor([[8.0, 0.0, 0.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0]])
+    pts = torch.tensor([[2.1, 0.1, 0.1, 1.0, 0.0]])
+    boxes = [torch.cat([hit, miss]), torch.cat([hit, miss])]
+    labels = [torch.tensor([0, 1]), torch.tensor([0, 1])]
+    blanked = torch.tensor([[True], [False]])
+    out_b, out_l = lidar_targets_of_blanked(boxes, labels, [pts, pts], blanked)
+    assert out_b[0].tolist() == hit.tolist() and out_l[0].tolist() == [0]
+    assert out_b[1].equal(boxes[1]) and out_l[1].tolist() == [0, 1]
+    # a two-camera sample keeps its targets unless both images are blanked
+    two = lidar_targets_of_blanked(boxes[:1], labels[:1], [pts], torch.tensor([[True, False]]))
+    assert two[0][0].equal(boxes[0])
+    # in the model: the head's loss gets the filtered targets, only with camera_targets lidar
+    from scafusion_core.training_only.modality_dropout import ModalityDropoutConfig
+    with pytest.raises(ValueError, match='camera_targets'):
+        ModalityDropoutConfig(camera_targets='camera')
+    for targets, expect in (('lidar', 1), ('all', 2)):
+        cfg = get_preset('lunar-lite', use_cam=False, use_catb=False)
+        cfg.modality_dropout.camera, cfg.modality_dropout.camera_targets = 0.999999, targets
+        model = SCAFusion(cfg, build_training_branches=False).train()
+        batch = synthetic_batch(cfg, batch_size=1, n_points=2000, n_boxes=0)
+        batch['points'] = [torch.cat([batch['points'][0], pts])]
+        batch['gt_boxes'], batch['gt_labels'] = [torch.cat([hit, miss])], [torch.tensor([0, 0])]
+        seen = {}
+
+        def loss(preds, gt_boxes, gt_labels, _seen=seen):
+            _seen['n'] = len(gt_boxes[0])
+            return {}
+        monkeypatch.setattr(model.head, 'loss', loss)
+        model(batch)
+        assert seen['n'] == expect
 
 
 def test_the_depth_probe_tool_reads_a_model_on_a_dataroot(tmp_path, monkeypatch):

@@ -384,7 +384,8 @@ def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
     common = ('--max-iters', '2', '--batch-size', '1', '--no-cam')
     assert cli.main(_argv(root, work, *common, '--stop-after', '1', '--catb-weight', '0.5',
                           '--object-point-dropout', '0.3', '--depth-input-dropout', '0.4',
-                          '--lidar-dropout', '0.2', '--camera-dropout', '0.25')) == 0
+                          '--lidar-dropout', '0.2', '--camera-dropout', '0.25',
+                          '--camera-dropout-targets', 'lidar')) == 0
     mid = read_torch(str(work / 'latest.pt'))['train_cfg']
     assert mid['camera_dropout'] == 0.25
     assert (mid['catb_weight'], mid['object_point_dropout'],
@@ -407,8 +408,12 @@ def test_a_resume_keeps_the_runs_catb_weight_and_object_point_dropout(
     assert end['train_cfg']['depth_input_dropout'] == 0.4
     assert end['train_cfg']['lidar_dropout'] == 0.2
     assert end['train_cfg']['camera_dropout'] == 0.25
+    assert end['train_cfg']['camera_dropout_targets'] == 'lidar'
     assert json.loads((work / 'config.json').read_text())['model']['modality_dropout'] == {
-        'lidar': 0.2, 'camera': 0.25}
+        'lidar': 0.2, 'camera': 0.25, 'camera_targets': 'lidar'}
+    assert cli.main(_argv(root, work, *common, '--camera-dropout-targets', 'all', '--resume',
+                          str(work / 'latest.pt'))) != 0
+    assert 'trained with lidar' in capsys.readouterr().err
     assert cli.main(_argv(root, work, *common, '--camera-dropout', '0.5', '--resume',
                           str(work / 'latest.pt'))) != 0
     assert 'trained with 0.25' in capsys.readouterr().err

@@ -175,6 +175,10 @@ def make_parser() -> argparse.ArgumentParser:
                    'probability P; the LiDAR, its depth input and the targets (camera-only '
                    'ones included) stay. On the lunar recipe 0.3 raised the false positives '
                    '(docs/detection_quality.md); default 0 (off)')
+    p.add_argument('--camera-dropout-targets', choices=('all', 'lidar'), default=None,
+                   help='with --camera-dropout: what a sample whose images are all blanked '
+                   'keeps of its targets: all (default) or only those with a LiDAR point '
+                   'inside (its camera-only boxes are no positives then)')
     p.add_argument('--train-backbone', action='store_true',
                    help='train every Swin weight as well, Mona on (with --stage full: the '
                    'adapters and the backbone train together); the recipe freezes the Swin '
@@ -262,6 +266,9 @@ def config_from_args(args) -> config_mod.SCAFusionConfig:
             raise ValueError(f'--camera-dropout must be in [0, 1), got {args.camera_dropout}')
         cfg.modality_dropout = dataclasses.replace(cfg.modality_dropout,
                                                    camera=float(args.camera_dropout))
+    if args.camera_dropout_targets is not None:
+        cfg.modality_dropout = dataclasses.replace(cfg.modality_dropout,
+                                                   camera_targets=args.camera_dropout_targets)
     if args.sweeps is not None:
         if args.sweeps < 0:
             raise ValueError(f'--sweeps must be >= 0, got {args.sweeps}')
@@ -544,6 +551,14 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
         if saved.get('camera_dropout') is not None:
             cfg.modality_dropout = dataclasses.replace(
                 cfg.modality_dropout, camera=float(saved['camera_dropout']))
+        saved_targets = saved.get('camera_dropout_targets')
+        if saved_targets is not None:
+            if args.camera_dropout_targets not in (None, saved_targets):
+                raise ValueError(f'--camera-dropout-targets {args.camera_dropout_targets}: '
+                                 f'{args.resume} was trained with {saved_targets}; resume '
+                                 'continues it')
+            cfg.modality_dropout = dataclasses.replace(cfg.modality_dropout,
+                                                       camera_targets=saved_targets)
         if saved.get('depth_input_dropout') is not None:
             cfg.depth_supervision = dataclasses.replace(
                 cfg.depth_supervision, input_dropout=float(saved['depth_input_dropout']))
@@ -650,6 +665,7 @@ def _train(args, info: dist_mod.DistInfo) -> dict:
                      depth_input_dropout=float(cfg.depth_supervision.input_dropout),
                      lidar_dropout=float(cfg.modality_dropout.lidar),
                      camera_dropout=float(cfg.modality_dropout.camera),
+                     camera_dropout_targets=cfg.modality_dropout.camera_targets,
                      object_point_dropout=float(cfg.data.object_point_dropout),
                      amp=bool(args.amp), format=CKPT_FORMAT)
     work = args.work_dir

@@ -14,10 +14,13 @@ Not part of the spec's SCAFusion or BEVFusion recipes. The deploy model carries 
   its image shows nothing (measured: a blank image fills the near ground in front of the
   rover with false rocks, ``docs/detection_quality.md``, "What the false positives fire
   on"); on the lunar recipe 0.3 made those false positives more frequent, because a blanked
-  image keeps its camera-only targets (the same document, stop 35).
+  image keeps its camera-only targets (the same document, stop 35). With ``camera_targets``
+  ``'lidar'`` (``--camera-dropout-targets lidar``) a sample whose every image is blanked
+  also loses the targets that no point of its merged sweeps lies in: nothing it still sees
+  shows those boxes.
 """
 from dataclasses import dataclass
-from typing import Optional
+from typing import List, Optional, Tuple
 
 import torch
 
@@ -28,11 +31,23 @@ from scafusion_core.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 class ModalityDropoutConfig:
     """Probabilities (0 = off) of losing a sample's LiDAR and of blanking an image.
 
-    ``lidar``: per training sample; ``camera``: per training image.
+    ``lidar``: per training sample; ``camera``: per training image. ``camera_targets``: the
+    targets of a sample whose images are all blanked, ``'all'`` (kept) or ``'lidar'`` (only
+    those with a LiDAR point inside).
     """
 
     lidar: float = 0.0
     camera: float = 0.0
+    camera_targets: str = 'all'
+
+    def __post_init__(self):
+        if self.camera_targets not in CAMERA_TARGETS:
+            raise ValueError(f'camera_targets must be one of {CAMERA_TARGETS}, got '
+                             f'{self.camera_targets!r}')
+
+
+#: What a sample whose images are all blanked keeps of its targets.
+CAMERA_TARGETS = ('all', 'lidar')
 
 
 def lidar_keep(batch: int, p: float, device=None) -> Optional[torch.Tensor]:
@@ -42,17 +57,57 @@ def lidar_keep(batch: int, p: float, device=None) -> Optional[torch.Tensor]:
     return (torch.rand(batch, device=device) >= p).float()
 
 
-def blank_images(img: torch.Tensor, p: float) -> torch.Tensor:
-    """Return ``img`` ``(B, N, 3, H, W)`` (normalised) with each image blanked with prob. ``p``.
+def blank_images(img: torch.Tensor, p: float) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """Blank each image of ``img`` ``(B, N, 3, H, W)`` (normalised) with probability ``p``.
 
-    A blanked image holds the normalised value of a black pixel in every position. ``img``
-    itself is not modified; with ``p`` 0 (or no image drawn) it is returned as it is.
+    Returns ``(images, blanked)``: a blanked image holds the normalised value of a black pixel
+    everywhere; ``blanked`` is ``(B, N)`` bool, None when none was drawn (``images`` is then
+    ``img`` itself). ``img`` is never modified.
     """
     if p <= 0 or img.numel() == 0:
-        return img
+        return img, None
     drop = torch.rand(img.shape[:2], device=img.device) < p
     if not bool(drop.any()):
-        return img
+        return img, None
     black = (-torch.tensor(IMAGENET_MEAN, dtype=img.dtype, device=img.device)
              / torch.tensor(IMAGENET_STD, dtype=img.dtype, device=img.device)).view(1, 1, 3, 1, 1)
-    return torch.where(drop.view(*drop.shape, 1, 1, 1), black.expand_as(img), img)
+    return torch.where(drop.view(*drop.shape, 1, 1, 1), black.expand_as(img), img), drop
+
+
+def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """``(M,)`` bool: whether some point ``(P, >= 3)`` lies in each box ``(M, >= 7)``.
+
+    Boxes are ``[x, y, z, l, w, h, yaw, ...]`` with a gravity-centre z, in the points' frame
+    (the training batch's ``gt_boxes``); faces count as inside.
+    """
+    if len(boxes) == 0 or len(points) == 0:
+        return torch.zeros(len(boxes), dtype=torch.bool, device=boxes.device)
+    d = points[None, :, :3] - boxes[:, None, :3]                    # (M, P, 3)
+    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
+    lx = c * d[..., 0] + s * d[..., 1]
+    ly = -s * d[..., 0] + c * d[..., 1]
+    inside = ((lx.abs() <= boxes[:, None, 3] / 2) & (ly.abs() <= boxes[:, None, 4] / 2)
+              & (d[..., 2].abs() <= boxes[:, None, 5] / 2))
+    return inside.any(dim=1)
+
+
+def lidar_targets_of_blanked(gt_boxes: List[torch.Tensor], gt_labels: List[torch.Tensor],
+                             points: List[torch.Tensor], blanked: torch.Tensor
+                             ) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
+    """Keep only the LiDAR-supported targets of the samples whose every image is blanked.
+
+    Args:
+        gt_boxes: per sample ``(M_b, 9)``.
+        gt_labels: per sample ``(M_b,)``.
+        points: per sample merged sweeps ``(P_b, 5)`` in the same frame as the boxes.
+        blanked: ``(B, N)`` bool from :func:`blank_images`.
+    """
+    whole = blanked.all(dim=1)
+    boxes, labels = [], []
+    for b, (bx, lb) in enumerate(zip(gt_boxes, gt_labels)):
+        if bool(whole[b]):
+            keep = points_in_boxes(points[b].to(bx.dtype), bx)
+            bx, lb = bx[keep], lb[keep]
+        boxes.append(bx)
+        labels.append(lb)
+    return boxes, labels
