@@ -173,8 +173,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument('--camera-dropout', type=float, default=None, metavar='P',
                    help='in training, blank each image (black, as tools/blank_camera.py) with '
                    'probability P; the LiDAR, its depth input and the targets (camera-only '
-                   'ones included) stay. On the lunar recipe 0.3 raised the false positives '
-                   '(docs/detection_quality.md); default 0 (off)')
+                   'ones included) stay. On the lunar recipe 0.3 raised the false positives, '
+                   'with either --camera-dropout-targets (docs/detection_quality.md); '
+                   'default 0 (off)')
     p.add_argument('--camera-dropout-targets', choices=('all', 'lidar'), default=None,
                    help='with --camera-dropout: what a sample whose images are all blanked '
                    'keeps of its targets: all (default) or only those with a LiDAR point '

@@ -17,7 +17,7 @@ Not part of the spec's SCAFusion or BEVFusion recipes. The deploy model carries 
   image keeps its camera-only targets (the same document, stop 35). With ``camera_targets``
   ``'lidar'`` (``--camera-dropout-targets lidar``) a sample whose every image is blanked
   also loses the targets that no point of its merged sweeps lies in: nothing it still sees
-  shows those boxes.
+  shows those boxes. That variant raised the false positives further (stop 35).
 """
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
