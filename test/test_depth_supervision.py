@@ -159,6 +159,15 @@ def test_points_in_boxes_follows_yaw_and_height():
     assert points_in_boxes(along_y, boxes).tolist() == [True, False]
     assert points_in_boxes(torch.cat([along_x, above]), boxes).tolist() == [False, False]
     assert points_in_boxes(torch.zeros(0, 5), boxes).tolist() == [False, False]
+    # more boxes than one chunk of 16: the same answers as scafusion_core.geometry's test
+    from scafusion_core import geometry as geo
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.randn(3000, 5, generator=gen) * 3
+    many = torch.cat([torch.randn(40, 3, generator=gen) * 3, torch.rand(40, 3, generator=gen)
+                      + 0.5, torch.rand(40, 1, generator=gen) * 6, torch.zeros(40, 2)], dim=1)
+    ref = [bool(geo.points_in_box(pts.numpy(), b[:3].numpy(), b[3:6].numpy(),
+                                  float(b[6])).any()) for b in many]
+    assert points_in_boxes(pts, many).tolist() == ref and any(ref) and not all(ref)
 
 
 def test_camera_dropout_lidar_targets_drop_camera_only_boxes_of_blanked_samples(monkeypatch):

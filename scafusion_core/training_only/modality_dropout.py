@@ -13,11 +13,11 @@ Not part of the spec's SCAFusion or BEVFusion recipes. The deploy model carries 
   stay, camera-only boxes included. Meant against a camera branch that invents objects where
   its image shows nothing (measured: a blank image fills the near ground in front of the
   rover with false rocks, ``docs/detection_quality.md``, "What the false positives fire
-  on"); on the lunar recipe 0.3 made those false positives more frequent, because a blanked
-  image keeps its camera-only targets (the same document, stop 35). With ``camera_targets``
-  ``'lidar'`` (``--camera-dropout-targets lidar``) a sample whose every image is blanked
-  also loses the targets that no point of its merged sweeps lies in: nothing it still sees
-  shows those boxes. That variant raised the false positives further (stop 35).
+  on"); on the lunar recipe 0.3 made those false positives more frequent (the same
+  document, stop 35). With ``camera_targets`` ``'lidar'`` (``--camera-dropout-targets
+  lidar``) a sample whose every image is blanked also loses the targets that no point of its
+  merged sweeps lies in: nothing it still sees shows those boxes. That variant raised the
+  false positives further, so the kept camera-only targets are not the reason.
 """
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
@@ -82,13 +82,15 @@ def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     """
     if len(boxes) == 0 or len(points) == 0:
         return torch.zeros(len(boxes), dtype=torch.bool, device=boxes.device)
-    d = points[None, :, :3] - boxes[:, None, :3]                    # (M, P, 3)
-    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
-    lx = c * d[..., 0] + s * d[..., 1]
-    ly = -s * d[..., 0] + c * d[..., 1]
-    inside = ((lx.abs() <= boxes[:, None, 3] / 2) & (ly.abs() <= boxes[:, None, 4] / 2)
-              & (d[..., 2].abs() <= boxes[:, None, 5] / 2))
-    return inside.any(dim=1)
+    out = []
+    for chunk in boxes.split(16):                # (16, P, 3) at a time, not (M, P, 3)
+        d = points[None, :, :3] - chunk[:, None, :3]
+        c, s = torch.cos(chunk[:, 6])[:, None], torch.sin(chunk[:, 6])[:, None]
+        lx = c * d[..., 0] + s * d[..., 1]
+        ly = -s * d[..., 0] + c * d[..., 1]
+        out.append(((lx.abs() <= chunk[:, None, 3] / 2) & (ly.abs() <= chunk[:, None, 4] / 2)
+                    & (d[..., 2].abs() <= chunk[:, None, 5] / 2)).any(dim=1))
+    return torch.cat(out)
 
 
 def lidar_targets_of_blanked(gt_boxes: List[torch.Tensor], gt_labels: List[torch.Tensor],
