@@ -45,3 +45,6 @@ def test_summary_splits_kinds_and_bands_and_puts_far_false_positives_last():
     assert s['tp_0-5']['n'] == 1 and s['tp_0-5']['bearing_deg'] == 30.0
     assert s['fp_10-15']['n'] == 1 and s['fp_10-15']['share_no_box_points'] == 1.0
     assert s['fp_0-5']['n'] == 0 and s['fp_0-5']['score'] is None
+    assert s['tp_0-5']['n_in_camera_view'] == 1 and s['tp_0-5']['share_gt_within_1p5_m'] == 1.0
+    assert s['fp_10-15']['share_gt_within_1p5_m'] == 0.0
+    assert fp_probe.summary(rows, view_half_angle=20.0)['tp_0-5']['n_in_camera_view'] == 0

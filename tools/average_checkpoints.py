@@ -21,11 +21,13 @@ from typing import List, Sequence
 
 import torch
 
+from scafusion_core.checkpoint import read_torch
+
 
 def load(path: str) -> dict:
     """Read one training checkpoint (``weights_only``); SystemExit naming a bad file."""
     try:
-        ckpt = torch.load(path, map_location='cpu', weights_only=True)
+        ckpt = read_torch(path)
     except Exception as exc:  # noqa: BLE001 - the message names the file
         raise SystemExit(f'average_checkpoints: cannot read {path}: {exc}') from exc
     if not isinstance(ckpt, dict) or 'model' not in ckpt or 'meta' not in ckpt:

@@ -23,7 +23,8 @@ band, and with ``--out`` writes every described prediction::
         --split lunar_val --sweeps 3 --results A=work/ev/a/results_nusc.json \\
         --results B=work/ev/b/results_nusc.json --out fp_probe.json
 
-``--new-against A`` also splits B's false positives into those with an A false positive
+``--random-points N`` prints the chance level of being near a GT box. ``--new-against A``
+also splits B's false positives into those with an A false positive
 within ``--same-radius`` m in the same key frame and the new ones.
 """
 import argparse
@@ -36,6 +37,7 @@ from scafusion_core import geometry as geo
 from scafusion_core.data.gt_filter import DEFAULT_MIN_VISIBLE_PIXELS, GTFilter
 from scafusion_core.data.nuscenes import NuScenesDataset
 from scafusion_core.eval import hazards, loaders
+from scafusion_core.eval.cli import node_thresholds
 
 
 def describe(points: np.ndarray, center: np.ndarray, lwh, yaw: float, margin: float,
@@ -79,13 +81,13 @@ def probe(ds: NuScenesDataset, gt: Dict[str, List[dict]], lidar_xyz, pred: Dict[
     """Describe every TP and FP of ``pred`` (one dict per prediction)."""
     frames = hazards.match_samples(gt, {t: pred.get(t, []) for t in gt}, cfg, lidar_xyz)
     rows = []
-    for tok in ds.tokens:
+    for index, tok in enumerate(ds.tokens):
         fm = frames.get(tok)
         if fm is None or not len(fm.pred_index):
             continue
         lidar_sd = ds.key_sd[tok]['LIDAR_TOP']
         points = ds.load_points(lidar_sd)
-        item = ds.get_raw(ds.tokens.index(tok))
+        item = ds.get_raw(index)
         g2l = geo.inv_transform(item['ego2global'] @ item['lidar2ego'])
         gxy = np.array([to_lidar(b, g2l)[0][:2] for b in gt[tok]]).reshape(-1, 2)
         for k, status in zip(fm.pred_index, fm.pred_status):
@@ -104,8 +106,40 @@ def probe(ds: NuScenesDataset, gt: Dict[str, List[dict]], lidar_xyz, pred: Dict[
     return rows
 
 
-def summary(rows: List[dict], edges=(0.0, 5.0, 10.0, 15.0 + 1e-6)) -> dict:
-    """Medians of each description by kind and distance band, with the counts."""
+def random_baseline(ds: NuScenesDataset, gt: Dict[str, List[dict]], n: int, seed: int = 0,
+                    max_range: float = 15.0) -> dict:
+    """Share of random points near a GT box, the chance level of ``share_gt_within_1p5_m``.
+
+    ``n`` points per key frame, uniform in area between 1 m and ``max_range`` of the LiDAR;
+    those within 1 m of a GT box (which the hazard metric would not call false positives) are
+    left out, and of the rest the share within 1.5 m of one is returned.
+    """
+    rng = np.random.default_rng(seed)
+    near, kept = 0, 0
+    for index, tok in enumerate(ds.tokens):
+        item = ds.get_raw(index)
+        g2l = geo.inv_transform(item['ego2global'] @ item['lidar2ego'])
+        gxy = np.array([to_lidar(b, g2l)[0][:2] for b in gt.get(tok, [])]).reshape(-1, 2)
+        if not len(gxy):
+            continue
+        r = np.sqrt(rng.uniform(1.0, max_range ** 2, n))
+        a = rng.uniform(-np.pi, np.pi, n)
+        p = np.c_[r * np.cos(a), r * np.sin(a)]
+        d = np.min(np.hypot(p[:, None, 0] - gxy[None, :, 0], p[:, None, 1] - gxy[None, :, 1]),
+                   axis=1)
+        d = d[d > 1.0]
+        near += int(np.sum(d < 1.5))
+        kept += len(d)
+    return {'points': kept, 'share_gt_within_1p5_m': round(near / kept, 3) if kept else None}
+
+
+def summary(rows: List[dict], edges=(0.0, 5.0, 10.0, 15.0 + 1e-6),
+            view_half_angle: float = 45.0) -> dict:
+    """Medians of each description by kind and distance band, with the counts.
+
+    Also per band: ``n_in_camera_view`` (``|bearing| <= view_half_angle``) and the share of
+    rows within 1.5 m of a GT box.
+    """
     keys = ('score', 'pts_box', 'relief_m', 'rough_m', 'slope_deg', 'pts_disk',
             'nearest_gt_m', 'bearing_deg')
     out = {}
@@ -121,6 +155,10 @@ def summary(rows: List[dict], edges=(0.0, 5.0, 10.0, 15.0 + 1e-6)) -> dict:
                     if v else None
             e['share_no_box_points'] = round(float(np.mean([r['pts_box'] == 0 for r in sel])),
                                              3) if sel else None
+            e['n_in_camera_view'] = sum(abs(r['bearing_deg']) <= view_half_angle for r in sel)
+            e['share_gt_within_1p5_m'] = round(float(np.mean(
+                [r['nearest_gt_m'] is not None and r['nearest_gt_m'] < 1.5 for r in sel])),
+                3) if sel else None
             out[f'{kind}_{lo:g}-{min(hi, edges[-1]):.0f}'] = e
     return out
 
@@ -143,15 +181,17 @@ def main(argv=None) -> int:
     p.add_argument('--min-visible-pixels', type=int, default=DEFAULT_MIN_VISIBLE_PIXELS)
     p.add_argument('--new-against', default=None, help='NAME of the results to compare with')
     p.add_argument('--same-radius', type=float, default=0.5)
+    p.add_argument('--random-points', type=int, default=0,
+                   help='also print the chance level of share_gt_within_1p5_m from N random '
+                   'points per key frame (random_baseline)')
     p.add_argument('--out', default=None)
     args = p.parse_args(argv)
     classes = [c for c in args.classes.split(',') if c]
     named = dict(r.split('=', 1) for r in args.results)
-    thr = hazards.parse_thresholds(args.score_threshold)
-    if not thr:
-        node = hazards.read_node_params(hazards.default_node_params())
-        thr = {c: max(float(node['score_threshold'].get(c, node['score_threshold'].get(
-            'default', 0.0))), node['hazard_min_score']) for c in classes}
+    thr = node_thresholds(argparse.Namespace(score_threshold=args.score_threshold,
+                                             thresholds_from=None,
+                                             hazard_classes=args.hazard_classes),
+                          classes)['thresholds']
     cfg = hazards.HazardConfig(
         thresholds=thr, classes=tuple(args.hazard_classes.split(',')), min_height=0.15,
         max_range=15.0, stopping_distance=3.0, match_radius=1.0,
@@ -165,6 +205,9 @@ def main(argv=None) -> int:
         rows = probe(ds, nus.boxes, nus.lidar_xyz, pred, cfg, args.margin, args.ground_radius)
         described[name] = rows
         print(json.dumps({'results': name, 'thresholds': thr, **summary(rows)}))
+    if args.random_points:
+        print(json.dumps({'random_baseline': random_baseline(ds, nus.boxes,
+                                                             args.random_points)}))
     if args.new_against:
         base = described[args.new_against]
         for name, rows in described.items():

@@ -9,6 +9,9 @@ point; choose it on validation, never on the benchmark)::
 
     python tools/hazard_thresholds.py --results OUT/results_nusc.json \
         --dataroot data/lunar_val --version v1.0-lunar --split lunar_val --gt-sweeps 2
+
+Repeat ``--results R --dataroot D`` to pool several sets (the counts of every key frame
+summed; the rocks of each set kept apart).
 """
 import argparse
 import json
@@ -47,8 +50,10 @@ def main(argv=None) -> int:
     """Run the tool."""
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--results', required=True)
-    p.add_argument('--dataroot', required=True)
+    p.add_argument('--results', required=True, action='append',
+                   help='results_nusc.json; repeat with --dataroot to pool sets (counts summed)')
+    p.add_argument('--dataroot', required=True, action='append',
+                   help='one per --results, in the same order')
     p.add_argument('--version', required=True)
     p.add_argument('--split', required=True)
     p.add_argument('--classes', default='meteor,platform', help='classes of the results')
@@ -65,13 +70,23 @@ def main(argv=None) -> int:
     p.add_argument('--hazard-match-radius', type=float, default=1.0)
     args = p.parse_args(argv)
     classes = [c for c in args.classes.split(',') if c]
-    nus = loaders.NuScenesGT(args.dataroot, args.version, args.split, classes)
-    pred, _ = loaders.load_results(args.results)
-    pred = {t: pred.get(t, []) for t in nus.boxes}
+    if len(args.results) != len(args.dataroot):
+        p.error(f'{len(args.results)} --results for {len(args.dataroot)} --dataroot: give one '
+                'results file per dataroot')
+    gt, pred, lidar_xyz, scene_of = {}, {}, {}, {}
+    for i, (root, path) in enumerate(zip(args.dataroot, args.results)):
+        nus = loaders.NuScenesGT(root, args.version, args.split, classes)
+        res, _ = loaders.load_results(path)
+        # tokens and scene names repeat across conversions (bag2nus derives them from the bag
+        # names): key each set's samples and rocks apart
+        key = (lambda t, i=i: f'{i}:{t}') if len(args.dataroot) > 1 else (lambda t: t)
+        gt.update({key(t): b for t, b in nus.boxes.items()})
+        pred.update({key(t): res.get(t, []) for t in nus.boxes})
+        lidar_xyz.update({key(t): v for t, v in nus.lidar_xyz.items()})
+        scene_of.update({key(t): key(s) for t, s in nus.scene_of.items()})
     fixed = {k: float(v) for k, v in (kv.split(':') for kv in args.fixed.split(',') if kv)}
     values = [float(v) for v in args.values.split(',')]
-    rows = list(sweep(nus.boxes, pred, nus.lidar_xyz, nus.scene_of, args.hazard_class, values,
-                      fixed, args))
+    rows = list(sweep(gt, pred, lidar_xyz, scene_of, args.hazard_class, values, fixed, args))
     for r in rows:
         print(json.dumps(r))
     ok = [r for r in rows if r['precision'] is not None and r['precision'] >= args.min_precision]
